@@ -1,0 +1,1 @@
+"""irvs clients: HTTP and Zenoh policy clients, sim and controller adapters."""

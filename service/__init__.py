@@ -1,0 +1,1 @@
+"""irvs service: load an exported energy-based policy (ONNX) and serve actions. Never imports torch."""

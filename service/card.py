@@ -1,0 +1,160 @@
+"""The model card: the JSON carried in an exported ONNX file's `metadata_props` under key `irvs`.
+
+Defined once here (versioned) and imported by the trainer's exporter, so what is written is what is read.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from service.normalization import Normalization
+from service.sampler_spec import SamplerSpec
+
+CARD_KEY = "irvs"
+SCHEMA_VERSION = 1
+
+AlgorithmName = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]
+ENERGY_ALGORITHMS = ("irvs", "ibc")
+RETURN_ALGORITHMS = ("irvs", "rvs", "rvs-target")
+
+
+class SamplerDefaults(BaseModel):
+    """The Langevin sampler's defaults for this model (see service.sampler_spec for the meaning of each)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int = Field(ge=0)
+    step_size_init: float = Field(ge=0)
+    step_size_final: float = Field(ge=0)
+    decay_power: float = Field(gt=0)
+    noise_scale: float = Field(ge=0)
+    delta_clip: float = Field(gt=0)
+    boundary_buffer: float = Field(ge=0)
+    num_samples: int = Field(ge=1)
+    eta_inv: float = Field(ge=0)
+    select: Literal["argmin", "softmax"]
+
+    @classmethod
+    def from_spec(cls, spec: SamplerSpec) -> SamplerDefaults:
+        return cls(**spec.to_dict())
+
+    def to_spec(self) -> SamplerSpec:
+        return SamplerSpec(**self.model_dump())
+
+
+class ReturnInfo(BaseModel):
+    """How G is defined and its raw range (the normalised [-1, 1] maps onto [low, high])."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    definition: Literal["average", "cumulative"]
+    # H_max of the average definition.
+    horizon: int = Field(ge=1)
+    low: float
+    high: float
+
+
+class TrainingInfo(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int = Field(ge=0)
+    seed: int
+    # The resolved training config, as saved in the run folder.
+    config: dict[str, Any] = Field(default_factory=dict)
+
+
+class ModelCard(BaseModel):
+    """Everything the service needs to serve the graph, and what a user needs to know where it came from."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    schema_version: int = SCHEMA_VERSION
+    algorithm: AlgorithmName
+    obs_dim: int = Field(ge=1)
+    act_dim: int = Field(ge=1)
+    # Key order used to flatten dict observations into the obs vector (None: flat observation space).
+    obs_keys: list[str] | None = None
+    # Raw action bounds: the normalised [-1, 1] maps onto [low, high] per dimension.
+    action_low: list[float]
+    action_high: list[float]
+    # Observation standardisation (already inside the graph; recorded for clients and audits).
+    obs_mean: list[float]
+    obs_std: list[float]
+    returns: ReturnInfo | None = None
+    sampler: SamplerDefaults | None = None
+    # Energy-model graph size (for FLOP accounting); None for explicit models.
+    width: int | None = None
+    depth: int | None = None
+    dataset_id: str
+    env_id: str | None = None
+    env_kwargs: dict[str, Any] = Field(default_factory=dict)
+    ref_min_score: float | None = None
+    ref_max_score: float | None = None
+    training: TrainingInfo
+    created_at: str = Field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
+
+    @field_validator("schema_version")
+    @classmethod
+    def _known_version(cls, value: int) -> int:
+        if value != SCHEMA_VERSION:
+            raise ValueError(
+                f"model card schema version {value} is not supported (this service reads version {SCHEMA_VERSION}); "
+                "re-export the model with a matching trainer"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ModelCard:
+        if len(self.action_low) != self.act_dim or len(self.action_high) != self.act_dim:
+            raise ValueError(
+                f"action bounds have {len(self.action_low)}/{len(self.action_high)} entries for act_dim {self.act_dim}"
+            )
+        if len(self.obs_mean) != self.obs_dim or len(self.obs_std) != self.obs_dim:
+            raise ValueError(
+                f"observation statistics have {len(self.obs_mean)}/{len(self.obs_std)} entries for obs_dim {self.obs_dim}"
+            )
+        if self.is_energy_model and self.sampler is None:
+            raise ValueError(f"an energy model ({self.algorithm}) needs sampler defaults in its card")
+        if self.uses_return and self.returns is None:
+            raise ValueError(
+                f"a return-aware model ({self.algorithm}) needs the return definition in its card"
+            )
+        return self
+
+    @property
+    def is_energy_model(self) -> bool:
+        return self.algorithm in ENERGY_ALGORITHMS
+
+    @property
+    def uses_return(self) -> bool:
+        return self.algorithm in RETURN_ALGORITHMS
+
+    @property
+    def normalization(self) -> Normalization:
+        ret_low, ret_high = (self.returns.low, self.returns.high) if self.returns else (0.0, 0.0)
+        return Normalization(
+            obs_mean=tuple(self.obs_mean),
+            obs_std=tuple(self.obs_std),
+            action_low=tuple(self.action_low),
+            action_high=tuple(self.action_high),
+            return_low=ret_low,
+            return_high=ret_high,
+        )
+
+    def to_json(self) -> str:
+        return self.model_dump_json()
+
+    @classmethod
+    def from_json(cls, text: str) -> ModelCard:
+        raw = json.loads(text)
+        if isinstance(raw, dict) and raw.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
+            # Say the version problem alone, not every field a future schema may have changed.
+            raise ValueError(
+                f"model card schema version {raw.get('schema_version')} is not supported (this service reads "
+                f"version {SCHEMA_VERSION}); re-export the model with a matching trainer"
+            )
+        return cls.model_validate(raw)

@@ -1,0 +1,1 @@
+"""irvs trainer: datasets, models, algorithms, training loop, export and evaluation."""

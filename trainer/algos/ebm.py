@@ -1,0 +1,119 @@
+"""IRvS and IBC: an energy model over (a, G) given s (IRvS) or over a given s (IBC), trained with InfoNCE
+against Langevin counter-examples and a gradient penalty on the final chain step.
+
+    L = -log exp(-E(s, y+)) / (exp(-E(s, y+)) + sum_j exp(-E(s, y~_j)))  +  w * mean(max(0, ||dE/dy(y~)||_inf - m)^2)
+
+Counter-examples y~ come from the current model by the Langevin sampler with eta_inv = 0 (no gradient through
+the chain). At inference the chains descend the tilted energy E - eta_inv * G (IRvS; eta_inv = 0 is IBC-style).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch.nn.utils import parametrize
+
+from service.sampler_spec import SamplerSpec
+from trainer.algos.base import Algorithm, PolicyOutput
+from trainer.config import TrainConfig
+from trainer.langevin import langevin, select_chains, uniform_init
+from trainer.models.energy import EnergyNet
+from trainer.models.layers import ObsStandardizer
+
+
+class EnergyPolicy(Algorithm):
+    is_energy_model = True
+
+    def __init__(self, config: TrainConfig, obs_dim: int, act_dim: int) -> None:
+        super().__init__()
+        self.name = config.algo
+        self.uses_return = config.algo == "irvs"
+        self.act_dim = act_dim
+        self.y_dim = act_dim + (1 if self.uses_return else 0)
+        self.ebm_config = config.ebm
+        self.net = EnergyNet(
+            obs_dim, self.y_dim, config.network.width, config.network.depth, config.network.spectral_norm
+        )
+
+    def standardizer(self) -> ObsStandardizer:
+        return self.net.standardize
+
+    def _materialize_weights(self) -> None:
+        # Inside parametrize.cached() the first access computes W / sigma and caches it. Touch every weight with
+        # grad enabled first, so the no-grad Langevin chain does not cache graph-less copies.
+        for module in self.net.modules():
+            if parametrize.is_parametrized(module, "weight"):
+                _ = module.weight
+
+    def loss(
+        self, obs: torch.Tensor, action: torch.Tensor, ret: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        cfg = self.ebm_config
+        y_pos = torch.cat([action, ret], dim=1) if self.uses_return else action
+        with parametrize.cached():
+            self._materialize_weights()
+            feat = self.net.encode_obs(obs)
+            with torch.no_grad():
+                spec = cfg.train_sampler
+                y0 = uniform_init(len(obs), cfg.num_counter_examples, self.y_dim, spec, generator)
+                feat_const = feat.detach()
+                y_neg, _ = langevin(
+                    lambda y: self.net.energy_and_grad(feat_const, y),
+                    y0,
+                    spec,
+                    has_return=self.uses_return,
+                    eta_inv=0.0,
+                    generator=generator,
+                )
+            y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
+            energy, grad = self.net.energy_and_grad(feat, y_all)
+        labels = torch.zeros(len(obs), dtype=torch.long)
+        infonce = F.cross_entropy(-energy, labels)
+        grad_norm = grad[:, 1:].abs().amax(dim=-1)
+        penalty = torch.relu(grad_norm - cfg.grad_margin).pow(2).mean()
+        loss = infonce + cfg.grad_penalty_weight * penalty
+        with torch.no_grad():
+            accuracy = (energy.argmin(dim=1) == 0).float().mean()
+        return loss, {
+            "loss": float(loss.detach()),
+            "infonce": float(infonce),
+            "grad_penalty": float(penalty),
+            "grad_norm_max": float(grad_norm.max()),
+            "energy_pos": float(energy[:, 0].mean()),
+            "energy_neg": float(energy[:, 1:].mean()),
+            "pos_is_lowest": float(accuracy),
+        }
+
+    @torch.no_grad()
+    def sample_chains(
+        self, obs: torch.Tensor, spec: SamplerSpec, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """All N final chains per state: (y [B, N, y_dim], energy [B, N]); used for plots of p(a, G | s)."""
+        feat = self.net.encode_obs(obs)
+        y0 = uniform_init(len(obs), spec.num_samples, self.y_dim, spec, generator)
+        return langevin(
+            lambda y: self.net.energy_and_grad(feat, y),
+            y0,
+            spec,
+            has_return=self.uses_return,
+            generator=generator,
+        )
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, spec: SamplerSpec, generator: torch.Generator | None = None
+    ) -> PolicyOutput:
+        y, energy = self.sample_chains(obs, spec, generator)
+        chosen, chosen_energy = select_chains(
+            y,
+            energy,
+            has_return=self.uses_return,
+            eta_inv=spec.eta_inv,
+            rule=spec.select,
+            generator=generator,
+        )
+        return PolicyOutput(
+            action=chosen[:, : self.act_dim],
+            ret=chosen[:, -1] if self.uses_return else None,
+            energy=chosen_energy,
+        )

@@ -1,0 +1,59 @@
+"""Flat (s, a, G) arrays built from episodes, normalised once, and the seeded batch sampler."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from service.normalization import Normalization
+from trainer.config import DataConfig
+from trainer.data.episodes import returns_to_go
+from trainer.data.loaders import DatasetError, OfflineDataset
+
+
+@dataclass
+class Transitions:
+    """Training tensors: raw observations (the networks standardise them inside, as the exported graph does),
+    actions and returns min-max scaled to [-1, 1]."""
+
+    obs: torch.Tensor  # [M, obs_dim]
+    actions: torch.Tensor  # [M, act_dim]
+    returns: torch.Tensor  # [M, 1]
+    normalization: Normalization
+    # H_max used for the average return definition.
+    horizon: int
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def sample(
+        self, batch_size: int, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        index = torch.randint(len(self), (batch_size,), generator=generator)
+        return self.obs[index], self.actions[index], self.returns[index]
+
+
+def build_transitions(dataset: OfflineDataset, config: DataConfig) -> Transitions:
+    if not dataset.episodes:
+        raise DatasetError(f"dataset {dataset.source!r} holds no episodes")
+    horizon = config.max_episode_steps or dataset.max_episode_steps or max(len(e) for e in dataset.episodes)
+    longest = max(len(e) for e in dataset.episodes)
+    if config.return_definition == "average" and horizon < longest:
+        raise DatasetError(
+            f"max_episode_steps is {horizon} but the longest episode has {longest} steps; raise data.max_episode_steps"
+        )
+    obs = np.concatenate([e.observations for e in dataset.episodes]).astype(np.float64)
+    act = np.concatenate([e.actions for e in dataset.episodes]).astype(np.float64)
+    ret = np.concatenate(
+        [returns_to_go(e.rewards, config.return_definition, horizon) for e in dataset.episodes]
+    )
+    norm = Normalization.fit(obs, act, ret)
+    return Transitions(
+        obs=torch.from_numpy(obs.astype(np.float32)),
+        actions=torch.from_numpy(norm.normalize_action(act)),
+        returns=torch.from_numpy(norm.normalize_return(ret)).unsqueeze(1),
+        normalization=norm,
+        horizon=int(horizon),
+    )

@@ -1,0 +1,1 @@
+"""Dataset generators: rollouts of scripted behaviour policies written as Minari datasets."""

@@ -1,0 +1,37 @@
+"""Gymnasium environments of the paper's experiments, registered on import (numpy only: no torch here, so the
+sim clients can import them too).
+
+    irvs/FourGoalRoom-v0   the didactic four-goal room (paper section 3.2)
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+FOUR_GOAL_ROOM = "irvs/FourGoalRoom-v0"
+
+
+def register_envs() -> None:
+    """Register every irvs environment with gymnasium (idempotent)."""
+    if FOUR_GOAL_ROOM not in gym.registry:
+        gym.register(
+            id=FOUR_GOAL_ROOM,
+            entry_point="trainer.envs.four_goal_room:FourGoalRoomEnv",
+            max_episode_steps=50,
+        )
+
+
+def make_env(env_id: str, **kwargs: object) -> gym.Env:
+    """gym.make with the irvs and gymnasium-robotics environments registered first."""
+    register_envs()
+    if not env_id.startswith("irvs/"):
+        try:
+            import gymnasium_robotics
+
+            gym.register_envs(gymnasium_robotics)
+        except ImportError:
+            pass
+    return gym.make(env_id, **kwargs)
+
+
+register_envs()

@@ -1,0 +1,93 @@
+"""The tilted Langevin sampler in torch (training counter-examples and offline evaluation).
+
+The spec, its constants and its step-size schedule live in `service.sampler_spec`; the numpy/ONNX Runtime
+implementation in `service.sampler` follows the same spec and a test holds the two equal under fixed noise.
+Everything is vectorised over batch x chains: one call of `energy_grad` per step for all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from service.sampler_spec import SamplerSpec
+
+EnergyGrad = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+def uniform_init(
+    batch: int, chains: int, dim: int, spec: SamplerSpec, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Chains drawn uniformly in the box [-1 - b, 1 + b]^dim."""
+    low, high = spec.box
+    u = torch.rand(batch, chains, dim, generator=generator)
+    return low + (high - low) * u
+
+
+def tilt_vector(dim: int, eta_inv: float, has_return: bool) -> torch.Tensor:
+    """d/dy of -eta_inv * G: zero on the action coordinates, -eta_inv on the return (the last coordinate)."""
+    tilt = torch.zeros(dim)
+    if has_return and eta_inv:
+        tilt[-1] = -eta_inv
+    return tilt
+
+
+def tilted(energy: torch.Tensor, y: torch.Tensor, eta_inv: float, has_return: bool) -> torch.Tensor:
+    """E - eta_inv * G, the quantity the chains descend and the selection ranks."""
+    if has_return and eta_inv:
+        return energy - eta_inv * y[..., -1]
+    return energy
+
+
+def langevin(
+    energy_grad: EnergyGrad,
+    y: torch.Tensor,
+    spec: SamplerSpec,
+    *,
+    has_return: bool,
+    eta_inv: float | None = None,
+    noise: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run K steps from chains `y` [B, N, D]; return the final chains and their (untilted) energy [B, N].
+
+    `noise`, when given, is the whole sequence eps [K, B, N, D] (for parity tests); otherwise it is drawn from
+    `generator`.
+    """
+    eta = spec.eta_inv if eta_inv is None else eta_inv
+    low, high = spec.box
+    tilt = tilt_vector(y.shape[-1], eta, has_return).to(y.dtype)
+    sizes = spec.step_sizes()
+    if noise is not None and noise.shape != (len(sizes), *y.shape):
+        raise ValueError(f"noise must have shape {(len(sizes), *y.shape)}, got {tuple(noise.shape)}")
+    for k, alpha in enumerate(sizes):
+        _, grad = energy_grad(y)
+        eps = noise[k] if noise is not None else torch.randn(y.shape, generator=generator, dtype=y.dtype)
+        u = torch.clamp(0.5 * (grad + tilt) + spec.noise_scale * eps, -spec.delta_clip, spec.delta_clip)
+        y = torch.clamp(y - float(alpha) * u, low, high)
+    energy, _ = energy_grad(y)
+    return y, energy
+
+
+def select_chains(
+    y: torch.Tensor,
+    energy: torch.Tensor,
+    *,
+    has_return: bool,
+    eta_inv: float,
+    rule: str,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One chain per state: argmin of the tilted energy, or a draw from softmax(-tilted energy).
+    Returns (y [B, D], energy [B])."""
+    score = tilted(energy, y, eta_inv, has_return)
+    if rule == "argmin":
+        index = torch.argmin(score, dim=1)
+    elif rule == "softmax":
+        probs = torch.softmax(-score.double(), dim=1)
+        index = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+    else:
+        raise ValueError(f"select must be 'argmin' or 'softmax', got {rule!r}")
+    rows = torch.arange(y.shape[0])
+    return y[rows, index], energy[rows, index]
