@@ -1,0 +1,202 @@
+"""Loading an exported model: the ONNX graph, its card, and the check that the two agree.
+
+The graph contract, per algorithm (B and N are dynamic; every tensor is float32):
+
+    irvs        obs [B, obs_dim], action [B, N, act_dim], ret [B, N, 1]  ->  energy [B, N],
+                grad_action [B, N, act_dim], grad_ret [B, N, 1]
+    ibc         obs [B, obs_dim], action [B, N, act_dim]                 ->  energy [B, N], grad_action [B, N, act_dim]
+    bc          obs [B, obs_dim]                                         ->  action [B, act_dim]
+    rvs         obs [B, obs_dim], eta_inv [1]                            ->  action [B, act_dim], ret [B],
+                                                                             return_logits [B, num_atoms]
+    rvs-target  obs [B, obs_dim]                                         ->  action [B, act_dim], ret [B]
+
+`obs` is raw (the standardisation is inside the graph); actions and returns are in the normalised space, which
+`card.normalization` maps back to raw units.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import onnx
+import onnxruntime as ort
+from google.protobuf.message import DecodeError
+from pydantic import ValidationError
+
+from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
+
+log = logging.getLogger(__name__)
+
+# A dimension in a signature: an int (fixed), DYNAMIC (must be symbolic: batch or chains) or ANY (fixed, any size).
+DYNAMIC = "dynamic"
+ANY = "any"
+Dim = int | str
+Signature = dict[str, tuple[Dim, ...]]
+
+
+class ModelContractError(ValueError):
+    """A model file the service cannot serve; the message is one sentence naming the problem."""
+
+
+@dataclass
+class ServedModel:
+    path: Path
+    card: ModelCard
+    session: ort.InferenceSession
+    # Name -> shape, None for dynamic dimensions.
+    inputs: dict[str, tuple]
+    outputs: dict[str, tuple]
+
+
+def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
+    """The (inputs, outputs) the graph of a model with this card must have."""
+    obs, act = card.obs_dim, card.act_dim
+    b, n = DYNAMIC, DYNAMIC
+    if card.algorithm == "irvs":
+        return (
+            {"obs": (b, obs), "action": (b, n, act), "ret": (b, n, 1)},
+            {"energy": (b, n), "grad_action": (b, n, act), "grad_ret": (b, n, 1)},
+        )
+    if card.algorithm == "ibc":
+        return {"obs": (b, obs), "action": (b, n, act)}, {"energy": (b, n), "grad_action": (b, n, act)}
+    if card.algorithm == "bc":
+        return {"obs": (b, obs)}, {"action": (b, act)}
+    if card.algorithm == "rvs":
+        return (
+            {"obs": (b, obs), "eta_inv": (1,)},
+            {"action": (b, act), "ret": (b,), "return_logits": (b, ANY)},
+        )
+    if card.algorithm == "rvs-target":
+        return {"obs": (b, obs)}, {"action": (b, act), "ret": (b,)}
+    raise ModelContractError(f"the card names an unknown algorithm {card.algorithm!r}")
+
+
+def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
+    """Read, check and open a model file; raise ModelContractError saying what is wrong with it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelContractError(
+            f"model file {path} does not exist; export one with `trainer export RUN -o {path}`"
+        )
+    data = path.read_bytes()
+    proto = _parse(path, data)
+    card = read_card(proto, path)
+    session = _open_session(path, data, threads)
+    inputs = {arg.name: _shape(arg.shape) for arg in session.get_inputs()}
+    outputs = {arg.name: _shape(arg.shape) for arg in session.get_outputs()}
+    _check_types(path, session)
+    want_in, want_out = expected_signature(card)
+    _check_signature(path, "input", inputs, want_in, card)
+    _check_signature(path, "output", outputs, want_out, card)
+    log.info("loaded %s model %s (obs_dim %d, act_dim %d)", card.algorithm, path, card.obs_dim, card.act_dim)
+    return ServedModel(path=path, card=card, session=session, inputs=inputs, outputs=outputs)
+
+
+def read_card(proto: onnx.ModelProto, path: Path | str = "model") -> ModelCard:
+    """The card in `metadata_props[CARD_KEY]`, validated."""
+    props = {p.key: p.value for p in proto.metadata_props}
+    if CARD_KEY not in props:
+        raise ModelContractError(
+            f"{path} has no model card (metadata_props key {CARD_KEY!r}); export it with `trainer export`"
+        )
+    try:
+        return ModelCard.from_json(props[CARD_KEY])
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "card"
+        message = str(first["msg"]).removeprefix("Value error, ")
+        if "schema version" in message:
+            raise ModelContractError(f"{path}: {message}") from None
+        raise ModelContractError(f"{path} has an invalid model card ({where}: {message})") from None
+    except ValueError as exc:  # JSON errors and the schema-version check in from_json
+        raise ModelContractError(f"{path} has an unreadable model card: {exc}") from None
+
+
+def _parse(path: Path, data: bytes) -> onnx.ModelProto:
+    proto = onnx.ModelProto()
+    try:
+        proto.ParseFromString(data)
+    except (DecodeError, RuntimeError, ValueError):
+        # Serialised ModelProtos start with field 1 (ir_version, varint): tag byte 0x08.
+        if data[:1] == b"\x08":
+            raise ModelContractError(
+                f"{path} is a truncated or corrupted ONNX file ({len(data)} bytes could not be parsed); "
+                "copy or export it again"
+            ) from None
+        raise ModelContractError(f"{path} is not an ONNX model file") from None
+    if proto.ir_version == 0 or not proto.HasField("graph"):
+        raise ModelContractError(f"{path} is not an ONNX model file (no IR version or graph in it)")
+    if not proto.graph.node or not proto.graph.output:
+        raise ModelContractError(f"{path} is a truncated or corrupted ONNX file (its graph is incomplete)")
+    return proto
+
+
+def _open_session(path: Path, data: bytes, threads: int | None) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # ORT raises its own exception types for invalid graphs
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelContractError(
+            f"{path} is a truncated or corrupted ONNX file: ONNX Runtime cannot open it ({reason})"
+        ) from None
+
+
+def _shape(shape: list) -> tuple:
+    return tuple(d if isinstance(d, int) and d >= 0 else None for d in shape)
+
+
+def _check_types(path: Path, session: ort.InferenceSession) -> None:
+    for kind, args in (("input", session.get_inputs()), ("output", session.get_outputs())):
+        for arg in args:
+            if arg.type != "tensor(float)":
+                raise ModelContractError(
+                    f"{path} does not match its card: {kind} {arg.name!r} is {arg.type}, expected tensor(float)"
+                )
+
+
+def _check_signature(path: Path, kind: str, got: dict[str, tuple], want: Signature, card: ModelCard) -> None:
+    if set(got) != set(want):
+        raise ModelContractError(
+            f"{path} does not match its card: a {card.algorithm} model needs {kind}s "
+            f"{sorted(want)}, the graph has {sorted(got)}"
+        )
+    for name, dims in want.items():
+        shape = got[name]
+        if len(shape) != len(dims):
+            raise ModelContractError(
+                f"{path} does not match its card: {kind} {name!r} has rank {len(shape)}, expected "
+                f"{len(dims)} ({_fmt(dims)})"
+            )
+        for axis, (have, need) in enumerate(zip(shape, dims, strict=True)):
+            ok = (
+                have is None
+                if need == DYNAMIC
+                else (have is not None and have >= 1)
+                if need == ANY
+                else have == need
+            )
+            if not ok:
+                raise ModelContractError(
+                    f"{path} does not match its card: {kind} {name!r} has shape {_fmt(shape)}, expected "
+                    f"{_fmt(dims)} (axis {axis}; card obs_dim {card.obs_dim}, act_dim {card.act_dim})"
+                )
+
+
+def _fmt(dims: tuple) -> str:
+    return "[" + ", ".join("?" if d is None else str(d) for d in dims) + "]"
+
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "ModelContractError",
+    "ServedModel",
+    "expected_signature",
+    "load_model",
+    "read_card",
+]
