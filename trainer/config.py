@@ -45,7 +45,7 @@ class NetworkConfig:
     # Hidden width of every dense layer.
     width: int = 256
     # Number of width x width dense layers after the input projection (even: they pair into residual blocks).
-    depth: int = 4
+    depth: int = 2
     # Spectral normalisation on every dense layer (the paper's layer type).
     spectral_norm: bool = True
 
@@ -90,7 +90,7 @@ class EBMConfig:
     # Counter-examples per positive in the InfoNCE loss.
     num_counter_examples: int = 8
     # Langevin schedule used to draw counter-examples during training (eta_inv is ignored there: always 0).
-    train_sampler: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=30))
+    train_sampler: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=20))
     # Weight of the gradient penalty mean(max(0, ||grad_y E||_inf - margin)^2) on the final chain step.
     grad_penalty_weight: float = 1.0
     # Margin of the gradient penalty.
@@ -143,8 +143,9 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     ebm: EBMConfig = field(default_factory=EBMConfig)
     rvs: RvSConfig = field(default_factory=RvSConfig)
-    # Sampler defaults recorded for inference (eval and the exported model card).
-    inference: SamplerSpec = field(default_factory=SamplerSpec)
+    # Sampler defaults recorded for inference (eval and the exported model card). The cpu preset halves the
+    # paper's 100 steps and uses 32 chains so that batched evaluation stays affordable on a small CPU.
+    inference: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=50, num_samples=32))
 
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
@@ -231,6 +232,6 @@ def preset(name: str) -> TrainConfig:
             optim=OptimConfig(lr=1e-3, lr_decay=0.99, lr_decay_steps=100, batch_size=512, steps=100_000),
             ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=100)),
             rvs=RvSConfig(num_atoms=101, width=2048, depth=2),
-            inference=SamplerSpec(steps=100),
+            inference=SamplerSpec(steps=100, num_samples=64),
         )
     raise ValueError(f"unknown preset {name!r}; choose 'cpu' or 'paper'")

@@ -76,11 +76,11 @@ class EnergyPolicy(Algorithm):
             accuracy = (energy.argmin(dim=1) == 0).float().mean()
         return loss, {
             "loss": float(loss.detach()),
-            "infonce": float(infonce),
-            "grad_penalty": float(penalty),
-            "grad_norm_max": float(grad_norm.max()),
-            "energy_pos": float(energy[:, 0].mean()),
-            "energy_neg": float(energy[:, 1:].mean()),
+            "infonce": float(infonce.detach()),
+            "grad_penalty": float(penalty.detach()),
+            "grad_norm_max": float(grad_norm.detach().max()),
+            "energy_pos": float(energy[:, 0].detach().mean()),
+            "energy_neg": float(energy[:, 1:].detach().mean()),
             "pos_is_lowest": float(accuracy),
         }
 

@@ -89,13 +89,13 @@ class RvSPolicy(Algorithm):
     ) -> tuple[torch.Tensor, dict[str, float]]:
         x = torch.cat([self.standardize(obs), ret], dim=1)
         policy_loss = F.mse_loss(self.policy(x), action)
-        metrics = {"policy_mse": float(policy_loss)}
+        metrics = {"policy_mse": float(policy_loss.detach())}
         loss = policy_loss
         if self.return_head is not None:
             nearest = torch.argmin((ret - self.atoms.unsqueeze(0)).abs(), dim=1)
             return_loss = F.cross_entropy(self.return_logits(obs), nearest)
             loss = loss + return_loss
-            metrics["return_ce"] = float(return_loss)
+            metrics["return_ce"] = float(return_loss.detach())
         metrics["loss"] = float(loss.detach())
         return loss, metrics
 
