@@ -1,0 +1,32 @@
+"""`trainer export`: write a trained run as one ONNX file (graph + model card) that irvs-service serves."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "export",
+        help="export a trained policy to ONNX (graph + model card) for irvs-service",
+        description="Export the policy of a run folder to one ONNX file. Energy models (irvs, ibc) export the "
+        "energy and its input gradients (obs [B, obs_dim] raw, action [B, N, act_dim], ret [B, N, 1] -> "
+        "energy, grad_action, grad_ret); explicit models (bc, rvs, rvs-target) export their forward pass. "
+        "The model card (JSON in metadata_props['irvs']) records units, sampler defaults and provenance.",
+    )
+    parser.add_argument("run", type=Path, help="run folder written by `trainer fit`")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="ONNX file to write")
+    parser.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17)")
+    parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from trainer.export import DEFAULT_OPSET, export_run
+
+    if args.out.exists() and not args.force:
+        raise FileExistsError(f"{args.out} exists; pass --force to overwrite it or choose another -o")
+    path = export_run(args.run, args.out, opset=args.opset or DEFAULT_OPSET)
+    print(f"exported {args.run} to {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    return 0

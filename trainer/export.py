@@ -1,0 +1,206 @@
+"""Export a trained policy to one ONNX file: the graph of `service.model`'s contract plus the model card.
+
+Energy models (irvs, ibc) export `EnergyNet.energy_and_grad`, the module training uses, with spectral norm
+folded into the weights of a deep copy: the observation is projected once per state and broadcast over the
+N chains, and the input gradient is the hand-written backward (torch's exporter cannot export autograd.grad).
+Explicit models (bc, rvs, rvs-target) export their forward pass. The file is checked with
+`onnx.checker.check_model(full_check=True)` and re-read with `service.model.load_model` before it is kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import warnings
+from pathlib import Path
+
+import onnx
+import torch
+from torch import nn
+
+from service.card import CARD_KEY, ModelCard, ReturnInfo, SamplerDefaults, TrainingInfo
+from service.model import load_model
+from trainer.algos.ebm import EnergyPolicy
+from trainer.algos.explicit import BCPolicy, RvSPolicy
+from trainer.models.energy import EnergyNet
+from trainer.models.layers import fold_spectral_norm
+from trainer.run import TrainedPolicy, load_policy
+
+log = logging.getLogger(__name__)
+
+DEFAULT_OPSET = 17
+PRODUCER = "irvs-trainer"
+
+
+class EnergyGraph(nn.Module):
+    """(obs raw [B, obs_dim], action [B, N, act_dim], ret [B, N, 1]) -> energy [B, N], grad_action, grad_ret."""
+
+    def __init__(self, net: EnergyNet, act_dim: int, has_return: bool) -> None:
+        super().__init__()
+        self.net, self.act_dim, self.has_return = net, act_dim, has_return
+
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, *ret: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        feat = self.net.encode_obs(obs)
+        y = torch.cat([action, ret[0]], dim=-1) if self.has_return else action
+        energy, grad = self.net.energy_and_grad(feat, y)
+        if self.has_return:
+            return energy, grad[..., : self.act_dim], grad[..., self.act_dim :]
+        return energy, grad
+
+
+class BCGraph(nn.Module):
+    """obs raw [B, obs_dim] -> action [B, act_dim] (normalised)."""
+
+    def __init__(self, policy: BCPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.policy(obs)
+
+
+class RvSGraph(nn.Module):
+    """rvs: (obs, eta_inv [1]) -> action, ret [B], return_logits [B, num_atoms]; rvs-target: obs -> action, ret."""
+
+    def __init__(self, policy: RvSPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs: torch.Tensor, *eta_inv: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if self.policy.learned_return:
+            ret = self.policy.choose_return(obs, eta_inv[0])
+            return self.policy.policy_action(obs, ret), ret, self.policy.return_logits(obs)
+        # Broadcast the target over a dynamic batch (len(obs) would be traced as a constant).
+        ret = torch.ones_like(obs[:, 0]) * self.policy.target_return
+        return self.policy.policy_action(obs, ret), ret
+
+
+def build_card(policy: TrainedPolicy) -> ModelCard:
+    """The model card of a trained policy: shapes, units, sampler defaults and provenance."""
+    config, norm, info = policy.config, policy.normalization, policy.dataset
+    returns = None
+    if config.uses_return:
+        returns = ReturnInfo(
+            definition=info.return_definition,
+            horizon=max(1, info.horizon),
+            low=norm.return_low,
+            high=norm.return_high,
+        )
+    # rvs reads eta_inv from the sampler defaults too; bc and rvs-target have no sampler knob at all.
+    sampler = SamplerDefaults.from_spec(config.inference) if config.algo in ("irvs", "ibc", "rvs") else None
+    energy = config.is_energy_model
+    return ModelCard(
+        algorithm=config.algo,
+        obs_dim=info.obs_dim,
+        act_dim=info.act_dim,
+        obs_keys=info.obs_keys,
+        action_low=list(norm.action_low),
+        action_high=list(norm.action_high),
+        obs_mean=list(norm.obs_mean),
+        obs_std=list(norm.obs_std),
+        returns=returns,
+        sampler=sampler,
+        width=config.network.width if energy else None,
+        depth=config.network.depth if energy else None,
+        dataset_id=info.dataset_id,
+        env_id=info.env_id,
+        env_kwargs=info.env_kwargs,
+        ref_min_score=info.ref_min_score,
+        ref_max_score=info.ref_max_score,
+        training=TrainingInfo(steps=policy.step, seed=config.seed, config=config.to_dict()),
+    )
+
+
+def export_graph(
+    policy: TrainedPolicy,
+) -> tuple[nn.Module, tuple[torch.Tensor, ...], list[str], list[str], dict]:
+    """The module to trace (a folded deep copy), example inputs, input/output names and dynamic axes."""
+    algorithm = copy.deepcopy(policy.algorithm).eval()
+    fold_spectral_norm(algorithm)
+    obs_dim, act_dim = policy.dataset.obs_dim, policy.dataset.act_dim
+    batch, chains = 2, 3
+    obs = torch.zeros(batch, obs_dim)
+    b, bn = {0: "batch"}, {0: "batch", 1: "chains"}
+    if isinstance(algorithm, EnergyPolicy):
+        has_return = algorithm.uses_return
+        module: nn.Module = EnergyGraph(algorithm.net, act_dim, has_return)
+        action = torch.zeros(batch, chains, act_dim)
+        if has_return:
+            inputs = (obs, action, torch.zeros(batch, chains, 1))
+            names_in, names_out = ["obs", "action", "ret"], ["energy", "grad_action", "grad_ret"]
+        else:
+            inputs = (obs, action)
+            names_in, names_out = ["obs", "action"], ["energy", "grad_action"]
+        axes = {"obs": b, "action": bn, "ret": bn, "energy": bn, "grad_action": bn, "grad_ret": bn}
+    elif isinstance(algorithm, BCPolicy):
+        module, inputs = BCGraph(algorithm), (obs,)
+        names_in, names_out = ["obs"], ["action"]
+        axes = {"obs": b, "action": b}
+    elif isinstance(algorithm, RvSPolicy):
+        module = RvSGraph(algorithm)
+        if algorithm.learned_return:
+            inputs = (obs, torch.tensor([float(policy.config.inference.eta_inv)]))
+            names_in, names_out = ["obs", "eta_inv"], ["action", "ret", "return_logits"]
+        else:
+            inputs, names_in, names_out = (obs,), ["obs"], ["action", "ret"]
+        axes = {"obs": b, "action": b, "ret": b, "return_logits": b}
+    else:
+        raise ValueError(
+            f"cannot export algorithm {policy.config.algo!r}: no graph for {type(algorithm).__name__}"
+        )
+    axes = {k: v for k, v in axes.items() if k in names_in or k in names_out}
+    return module.eval(), inputs, names_in, names_out, axes
+
+
+def export_policy(policy: TrainedPolicy, out: Path | str, *, opset: int = DEFAULT_OPSET) -> Path:
+    """Write `policy` to `out` as an ONNX file with its card; return the path."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    module, inputs, names_in, names_out, axes = export_graph(policy)
+    tmp = out.with_name(out.name + ".tmp")
+    with torch.no_grad(), warnings.catch_warnings():
+        # The legacy (TorchScript) exporter warns that it is deprecated; it handles dynamic axes of this
+        # plain-tensor graph directly, with no extra dependency.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            inputs,
+            str(tmp),
+            input_names=names_in,
+            output_names=names_out,
+            dynamic_axes=axes,
+            opset_version=opset,
+            # Folding would store a transposed copy of each weight (forward uses W^T, the backward W).
+            do_constant_folding=False,
+            dynamo=False,
+        )
+    proto = onnx.load(str(tmp))
+    proto.producer_name = PRODUCER
+    proto.doc_string = f"irvs {policy.config.algo} policy exported from {policy.run_dir}"
+    card = build_card(policy)
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = CARD_KEY, card.to_json()
+    onnx.checker.check_model(proto, full_check=True)
+    onnx.save(proto, str(tmp))
+    try:
+        load_model(tmp)  # the service's own check: what is written must be servable
+    except Exception:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(out)
+    log.info(
+        "exported %s (%d steps) to %s, %.2f MB",
+        policy.config.algo,
+        policy.step,
+        out,
+        out.stat().st_size / 1e6,
+    )
+    return out
+
+
+def export_run(run_dir: Path | str, out: Path | str, *, opset: int = DEFAULT_OPSET) -> Path:
+    """`trainer export RUN -o OUT`: load the run's policy and export it."""
+    return export_policy(load_policy(run_dir), out, opset=opset)
