@@ -1,0 +1,376 @@
+"""The tilted Langevin sampler in numpy + ONNX Runtime: the service's hot path.
+
+It follows `service.sampler_spec` exactly (the torch twin is `trainer.langevin`; a test holds them equal under a
+fixed noise sequence). Every chain of every state in the batch moves in one ONNX Runtime call per Langevin step:
+the graph evaluates E(s, y) and dE/dy for the whole [B, N] block, so the dense layers run as [B*N, width] GEMMs,
+which is where the speed is. The element-wise update runs in place on preallocated buffers that ONNX Runtime
+reads and writes through an IO binding, so a step allocates nothing.
+
+Randomness is drawn per *segment* (one request's rows) from that request's own generator, in a fixed order
+(initial chains, then one noise block per step, then the softmax draw), so the same seed gives the same action
+whether the request was served alone or merged with others.
+
+Explicit models (bc, rvs, rvs-target) take their forward path: one call, no chains.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+import onnxruntime as ort
+
+from service.card import ModelCard
+from service.model import ServedModel
+from service.sampler_spec import SamplerSpec
+
+logger = logging.getLogger(__name__)
+
+# Buffer sets kept per (B, N) shape; batch shapes repeat, so a handful covers steady traffic.
+_MAX_CACHED_SHAPES = 8
+
+
+@dataclass
+class SampleResult:
+    # Raw-unit actions [B, act_dim], clipped to the card's action bounds.
+    actions: np.ndarray
+    # Raw-unit predicted returns [B] (return-aware models), clipped to the card's return range; else None.
+    returns: np.ndarray | None
+    # Untilted energy of the selected chain [B] (energy models); else None.
+    energies: np.ndarray | None
+
+
+@dataclass
+class Segment:
+    """Consecutive rows of a batch that belong to one request: its tilt and its own random generator."""
+
+    rows: int
+    eta_inv: float
+    rng: np.random.Generator = field(default_factory=np.random.default_rng)
+
+
+def segment_for(rows: int, eta_inv: float, seed: int | None) -> Segment:
+    """A segment whose randomness is fixed by `seed` (fresh entropy when None)."""
+    return Segment(rows=rows, eta_inv=float(eta_inv), rng=np.random.default_rng(seed))
+
+
+class _Buffers:
+    """Preallocated arrays for one (B, N) shape, bound once to the session's inputs and outputs."""
+
+    def __init__(
+        self,
+        session: ort.InferenceSession,
+        batch: int,
+        chains: int,
+        obs_dim: int,
+        act_dim: int,
+        has_return: bool,
+    ) -> None:
+        shape = (batch, chains)
+        dim = act_dim + int(has_return)
+        self.obs = np.zeros((batch, obs_dim), dtype=np.float32)
+        self.action = np.zeros((*shape, act_dim), dtype=np.float32)
+        self.grad_action = np.zeros((*shape, act_dim), dtype=np.float32)
+        self.energy = np.zeros(shape, dtype=np.float32)
+        self.u_action = np.zeros((*shape, act_dim), dtype=np.float32)
+        self.t_action = np.zeros((*shape, act_dim), dtype=np.float32)
+        self.eps = np.zeros((*shape, dim), dtype=np.float32)
+        inputs = {"obs": self.obs, "action": self.action}
+        outputs = {"energy": self.energy, "grad_action": self.grad_action}
+        if has_return:
+            self.ret = np.zeros((*shape, 1), dtype=np.float32)
+            self.grad_ret = np.zeros((*shape, 1), dtype=np.float32)
+            self.u_ret = np.zeros((*shape, 1), dtype=np.float32)
+            self.t_ret = np.zeros((*shape, 1), dtype=np.float32)
+            self.tilt = np.zeros((batch, 1, 1), dtype=np.float32)
+            inputs["ret"] = self.ret
+            outputs["grad_ret"] = self.grad_ret
+        self.binding = session.io_binding()
+        # OrtValues over the numpy memory: ORT reads and writes these arrays in place (no copies per step).
+        self._values = []
+        for name, arr in inputs.items():
+            value = ort.OrtValue.ortvalue_from_numpy(arr)
+            self._values.append(value)
+            self.binding.bind_ortvalue_input(name, value)
+        for name, arr in outputs.items():
+            value = ort.OrtValue.ortvalue_from_numpy(arr)
+            self._values.append(value)
+            self.binding.bind_ortvalue_output(name, value)
+
+
+class Sampler:
+    """Serves one loaded model: `sample(obs, spec)` for a single request, `sample_segments` for a merged batch."""
+
+    def __init__(self, model: ServedModel) -> None:
+        self.model = model
+        self.card: ModelCard = model.card
+        self.norm = model.card.normalization
+        self.obs_dim = model.card.obs_dim
+        self.act_dim = model.card.act_dim
+        self.is_energy = model.card.is_energy_model
+        # The return coordinate exists in the chains only for IRvS; RvS predicts it explicitly.
+        self.chain_has_return = model.card.algorithm == "irvs"
+        self.y_dim = self.act_dim + int(self.chain_has_return)
+        self._buffers: OrderedDict[tuple[int, int], _Buffers] = OrderedDict()
+        self._lock = threading.Lock()
+        self._action_low = np.asarray(self.card.action_low, dtype=np.float32)
+        self._action_high = np.asarray(self.card.action_high, dtype=np.float32)
+        self._explicit_inputs = set(model.inputs)
+
+    @property
+    def default_spec(self) -> SamplerSpec:
+        """The card's sampler defaults (the spec's own defaults for explicit models)."""
+        return self.card.sampler.to_spec() if self.card.sampler is not None else SamplerSpec()
+
+    def flops_per_chain_step(self) -> float | None:
+        """Forward plus input-backward FLOPs of one chain for one step (None when the card has no net size)."""
+        if self.card.width is None or self.card.depth is None:
+            return None
+        width, depth = self.card.width, self.card.depth
+        return 2.0 * (2 * width * width * depth + 2 * width * (self.y_dim + 1))
+
+    # ----------------------------------------------------------------------------------------------- public
+
+    def sample(
+        self,
+        obs: np.ndarray,
+        spec: SamplerSpec | None = None,
+        *,
+        seed: int | None = None,
+        init: np.ndarray | None = None,
+        noise: np.ndarray | None = None,
+    ) -> SampleResult:
+        """Actions for observations [B, obs_dim] (raw units).
+
+        `init` [B, N, D] and `noise` [K, B, N, D] (D = act_dim, plus 1 for IRvS) replace the generator's draws,
+        for parity tests; otherwise both come from `seed`.
+        """
+        spec = spec or self.default_spec
+        obs = self._check_obs(obs)
+        return self.sample_segments(
+            obs, spec, [segment_for(len(obs), spec.eta_inv, seed)], init=init, noise=noise
+        )
+
+    def sample_segments(
+        self,
+        obs: np.ndarray,
+        spec: SamplerSpec,
+        segments: list[Segment],
+        *,
+        init: np.ndarray | None = None,
+        noise: np.ndarray | None = None,
+    ) -> SampleResult:
+        """One call for a merged batch: `segments` partition the rows of `obs` (in order), each with its own tilt
+        and generator. `spec.eta_inv` is ignored in favour of the segments'."""
+        obs = self._check_obs(obs)
+        if sum(seg.rows for seg in segments) != len(obs):
+            raise ValueError(
+                f"segments cover {sum(seg.rows for seg in segments)} rows but the batch has {len(obs)}"
+            )
+        with self._lock:
+            if not self.is_energy:
+                return self._explicit(obs, segments)
+            return self._langevin(obs, spec, segments, init, noise)
+
+    # ---------------------------------------------------------------------------------------------- checks
+
+    def _check_obs(self, obs: np.ndarray) -> np.ndarray:
+        arr = np.asarray(obs, dtype=np.float32)
+        if arr.ndim != 2 or arr.shape[1] != self.obs_dim:
+            raise ValueError(f"observations must have shape [B, {self.obs_dim}], got {list(arr.shape)}")
+        if len(arr) == 0:
+            raise ValueError("observations must hold at least one row")
+        if not np.isfinite(arr).all():
+            raise ValueError("observations must be finite (found NaN or Inf)")
+        return np.ascontiguousarray(arr)
+
+    def _buffers_for(self, batch: int, chains: int) -> _Buffers:
+        key = (batch, chains)
+        buf = self._buffers.get(key)
+        if buf is None:
+            buf = _Buffers(
+                self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return
+            )
+            self._buffers[key] = buf
+            if len(self._buffers) > _MAX_CACHED_SHAPES:
+                self._buffers.popitem(last=False)
+        else:
+            self._buffers.move_to_end(key)
+        return buf
+
+    # ------------------------------------------------------------------------------------------ explicit
+
+    def _explicit(self, obs: np.ndarray, segments: list[Segment]) -> SampleResult:
+        session = self.model.session
+        if "eta_inv" not in self._explicit_inputs:
+            outputs = dict(zip(self.model.outputs, session.run(None, {"obs": obs}), strict=True))
+        else:
+            # RvS takes one tilt per call: run each distinct tilt once over its rows.
+            outputs = {}
+            starts = np.cumsum([0] + [seg.rows for seg in segments])
+            for eta in sorted({seg.eta_inv for seg in segments}):
+                rows = np.concatenate(
+                    [np.arange(starts[i], starts[i + 1]) for i, s in enumerate(segments) if s.eta_inv == eta]
+                )
+                feed = {"obs": obs[rows], "eta_inv": np.array([eta], dtype=np.float32)}
+                for name, value in zip(self.model.outputs, session.run(None, feed), strict=True):
+                    if name not in outputs:
+                        outputs[name] = np.zeros((len(obs), *value.shape[1:]), dtype=value.dtype)
+                    outputs[name][rows] = value
+        actions = self._raw_actions(outputs["action"])
+        returns = self._raw_returns(outputs["ret"]) if "ret" in outputs else None
+        return SampleResult(actions=actions, returns=returns, energies=None)
+
+    # ------------------------------------------------------------------------------------------ langevin
+
+    def _langevin(
+        self,
+        obs: np.ndarray,
+        spec: SamplerSpec,
+        segments: list[Segment],
+        init: np.ndarray | None,
+        noise: np.ndarray | None,
+    ) -> SampleResult:
+        batch, chains, dim, act = len(obs), spec.num_samples, self.y_dim, self.act_dim
+        sizes = spec.step_sizes()
+        if init is not None and init.shape != (batch, chains, dim):
+            raise ValueError(f"init must have shape {(batch, chains, dim)}, got {tuple(init.shape)}")
+        if noise is not None and noise.shape != (len(sizes), batch, chains, dim):
+            raise ValueError(
+                f"noise must have shape {(len(sizes), batch, chains, dim)}, got {tuple(noise.shape)}"
+            )
+        buf = self._buffers_for(batch, chains)
+        low, high = spec.box
+        bounds = [(0, 0)] * len(segments)
+        start = 0
+        for i, seg in enumerate(segments):
+            bounds[i] = (start, start + seg.rows)
+            start += seg.rows
+
+        buf.obs[...] = obs
+        # Initial chains: uniform in the box, drawn per segment (same order as the torch twin: low + span * U).
+        if init is not None:
+            buf.action[...] = init[..., :act]
+            if self.chain_has_return:
+                buf.ret[...] = init[..., act:]
+        else:
+            for (r0, r1), seg in zip(bounds, segments, strict=True):
+                draw = seg.rng.random((r1 - r0, chains, dim), dtype=np.float32)
+                draw = low + (high - low) * draw
+                buf.action[r0:r1] = draw[..., :act]
+                if self.chain_has_return:
+                    buf.ret[r0:r1] = draw[..., act:]
+        if self.chain_has_return:
+            for (r0, r1), seg in zip(bounds, segments, strict=True):
+                # d/dG of -eta_inv * G: the tilt sits on the return coordinate only.
+                buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
+
+        session, binding = self.model.session, buf.binding
+        sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
+        for k, alpha in enumerate(sizes):
+            session.run_with_iobinding(binding)
+            if noise is not None:
+                eps = noise[k]
+            else:
+                eps = buf.eps
+                for (r0, r1), seg in zip(bounds, segments, strict=True):
+                    seg.rng.standard_normal(dtype=np.float32, out=eps[r0:r1])
+            alpha32 = np.float32(alpha)
+            # u = clip(0.5 * (grad + tilt) + sigma * eps, -c, c); y = clip(y - alpha * u, box). Same op order as
+            # the torch twin, so float32 results agree to rounding.
+            self._step(
+                buf.action,
+                buf.grad_action,
+                None,
+                eps[..., :act],
+                buf.u_action,
+                buf.t_action,
+                sigma,
+                clip,
+                alpha32,
+                low,
+                high,
+            )
+            if self.chain_has_return:
+                self._step(
+                    buf.ret,
+                    buf.grad_ret,
+                    buf.tilt,
+                    eps[..., act:],
+                    buf.u_ret,
+                    buf.t_ret,
+                    sigma,
+                    clip,
+                    alpha32,
+                    low,
+                    high,
+                )
+        session.run_with_iobinding(binding)
+        return self._select(buf, segments, bounds, spec.select)
+
+    @staticmethod
+    def _step(
+        y: np.ndarray,
+        grad: np.ndarray,
+        tilt: np.ndarray | None,
+        eps: np.ndarray,
+        u: np.ndarray,
+        tmp: np.ndarray,
+        sigma: np.float32,
+        clip: float,
+        alpha: np.float32,
+        low: float,
+        high: float,
+    ) -> None:
+        if tilt is not None:
+            np.add(grad, tilt, out=u)
+            np.multiply(u, np.float32(0.5), out=u)
+        else:
+            np.multiply(grad, np.float32(0.5), out=u)
+        np.multiply(eps, sigma, out=tmp)
+        np.add(u, tmp, out=u)
+        np.clip(u, -clip, clip, out=u)
+        np.multiply(u, alpha, out=tmp)
+        np.subtract(y, tmp, out=y)
+        np.clip(y, low, high, out=y)
+
+    def _select(
+        self, buf: _Buffers, segments: list[Segment], bounds: list[tuple[int, int]], rule: str
+    ) -> SampleResult:
+        energy = buf.energy
+        # Tilted energy E - eta_inv * G (buf.tilt holds -eta_inv per row).
+        score = energy + buf.tilt[..., 0] * buf.ret[..., 0] if self.chain_has_return else energy
+        if rule == "argmin":
+            index = np.argmin(score, axis=1)
+        elif rule == "softmax":
+            index = np.empty(len(score), dtype=np.int64)
+            for (r0, r1), seg in zip(bounds, segments, strict=True):
+                logits = -score[r0:r1].astype(np.float64)
+                logits -= logits.max(axis=1, keepdims=True)
+                probs = np.exp(logits)
+                probs /= probs.sum(axis=1, keepdims=True)
+                # Inverse-CDF draw: one uniform per state from the segment's generator.
+                draws = seg.rng.random(r1 - r0)
+                cdf = np.cumsum(probs, axis=1)
+                index[r0:r1] = np.minimum((cdf < draws[:, None]).sum(axis=1), probs.shape[1] - 1)
+        else:
+            raise ValueError(f"select must be 'argmin' or 'softmax', got {rule!r}")
+        rows = np.arange(len(score))
+        actions = self._raw_actions(buf.action[rows, index])
+        returns = self._raw_returns(buf.ret[rows, index, 0]) if self.chain_has_return else None
+        return SampleResult(actions=actions, returns=returns, energies=energy[rows, index].copy())
+
+    # ----------------------------------------------------------------------------------------------- units
+
+    def _raw_actions(self, normalised: np.ndarray) -> np.ndarray:
+        raw = self.norm.denormalize_action(normalised)
+        # Chains may sit in the boundary buffer just outside [-1, 1]; a controller must get in-bounds actions.
+        return np.clip(raw, self._action_low, self._action_high)
+
+    def _raw_returns(self, normalised: np.ndarray) -> np.ndarray:
+        raw = self.norm.denormalize_return(np.asarray(normalised).reshape(-1))
+        low, high = self.norm.return_low, self.norm.return_high
+        return np.clip(raw, min(low, high), max(low, high)).astype(np.float32)
