@@ -2,18 +2,29 @@
 
 A checkpoint holds the networks, the optimiser, the learning-rate schedule, the step count and the batch/noise
 generator's state, so `--resume` continues exactly where an uninterrupted run would have been.
+
+Across processes: under `torchrun --nproc-per-node N -m trainer fit ...` every rank builds the same networks, draws
+its own shard (optim.batch_size / N transitions, its own generator) of each batch, and DistributedDataParallel
+averages the gradients, so one step still covers optim.batch_size transitions. Rank 0 alone writes config.json,
+metrics.jsonl (metrics averaged over the ranks) and checkpoints (holding every rank's generator state). A single
+process (no torchrun) runs exactly as before.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig
@@ -29,6 +40,44 @@ from trainer.run import (
 )
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DistributedContext:
+    """Where this process sits in a torchrun job; world_size 1 is a plain single process."""
+
+    rank: int = 0
+    world_size: int = 1
+
+    @classmethod
+    def from_env(cls) -> DistributedContext:
+        # torchrun sets WORLD_SIZE and RANK for every worker it starts.
+        world_size = int(os.environ.get("WORLD_SIZE", "1"))
+        rank = int(os.environ.get("RANK", "0"))
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"RANK={rank} and WORLD_SIZE={world_size} do not describe a torchrun job")
+        return cls(rank=rank, world_size=world_size)
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+class _LossModule(nn.Module):
+    """DistributedDataParallel hooks gradient averaging into forward(); this routes Algorithm.loss through it."""
+
+    def __init__(self, algorithm: Algorithm) -> None:
+        super().__init__()
+        self.algorithm = algorithm
+
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, ret: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        return self.algorithm.loss(obs, action, ret, generator)
 
 
 class Trainer:
@@ -52,8 +101,49 @@ class Trainer:
         self.schedule = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=config.optim.lr_decay_steps, gamma=config.optim.lr_decay
         )
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.dist = DistributedContext.from_env()
+        # Each rank draws its own shard of every batch from its own stream; rank 0's is the single-process one.
+        self.generator = torch.Generator().manual_seed(config.seed + self.dist.rank)
         self.step = 0
+        self.batch_size = config.optim.batch_size
+        self._loss = self.algorithm.loss
+        self._owns_process_group = False
+        if self.dist.enabled:
+            self._setup_distributed()
+
+    def _setup_distributed(self) -> None:
+        world = self.dist.world_size
+        if self.config.optim.batch_size % world:
+            raise ValueError(
+                f"optim.batch_size {self.config.optim.batch_size} does not split evenly over {world} processes; "
+                "choose a batch size divisible by --nproc-per-node"
+            )
+        self.batch_size = self.config.optim.batch_size // world
+        if not dist.is_initialized():
+            # NCCL needs the networks on a GPU; the trainer keeps them on the CPU, where gloo is the backend.
+            on_gpu = next(self.algorithm.parameters()).is_cuda
+            dist.init_process_group(backend="nccl" if on_gpu else "gloo")
+            self._owns_process_group = True
+        self._loss = DistributedDataParallel(_LossModule(self.algorithm))
+        log.info("rank %d of %d: %d transitions per step", self.dist.rank, world, self.batch_size)
+
+    def close(self) -> None:
+        """Leave the process group this trainer joined (a no-op for a single process)."""
+        if self._owns_process_group and dist.is_initialized():
+            dist.destroy_process_group()
+            self._owns_process_group = False
+
+    def barrier(self) -> None:
+        if self.dist.enabled:
+            dist.barrier()
+
+    def average_metrics(self, metrics: dict[str, float]) -> dict[str, float]:
+        """The mean of each metric over the ranks (a collective: every rank calls it at the same step)."""
+        if not self.dist.enabled:
+            return metrics
+        values = torch.tensor(list(metrics.values()), dtype=torch.float64)
+        dist.all_reduce(values)
+        return dict(zip(metrics, (values / self.dist.world_size).tolist(), strict=True))
 
     # ------------------------------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
@@ -70,13 +160,32 @@ class Trainer:
         self.algorithm.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.schedule.load_state_dict(state["schedule"])
-        self.generator.set_state(state["generator"])
         self.step = int(state["step"])
+        if not self.dist.enabled:
+            self.generator.set_state(state["generator"])
+        elif len(state.get("rank_generators", ())) == self.dist.world_size:
+            self.generator.set_state(state["rank_generators"][self.dist.rank])
+        else:
+            # Another process count than the checkpoint's: fresh per-rank streams, so not bit-exact.
+            self.generator.manual_seed(hash((self.config.seed, self.dist.rank, self.step)) % 2**63)
+            log.warning(
+                "resuming on %d processes from a checkpoint of %s; batches continue from fresh per-rank streams",
+                self.dist.world_size,
+                len(state.get("rank_generators", ())) or 1,
+            )
 
     def save_checkpoint(self) -> Path:
+        """Write the checkpoint (under torchrun a collective: every rank calls it, rank 0 writes)."""
         path = self.run_dir / CHECKPOINT_FILE
+        state = self.state_dict()
+        if self.dist.enabled:
+            generators: list[Any] = [None] * self.dist.world_size
+            dist.all_gather_object(generators, self.generator.get_state())
+            state["rank_generators"] = generators
+            if not self.dist.is_main:
+                return path
         tmp = path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
+        torch.save(state, tmp)
         tmp.replace(path)  # atomic: a crash never leaves half a checkpoint
         return path
 
@@ -98,8 +207,8 @@ class Trainer:
     # ------------------------------------------------------------------------------------------ loop
     def train_step(self) -> dict[str, float]:
         self.algorithm.train()
-        obs, action, ret = self.data.sample(self.config.optim.batch_size, self.generator)
-        loss, metrics = self.algorithm.loss(obs, action, ret, self.generator)
+        obs, action, ret = self.data.sample(self.batch_size, self.generator)
+        loss, metrics = self._loss(obs, action, ret, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.optim.grad_clip is not None:
@@ -126,30 +235,39 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, run_dir)
-    if resume:
-        trainer.resume()
-    else:
-        (run_dir / METRICS_FILE).unlink(missing_ok=True)
-    config.save(run_dir / CONFIG_FILE)
-    save_json(run_dir / DATASET_FILE, trainer.dataset_info.__dict__)
+    main = trainer.dist.is_main
+    try:
+        if resume:
+            trainer.resume()
+        elif main:
+            (run_dir / METRICS_FILE).unlink(missing_ok=True)
+        trainer.barrier()  # every rank has read config.json before rank 0 rewrites it
+        if main:
+            config.save(run_dir / CONFIG_FILE)
+            save_json(run_dir / DATASET_FILE, trainer.dataset_info.__dict__)
 
-    bar = tqdm(
-        total=config.optim.steps,
-        initial=trainer.step,
-        desc=f"fit {config.algo}",
-        disable=not progress,
-        unit="step",
-    )
-    with (run_dir / METRICS_FILE).open("a") as metrics_file:
-        for step, metrics in trainer.fitter():
-            bar.update(1)
-            if step % config.log_every == 0 or step == config.optim.steps:
-                metrics_file.write(json.dumps({"step": step, **metrics}) + "\n")
-                metrics_file.flush()
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-            if step % config.checkpoint_every == 0:
-                trainer.save_checkpoint()
-    bar.close()
-    trainer.save_checkpoint()
-    log.info("trained %s for %d steps into %s", config.algo, trainer.step, run_dir)
+        bar = tqdm(
+            total=config.optim.steps,
+            initial=trainer.step,
+            desc=f"fit {config.algo}",
+            disable=not (progress and main),
+            unit="step",
+        )
+        with open(run_dir / METRICS_FILE if main else os.devnull, "a") as metrics_file:
+            for step, metrics in trainer.fitter():
+                bar.update(1)
+                if step % config.log_every == 0 or step == config.optim.steps:
+                    metrics = trainer.average_metrics(metrics)
+                    metrics_file.write(json.dumps({"step": step, **metrics}) + "\n")
+                    metrics_file.flush()
+                    bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                if step % config.checkpoint_every == 0:
+                    trainer.save_checkpoint()
+        bar.close()
+        trainer.save_checkpoint()
+        trainer.barrier()  # the checkpoint is on disk before any rank returns
+    finally:
+        trainer.close()
+    if main:
+        log.info("trained %s for %d steps into %s", config.algo, trainer.step, run_dir)
     return trainer
