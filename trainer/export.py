@@ -1,7 +1,7 @@
 """Export a trained policy to one ONNX file: the graph of `service.model`'s contract plus the model card.
 
 Energy models (irvs, ibc) export `EnergyNet.energy_and_grad`, the module training uses, with spectral norm
-folded into the weights of a deep copy: the observation is projected once per state and broadcast over the
+folded into the weights of a copy: the observation is projected once per state and broadcast over the
 N chains, and the input gradient is the hand-written backward (torch's exporter cannot export autograd.grad).
 Explicit models (bc, rvs, rvs-target) export their forward pass. The file is checked with
 `onnx.checker.check_model(full_check=True)` and re-read with `service.model.load_model` before it is kept.
@@ -9,7 +9,6 @@ Explicit models (bc, rvs, rvs-target) export their forward pass. The file is che
 
 from __future__ import annotations
 
-import copy
 import logging
 import warnings
 from pathlib import Path
@@ -20,6 +19,7 @@ from torch import nn
 
 from service.card import CARD_KEY, ModelCard, ReturnInfo, SamplerDefaults, TrainingInfo
 from service.model import load_model
+from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy
 from trainer.algos.explicit import BCPolicy, RvSPolicy
 from trainer.models.energy import EnergyNet
@@ -113,12 +113,26 @@ def build_card(policy: TrainedPolicy) -> ModelCard:
     )
 
 
+def folded_copy(policy: TrainedPolicy) -> Algorithm:
+    """A copy of the policy's networks in eval mode with spectral norm folded into plain weights.
+
+    The copy is rebuilt from the config and loaded from the state dict rather than `copy.deepcopy`-ed: a deep
+    copy of a parametrised module shares its generated class, and removing the parametrisation from the copy
+    deletes the `weight` property of that class, which would break the training module too.
+    """
+    info = policy.dataset
+    algorithm = build_algorithm(policy.config, info.obs_dim, info.act_dim, policy.normalization)
+    algorithm.load_state_dict(policy.algorithm.state_dict())
+    # Eval mode first: folding then takes W / sigma from the stored power-iteration vectors, no update.
+    fold_spectral_norm(algorithm.eval())
+    return algorithm
+
+
 def export_graph(
     policy: TrainedPolicy,
 ) -> tuple[nn.Module, tuple[torch.Tensor, ...], list[str], list[str], dict]:
     """The module to trace (a folded deep copy), example inputs, input/output names and dynamic axes."""
-    algorithm = copy.deepcopy(policy.algorithm).eval()
-    fold_spectral_norm(algorithm)
+    algorithm = folded_copy(policy)
     obs_dim, act_dim = policy.dataset.obs_dim, policy.dataset.act_dim
     batch, chains = 2, 3
     obs = torch.zeros(batch, obs_dim)

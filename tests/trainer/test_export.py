@@ -1,0 +1,201 @@
+"""`trainer export`: valid ONNX for every algorithm, graphs equal to the training modules, a card that says what
+the service needs, and a paper-sized export that stays small."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from torch.nn.utils import parametrize
+
+from service.card import CARD_KEY
+from service.model import load_model
+from service.normalization import Normalization
+from service.sampler_spec import SamplerSpec
+from trainer.algos import build_algorithm
+from trainer.cli import main as trainer_main
+from trainer.config import NetworkConfig, merge, preset
+from trainer.export import export_policy
+from trainer.run import DatasetInfo, TrainedPolicy, load_policy
+
+ALGOS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
+OBS_DIM, ACT_DIM = 5, 3
+
+
+def _max_rel(got: np.ndarray, want: np.ndarray) -> float:
+    """Largest error relative to the largest reference magnitude (entries near zero make elementwise ratios moot)."""
+    return float(np.abs(got - want).max() / max(np.abs(want).max(), 1e-12))
+
+
+def _untrained_policy(algo: str, network: NetworkConfig, tmp_path: Path) -> TrainedPolicy:
+    """A freshly initialised policy with non-trivial normalisation: parity needs no training."""
+    rng = np.random.default_rng(1)
+    norm = Normalization(
+        obs_mean=tuple(float(x) for x in rng.normal(size=OBS_DIM)),
+        obs_std=tuple(float(x) for x in rng.uniform(0.5, 2.0, size=OBS_DIM)),
+        action_low=(-2.0,) * ACT_DIM,
+        action_high=(3.0,) * ACT_DIM,
+        return_low=-1.5,
+        return_high=4.0,
+    )
+    config = merge(preset("cpu"), {"algo": algo, "dataset": "synthetic", "network": vars(network)})
+    torch.manual_seed(0)
+    algorithm = build_algorithm(config, OBS_DIM, ACT_DIM, norm).eval()
+    info = DatasetInfo(
+        dataset_id="synthetic", source="synthetic", env_id=None, obs_dim=OBS_DIM, act_dim=ACT_DIM, horizon=50
+    )
+    return TrainedPolicy(config, algorithm, norm, info, step=0, run_dir=tmp_path)
+
+
+SIZES = {"cpu": preset("cpu").network, "paper": preset("paper").network}
+
+
+@pytest.fixture(scope="module")
+def energy_exports(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> dict[tuple[str, str], tuple[TrainedPolicy, Path]]:
+    root = tmp_path_factory.mktemp("energy_exports")
+    out = {}
+    for algo in ("irvs", "ibc"):
+        for size, network in SIZES.items():
+            policy = _untrained_policy(algo, network, root)
+            out[algo, size] = policy, export_policy(policy, root / f"{algo}-{size}.onnx")
+    return out
+
+
+def test_every_algorithm_passes_the_full_onnx_check(tiny_models):
+    assert set(tiny_models) == set(ALGOS)
+    for algo, path in tiny_models.items():
+        proto = onnx.load(str(path))
+        onnx.checker.check_model(proto, full_check=True)
+        card = json.loads({p.key: p.value for p in proto.metadata_props}[CARD_KEY])
+        assert card["algorithm"] == algo
+
+
+@pytest.mark.parametrize("size", sorted(SIZES))
+@pytest.mark.parametrize("algo", ["irvs", "ibc"])
+def test_energy_and_gradients_equal_torch_autograd(energy_exports, algo, size):
+    policy, path = energy_exports[algo, size]
+    net = policy.algorithm.net  # the training module, spectral norm still parametrised
+    session = load_model(path).session
+    rng = np.random.default_rng(2)
+    for batch in (1, 7):
+        for chains in (1, 16):
+            obs = (rng.normal(size=(batch, OBS_DIM)) * 2).astype(np.float32)
+            y = rng.uniform(-1.05, 1.05, size=(batch, chains, net.y_dim)).astype(np.float32)
+            feeds = {"obs": obs, "action": y[..., :ACT_DIM]}
+            if algo == "irvs":
+                feeds["ret"] = y[..., ACT_DIM:]
+            outputs = dict(
+                zip([o.name for o in session.get_outputs()], session.run(None, feeds), strict=True)
+            )
+
+            y_t = torch.tensor(y, requires_grad=True)
+            energy = net.energy(net.encode_obs(torch.tensor(obs)), y_t)
+            (grad,) = torch.autograd.grad(energy.sum(), y_t)
+            energy, grad = energy.detach().numpy(), grad.numpy()
+
+            assert outputs["energy"].shape == (batch, chains)
+            assert _max_rel(outputs["energy"], energy) < 1e-4, (batch, chains)
+            assert _max_rel(outputs["grad_action"], grad[..., :ACT_DIM]) < 1e-4, (batch, chains)
+            if algo == "irvs":
+                assert _max_rel(outputs["grad_ret"], grad[..., ACT_DIM:]) < 1e-4, (batch, chains)
+            else:
+                assert "grad_ret" not in outputs
+
+
+def test_paper_size_export_is_under_10_mb(energy_exports):
+    for algo in ("irvs", "ibc"):
+        policy, path = energy_exports[algo, "paper"]
+        assert (policy.config.network.width, policy.config.network.depth) == (512, 8)
+        size = path.stat().st_size
+        # Weights alone are 512*512*8*4 bytes = 8.4 MB: a stored duplicate (e.g. a folded transpose) would fail this.
+        assert 8.0e6 < size < 10e6, size
+
+
+def test_export_leaves_the_training_module_intact(tmp_path):
+    policy = _untrained_policy("irvs", NetworkConfig(width=16, depth=2), tmp_path)
+    net = policy.algorithm.net
+    obs, y = torch.randn(2, OBS_DIM), torch.rand(2, 3, ACT_DIM + 1)
+    before = net(obs, y)
+    export_policy(policy, tmp_path / "m.onnx")
+    # Spectral norm is folded in a copy only: the training module keeps its parametrisation and its values.
+    assert parametrize.is_parametrized(net.proj_obs, "weight")
+    after = net(obs, y)
+    torch.testing.assert_close(after, before, rtol=0, atol=0)
+
+
+def test_explicit_graphs_equal_the_torch_policies(tiny_runs, tiny_models):
+    rng = np.random.default_rng(3)
+    for algo in ("bc", "rvs", "rvs-target"):
+        policy = load_policy(tiny_runs[algo])
+        session = load_model(tiny_models[algo]).session
+        for batch in (1, 7):
+            obs = rng.normal(size=(batch, policy.dataset.obs_dim)).astype(np.float32)
+            for eta_inv in (0.0, 10.0):
+                feeds = {"obs": obs}
+                if algo == "rvs":
+                    feeds["eta_inv"] = np.array([eta_inv], dtype=np.float32)
+                names = [o.name for o in session.get_outputs()]
+                outputs = dict(zip(names, session.run(None, feeds), strict=True))
+                want = policy.algorithm.act(torch.tensor(obs), SamplerSpec(eta_inv=eta_inv))
+                np.testing.assert_allclose(outputs["action"], want.action.numpy(), atol=1e-5)
+                assert outputs["action"].shape == (batch, policy.dataset.act_dim)
+                if algo == "bc":
+                    assert names == ["action"]
+                    continue
+                np.testing.assert_allclose(outputs["ret"], want.ret.numpy(), atol=1e-6)
+                if algo == "rvs":
+                    logits = policy.algorithm.return_logits(torch.tensor(obs)).detach().numpy()
+                    np.testing.assert_allclose(outputs["return_logits"], logits, atol=1e-5)
+
+
+def test_card_records_the_run(tiny_runs, tiny_models):
+    for algo in ALGOS:
+        policy = load_policy(tiny_runs[algo])
+        card = load_model(tiny_models[algo]).card
+        assert card.algorithm == algo
+        assert (card.obs_dim, card.act_dim) == (policy.dataset.obs_dim, policy.dataset.act_dim)
+        norm = policy.normalization
+        assert (card.obs_mean, card.obs_std) == (list(norm.obs_mean), list(norm.obs_std))
+        assert (card.action_low, card.action_high) == (list(norm.action_low), list(norm.action_high))
+        assert card.training.steps == policy.step == 20
+        assert card.training.seed == policy.config.seed
+        assert card.training.config == policy.config.to_dict()
+        assert card.dataset_id == policy.dataset.dataset_id
+        assert card.env_id == "irvs/FourGoalRoom-v0"
+        assert card.created_at
+        if algo in ("irvs", "ibc"):
+            assert card.sampler.to_spec() == policy.config.inference
+            assert (card.width, card.depth) == (policy.config.network.width, policy.config.network.depth)
+        if algo == "rvs":
+            assert card.sampler.eta_inv == 10.0
+        if algo in ("irvs", "rvs", "rvs-target"):
+            assert card.returns.definition == "average"
+            assert card.returns.horizon == policy.dataset.horizon
+            assert card.normalization == norm
+        else:
+            assert card.returns is None
+
+
+def test_trainer_export_command(tiny_runs, tmp_path, capsys):
+    out = tmp_path / "model.onnx"
+    assert trainer_main(["export", str(tiny_runs["irvs"]), "-o", str(out)]) == 0
+    assert load_model(out).card.algorithm == "irvs"
+    assert "exported" in capsys.readouterr().out
+    # An existing file is kept unless --force.
+    assert trainer_main(["export", str(tiny_runs["ibc"]), "-o", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert load_model(out).card.algorithm == "irvs"
+    assert trainer_main(["export", str(tiny_runs["ibc"]), "-o", str(out), "--force"]) == 0
+    assert load_model(out).card.algorithm == "ibc"
+
+
+def test_trainer_export_refuses_a_folder_without_a_run(tmp_path, capsys):
+    assert trainer_main(["export", str(tmp_path), "-o", str(tmp_path / "m.onnx")]) == 2
+    assert "checkpoint.pt" in capsys.readouterr().err
+    assert not (tmp_path / "m.onnx").exists()
