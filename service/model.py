@@ -111,7 +111,9 @@ def read_card(proto: onnx.ModelProto, path: Path | str = "model") -> ModelCard:
             raise ModelContractError(f"{path}: {message}") from None
         raise ModelContractError(f"{path} has an invalid model card ({where}: {message})") from None
     except ValueError as exc:  # JSON errors and the schema-version check in from_json
-        raise ModelContractError(f"{path} has an unreadable model card: {exc}") from None
+        if "schema version" in str(exc):
+            raise ModelContractError(f"{path}: {exc}") from None
+        raise ModelContractError(f"{path} has an unreadable model card (not JSON: {exc})") from None
 
 
 def _parse(path: Path, data: bytes) -> onnx.ModelProto:
@@ -189,7 +191,7 @@ def _check_signature(path: Path, kind: str, got: dict[str, tuple], want: Signatu
 
 
 def _fmt(dims: tuple) -> str:
-    return "[" + ", ".join("?" if d is None else str(d) for d in dims) + "]"
+    return "[" + ", ".join(DYNAMIC if d is None else str(d) for d in dims) + "]"
 
 
 __all__ = [
