@@ -1,0 +1,43 @@
+"""`POST /act`, `GET /v1/model` and `GET /metrics`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, Response
+
+from service.routes.deps import RuntimeDep, require_api_key
+from service.schemas import ActRequest, ActResponse, ErrorResponse
+
+router = APIRouter(dependencies=[Depends(require_api_key)])
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse, "description": text}
+    for code, text in (
+        (401, "missing or wrong API key"),
+        (413, "request body too large"),
+        (422, "observations or sampler settings cannot be served as sent"),
+        (503, "queue full or shutting down; retry after Retry-After seconds"),
+    )
+}
+
+
+@router.post(
+    "/act",
+    response_model=ActResponse,
+    responses=ERRORS,
+    tags=["inference"],
+    summary="Actions for a batch of raw observations (tilted Langevin sampling for energy models)",
+)
+async def act(request: ActRequest, runtime: RuntimeDep) -> ActResponse:
+    return await runtime.act(request)
+
+
+@router.get("/v1/model", tags=["model"], summary="The served model's card")
+async def model_card(runtime: RuntimeDep) -> dict[str, Any]:
+    return runtime.model.card.model_dump(mode="json")
+
+
+@router.get("/metrics", tags=["metrics"], summary="Prometheus metrics")
+async def metrics(runtime: RuntimeDep) -> Response:
+    return Response(runtime.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")

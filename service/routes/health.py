@@ -1,0 +1,38 @@
+"""Liveness and readiness probes (never behind the API key)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+
+from service.routes.deps import RuntimeDep
+
+router = APIRouter(tags=["health"])
+
+
+def _ready_response(runtime) -> JSONResponse:
+    if runtime.ready and runtime.batcher.accepting:
+        return JSONResponse({"status": "ready", "model": runtime.name})
+    reason = "draining" if runtime.ready or not runtime.batcher.accepting else "warming up"
+    return JSONResponse({"status": reason, "model": runtime.name}, status_code=503)
+
+
+@router.get("/healthz", summary="The process is alive and its event loop answers")
+async def healthz() -> dict[str, str]:
+    return {"status": "alive"}
+
+
+@router.get("/readyz", summary="The model is loaded, a warm-up call is done and intake is open")
+async def readyz(runtime: RuntimeDep) -> JSONResponse:
+    return _ready_response(runtime)
+
+
+@router.get("/v2/health/live", summary="KServe v2 liveness")
+async def v2_live() -> dict[str, bool]:
+    return {"live": True}
+
+
+@router.get("/v2/health/ready", summary="KServe v2 readiness")
+async def v2_ready(runtime: RuntimeDep) -> JSONResponse:
+    ok = runtime.ready and runtime.batcher.accepting
+    return JSONResponse({"ready": ok}, status_code=200 if ok else 503)

@@ -1,0 +1,134 @@
+"""Request and response schemas of the service, shared by HTTP (`POST /act`, KServe v2) and Zenoh.
+
+Plain pydantic: clients import this module to build and read payloads, so it must not pull in FastAPI, ONNX
+Runtime or anything heavy.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# Bounds on per-request sampler settings: past these a request is refused (422) instead of tying up the sampler.
+MAX_NUM_SAMPLES = 4096
+MAX_STEPS = 1000
+MAX_ETA_INV = 1e4
+
+
+class SamplerOverrides(BaseModel):
+    """Per-request sampler settings; None keeps the model card's default."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Exponential tilt on the predicted return (0: sample p(a, G | s) without preference for high return).
+    eta_inv: float | None = Field(default=None, ge=0, le=MAX_ETA_INV, allow_inf_nan=False)
+    # Langevin chains per observation.
+    num_samples: int | None = Field(default=None, ge=1, le=MAX_NUM_SAMPLES)
+    # Langevin steps.
+    steps: int | None = Field(default=None, ge=0, le=MAX_STEPS)
+    # Same seed, same observations and settings: same actions (also when merged with other requests).
+    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+    # How one chain per observation is chosen.
+    select: Literal["argmin", "softmax"] | None = None
+
+
+class ActRequest(SamplerOverrides):
+    """`POST /act` and the Zenoh payload: a batch of raw observations, flattened in the card's key order."""
+
+    # [B, obs_dim] raw observations.
+    observations: list[list[float]]
+    # Echoed in the answer so a pub-sub client can match answers to requests.
+    id: str | None = Field(default=None, max_length=256)
+
+    @field_validator("observations")
+    @classmethod
+    def _rectangular_finite(cls, rows: list[list[float]]) -> list[list[float]]:
+        if not rows:
+            raise ValueError("observations is empty; send at least one row [[...obs_dim floats...]]")
+        width = len(rows[0])
+        for i, row in enumerate(rows):
+            if len(row) != width:
+                raise ValueError(
+                    f"observations rows differ in length (row 0 has {width}, row {i} has {len(row)})"
+                )
+            if not all(math.isfinite(x) for x in row):
+                raise ValueError(f"observations row {i} holds NaN or Inf; send finite numbers only")
+        return rows
+
+
+class Timing(BaseModel):
+    # Time from arrival to the start of the sampler call that served it.
+    queue_ms: float
+    # Duration of that sampler call (shared by every request merged into it).
+    sampler_ms: float
+    # Observation rows in that sampler call (this request's and any merged with it).
+    batch_rows: int = 1
+
+
+class ActResponse(BaseModel):
+    # [B, act_dim] raw-unit actions, within the card's action bounds.
+    actions: list[list[float]]
+    # [B] raw-unit predicted returns (return-aware models), else None.
+    returns: list[float] | None = None
+    # [B] energies of the selected chains (energy models), else None.
+    energies: list[float] | None = None
+    model: str
+    timing: Timing
+    id: str | None = None
+
+
+class ErrorResponse(BaseModel):
+    """Every error, HTTP or Zenoh: one message that says what to fix."""
+
+    error: str
+    status: int
+    id: str | None = None
+
+
+# ------------------------------------------------------------------------------------------ KServe v2
+
+
+class InferTensor(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    shape: list[int]
+    datatype: str
+    # Row-major data, flat or nested.
+    data: list[Any]
+    parameters: dict[str, Any] | None = None
+
+
+class InferRequest(BaseModel):
+    """KServe v2 inference request: one input tensor `obs` (FP32 [B, obs_dim]); sampler settings in `parameters`."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    inputs: list[InferTensor]
+    outputs: list[dict[str, Any]] | None = None
+
+
+class InferResponse(BaseModel):
+    model_name: str
+    model_version: str | None = None
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    outputs: list[InferTensor]
+
+
+class TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]

@@ -1,0 +1,67 @@
+"""Service settings: one pydantic-settings class. Every field has an `IRVS_*` environment twin (IRVS_MODEL,
+IRVS_PORT, IRVS_MAX_BATCH, ...); command-line flags override the environment."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class ServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="IRVS_", extra="forbid")
+
+    # The ONNX file written by `trainer export`.
+    model: Path
+    # Served model name (URLs, Zenoh keys); defaults to the file's stem.
+    name: str | None = None
+    # HTTP bind address and port (loopback unless told otherwise).
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    # Zenoh endpoints to listen on / connect to (e.g. tcp/127.0.0.1:7447); none: Zenoh's defaults (peer mode).
+    zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    # Turn the Zenoh channel off entirely.
+    no_zenoh: bool = False
+    # Most observation rows merged into one sampler call (and the most one request may send).
+    max_batch: int = Field(default=64, ge=1)
+    # How long the first request of a batch waits for others to join it.
+    max_delay_ms: float = Field(default=2.0, ge=0)
+    # Requests waiting for the sampler; past this, answers are 503 with Retry-After at once.
+    queue_limit: int = Field(default=256, ge=1)
+    # With a key, every endpoint but the health probes needs `Authorization: Bearer KEY`.
+    api_key: SecretStr | None = None
+    # ONNX Runtime intra-op threads (None: its default, one per core).
+    threads: int | None = Field(default=None, ge=1)
+    # Largest accepted request body (413 past it).
+    max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)
+    # Seconds a client is told to wait after a 503.
+    retry_after_s: int = Field(default=1, ge=1)
+    # Seconds the shutdown waits for in-flight work before giving up.
+    drain_timeout_s: float = Field(default=30.0, gt=0)
+    log_level: str = "info"
+
+    @model_validator(mode="after")
+    def _resolve_name(self) -> ServiceSettings:
+        if self.name is None:
+            self.name = self.model.stem
+        if not self.name or "/" in self.name or any(c in self.name for c in "*$?#"):
+            raise ValueError(
+                f"model name {self.name!r} cannot be used in URLs and Zenoh keys; pass --name with letters, "
+                "digits, '-', '_' or '.'"
+            )
+        return self
+
+    @field_validator("zenoh_listen", "zenoh_connect", mode="before")
+    @classmethod
+    def _split_endpoints(cls, value: object) -> object:
+        # IRVS_ZENOH_CONNECT="tcp/a:7447,tcp/b:7447" as well as a JSON list.
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+    @property
+    def served_name(self) -> str:
+        return self.name or self.model.stem

@@ -1,0 +1,199 @@
+"""The Zenoh side of the service: pub-sub and request-reply over the same batcher as HTTP.
+
+    irvs/<name>/obs/<client>    a sim or robot publishes an ActRequest (JSON, the HTTP /act schema)
+    irvs/<name>/act/<client>    the service publishes the ActResponse
+    irvs/<name>/error/<client>  ... or an ErrorResponse when the payload cannot be served
+    irvs/<name>/act             queryable: a get() with an ActRequest payload gets the ActResponse as its reply
+                                (an error reply carrying an ErrorResponse when it cannot be served)
+
+Zenoh calls the handlers on its own threads; they only parse and enqueue (never run the sampler), and the answer
+is sent from the batcher's completion callback. A malformed payload is answered with an error and nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from concurrent.futures import Future
+
+import zenoh
+from pydantic import ValidationError
+
+from service.errors import BadRequest, ServiceError, validation_message
+from service.runtime import Runtime
+from service.schemas import ActRequest, ErrorResponse
+
+logger = logging.getLogger(__name__)
+
+# Payloads past this size are refused without parsing (the HTTP body limit's twin).
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
+
+
+def keys(name: str) -> dict[str, str]:
+    """The key expressions of a served model (clients build theirs from the same function)."""
+    root = f"irvs/{name}"
+    return {"obs": f"{root}/obs", "act": f"{root}/act", "error": f"{root}/error", "query": f"{root}/act"}
+
+
+def zenoh_config(listen: list[str], connect: list[str]) -> zenoh.Config:
+    config = zenoh.Config()
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen or connect:
+        # Explicit endpoints mean an explicit topology: do not also discover (and be discovered by) strangers.
+        config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def parse_request(payload: bytes | None) -> ActRequest:
+    """An ActRequest from a Zenoh payload, or BadRequest saying what is wrong with it."""
+    if payload is None or not payload:
+        raise BadRequest('the payload is empty; send an /act request as JSON: {"observations": [[...]]}')
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise BadRequest(
+            f"the payload exceeds {MAX_PAYLOAD_BYTES} bytes; send fewer observations per message"
+        )
+    try:
+        return ActRequest.model_validate_json(payload)
+    except ValidationError as exc:
+        raise BadRequest(validation_message(list(exc.errors()))) from None
+
+
+def _request_id(payload: bytes | None) -> str | None:
+    """Best-effort id of a payload that failed validation, so the client can still match the error."""
+    try:
+        raw = json.loads(payload or b"")
+    except (ValueError, UnicodeDecodeError):
+        return None
+    value = raw.get("id") if isinstance(raw, dict) else None
+    return value if isinstance(value, str) else None
+
+
+class ZenohChannel:
+    def __init__(self, runtime: Runtime, *, listen: list[str], connect: list[str]) -> None:
+        self.runtime = runtime
+        self.listen, self.connect = listen, connect
+        self.keys = keys(runtime.name)
+        self.session: zenoh.Session | None = None
+        self._subscriber = None
+        self._queryable = None
+        self._lock = threading.Lock()
+        self._open = False
+
+    def start(self) -> None:
+        self.session = zenoh.open(zenoh_config(self.listen, self.connect))
+        self._subscriber = self.session.declare_subscriber(f"{self.keys['obs']}/*", self._on_sample)
+        self._queryable = self.session.declare_queryable(self.keys["query"], self._on_query)
+        self._open = True
+        logger.info(
+            "zenoh: subscribed to %s/*, queryable on %s (listen %s, connect %s)",
+            self.keys["obs"],
+            self.keys["query"],
+            self.listen or "default",
+            self.connect or "default",
+        )
+
+    def stop_intake(self) -> None:
+        """Undeclare the subscriber and the queryable: new messages are no longer taken; answers still go out."""
+        with self._lock:
+            if not self._open:
+                return
+            self._open = False
+            for entity in (self._subscriber, self._queryable):
+                if entity is not None:
+                    try:
+                        entity.undeclare()
+                    except zenoh.ZError:
+                        logger.warning("zenoh: could not undeclare %s", entity)
+
+    def close(self) -> None:
+        self.stop_intake()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # ------------------------------------------------------------------------------------------ handlers
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        start = time.perf_counter()
+        client = str(sample.key_expr).rsplit("/", 1)[-1]
+        payload = sample.payload.to_bytes()
+        try:
+            request = parse_request(payload)
+            future = self.runtime.submit_act(request)
+        except ServiceError as exc:
+            self._publish_error(client, exc, _request_id(payload), start)
+            return
+        future.add_done_callback(lambda fut: self._publish_answer(client, request, fut, start))
+
+    def _publish_answer(self, client: str, request: ActRequest, future: Future, start: float) -> None:
+        try:
+            body = self.runtime.act_response(future.result(), request.id).model_dump_json()
+        except Exception as exc:  # the sampler failed: the client still gets one answer
+            self._publish_error(client, _as_service_error(exc), request.id, start)
+            return
+        self._put(f"{self.keys['act']}/{client}", body)
+        self.runtime.metrics.observe_request("zenoh:obs", 200, time.perf_counter() - start)
+
+    def _publish_error(self, client: str, exc: ServiceError, request_id: str | None, start: float) -> None:
+        body = ErrorResponse(error=exc.message, status=exc.status, id=request_id).model_dump_json()
+        self._put(f"{self.keys['error']}/{client}", body)
+        self.runtime.metrics.observe_request("zenoh:obs", exc.status, time.perf_counter() - start)
+
+    def _put(self, key: str, body: str) -> None:
+        session = self.session
+        if session is None:
+            logger.warning("zenoh: session closed, dropping answer on %s", key)
+            return
+        try:
+            session.put(key, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError:
+            logger.exception("zenoh: could not publish on %s", key)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        start = time.perf_counter()
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        try:
+            request = parse_request(payload)
+            future = self.runtime.submit_act(request)
+        except ServiceError as exc:
+            self._reply_error(query, exc, _request_id(payload), start)
+            return
+        future.add_done_callback(lambda fut: self._reply(query, request, fut, start))
+
+    def _reply(self, query: zenoh.Query, request: ActRequest, future: Future, start: float) -> None:
+        try:
+            body = self.runtime.act_response(future.result(), request.id).model_dump_json()
+        except Exception as exc:
+            self._reply_error(query, _as_service_error(exc), request.id, start)
+            return
+        try:
+            query.reply(query.key_expr, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError:
+            logger.exception("zenoh: could not reply to a query on %s", query.key_expr)
+        finally:
+            query.drop()
+        self.runtime.metrics.observe_request("zenoh:query", 200, time.perf_counter() - start)
+
+    def _reply_error(
+        self, query: zenoh.Query, exc: ServiceError, request_id: str | None, start: float
+    ) -> None:
+        body = ErrorResponse(error=exc.message, status=exc.status, id=request_id).model_dump_json()
+        try:
+            query.reply_err(body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError:
+            logger.exception("zenoh: could not send an error reply on %s", query.key_expr)
+        finally:
+            query.drop()
+        self.runtime.metrics.observe_request("zenoh:query", exc.status, time.perf_counter() - start)
+
+
+def _as_service_error(exc: BaseException) -> ServiceError:
+    if isinstance(exc, ServiceError):
+        return exc
+    logger.error("sampler call failed: %s", exc)
+    return ServiceError("internal error while serving the request; the server log has the details")
