@@ -39,7 +39,7 @@ class BCPolicy(Algorithm):
         self, obs: torch.Tensor, action: torch.Tensor, ret: torch.Tensor, generator: torch.Generator
     ) -> tuple[torch.Tensor, dict[str, float]]:
         loss = F.mse_loss(self.policy(self.standardize(obs)), action)
-        return loss, {"loss": float(loss.detach()), "mse": float(loss)}
+        return loss, {"loss": float(loss.detach()), "mse": float(loss.detach())}
 
     @torch.no_grad()
     def act(

@@ -1,0 +1,134 @@
+"""The one interface every way of getting actions shares: `infer(observations) -> ActResult` plus `reset()`.
+
+HttpPolicy, AsyncHttpPolicy (awaitable `infer`), ZenohPolicy and LocalPolicy implement it, so the sim adapter and
+the controller adapter work with any of them. Results are numpy arrays in raw units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from service.schemas import ActRequest, ActResponse
+
+
+@dataclass(frozen=True)
+class SamplerSettings:
+    """Per-request sampler settings; None leaves the model card's default in force."""
+
+    # Exponential tilt eta^-1 on the return coordinate (0: sample p(a, G | s)).
+    eta_inv: float | None = None
+    # Langevin chains per state.
+    num_samples: int | None = None
+    # Langevin steps.
+    steps: int | None = None
+    # Seed of the chains' start and noise: the same seed gives the same action.
+    seed: int | None = None
+    # How one chain per state is chosen.
+    select: Literal["argmin", "softmax"] | None = None
+
+    def merged(self, **overrides: Any) -> SamplerSettings:
+        """These settings with the non-None overrides applied."""
+        values = {k: getattr(self, k) for k in ("eta_inv", "num_samples", "steps", "seed", "select")}
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return SamplerSettings(**values)
+
+    def to_payload(self) -> dict[str, Any]:
+        return {
+            k: v
+            for k, v in (
+                ("eta_inv", self.eta_inv),
+                ("num_samples", self.num_samples),
+                ("steps", self.steps),
+                ("seed", self.seed),
+                ("select", self.select),
+            )
+            if v is not None
+        }
+
+
+@dataclass
+class ActResult:
+    # Actions [B, act_dim] in raw units.
+    actions: np.ndarray
+    # Predicted returns [B] in raw units (None for models without a return).
+    returns: np.ndarray | None
+    # Energy of the selected chain [B] (None for explicit models).
+    energies: np.ndarray | None
+    # Name the service serves the model under.
+    model: str
+    # Server-side timing: queue_ms, sampler_ms, batch_rows (rows in the sampler call that served it).
+    timing: dict[str, float] = field(default_factory=dict)
+    # Client-side round trip in milliseconds (the whole call, retries included).
+    latency_ms: float = 0.0
+    # The request id the service echoed (Zenoh stream mode sets one).
+    id: str | None = None
+
+
+@runtime_checkable
+class Policy(Protocol):
+    def infer(self, observations: Any, **settings: Any) -> ActResult:
+        """Observations [B, obs_dim] (or one [obs_dim]) -> actions for each row."""
+        ...
+
+    def reset(self) -> None:
+        """Forget any per-episode state (called at every episode start)."""
+        ...
+
+
+def as_observation_batch(observations: Any) -> np.ndarray:
+    """[B, obs_dim] float32 from a batch or one observation, refusing empty, ragged or non-finite input early."""
+    try:
+        arr = np.asarray(observations, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"observations must be numbers of one shape [B, obs_dim]: {exc}") from None
+    if arr.ndim == 1:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"observations must have shape [B, obs_dim] with B, obs_dim >= 1, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"observations must be finite; row {bad[0]} column {bad[1]} is {arr[tuple(bad)]}")
+    return arr
+
+
+def build_request(
+    observations: Any, settings: SamplerSettings, request_id: str | None = None
+) -> dict[str, Any]:
+    """The POST /act (and Zenoh) JSON payload, checked against the service's own schema."""
+    batch = as_observation_batch(observations)
+    request = ActRequest(observations=batch.tolist(), id=request_id, **settings.to_payload())
+    return request.model_dump(exclude_none=True)
+
+
+def parse_response(raw: Any, latency_ms: float = 0.0) -> ActResult:
+    """An /act answer (HTTP body or Zenoh payload, already decoded JSON) -> ActResult."""
+    answer = ActResponse.model_validate(raw)
+    actions = np.asarray(answer.actions, dtype=np.float32)
+    if actions.ndim != 2:
+        raise ValueError(f"the answer's actions have shape {actions.shape}, expected [B, act_dim]")
+    return ActResult(
+        actions=actions,
+        returns=None if answer.returns is None else np.asarray(answer.returns, dtype=np.float32),
+        energies=None if answer.energies is None else np.asarray(answer.energies, dtype=np.float32),
+        model=answer.model,
+        timing=answer.timing.model_dump(),
+        latency_ms=latency_ms,
+        id=answer.id,
+    )
+
+
+def error_message(raw: Any) -> str:
+    """The human message from an error body: FastAPI's {"detail": ...}, {"error": ...} or {"message": ...}."""
+    if isinstance(raw, dict):
+        for key in ("message", "error", "detail"):
+            if key in raw:
+                value = raw[key]
+                if isinstance(value, list):  # FastAPI validation errors: a list of {loc, msg}
+                    return "; ".join(str(v.get("msg", v)) if isinstance(v, dict) else str(v) for v in value)
+                if isinstance(value, dict):
+                    return error_message(value)
+                return str(value)
+    return str(raw)[:500]

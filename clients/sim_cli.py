@@ -1,0 +1,150 @@
+"""`irvs-sim`: run a gymnasium / MuJoCo environment with actions from irvs-service, over HTTP or Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from clients.errors import PolicyError
+from clients.policy import SamplerSettings
+from clients.sim import EpisodeStats, SimReport, plot_paths, run_episodes
+
+TABLE_HEADER = (
+    f"{'episode':>7} {'seed':>6} {'return':>9} {'success':>7} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8}"
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="irvs-sim",
+        description="Roll out episodes of a gymnasium environment (irvs/*, PointMaze, FrankaKitchen, ...) with "
+        "one action request per step to irvs-service. Dict observations are flattened in the key order of the "
+        "model card, fetched from the service. Prints one line per episode and a summary (with the normalised "
+        "score where the card knows reference scores) and writes a JSON report.",
+    )
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--server", metavar="URL", help="service base URL, e.g. http://127.0.0.1:8000")
+    where.add_argument(
+        "--zenoh", metavar="ENDPOINT", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447"
+    )
+    parser.add_argument("--env", help="gymnasium id (default: the environment recorded in the model card)")
+    parser.add_argument("--name", help="model name over Zenoh (irvs-service --name; the model file's stem)")
+    parser.add_argument(
+        "--mode",
+        choices=("stream", "query"),
+        default="stream",
+        help="Zenoh mode: publish observations and subscribe to answers (stream, default) or query",
+    )
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="first episode seed; also seeds the sampler")
+    parser.add_argument("--eta-inv", type=float, help="exponential tilt eta^-1 (default: the card's)")
+    parser.add_argument("--num-samples", type=int, help="Langevin chains per state (default: the card's)")
+    parser.add_argument("--steps", type=int, help="Langevin steps (default: the card's)")
+    parser.add_argument("--select", choices=("argmin", "softmax"), help="chain selection rule")
+    parser.add_argument(
+        "--max-hz", type=float, help="cap the environment step rate (default: as fast as answers)"
+    )
+    parser.add_argument(
+        "--api-key", default=os.environ.get("IRVS_API_KEY"), help="bearer key (default $IRVS_API_KEY)"
+    )
+    parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one answer")
+    parser.add_argument("--card", help="model card JSON file, instead of asking the service for it")
+    parser.add_argument("--out", type=Path, default=Path("sim-report.json"), help="JSON report to write")
+    parser.add_argument("--plot", type=Path, help="PNG of the episode paths (first two observation numbers)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar and no per-episode lines")
+    return parser
+
+
+def _open_policy(args: argparse.Namespace, settings: SamplerSettings) -> tuple[Any, dict[str, Any], str]:
+    """(policy, card, transport label) for the chosen transport."""
+    card: dict[str, Any] | None = json.loads(Path(args.card).read_text()) if args.card else None
+    if args.server:
+        from clients.http import HttpPolicy
+
+        policy = HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout, settings=settings)
+        return policy, card if card is not None else policy.card(), "http"
+    if not args.name:
+        raise ValueError(
+            "--zenoh needs --name (the served model name: irvs-service --name, or the file's stem)"
+        )
+    from clients.zenoh_policy import ZenohPolicy
+
+    policy = ZenohPolicy(
+        args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout, settings=settings
+    )
+    return policy, card if card is not None else policy.card(), f"zenoh-{args.mode}"
+
+
+def _row(stats: EpisodeStats) -> str:
+    return (
+        f"{stats.episode:>7} {stats.seed:>6} {stats.total_return:>9.3f} {'yes' if stats.success else 'no':>7} "
+        f"{stats.steps:>6} {stats.latency_p50_ms:>8.2f} {stats.latency_p99_ms:>8.2f}"
+    )
+
+
+def _summary(report: SimReport) -> str:
+    score = "" if report.normalized_score is None else f", normalised score {report.normalized_score:.1f}"
+    return (
+        f"{report.env_id} via {report.transport} ({report.model}): {report.episodes} episodes, "
+        f"success {report.success_rate:.0%}, return {report.mean_return:.3f} ± {report.std_return:.3f}{score}, "
+        f"{report.mean_steps:.1f} steps, latency p50 {report.latency_p50_ms:.2f} ms p99 "
+        f"{report.latency_p99_ms:.2f} ms, {report.steps_per_s:.0f} steps/s"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    from tqdm import tqdm
+
+    settings = SamplerSettings(
+        eta_inv=args.eta_inv, num_samples=args.num_samples, steps=args.steps, select=args.select
+    )
+    policy = None
+    try:
+        policy, card, transport = _open_policy(args, settings)
+        env_id = args.env or card.get("env_id")
+        if not env_id:
+            raise ValueError("the model card records no environment; pass --env with a gymnasium id")
+        if not args.quiet:
+            print(TABLE_HEADER)
+        report = run_episodes(
+            policy,
+            env_id,
+            card,
+            episodes=args.episodes,
+            seed=args.seed,
+            max_hz=args.max_hz,
+            transport=transport,
+            record_paths=args.plot is not None,
+            progress=not args.quiet,
+            on_episode=None if args.quiet else lambda stats: tqdm.write(_row(stats)),
+        )
+    except PolicyError as exc:
+        print(f"irvs-sim: error: {exc}", file=sys.stderr)
+        return 1
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        print(f"irvs-sim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("irvs-sim: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if policy is not None:
+            policy.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(report.to_json() + "\n")
+    print(_summary(report))
+    print(f"report: {args.out}")
+    if args.plot is not None:
+        print(f"plot: {plot_paths(report, args.plot)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

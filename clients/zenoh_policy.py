@@ -1,0 +1,269 @@
+"""Zenoh policy client for irvs-service, in its two modes (same JSON payloads as HTTP POST /act):
+
+    stream  publish the request on irvs/<name>/obs/<client>; the answer comes on irvs/<name>/act/<client>,
+            an error on irvs/<name>/error/<client>. For sims and robots streaming observations.
+    query   a get on the queryable irvs/<name>/act; the reply is the answer (or an error reply).
+
+The model card comes from the queryable irvs/<name>/model.
+
+Both wait for the service to be matched on the network before the first request (a sample published before the
+peers have met is lost), and bound every call by a timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import zenoh
+
+from clients.errors import PolicyConnectionError, PolicyTimeoutError, ServiceBusyError, ServiceError
+from clients.http import DEFAULT_RETRY_S, MAX_BACKOFF_S
+from clients.policy import ActResult, SamplerSettings, build_request, error_message, parse_response
+
+log = logging.getLogger(__name__)
+
+ZenohMode = Literal["stream", "query"]
+# Client ids become one chunk of a key expression: no '/', '*', '$', '?' or '#'.
+_FORBIDDEN_ID_CHARS = set("/*$?# ")
+
+
+def act_key(name: str) -> str:
+    return f"irvs/{name}/act"
+
+
+def model_key(name: str) -> str:
+    return f"irvs/{name}/model"
+
+
+def obs_key(name: str, client: str) -> str:
+    return f"irvs/{name}/obs/{client}"
+
+
+def answer_key(name: str, client: str) -> str:
+    return f"irvs/{name}/act/{client}"
+
+
+def error_key(name: str, client: str) -> str:
+    return f"irvs/{name}/error/{client}"
+
+
+def zenoh_config(connect: list[str] | None = None, listen: list[str] | None = None) -> zenoh.Config:
+    """A peer config that connects (and listens) where told; multicast scouting stays off when endpoints are
+    given, so tests and robots do not discover strangers on the LAN."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("peer"))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect or listen:
+        config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+@dataclass(frozen=True)
+class ZenohClientConfig:
+    # Model name the service serves under (irvs-service --name; default the model file's stem).
+    name: str
+    # Endpoints to connect to, e.g. ["tcp/127.0.0.1:7447"] (the service's --zenoh-listen, or a router).
+    connect: list[str] = field(default_factory=list)
+    # Endpoints this client listens on (rarely needed).
+    listen: list[str] = field(default_factory=list)
+    # stream (pub-sub) or query (get on the queryable).
+    mode: ZenohMode = "query"
+    # This client's id in the stream keys (default: a random one).
+    client_id: str = ""
+    # Limit on waiting for one answer, seconds.
+    timeout: float = 10.0
+    # Limit on a whole infer() call (waiting for the service to appear and busy retries included), seconds.
+    deadline: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("stream", "query"):
+            raise ValueError(f"mode must be 'stream' or 'query', got {self.mode!r}")
+        if not self.name or _FORBIDDEN_ID_CHARS & set(self.name):
+            raise ValueError(f"model name {self.name!r} must be non-empty without any of / * $ ? # or spaces")
+        if self.client_id and _FORBIDDEN_ID_CHARS & set(self.client_id):
+            raise ValueError(f"client id {self.client_id!r} must not contain / * $ ? # or spaces")
+        if self.timeout <= 0 or self.deadline <= 0:
+            raise ValueError(f"timeout and deadline must be > 0, got {self.timeout}, {self.deadline}")
+
+
+def _text(payload: zenoh.ZBytes) -> str:
+    return payload.to_bytes().decode("utf-8", errors="replace")
+
+
+def _json_or_text(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def _is_busy(raw: Any) -> bool:
+    """A queue-full error: the service's ErrorResponse with status 503."""
+    return isinstance(raw, dict) and raw.get("status") == 503
+
+
+class ZenohPolicy:
+    """Zenoh client; `infer` is thread-safe (stream mode keeps one request in flight per client id)."""
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        connect: list[str] | str | None = None,
+        listen: list[str] | str | None = None,
+        mode: ZenohMode = "query",
+        client_id: str | None = None,
+        timeout: float = 10.0,
+        deadline: float = 30.0,
+        settings: SamplerSettings | None = None,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        connect = [connect] if isinstance(connect, str) else list(connect or [])
+        listen = [listen] if isinstance(listen, str) else list(listen or [])
+        self.config = ZenohClientConfig(
+            name, connect, listen, mode, client_id or uuid.uuid4().hex[:12], timeout, deadline
+        )
+        self.settings = settings or SamplerSettings()
+        self._own_session = session is None
+        self._session = session if session is not None else zenoh.open(zenoh_config(connect, listen))
+        self._lock = threading.Lock()
+        self._seq = 0
+        name, client = self.config.name, self.config.client_id
+        if mode == "query":
+            self._querier = self._session.declare_querier(act_key(name), timeout=timeout)
+        else:
+            self._answers: queue.Queue[tuple[str, str]] = queue.Queue()
+            self._publisher = self._session.declare_publisher(obs_key(name, client))
+            self._subscribers = [
+                self._session.declare_subscriber(
+                    answer_key(name, client), lambda s: self._answers.put(("act", _text(s.payload)))
+                ),
+                self._session.declare_subscriber(
+                    error_key(name, client), lambda s: self._answers.put(("error", _text(s.payload)))
+                ),
+            ]
+
+    @property
+    def client_id(self) -> str:
+        return self.config.client_id
+
+    def _wait_matched(self, end: float) -> None:
+        entity = self._querier if self.config.mode == "query" else self._publisher
+        while not entity.matching_status:
+            if time.monotonic() >= end:
+                raise PolicyConnectionError(
+                    f"no irvs-service serving {self.config.name!r} was found over Zenoh "
+                    f"(connect={self.config.connect or 'scouting'}) within {self.config.deadline:g} s; "
+                    "check the model name (--name) and the endpoint (--zenoh-listen)"
+                )
+            time.sleep(0.01)
+
+    def infer(self, observations: Any, **settings: Any) -> ActResult:
+        merged = self.settings.merged(**settings)
+        start = time.monotonic()
+        end = start + self.config.deadline
+        self._wait_matched(end)
+        tries = 0
+        while True:
+            tries += 1
+            if self.config.mode == "query":
+                status, raw = self._query(build_request(observations, merged))
+            else:
+                with self._lock:
+                    self._seq += 1
+                    request_id = f"{self.client_id}-{self._seq}"
+                    status, raw = self._stream(
+                        build_request(observations, merged, request_id), request_id, end
+                    )
+            if status == "act":
+                try:
+                    return parse_response(raw, latency_ms=(time.monotonic() - start) * 1e3)
+                except ValueError as exc:
+                    raise ServiceError(None, f"unreadable answer: {exc}") from None
+            if not _is_busy(raw):
+                code = raw.get("status") if isinstance(raw, dict) else None
+                raise ServiceError(code if isinstance(code, int) else None, error_message(raw))
+            wait = min(MAX_BACKOFF_S, DEFAULT_RETRY_S * 2 ** (tries - 1))
+            if time.monotonic() + wait >= end:
+                raise ServiceBusyError(
+                    f"{error_message(raw)} (still busy at the {self.config.deadline:g} s deadline after "
+                    f"{tries} tries)",
+                    None,
+                )
+            time.sleep(wait)
+
+    def _query(self, payload: dict[str, Any]) -> tuple[str, Any]:
+        replies = self._querier.get(payload=json.dumps(payload))
+        for reply in replies:
+            if reply.ok is not None:
+                return "act", _json_or_text(_text(reply.ok.payload))
+            return "error", _json_or_text(_text(reply.err.payload))
+        raise PolicyTimeoutError(
+            f"no reply on {act_key(self.config.name)} within {self.config.timeout:g} s "
+            "(the service may be overloaded or gone)"
+        )
+
+    def _stream(self, payload: dict[str, Any], request_id: str, end: float) -> tuple[str, Any]:
+        self._publisher.put(json.dumps(payload))
+        wait_until = min(end, time.monotonic() + self.config.timeout)
+        while True:
+            try:
+                status, text = self._answers.get(timeout=max(0.0, wait_until - time.monotonic()))
+            except queue.Empty:
+                raise PolicyTimeoutError(
+                    f"no answer on {answer_key(self.config.name, self.client_id)} within "
+                    f"{min(self.config.timeout, self.config.deadline):g} s (the service may be overloaded or gone)"
+                ) from None
+            raw = _json_or_text(text)
+            answer_id = raw.get("id") if isinstance(raw, dict) else None
+            # An error about a payload the service could not read carries no id; it can only be ours, since
+            # this client has one request in flight at a time. Anything else is a late answer: dropped.
+            if answer_id == request_id or (status == "error" and answer_id is None):
+                return status, raw
+            log.debug("dropping a late answer %s on %s", answer_id, self.client_id)
+
+    def card(self) -> dict[str, Any]:
+        """The model card, from the service's queryable irvs/<name>/model (the document GET /v1/model serves)."""
+        key = model_key(self.config.name)
+        end = time.monotonic() + self.config.deadline
+        while True:
+            for reply in self._session.get(key, timeout=min(self.config.timeout, 1.0)):
+                if reply.ok is None:
+                    raise ServiceError(None, error_message(_json_or_text(_text(reply.err.payload))))
+                return json.loads(_text(reply.ok.payload))
+            # Nothing answered yet: the peers may still be meeting.
+            if time.monotonic() >= end:
+                raise PolicyConnectionError(
+                    f"no model card on {key} within {self.config.deadline:g} s; check the model name (--name) "
+                    "and the endpoint, or pass the card as a JSON file"
+                )
+            time.sleep(0.05)
+
+    def reset(self) -> None:
+        """Nothing to forget: the service is stateless per request."""
+
+    def close(self) -> None:
+        if self.config.mode == "query":
+            self._querier.undeclare()
+        else:
+            for sub in self._subscribers:
+                sub.undeclare()
+            self._publisher.undeclare()
+        if self._own_session:
+            self._session.close()
+
+    def __enter__(self) -> ZenohPolicy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

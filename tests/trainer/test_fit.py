@@ -1,0 +1,102 @@
+"""Training: the loss falls, resume continues exactly, and every algorithm fits and evaluates in seconds."""
+
+import json
+
+import pytest
+import torch
+
+from trainer.cli import main as trainer_main
+from trainer.config import ALGORITHMS, TrainConfig, merge
+from trainer.fit import Trainer, fit
+from trainer.run import load_policy
+
+TINY = {
+    "network": {"width": 32, "depth": 2},
+    "optim": {"batch_size": 64, "steps": 10},
+    "ebm": {"num_counter_examples": 4, "train_sampler": {"steps": 5}},
+    "rvs": {"width": 32, "depth": 1, "num_atoms": 21},
+    "inference": {"steps": 5, "num_samples": 8},
+    "log_every": 1,
+    "checkpoint_every": 5,
+}
+
+
+@pytest.fixture(scope="module")
+def didactic_data(tmp_path_factory):
+    from trainer.datagen.didactic import generate_didactic
+
+    return str(generate_didactic(str(tmp_path_factory.mktemp("data")), episodes=60, progress=False))
+
+
+def tiny_config(algo, dataset, **extra):
+    return merge(TrainConfig(), {**TINY, "algo": algo, "dataset": dataset, **extra})
+
+
+@pytest.mark.parametrize("algo", ["irvs", "bc", "rvs"])
+def test_loss_falls_on_a_tiny_dataset(didactic_data, algo, tmp_path):
+    config = tiny_config(algo, didactic_data, optim={"batch_size": 64, "steps": 60, "lr": 3e-3})
+    trainer = Trainer(config, tmp_path)
+    losses = [m["loss"] for _, m in trainer.fitter()]
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.9 * first, (first, last)
+
+
+def test_resume_gives_the_same_next_step_as_an_uninterrupted_run(didactic_data, tmp_path):
+    straight = fit(tiny_config("irvs", didactic_data), tmp_path / "straight", progress=False)
+    half = tiny_config("irvs", didactic_data, optim={"batch_size": 64, "steps": 5})
+    fit(half, tmp_path / "resumed", progress=False)
+    resumed = fit(tiny_config("irvs", didactic_data), tmp_path / "resumed", resume=True, progress=False)
+    assert resumed.step == straight.step == 10
+    for (name, a), (_, b) in zip(
+        straight.algorithm.state_dict().items(), resumed.algorithm.state_dict().items(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    lines = (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in lines] == list(range(1, 11))
+
+
+def test_resume_refuses_a_changed_config(didactic_data, tmp_path):
+    fit(tiny_config("bc", didactic_data), tmp_path, progress=False)
+    with pytest.raises(ValueError, match="config differs"):
+        fit(tiny_config("bc", didactic_data, seed=3), tmp_path, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_fit_then_eval_from_the_command_line(didactic_data, algo, tmp_path):
+    config_file = tmp_path / "tiny.json"
+    config_file.write_text(json.dumps(TINY))
+    run = tmp_path / "run"
+    assert (
+        trainer_main(
+            [
+                "fit",
+                "--algo",
+                algo,
+                "--dataset",
+                didactic_data,
+                "--out",
+                str(run),
+                "--config",
+                str(config_file),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["algo"] == algo and saved["network"]["width"] == 32
+    assert trainer_main(["eval", str(run), "--episodes", "3", "--quiet"]) == 0
+    report = json.loads((run / "eval.json").read_text())
+    assert report["episodes"] == 3 and len(report["results"]) == 3
+    assert report["normalized_score"] is not None
+    policy = load_policy(run)
+    assert policy.step == 10 and policy.config.algo == algo
+
+
+def test_cli_errors_are_one_line_without_traceback(tmp_path, capsys):
+    code = trainer_main(
+        ["fit", "--algo", "irvs", "--dataset", str(tmp_path / "none.hdf5"), "--out", str(tmp_path)]
+    )
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Traceback" not in err

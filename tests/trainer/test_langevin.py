@@ -1,0 +1,93 @@
+"""The torch Langevin step against the spec: schedule values, the clip on u, the box, the tilt."""
+
+import numpy as np
+import pytest
+import torch
+
+from service.sampler_spec import SamplerSpec
+from trainer.langevin import langevin, select_chains, uniform_init
+
+
+def test_schedule_is_polynomial_decay_from_init_to_final():
+    spec = SamplerSpec(steps=5, step_size_init=0.5, step_size_final=1e-5, decay_power=2.0)
+    sizes = spec.step_sizes()
+    expected = [(0.5 - 1e-5) * (1 - k / 4) ** 2 + 1e-5 for k in range(5)]
+    np.testing.assert_allclose(sizes, expected, rtol=1e-12)
+    assert sizes[0] == pytest.approx(0.5) and sizes[-1] == pytest.approx(1e-5)
+    assert SamplerSpec(steps=1).step_sizes().tolist() == [0.5]
+    assert SamplerSpec(steps=0).step_sizes().size == 0
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"steps": -1},
+        {"num_samples": 0},
+        {"delta_clip": 0},
+        {"eta_inv": -1},
+        {"select": "max"},
+        {"step_size_init": 0.1, "step_size_final": 0.2},
+    ],
+)
+def test_spec_refuses_bad_values(bad):
+    with pytest.raises(ValueError):
+        SamplerSpec(**bad)
+
+
+def constant_grad(value: float):
+    def energy_grad(y):
+        return y.sum(-1), torch.full_like(y, value)
+
+    return energy_grad
+
+
+def test_update_is_clipped_to_delta_clip():
+    spec = SamplerSpec(steps=1, step_size_init=0.1, step_size_final=0.1, noise_scale=0.0, delta_clip=0.5)
+    y0 = torch.zeros(2, 3, 2)
+    y, _ = langevin(constant_grad(100.0), y0, spec, has_return=False)
+    # u = clip(0.5 * 100, -0.5, 0.5) = 0.5, so y moves by exactly alpha * c.
+    torch.testing.assert_close(y, torch.full_like(y0, -0.05))
+
+
+def test_unclipped_update_is_half_the_gradient_plus_scaled_noise():
+    spec = SamplerSpec(steps=1, step_size_init=0.1, step_size_final=0.1, noise_scale=0.5, delta_clip=10.0)
+    y0 = torch.zeros(1, 2, 2)
+    noise = torch.tensor([[[[0.2, -0.4], [0.0, 1.0]]]])
+    y, _ = langevin(constant_grad(0.6), y0, spec, has_return=False, noise=noise)
+    expected = -0.1 * (0.5 * 0.6 + 0.5 * noise[0])
+    torch.testing.assert_close(y, expected)
+
+
+def test_chains_stay_in_the_box():
+    spec = SamplerSpec(steps=20, boundary_buffer=0.05, noise_scale=5.0)
+    y0 = uniform_init(4, 8, 3, spec, torch.Generator().manual_seed(0))
+    assert float(y0.min()) >= -1.05 and float(y0.max()) <= 1.05
+    y, _ = langevin(
+        constant_grad(-50.0), y0, spec, has_return=True, generator=torch.Generator().manual_seed(1)
+    )
+    assert float(y.max()) == pytest.approx(1.05) and float(y.min()) >= -1.05
+
+
+def test_tilt_pushes_only_the_return_coordinate_up():
+    spec = SamplerSpec(steps=10, noise_scale=0.0, step_size_init=0.1, step_size_final=0.1)
+    y0 = torch.zeros(1, 1, 3)
+    y, _ = langevin(constant_grad(0.0), y0, spec, has_return=True, eta_inv=1.0)
+    assert y[0, 0, :2].abs().max() == 0
+    assert float(y[0, 0, 2]) == pytest.approx(10 * 0.1 * 0.5)
+
+
+def test_selection_argmin_of_tilted_energy_and_softmax_draws():
+    y = torch.tensor([[[0.0, -1.0], [0.0, 1.0]]])
+    energy = torch.tensor([[0.0, 0.5]])
+    # Without tilt the first chain is lowest; eta_inv = 1 makes E - G lower for the second (0.5 - 1 < 0 + 1).
+    chosen, _ = select_chains(y, energy, has_return=True, eta_inv=0.0, rule="argmin")
+    assert chosen[0, 1] == -1.0
+    chosen, _ = select_chains(y, energy, has_return=True, eta_inv=1.0, rule="argmin")
+    assert chosen[0, 1] == 1.0
+    gen = torch.Generator().manual_seed(0)
+    draws = [
+        float(select_chains(y, energy, has_return=True, eta_inv=0.0, rule="softmax", generator=gen)[0][0, 1])
+        for _ in range(400)
+    ]
+    share_first = np.mean(np.array(draws) == -1.0)
+    assert abs(share_first - 1 / (1 + np.exp(-0.5))) < 0.08

@@ -1,0 +1,1 @@
+"""Reproductions of the paper's experiments, each regenerating its doc under docs/results/."""

@@ -1,0 +1,232 @@
+"""The paper's didactic example (section 3.2, Figure 2): IRvS on the four-goal room, for eta_inv = 0 and 5.
+
+`trainer reproduce didactic` generates the dataset, trains IRvS, rolls out 200 episodes from the start region
+for each setting, draws the Figure 2 panels (policy over the room, p(G | s0), joint over (action angle, G)) and
+rewrites docs/results/didactic.md with the measured numbers.
+
+p(G | s0) and the joint are computed exactly from the model on a grid: p(a, G | s0) is proportional to
+exp(-E(s0, a, G)) over the normalised box, tilted by exp(eta_inv * G); marginals are sums over the grid.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from service.sampler_spec import SamplerSpec
+from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, TrainConfig
+from trainer.envs.four_goal_room import GOAL_REWARDS, GOALS
+from trainer.evaluate import evaluate
+from trainer.fit import fit
+from trainer.run import TrainedPolicy, load_policy
+
+log = logging.getLogger(__name__)
+
+GOAL_NAMES = [f"{r:+g} ({int(x):+d},{int(y):+d})" for r, (x, y) in zip(GOAL_REWARDS, GOALS, strict=True)]
+
+
+@dataclass
+class DidacticSetting:
+    """One evaluated setting of Figure 2."""
+
+    # Exponential tilt.
+    eta_inv: float
+    # Chain selection rule: softmax draws from p(a, G | s) (the eta_inv = 0 claim is about the distribution).
+    select: str
+
+
+@dataclass
+class DidacticConfig:
+    # Episodes in the generated dataset.
+    episodes: int = 2000
+    # Seed of data, training and evaluation.
+    seed: int = 0
+    # Rollouts per setting.
+    rollouts: int = 200
+    # Training configuration: sized for a 2-core CPU (see the doc for the reasoning).
+    train: TrainConfig = field(
+        default_factory=lambda: TrainConfig(
+            algo="irvs",
+            data=DataConfig(return_definition="cumulative"),
+            network=NetworkConfig(width=128, depth=2),
+            optim=OptimConfig(batch_size=256, steps=2000, lr=1e-3),
+            ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=30)),
+            inference=SamplerSpec(steps=50, num_samples=32),
+            log_every=25,
+            checkpoint_every=500,
+        )
+    )
+    settings: list[DidacticSetting] = field(
+        default_factory=lambda: [DidacticSetting(0.0, "softmax"), DidacticSetting(5.0, "argmin")]
+    )
+
+
+def run_didactic(
+    out_dir: Path, docs_dir: Path, config: DidacticConfig, *, progress: bool = True
+) -> dict[str, Any]:
+    from trainer.datagen.didactic import generate_didactic
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    docs_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    data_path = generate_didactic(
+        str(out_dir / "data"), episodes=config.episodes, seed=config.seed, progress=progress
+    )
+    train_config = config.train
+    train_config.dataset = str(data_path)
+    train_config.seed = config.seed
+    fit_start = time.perf_counter()
+    fit(train_config, out_dir / "run", progress=progress)
+    fit_seconds = time.perf_counter() - fit_start
+    policy = load_policy(out_dir / "run")
+
+    results: dict[str, Any] = {
+        "config": {
+            "episodes": config.episodes,
+            "seed": config.seed,
+            "rollouts": config.rollouts,
+            "train": train_config.to_dict(),
+        },
+        "fit_seconds": fit_seconds,
+        "settings": [],
+    }
+    for setting in config.settings:
+        report = evaluate(
+            policy,
+            episodes=config.rollouts,
+            seed=10_000 + config.seed,
+            parallel=config.rollouts,
+            progress=progress,
+            eta_inv=setting.eta_inv,
+            select=setting.select,
+        )
+        goals = np.array([r.outcome if r.outcome is not None else -1 for r in report.results])
+        fractions = {name: float(np.mean(goals == i)) for i, name in enumerate(GOAL_NAMES)}
+        fractions["none"] = float(np.mean(goals < 0))
+        tag = f"eta{setting.eta_inv:g}"
+        panels = plot_panels(policy, setting, docs_dir / f"didactic_{tag}.png")
+        results["settings"].append(
+            {
+                **asdict(setting),
+                "goal_fractions": fractions,
+                "mean_return": report.mean_return,
+                "mean_steps": report.mean_steps,
+                "p_return_at_s0": panels,
+                "figure": f"didactic_{tag}.png",
+            }
+        )
+    plot_learning_curve(out_dir / "run" / "metrics.jsonl", docs_dir / "didactic_learning_curve.png")
+    results["total_seconds"] = time.perf_counter() - started
+    (docs_dir / "didactic.json").write_text(json.dumps(results, indent=2) + "\n")
+    return results
+
+
+# ------------------------------------------------------------------------------------------------ model grids
+def _grid_energy(policy: TrainedPolicy, s0: np.ndarray, n_action: int = 61, n_return: int = 81):
+    """Energy over a grid of (a_x, a_y, G) in the normalised box at state s0: returns (ax, ay, g, E[ax, ay, g])."""
+    spec = policy.config.inference
+    low, high = spec.box
+    ax = np.linspace(low, high, n_action)
+    gs = np.linspace(low, high, n_return)
+    mesh = np.stack(np.meshgrid(ax, ax, gs, indexing="ij"), axis=-1).reshape(1, -1, 3).astype(np.float32)
+    net = policy.algorithm.net  # type: ignore[attr-defined]
+    with torch.no_grad():
+        feat = net.encode_obs(torch.as_tensor(s0[None], dtype=torch.float32))
+        energy = net.energy(feat, torch.as_tensor(mesh)).numpy().reshape(n_action, n_action, n_return)
+    return ax, ax, gs, energy
+
+
+def _tilted_density(energy: np.ndarray, gs: np.ndarray, eta_inv: float) -> np.ndarray:
+    logits = -energy + eta_inv * gs[None, None, :]
+    p = np.exp(logits - logits.max())
+    return p / p.sum()
+
+
+def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> dict[str, list[float]]:
+    """Figure 2 (i) policy over the room, (ii) p(G | s0) tilted, (iii) joint over (action angle, G)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    norm = policy.normalization
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+
+    # (i) the policy: the selected action at a grid of states (one batched sampler call).
+    xs = np.linspace(-0.9, 0.9, 13)
+    states = np.stack(np.meshgrid(xs, xs, indexing="xy"), axis=-1).reshape(-1, 2).astype(np.float32)
+    spec = policy.config.inference.replace(eta_inv=setting.eta_inv, select=setting.select)
+    gen = torch.Generator().manual_seed(0)
+    out = policy.algorithm.act(torch.as_tensor(states), spec, gen)
+    actions = norm.denormalize_action(out.action.numpy())
+    rets = norm.denormalize_return(out.ret.numpy())
+    ax = axes[0]
+    quiver = ax.quiver(
+        states[:, 0], states[:, 1], actions[:, 0], actions[:, 1], rets, cmap="viridis", clim=(-1, 1)
+    )
+    fig.colorbar(quiver, ax=ax, label="predicted G")
+    for (gx, gy), reward in zip(GOALS, GOAL_REWARDS, strict=True):
+        ax.add_patch(plt.Circle((gx, gy), 0.15, color="tab:red" if reward < 0 else "tab:green", alpha=0.4))
+        ax.annotate(f"{reward:+g}", (gx * 0.82, gy * 0.82), ha="center", va="center", fontsize=11)
+    ax.add_patch(plt.Rectangle((-0.1, -0.1), 0.2, 0.2, fill=False, ls="--", color="k"))
+    ax.set(xlim=(-1.05, 1.05), ylim=(-1.05, 1.05), aspect="equal", title=f"(i) policy, {setting.select}")
+
+    # (ii) and (iii) from the exact grid density at s0 = origin.
+    s0 = np.zeros(2, dtype=np.float32)
+    a1, a2, gs, energy = _grid_energy(policy, s0)
+    density = _tilted_density(energy, gs, setting.eta_inv)
+    g_raw = norm.denormalize_return(gs)
+    p_g = density.sum(axis=(0, 1))
+    axes[1].plot(g_raw, p_g / (p_g.sum() * np.gradient(g_raw)), color="tab:blue")
+    for reward in GOAL_REWARDS:
+        axes[1].axvline(reward, color="grey", ls=":", lw=1)
+    axes[1].set(xlabel="G (raw)", ylabel="density", title="(ii) p(G | s0) (tilted)")
+
+    raw_a1 = norm.denormalize_action(np.stack([a1, np.zeros_like(a1)], 1))[:, 0]
+    raw_a2 = norm.denormalize_action(np.stack([np.zeros_like(a2), a2], 1))[:, 1]
+    angle = np.arctan2(raw_a2[None, :], raw_a1[:, None])  # [n_action, n_action]
+    bins = np.linspace(-np.pi, np.pi, 49)
+    joint = np.stack(
+        [np.histogram(angle.ravel(), bins=bins, weights=density[:, :, k].ravel())[0] for k in range(len(gs))],
+        1,
+    )
+    axes[2].pcolormesh(bins, g_raw, joint.T, shading="auto", cmap="magma")
+    axes[2].axvline(np.pi / 4, color="w", ls=":", lw=1)
+    axes[2].set(
+        xlabel="action angle atan2(dy, dx)", ylabel="G (raw)", title="(iii) p(angle, G | s0) (tilted)"
+    )
+    fig.suptitle(f"IRvS, eta_inv = {setting.eta_inv:g}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+    # Mass of p(G | s0) near each of the four returns (within 0.125 raw), for the doc.
+    mass = {f"{r:+g}": float(p_g[np.abs(g_raw - r) <= 0.125].sum()) for r in GOAL_REWARDS}
+    return {"returns": [float(x) for x in g_raw], "density": [float(x) for x in p_g], "mass_near": mass}  # type: ignore[dict-item]
+
+
+def plot_learning_curve(metrics_file: Path, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].plot(steps, [r["infonce"] for r in rows], label="InfoNCE")
+    ax[0].plot(steps, [r["grad_penalty"] for r in rows], label="gradient penalty")
+    ax[0].set(xlabel="step", title="losses")
+    ax[0].legend()
+    ax[1].plot(steps, [r["pos_is_lowest"] for r in rows])
+    ax[1].set(xlabel="step", title="positive has the lowest energy (of 1 + 8)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
