@@ -218,3 +218,52 @@ def export_policy(policy: TrainedPolicy, out: Path | str, *, opset: int = DEFAUL
 def export_run(run_dir: Path | str, out: Path | str, *, opset: int = DEFAULT_OPSET) -> Path:
     """`trainer export RUN -o OUT`: load the run's policy and export it."""
     return export_policy(load_policy(run_dir), out, opset=opset)
+
+
+def parity_error(policy: TrainedPolicy, path: Path | str, *, seed: int = 0) -> float:
+    """Largest error of the exported graph against the training module, relative to the largest reference
+    magnitude, over B in {1, 7} and N in {1, 16}: energy models against torch autograd of `EnergyNet.energy`
+    (energy and both input gradients), explicit models against their torch forward pass."""
+    import numpy as np
+
+    from service.sampler_spec import SamplerSpec
+
+    session = load_model(path).session
+    names = [o.name for o in session.get_outputs()]
+    rng = np.random.default_rng(seed)
+    algorithm, act_dim = policy.algorithm.eval(), policy.dataset.act_dim
+    worst = 0.0
+    for batch in (1, 7):
+        obs = rng.normal(size=(batch, policy.dataset.obs_dim)).astype(np.float32)
+        obs = obs * np.asarray(policy.normalization.obs_std, np.float32) + np.asarray(
+            policy.normalization.obs_mean, np.float32
+        )
+        pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        if isinstance(algorithm, EnergyPolicy):
+            net = algorithm.net
+            for chains in (1, 16):
+                y = rng.uniform(-1.05, 1.05, size=(batch, chains, net.y_dim)).astype(np.float32)
+                feeds = {"obs": obs, "action": y[..., :act_dim]}
+                if algorithm.uses_return:
+                    feeds["ret"] = y[..., act_dim:]
+                got = dict(zip(names, session.run(None, feeds), strict=True))
+                y_t = torch.tensor(y, requires_grad=True)
+                energy = net.energy(net.encode_obs(torch.from_numpy(obs)), y_t)
+                (grad,) = torch.autograd.grad(energy.sum(), y_t)
+                pairs.append((got["energy"], energy.detach().numpy()))
+                pairs.append((got["grad_action"], grad[..., :act_dim].numpy()))
+                if algorithm.uses_return:
+                    pairs.append((got["grad_ret"], grad[..., act_dim:].numpy()))
+        else:
+            eta_inv = policy.config.inference.eta_inv
+            feeds = {"obs": obs}
+            if "eta_inv" in {i.name for i in session.get_inputs()}:
+                feeds["eta_inv"] = np.array([eta_inv], dtype=np.float32)
+            got = dict(zip(names, session.run(None, feeds), strict=True))
+            want = algorithm.act(torch.from_numpy(obs), SamplerSpec(eta_inv=eta_inv))
+            pairs.append((got["action"], want.action.numpy()))
+            if want.ret is not None:
+                pairs.append((got["ret"], want.ret.numpy()))
+        for have, ref in pairs:
+            worst = max(worst, float(np.abs(have - ref).max() / max(float(np.abs(ref).max()), 1e-12)))
+    return worst

@@ -191,8 +191,10 @@ def test_trainer_export_command(tiny_runs, tmp_path, capsys):
     assert trainer_main(["export", str(tiny_runs["ibc"]), "-o", str(out)]) == 2
     assert "--force" in capsys.readouterr().err
     assert load_model(out).card.algorithm == "irvs"
-    assert trainer_main(["export", str(tiny_runs["ibc"]), "-o", str(out), "--force"]) == 0
+    assert trainer_main(["export", str(tiny_runs["ibc"]), "-o", str(out), "--force", "--check"]) == 0
     assert load_model(out).card.algorithm == "ibc"
+    error = float(capsys.readouterr().out.strip().rsplit(" ", 1)[-1])
+    assert 0 <= error < 1e-4
 
 
 def test_trainer_export_refuses_a_folder_without_a_run(tmp_path, capsys):

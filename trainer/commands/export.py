@@ -19,14 +19,25 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("-o", "--out", type=Path, required=True, help="ONNX file to write")
     parser.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="also run the exported graph in ONNX Runtime against the training module (energy models: torch "
+        "autograd of the energy) and print the largest relative error",
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.export import DEFAULT_OPSET, export_run
+    from trainer.export import DEFAULT_OPSET, export_policy, parity_error
+    from trainer.run import load_policy
 
     if args.out.exists() and not args.force:
         raise FileExistsError(f"{args.out} exists; pass --force to overwrite it or choose another -o")
-    path = export_run(args.run, args.out, opset=args.opset or DEFAULT_OPSET)
+    policy = load_policy(args.run)
+    path = export_policy(policy, args.out, opset=args.opset or DEFAULT_OPSET)
     print(f"exported {args.run} to {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    if args.check:
+        error = parity_error(policy, path)
+        print(f"max relative error against the training module (B in 1, 7; N in 1, 16): {error:.2e}")
     return 0
