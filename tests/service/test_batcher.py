@@ -1,0 +1,84 @@
+"""The dynamic batcher on a real sampler: merging, carry-over, the queue bound, draining, failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.batcher import Batcher
+from service.errors import Overloaded
+from service.metrics import ServiceMetrics
+from service.model import load_model
+from service.sampler import Sampler
+from service.sampler_spec import SamplerSpec
+
+SPEC = SamplerSpec(steps=5, num_samples=4)
+
+
+@pytest.fixture(scope="module")
+def sampler(tiny_models) -> Sampler:
+    return Sampler(load_model(tiny_models["irvs"], threads=1))
+
+
+def _obs(rows: int) -> np.ndarray:
+    return np.zeros((rows, 2), dtype=np.float32)
+
+
+def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.2, queue_limit=100, metrics=ServiceMetrics())
+    batcher.start()
+    try:
+        futures = [batcher.submit(_obs(3), SPEC, seed=i) for i in range(5)]
+        outs = [f.result(timeout=30) for f in futures]
+    finally:
+        assert batcher.stop()
+    assert [o.result.actions.shape for o in outs] == [(3, 2)] * 5
+    # 3-row jobs under an 8-row cap: two per call, the third carried into the next call.
+    assert [o.batch_rows for o in outs] == [6, 6, 6, 6, 3]
+    alone = sampler.sample(_obs(3), SPEC, seed=4)
+    np.testing.assert_array_equal(outs[4].result.actions, alone.actions)
+
+
+def test_different_sampler_settings_are_served_by_separate_calls(sampler):
+    batcher = Batcher(sampler, max_batch=64, max_delay_s=0.2, queue_limit=100)
+    batcher.start()
+    try:
+        a = batcher.submit(_obs(1), SPEC, seed=1)
+        b = batcher.submit(_obs(1), SPEC.replace(num_samples=6), seed=1)
+        c = batcher.submit(_obs(1), SPEC.replace(eta_inv=3.0), seed=1)
+        outs = [f.result(timeout=30) for f in (a, b, c)]
+    finally:
+        batcher.stop()
+    # a and c differ only in the tilt, which is per request: one call; b has other chains: its own call.
+    assert [o.batch_rows for o in outs] == [2, 1, 2]
+
+
+def test_full_queue_refuses_at_once_and_stop_drains_what_was_accepted(sampler):
+    batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=3, metrics=ServiceMetrics())
+    # Not started yet: nothing is taken, so the bound is exact.
+    batcher._accepting = True
+    futures = [batcher.submit(_obs(1), SPEC) for _ in range(3)]
+    with pytest.raises(Overloaded, match="queue is full") as refused:
+        batcher.submit(_obs(1), SPEC)
+    assert refused.value.headers == {"Retry-After": "1"}
+    batcher._accepting = False
+    batcher.start()
+    assert batcher.stop(timeout_s=30)
+    assert all(f.done() and f.result().result.actions.shape == (1, 2) for f in futures)
+    with pytest.raises(Overloaded, match="shutting down"):
+        batcher.submit(_obs(1), SPEC)
+
+
+def test_a_failing_sampler_call_answers_every_job_with_the_error(sampler):
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.05, queue_limit=10)
+    batcher.start()
+    try:
+        # Rows of the wrong width reach the sampler only past the request edge's checks: it raises for the call.
+        futures = [batcher.submit(np.zeros((1, 5), dtype=np.float32), SPEC) for _ in range(3)]
+        for f in futures:
+            with pytest.raises(ValueError, match="shape"):
+                f.result(timeout=10)
+        # The worker survives and keeps serving.
+        assert batcher.submit(_obs(1), SPEC).result(timeout=10).result.actions.shape == (1, 2)
+    finally:
+        batcher.stop()
