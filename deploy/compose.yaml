@@ -1,0 +1,83 @@
+# irvs on one host: the service, a Zenoh router between it and its clients, and a sim client.
+#   mkdir -p models reports && trainer export runs/kitchen-irvs -o models/kitchen.onnx
+#   docker compose -f deploy/compose.yaml up --build
+# The model file is $IRVS_MODEL_NAME.onnx (default kitchen.onnx) in $IRVS_MODELS (default ./models).
+name: irvs
+
+services:
+  router:
+    # Keep the router's release in step with the eclipse-zenoh pin in deploy/requirements-service.txt.
+    image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
+    command: ["-c", "/etc/zenoh/router.json5"]
+    init: true
+    volumes:
+      - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+
+  service:
+    build:
+      context: ..
+      dockerfile: Dockerfile
+    image: irvs-service:0.1.0
+    command: ["--model", "${IRVS_MODEL_NAME:-kitchen}.onnx"]
+    environment:
+      # The service joins the router; clients anywhere reach it through tcp/<host>:7447.
+      IRVS_ZENOH_CONNECT: tcp/router:7447
+    # Optional settings, e.g. IRVS_API_KEY=... (the sim below reads the same file).
+    env_file:
+      - path: irvs.env
+        required: false
+    volumes:
+      - ${IRVS_MODELS:-../models}:/models:ro
+    ports:
+      - "8000:8000"
+    read_only: true
+    tmpfs:
+      - /tmp
+    # The image's HEALTHCHECK probes liveness (/healthz); here healthy means ready (model loaded, warm-up done),
+    # so the sim below starts only once actions can be served.
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"
+      interval: 5s
+      timeout: 3s
+      start_period: 60s
+      retries: 3
+    stop_grace_period: 40s
+    depends_on:
+      - router
+    restart: unless-stopped
+
+  sim:
+    build:
+      context: ..
+      dockerfile: deploy/sim.Dockerfile
+    image: irvs-sim:0.1.0
+    # Episodes of the environment the model card records, with actions over Zenoh through the router.
+    command:
+      - --zenoh
+      - tcp/router:7447
+      - --name
+      - ${IRVS_MODEL_NAME:-kitchen}
+      - --episodes
+      - "${IRVS_SIM_EPISODES:-10}"
+      - --out
+      - /reports/sim-report.json
+    env_file:
+      - path: irvs.env
+        required: false
+    volumes:
+      - ${IRVS_REPORTS:-../reports}:/reports
+    read_only: true
+    tmpfs:
+      - /tmp
+    depends_on:
+      service:
+        condition: service_healthy
+      router:
+        condition: service_started

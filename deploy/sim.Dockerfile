@@ -1,0 +1,41 @@
+# syntax=docker/dockerfile:1
+# The irvs-sim client image: the sim extra (gymnasium, gymnasium-robotics, MuJoCo, httpx, eclipse-zenoh) and the
+# package's own environments (trainer/envs, torch-free). No torch, no ONNX Runtime. Built by deploy/compose.yaml:
+#   docker build -f deploy/sim.Dockerfile -t irvs-sim .
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY service/ service/
+COPY clients/ clients/
+COPY trainer/__init__.py trainer/
+COPY trainer/envs/ trainer/envs/
+# The wheel carries the trainer's environments but not the trainer: drop the commands this image cannot run.
+RUN pip install --no-cache-dir "./[sim]" \
+    && pip check \
+    && rm /opt/venv/bin/trainer /opt/venv/bin/irvs-service
+
+FROM ${PYTHON_IMAGE} AS sim
+LABEL org.opencontainers.image.title="irvs-sim" \
+      org.opencontainers.image.description="Runs gymnasium and MuJoCo episodes with actions from irvs-service over HTTP or Zenoh" \
+      org.opencontainers.image.version="0.1.0" \
+      org.opencontainers.image.licenses="Apache-2.0" \
+      org.opencontainers.image.vendor="irvs"
+RUN groupadd --system --gid 10001 irvs \
+    && useradd --system --uid 10001 --gid irvs --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin irvs \
+    && mkdir /reports \
+    && chown irvs:irvs /reports
+COPY --from=build /opt/venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    MUJOCO_GL=disable
+# The JSON report (--out, default sim-report.json) lands here; mount a folder to keep it.
+WORKDIR /reports
+USER 10001:10001
+ENTRYPOINT ["irvs-sim"]
