@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 # Generator modules under trainer/commands/, each exposing `add_parser(subparsers)`.
-GENERATORS = ("datagen_didactic", "datagen_pointmaze")
+GENERATORS = ("datagen_didactic", "datagen_pointmaze", "datagen_leftmost", "datagen_kitchen")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

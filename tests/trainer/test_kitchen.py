@@ -1,0 +1,70 @@
+"""FrankaKitchen: the scripted IK controller completes a task from reset in the real env, and the generated
+datasets load back through the trainer's loader with the expected spaces, reference scores and return mix."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainer.data.loaders import load_offline_dataset
+from trainer.datagen.kitchen import COMPLETE_ORDER, generate_kitchen, make_kitchen_env, run_episode, task_plan
+from trainer.datagen.kitchen_ik import FrankaIK, rot_z, rotvec_between
+
+
+def test_rotvec_between_recovers_a_turn() -> None:
+    np.testing.assert_allclose(rotvec_between(np.eye(3), rot_z(0.7)), [0.0, 0.0, 0.7], atol=1e-9)
+    np.testing.assert_allclose(rotvec_between(rot_z(0.3), rot_z(0.3)), np.zeros(3), atol=1e-9)
+
+
+def test_ik_moves_the_hand_to_a_target() -> None:
+    env = make_kitchen_env()
+    env.reset(seed=0)
+    ik = FrankaIK(env)
+    target, rot = ik.ee_pos + np.array([-0.1, 0.1, -0.1]), ik.ee_rot
+    for _ in range(25):
+        env.step(ik.action(target, rot, 0.04))
+    assert np.linalg.norm(ik.ee_pos - target) < 0.01
+    env.close()
+
+
+def test_controller_opens_the_microwave_from_reset() -> None:
+    env = make_kitchen_env()
+    record = run_episode(env, ["microwave"], seed=0, rng=np.random.default_rng(0))
+    env.close()
+    assert record.rewards.sum() == 1.0
+    microwave = record.observations["achieved_goal"]["microwave"]
+    assert microwave[0, 0] > -0.05 and microwave[-1, 0] < -0.45  # closed at reset, open (goal -0.75 +- 0.3)
+    assert len(record.actions) < 80
+    assert np.all(np.abs(record.actions) <= 1.0)
+
+
+def test_task_plans_follow_the_d4rl_split() -> None:
+    rng = np.random.default_rng(0)
+    assert task_plan("complete", rng) == list(COMPLETE_ORDER)
+    mixed = [task_plan("mixed", rng) for _ in range(50)]
+    assert all(1 <= len(p) < 4 and len(set(p)) == len(p) for p in mixed)
+    assert any(p[0] != "microwave" for p in mixed)  # other orders too
+    partial = [task_plan("partial", rng) for _ in range(50)]
+    assert any(p == list(COMPLETE_ORDER) for p in partial) and any(len(p) < 4 for p in partial)
+    with pytest.raises(ValueError, match="variant"):
+        task_plan("expert", rng)
+
+
+def test_datasets_load_back_with_spaces_scores_and_returns(tmp_path) -> None:
+    complete = load_offline_dataset(
+        str(generate_kitchen(str(tmp_path / "c"), variant="complete", episodes=1, seed=0, progress=False))
+    )
+    mixed = load_offline_dataset(
+        str(generate_kitchen(str(tmp_path / "m"), variant="mixed", episodes=1, seed=1, progress=False))
+    )
+    for data in (complete, mixed):
+        assert data.env_id == "FrankaKitchen-v1"
+        assert data.env_kwargs["tasks_to_complete"] == list(COMPLETE_ORDER)
+        # achieved_goal (11) + desired_goal (11) + observation (59), flattened in sorted key order.
+        assert data.obs_keys[0] == "achieved_goal/kettle" and data.obs_keys[-1] == "observation"
+        assert (data.obs_dim, data.act_dim) == (81, 9)
+        assert data.action_low == [-1.0] * 9 and data.action_high == [1.0] * 9
+        assert (data.ref_min_score, data.ref_max_score) == (0.0, 4.0)
+    # The complete episode ends when the fourth task is done; mixed never finishes all four.
+    assert complete.episodes[0].total_reward == 4.0 and complete.episodes[0].terminated
+    assert 0.0 < mixed.episodes[0].total_reward < 4.0

@@ -1,0 +1,41 @@
+"""`trainer datagen kitchen`: FrankaKitchen-v1 datasets from a scripted IK controller (D4RL-style split)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from trainer.datagen.kitchen import DEFAULT_NOISE, VARIANTS
+
+    parser = subparsers.add_parser(
+        "kitchen",
+        help="FrankaKitchen-v1 (microwave, kettle, light switch, slide cabinet) from a scripted IK controller",
+        description="Script the four D4RL kitchen target tasks with damped-least-squares IK toward the handle "
+        "sites, with Gaussian action noise. Variants mirror D4RL: complete (all four in order), partial (half "
+        "the episodes all four in order, the rest one to three tasks then goal-agnostic reaching), mixed (one "
+        "to three tasks in random orders, never all four). Reward: tasks completed (return 0-4).",
+    )
+    parser.add_argument("--out", required=True, help="folder (./path, /path) or Minari id (ns/env/name-vN)")
+    parser.add_argument(
+        "--variant", choices=VARIANTS, default="complete", help="which split (default complete)"
+    )
+    parser.add_argument("--episodes", type=int, default=100, help="episodes to roll out (default 100)")
+    parser.add_argument(
+        "--noise",
+        type=float,
+        default=DEFAULT_NOISE,
+        help=f"std of the Gaussian action noise (default {DEFAULT_NOISE})",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the task plans, noise and resets")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from trainer.datagen.kitchen import generate_kitchen
+
+    path = generate_kitchen(
+        args.out, variant=args.variant, episodes=args.episodes, noise=args.noise, seed=args.seed
+    )
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,185 @@
+"""FrankaKitchen-v1 datasets made the way D4RL's three kitchen datasets are split, from the scripted controller
+(trainer.datagen.kitchen_controller) with Gaussian action noise instead of human teleoperation.
+
+The env is made with the four D4RL target tasks (microwave, kettle, light switch, slide cabinet), so the reward is
+the number of target tasks completed at that step (each counts once) and an episode's return is 0-4.
+
+    complete   every episode runs the four tasks in the complete order
+    partial    half the episodes run the four in order; the rest run one to three of them (random order) and then
+               goal-agnostic reaching to random hand positions until the episode's step budget
+    mixed      one to three of the four in random orders, then goal-agnostic reaching: never all four in sequence
+
+Only the four target tasks are scripted; where D4RL's partial and mixed data do other kitchen tasks, these do
+goal-agnostic reaching motions instead. Reference scores are D4RL's: 0 and 4.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from trainer.datagen.kitchen_controller import COMPLETE_ORDER, KitchenController
+from trainer.datagen.kitchen_ik import FINGER_OPEN, FrankaIK
+from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
+from trainer.envs import make_env
+
+log = logging.getLogger(__name__)
+
+ENV_ID = "FrankaKitchen-v1"
+ENV_KWARGS: dict[str, Any] = {"tasks_to_complete": list(COMPLETE_ORDER)}
+VARIANTS = ("complete", "partial", "mixed")
+# Hand positions for goal-agnostic reaching: a box in front of the counter, clear of the objects' handles.
+WANDER_LOW = np.array([-0.6, 0.1, 1.9])
+WANDER_HIGH = np.array([0.1, 0.45, 2.3])
+# A reaching target counts as reached this close (m), or after this many steps.
+WANDER_REACHED = 0.05
+WANDER_STEPS = 25
+# Std of the Gaussian action noise (action units). At 0.05 the script still finishes all four tasks within the
+# 280-step limit; at 0.1 it mostly finishes three.
+DEFAULT_NOISE = 0.05
+# Steps of each episode that the partial/mixed reaching fills up to (the env's limit is 280).
+MIXED_EPISODE_STEPS = 200
+
+
+def default_id(variant: str) -> str:
+    return f"irvs/kitchen/{variant}-v0"
+
+
+def make_kitchen_env() -> Any:
+    return make_env(ENV_ID, **ENV_KWARGS)
+
+
+def task_plan(variant: str, rng: np.random.Generator) -> list[str]:
+    """The target tasks one episode of `variant` scripts, in order."""
+    if variant == "complete":
+        return list(COMPLETE_ORDER)
+    if variant == "partial" and rng.random() < 0.5:
+        return list(COMPLETE_ORDER)
+    if variant in ("partial", "mixed"):
+        count = int(rng.integers(1, len(COMPLETE_ORDER)))
+        return [COMPLETE_ORDER[i] for i in rng.permutation(len(COMPLETE_ORDER))[:count]]
+    raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+
+
+def run_episode(
+    env: Any,
+    tasks: list[str],
+    seed: int,
+    rng: np.random.Generator,
+    *,
+    noise: float = 0.0,
+    wander_until: int | None = None,
+    on_step: Callable[[int, KitchenController], None] | None = None,
+) -> EpisodeRecord:
+    """Script `tasks` from env.reset(seed=seed) with N(0, noise^2) action noise; once the script is over, reach for
+    random hand positions until `wander_until` steps (None: stop when the script is over)."""
+    obs, _ = env.reset(seed=seed)
+    ik = FrankaIK(env)
+    controller = KitchenController(ik, tasks)
+    observations, actions, rewards, terms, truncs = [_copy_obs(obs)], [], [], [], []
+    wander_target: np.ndarray | None = None
+    wander_steps = 0
+    while True:
+        if not controller.finished:
+            action = controller.act()
+        else:
+            if wander_until is None or len(actions) >= wander_until:
+                break
+            if (
+                wander_target is None
+                or wander_steps >= WANDER_STEPS
+                or (np.linalg.norm(ik.ee_pos - wander_target) < WANDER_REACHED)
+            ):
+                wander_target, wander_steps = rng.uniform(WANDER_LOW, WANDER_HIGH), 0
+            wander_steps += 1
+            action = ik.action(wander_target, controller.rot0, FINGER_OPEN)
+        if noise > 0:
+            action = action + noise * rng.standard_normal(action.shape)
+        action = np.clip(action, env.action_space.low, env.action_space.high)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        controller.advance()
+        if on_step is not None:
+            on_step(len(actions), controller)
+        observations.append(_copy_obs(obs))
+        actions.append(action.astype(np.float32))
+        rewards.append(float(reward))
+        terms.append(bool(terminated))
+        truncs.append(bool(truncated))
+        if terminated or truncated:
+            break
+    if not (terms[-1] or truncs[-1]):
+        truncs[-1] = True  # the script ended the episode early: a time-limit-like cut, not a terminal state
+    return EpisodeRecord(
+        observations=_stack(observations),
+        actions=np.asarray(actions, dtype=np.float32),
+        rewards=np.asarray(rewards),
+        terminations=np.asarray(terms),
+        truncations=np.asarray(truncs),
+        seed=seed,
+    )
+
+
+def _copy_obs(obs: Any) -> Any:
+    # The env hands back arrays it later overwrites: copy every leaf.
+    if isinstance(obs, dict):
+        return {k: _copy_obs(v) for k, v in obs.items()}
+    return np.array(obs, dtype=np.float64)
+
+
+def _stack(observations: list[Any]) -> Any:
+    first = observations[0]
+    if isinstance(first, dict):
+        return {k: _stack([o[k] for o in observations]) for k in first}
+    return np.asarray(observations, dtype=np.float64)
+
+
+def generate_kitchen(
+    out: str,
+    *,
+    variant: str = "complete",
+    episodes: int = 100,
+    noise: float = DEFAULT_NOISE,
+    seed: int = 0,
+    progress: bool = True,
+) -> Path:
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if noise < 0:
+        raise ValueError(f"noise must be >= 0, got {noise}")
+    env = make_kitchen_env()
+    rng = np.random.default_rng(seed)
+    records: list[EpisodeRecord] = []
+    for index in tqdm(range(episodes), desc=f"kitchen {variant}", disable=not progress):
+        tasks = task_plan(variant, rng)
+        wander = None if len(tasks) == len(COMPLETE_ORDER) else MIXED_EPISODE_STEPS
+        records.append(
+            run_episode(env, tasks, seed * 1_000_003 + index, rng, noise=noise, wander_until=wander)
+        )
+    env.close()
+    returns = np.array([r.rewards.sum() for r in records])
+    log.info(
+        "kitchen %s: %d episodes, mean return %.2f, all four in %d",
+        variant,
+        len(records),
+        returns.mean(),
+        int((returns == 4).sum()),
+    )
+    return write_minari_dataset(
+        out,
+        default_id(variant),
+        records,
+        env_id=ENV_ID,
+        env_kwargs=ENV_KWARGS,
+        algorithm_name=f"scripted DLS-IK controller, {variant}, action noise {noise}",
+        description=f"FrankaKitchen-v1 with the tasks microwave, kettle, light switch, slide cabinet; {variant} "
+        "(D4RL-style split). Reward: target tasks completed at that step (return 0-4).",
+        ref_min_score=0.0,
+        ref_max_score=4.0,
+    )
