@@ -119,6 +119,11 @@ class FixedRateController:
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=config.max_in_flight, thread_name_prefix="irvs-ctl")
 
+    @property
+    def held_action(self) -> np.ndarray:
+        """The action the hold fallback applies: the last one applied in time (zeros before any)."""
+        return self._last.copy()
+
     def reset(self) -> None:
         """Start a new episode: forget the held action and the policy's state (statistics are kept)."""
         self._last = np.zeros(self.config.act_dim, dtype=np.float32)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
+from pydantic import ValidationError
 
 from service.schemas import ActRequest, ActResponse
 
@@ -99,7 +100,11 @@ def build_request(
 ) -> dict[str, Any]:
     """The POST /act (and Zenoh) JSON payload, checked against the service's own schema."""
     batch = as_observation_batch(observations)
-    request = ActRequest(observations=batch.tolist(), id=request_id, **settings.to_payload())
+    try:
+        request = ActRequest(observations=batch.tolist(), id=request_id, **settings.to_payload())
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ValueError(f"the request would be refused: {problems}") from None
     return request.model_dump(exclude_none=True)
 
 

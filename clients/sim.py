@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from clients.policy import Policy
-from service.observations import flatten_observation
+from service.observations import flatten_dict_keys, flatten_observation
 
 log = logging.getLogger(__name__)
 
@@ -154,6 +154,11 @@ def run_episodes(
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
             policy.reset()
+            if isinstance(obs, dict) and keys is None:
+                raise ValueError(
+                    f"{env_id} gives dict observations ({', '.join(flatten_dict_keys(obs))}) but the model card "
+                    "records no obs_keys: the model was trained on flat observations of another environment"
+                )
             flat = flatten_observation(obs, keys)
             if flat.shape[0] != card["obs_dim"]:
                 raise ValueError(

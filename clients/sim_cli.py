@@ -10,9 +10,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from clients.errors import PolicyError
-from clients.policy import SamplerSettings
+from clients.errors import PolicyConnectionError, PolicyError, ServiceError
+from clients.policy import SamplerSettings, error_message
 from clients.sim import EpisodeStats, SimReport, plot_paths, run_episodes
+from service.observations import flatten_dict_keys, flatten_observation
 
 TABLE_HEADER = (
     f"{'episode':>7} {'seed':>6} {'return':>9} {'success':>7} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8}"
@@ -24,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="irvs-sim",
         description="Roll out episodes of a gymnasium environment (irvs/*, PointMaze, FrankaKitchen, ...) with "
         "one action request per step to irvs-service. Dict observations are flattened in the key order of the "
-        "model card, fetched from the service. Prints one line per episode and a summary (with the normalised "
+        "model card (fetched from the service over HTTP, or given with --card). Prints one line per episode and a summary (with the normalised "
         "score where the card knows reference scores) and writes a JSON report.",
     )
     where = parser.add_mutually_exclusive_group(required=True)
@@ -53,16 +54,61 @@ def build_parser() -> argparse.ArgumentParser:
         "--api-key", default=os.environ.get("IRVS_API_KEY"), help="bearer key (default $IRVS_API_KEY)"
     )
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one answer")
-    parser.add_argument("--card", help="model card JSON file, instead of asking the service for it")
+    parser.add_argument(
+        "--card",
+        metavar="FILE|URL",
+        help="model card: a JSON file or a URL serving one (e.g. http://host:8000/v1/model); over HTTP the "
+        "default is the service's own, over Zenoh it is how the card's key order and scores are known",
+    )
     parser.add_argument("--out", type=Path, default=Path("sim-report.json"), help="JSON report to write")
     parser.add_argument("--plot", type=Path, help="PNG of the episode paths (first two observation numbers)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no per-episode lines")
     return parser
 
 
+def load_card(source: str, api_key: str | None = None, timeout: float = 10.0) -> dict[str, Any]:
+    """A model card from a JSON file or from a URL that serves one (the service's GET /v1/model)."""
+    if source.startswith(("http://", "https://")):
+        import httpx
+
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        try:
+            response = httpx.get(source, headers=headers, timeout=timeout)
+        except httpx.TransportError as exc:
+            raise PolicyConnectionError(f"cannot fetch the model card from {source}: {exc}") from None
+        if response.status_code != 200:
+            raise ServiceError(response.status_code, error_message(response.text))
+        return response.json()
+    try:
+        return json.loads(Path(source).read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"model card file {source} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"model card file {source} is not JSON: {exc}") from None
+
+
+def card_free(env_id: str | None) -> dict[str, Any]:
+    """Stand-in card when none is given over Zenoh: flat observations, or every dict key in sorted order (the
+    order the trainer flattens with), no width check, no reference scores."""
+    if not env_id:
+        raise ValueError("--zenoh without --card needs --env (the card is where the environment is recorded)")
+    from trainer.envs import make_env
+
+    env = make_env(env_id)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    keys = flatten_dict_keys(obs) if isinstance(obs, dict) else None
+    logging.getLogger("irvs-sim").warning(
+        "no --card: flattening %s observations as %s; pass --card URL/v1/model to use the model's own order",
+        env_id,
+        keys or "a flat vector",
+    )
+    return {"obs_dim": int(flatten_observation(obs, keys).shape[0]), "obs_keys": keys, "env_id": env_id}
+
+
 def _open_policy(args: argparse.Namespace, settings: SamplerSettings) -> tuple[Any, dict[str, Any], str]:
     """(policy, card, transport label) for the chosen transport."""
-    card: dict[str, Any] | None = json.loads(Path(args.card).read_text()) if args.card else None
+    card = load_card(args.card, args.api_key, args.timeout) if args.card else None
     if args.server:
         from clients.http import HttpPolicy
 
@@ -77,7 +123,7 @@ def _open_policy(args: argparse.Namespace, settings: SamplerSettings) -> tuple[A
     policy = ZenohPolicy(
         args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout, settings=settings
     )
-    return policy, card if card is not None else policy.card(), f"zenoh-{args.mode}"
+    return policy, card if card is not None else card_free(args.env), f"zenoh-{args.mode}"
 
 
 def _row(stats: EpisodeStats) -> str:

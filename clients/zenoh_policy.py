@@ -4,8 +4,6 @@
             an error on irvs/<name>/error/<client>. For sims and robots streaming observations.
     query   a get on the queryable irvs/<name>/act; the reply is the answer (or an error reply).
 
-The model card comes from the queryable irvs/<name>/model.
-
 Both wait for the service to be matched on the network before the first request (a sample published before the
 peers have met is lost), and bound every call by a timeout.
 """
@@ -36,10 +34,6 @@ _FORBIDDEN_ID_CHARS = set("/*$?# ")
 
 def act_key(name: str) -> str:
     return f"irvs/{name}/act"
-
-
-def model_key(name: str) -> str:
-    return f"irvs/{name}/model"
 
 
 def obs_key(name: str, client: str) -> str:
@@ -159,7 +153,7 @@ class ZenohPolicy:
 
     def _wait_matched(self, end: float) -> None:
         entity = self._querier if self.config.mode == "query" else self._publisher
-        while not entity.matching_status:
+        while not entity.matching_status.matching:
             if time.monotonic() >= end:
                 raise PolicyConnectionError(
                     f"no irvs-service serving {self.config.name!r} was found over Zenoh "
@@ -231,23 +225,6 @@ class ZenohPolicy:
             if answer_id == request_id or (status == "error" and answer_id is None):
                 return status, raw
             log.debug("dropping a late answer %s on %s", answer_id, self.client_id)
-
-    def card(self) -> dict[str, Any]:
-        """The model card, from the service's queryable irvs/<name>/model (the document GET /v1/model serves)."""
-        key = model_key(self.config.name)
-        end = time.monotonic() + self.config.deadline
-        while True:
-            for reply in self._session.get(key, timeout=min(self.config.timeout, 1.0)):
-                if reply.ok is None:
-                    raise ServiceError(None, error_message(_json_or_text(_text(reply.err.payload))))
-                return json.loads(_text(reply.ok.payload))
-            # Nothing answered yet: the peers may still be meeting.
-            if time.monotonic() >= end:
-                raise PolicyConnectionError(
-                    f"no model card on {key} within {self.config.deadline:g} s; check the model name (--name) "
-                    "and the endpoint, or pass the card as a JSON file"
-                )
-            time.sleep(0.05)
 
     def reset(self) -> None:
         """Nothing to forget: the service is stateless per request."""

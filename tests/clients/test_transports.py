@@ -1,0 +1,92 @@
+"""HTTP (sync and async), Zenoh (stream and query) and the in-process policy against a real irvs-service."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.errors import PolicyConnectionError, PolicyTimeoutError, ServiceError
+from clients.http import AsyncHttpPolicy, HttpPolicy
+from clients.local import LocalPolicy
+from clients.zenoh_policy import ZenohPolicy
+from tests.clients.conftest import RunningService, free_port
+
+OBS = np.array([[0.0, 0.0], [0.4, -0.3], [-0.8, 0.9]], dtype=np.float32)
+SEED = 1234
+
+
+def test_every_transport_gives_the_same_actions_for_the_same_seed(
+    service: RunningService, tiny_models: dict[str, Path]
+) -> None:
+    with HttpPolicy(service.url) as http:
+        reference = http.infer(OBS, seed=SEED, eta_inv=2.0)
+        assert reference.actions.shape == (3, 2) and reference.returns.shape == (3,)
+        assert reference.model == service.name and reference.timing["sampler_ms"] > 0
+        other_seed = http.infer(OBS, seed=SEED + 1, eta_inv=2.0)
+    assert not np.array_equal(reference.actions, other_seed.actions)
+
+    async def via_async() -> np.ndarray:
+        async with AsyncHttpPolicy(service.url) as policy:
+            return (await policy.infer(OBS, seed=SEED, eta_inv=2.0)).actions
+
+    answers = {"async http": asyncio.run(via_async())}
+    for mode in ("stream", "query"):
+        with ZenohPolicy(service.name, connect=service.zenoh, mode=mode) as zenoh:
+            result = zenoh.infer(OBS, seed=SEED, eta_inv=2.0)
+            answers[f"zenoh {mode}"] = result.actions
+            np.testing.assert_array_equal(result.returns, reference.returns)
+    answers["local"] = LocalPolicy(tiny_models["irvs"]).infer(OBS, seed=SEED, eta_inv=2.0).actions
+    for name, actions in answers.items():
+        np.testing.assert_array_equal(actions, reference.actions, err_msg=name)
+
+
+def test_async_calls_in_flight_together_are_merged(service: RunningService) -> None:
+    async def burst() -> list:
+        async with AsyncHttpPolicy(service.url) as policy:
+            return await asyncio.gather(*(policy.infer(OBS[:1], seed=i) for i in range(32)))
+
+    results = asyncio.run(burst())
+    assert len(results) == 32 and all(r.actions.shape == (1, 2) for r in results)
+    assert max(r.timing["batch_rows"] for r in results) > 1
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh-stream", "zenoh-query"])
+def test_a_refused_request_raises_the_service_message_and_serving_goes_on(
+    service: RunningService, transport: str
+) -> None:
+    if transport == "http":
+        policy = HttpPolicy(service.url)
+    else:
+        policy = ZenohPolicy(service.name, connect=service.zenoh, mode=transport.split("-")[1])
+    with policy:
+        with pytest.raises(ServiceError, match="obs_dim 2") as caught:
+            policy.infer([[0.0, 0.0, 0.0]])
+        assert caught.value.status == 422
+        with pytest.raises(ValueError, match="num_samples"):
+            policy.infer(OBS, num_samples=10**6)  # the client's own check, before anything is sent
+        assert policy.infer(OBS, seed=1).actions.shape == (3, 2)
+
+
+def test_a_late_stream_answer_is_dropped_not_taken_for_the_next(service: RunningService) -> None:
+    with HttpPolicy(service.url) as http:
+        expected = http.infer(OBS, seed=SEED).actions
+    with ZenohPolicy(service.name, connect=service.zenoh, mode="stream", timeout=0.05) as policy:
+        with pytest.raises(PolicyTimeoutError):
+            policy.infer(OBS, seed=7, steps=1000, num_samples=1024)  # ~0.3 s of sampling
+        # The slow answer arrives on this client's key while the next request waits: skipped by its id.
+        policy.config = dataclasses.replace(policy.config, timeout=10.0)
+        np.testing.assert_array_equal(policy.infer(OBS, seed=SEED).actions, expected)
+
+
+def test_unreachable_services_fail_within_the_deadline(service: RunningService) -> None:
+    start = time.monotonic()
+    with pytest.raises(PolicyConnectionError, match="is irvs-service running"):
+        HttpPolicy(f"http://127.0.0.1:{free_port()}", deadline=0.5).infer(OBS)
+    with pytest.raises(PolicyConnectionError, match="--name"):
+        ZenohPolicy("nobody", connect=service.zenoh, deadline=0.5).infer(OBS)
+    assert time.monotonic() - start < 5.0
