@@ -1,0 +1,270 @@
+"""The irvs-service image, checked without a container engine: the build stage of the Dockerfile is replayed
+(its COPY sources and its RUN commands, read from the file) into a fresh virtual environment; torch must not be
+importable there; the image's ENTRYPOINT, ENV and WORKDIR then serve a real exported model, joined to a Zenoh
+router opened from deploy/zenoh/router.json5, until /readyz answers and an action comes back over HTTP and Zenoh.
+
+Wheels come from a wheelhouse of exactly the pinned files (plus the build backend), filled once per machine by
+`pip download` (served from pip's cache when it has them) and kept under ~/.cache/irvs; the install itself runs
+with --no-index and no pip configuration, so the test needs no network once the wheelhouse exists.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import sysconfig
+import time
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+import zenoh
+
+from tests.deploy.dockerfile import DOCKERFILE, ROOT, stages
+
+pytestmark = pytest.mark.slow
+
+PINS = ROOT / "deploy" / "requirements-service.txt"
+ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
+IMAGE_VENV = "/opt/venv"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _wheelhouse() -> Path:
+    """A folder holding every pinned wheel and the build backend, downloaded once per machine."""
+    build_requires = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"]["requires"]
+    key = hashlib.sha256(
+        "\n".join([PINS.read_text(), *build_requires, sysconfig.get_platform(), sys.version]).encode()
+    ).hexdigest()[:16]
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    folder = Path(os.environ.get("IRVS_WHEELHOUSE") or cache / "irvs" / f"wheelhouse-{key}")
+    done = folder / ".complete"
+    if not done.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        command = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--no-deps"]
+        fetched = subprocess.run(
+            [*command, "--dest", str(folder), "-r", str(PINS), *build_requires],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        if fetched.returncode != 0:
+            raise AssertionError(
+                f"could not fill the wheelhouse {folder} (needs the package index once, or a copy of it in "
+                f"$IRVS_WHEELHOUSE): {fetched.stderr[-2000:]}"
+            )
+        done.write_text("\n".join(build_requires) + "\n")
+    return folder
+
+
+@dataclass
+class ImageVenv:
+    venv: Path
+    log: list[str]
+
+    @property
+    def bin(self) -> Path:
+        return self.venv / "bin"
+
+
+def _stage_copy(sources: list[str], dest: str, workdir: Path) -> None:
+    """COPY SRC... DEST of the build context (the repository) into the staged WORKDIR."""
+    target = workdir / dest
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")  # as .dockerignore says
+    for source in sources:
+        path = ROOT / source
+        if path.is_dir():
+            shutil.copytree(path, target, ignore=ignore, dirs_exist_ok=True)
+        else:
+            target.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, target / path.name)
+
+
+def _replay_build_stage(venv: Path, src: Path, wheelhouse: Path) -> list[str]:
+    """Run the build stage's instructions here, with /opt/venv -> venv and WORKDIR -> src. Returns a log."""
+    build = stages()[0]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
+    env.update(build.env())
+    env["PATH"] = f"{venv / 'bin'}:{os.environ['PATH']}"
+    env["PIP_CONFIG_FILE"] = os.devnull  # the image's pip has no site configuration either
+    log: list[str] = []
+    workdir: Path | None = None
+    for instruction in build.instructions:
+        if instruction.keyword == "WORKDIR":
+            assert instruction.args == "/src", "the replay maps WORKDIR /src; teach it the new folder"
+            workdir = src
+            workdir.mkdir(parents=True, exist_ok=True)
+        elif instruction.keyword == "COPY":
+            assert workdir is not None and not instruction.args.startswith("--")
+            *sources, dest = instruction.args.split()
+            _stage_copy(sources, dest, workdir)
+        elif instruction.keyword == "RUN":
+            for part in instruction.args.split("&&"):
+                words = [w.replace(IMAGE_VENV, str(venv)) for w in shlex.split(part)]
+                if words[:3] == ["python", "-m", "venv"]:
+                    command = [sys.executable, "-m", "venv", *words[3:]]
+                elif words[0] == "pip":
+                    command = [str(venv / "bin" / "python"), "-m", "pip", *words[1:]]
+                    if words[1] == "install":
+                        command += ["--no-index", "--find-links", str(wheelhouse)]
+                elif words[0] == "rm":
+                    for path in words[1:]:
+                        Path(path).unlink()  # a missing file would fail the image build too
+                    log.append(" ".join(words))
+                    continue
+                else:
+                    raise AssertionError(f"the replay does not know this build command: {part.strip()}")
+                done = subprocess.run(
+                    command, cwd=workdir or venv.parent, env=env, capture_output=True, text=True, timeout=300
+                )
+                assert done.returncode == 0, (
+                    f"{shlex.join(words)} failed:\n{done.stdout[-2000:]}{done.stderr[-3000:]}"
+                )
+                log.append(" ".join(words))
+        elif instruction.keyword not in ("ENV", "ARG"):
+            raise AssertionError(f"the replay does not know {instruction.keyword} in the build stage")
+    return log
+
+
+@pytest.fixture(scope="session")
+def image_venv(tmp_path_factory: pytest.TempPathFactory) -> ImageVenv:
+    """The image's /opt/venv, built here once per test session."""
+    root = tmp_path_factory.mktemp("image")
+    venv = root / "venv"
+    log = _replay_build_stage(venv, root / "src", _wheelhouse())
+    return ImageVenv(venv=venv, log=log)
+
+
+def test_replay_ran_the_dockerfile_installs(image_venv: ImageVenv) -> None:
+    installs = [line for line in image_venv.log if line.startswith("pip install")]
+    assert installs == [
+        "pip install --no-cache-dir -r deploy/requirements-service.txt",
+        "pip install --no-cache-dir ./[service]",
+    ], f"the Dockerfile's installs changed; check this test still mirrors them: {installs}"
+    assert "pip check" in image_venv.log
+
+
+@pytest.mark.parametrize("module", ["torch", "mujoco", "gymnasium", "trainer", "clients"])
+def test_heavy_and_foreign_packages_are_absent(image_venv: ImageVenv, module: str) -> None:
+    probe = f"import importlib.util, sys; sys.exit(importlib.util.find_spec({module!r}) is not None)"
+    done = subprocess.run([str(image_venv.bin / "python"), "-c", probe], cwd=image_venv.venv)
+    assert done.returncode == 0, f"{module} is importable in the service image"
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    """A Zenoh router from the compose/k8s config, listening on a loopback port instead of every interface."""
+    config = zenoh.Config.from_file(str(ROUTER_CONFIG))
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    with zenoh.open(config):
+        yield endpoint
+
+
+def test_entrypoint_serves_a_real_model_until_ready(
+    image_venv: ImageVenv, tiny_models: dict[str, Path], router: str, tmp_path: Path
+) -> None:
+    final = stages()[-1]
+    (workdir,) = final.all("WORKDIR")
+    (entrypoint,) = final.all("ENTRYPOINT")
+    (health,) = final.all("HEALTHCHECK")
+    # The mounted models folder, as `docker run -v "$PWD/models:/models"` gives it.
+    models = tmp_path / workdir.args.strip("/")
+    models.mkdir()
+    shutil.copy(tiny_models["irvs"], models / "kitchen.onnx")
+
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("IRVS_", "PIP_"))}
+    env.update(final.env())
+    assert (
+        env["IRVS_HOST"] == "0.0.0.0"
+    )  # what the image says; here the loopback stands in for the pod network
+    env.update(
+        IRVS_HOST="127.0.0.1",
+        IRVS_PORT=str(port),
+        IRVS_ZENOH_LISTEN=env["IRVS_ZENOH_LISTEN"].replace("0.0.0.0", "127.0.0.1").rsplit(":", 1)[0]
+        + f":{_free_port()}",
+        IRVS_ZENOH_CONNECT=router,  # as compose and k8s connect it
+        PATH=env["PATH"].replace(f"{IMAGE_VENV}/bin", str(image_venv.bin)),
+        IRVS_THREADS="1",
+    )
+    command = [*entrypoint.exec_form(), "--model", "kitchen.onnx"]
+    assert shutil.which(command[0], path=env["PATH"]) == str(image_venv.bin / "irvs-service")
+    server = subprocess.Popen(
+        command, cwd=models, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        ready = None
+        while time.monotonic() < deadline and server.poll() is None:
+            try:
+                ready = httpx.get(f"{base}/readyz", timeout=2)
+                if ready.status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        assert ready is not None and ready.status_code == 200, (
+            f"/readyz never answered 200: {_output(server)}"
+        )
+
+        # The image's HEALTHCHECK command, run by the image's python, passes.
+        check = subprocess.run(health.exec_form(), env=env, capture_output=True, text=True, timeout=10)
+        assert check.returncode == 0, check.stderr
+
+        card = httpx.get(f"{base}/v1/model", timeout=5).json()
+        obs_dim = card["card"]["obs_dim"] if "card" in card else card["obs_dim"]
+        request = {"observations": [[0.0] * obs_dim], "seed": 1}
+        act = httpx.post(f"{base}/act", json=request, timeout=30)
+        assert act.status_code == 200, act.text
+        assert act.json()["model"] == "kitchen"
+
+        # A client that knows only the router's endpoint gets the same answer over Zenoh.
+        from clients.zenoh_policy import zenoh_config
+
+        with zenoh.open(zenoh_config(connect=[router], listen=["tcp/127.0.0.1:0"])) as session:
+            answer = None
+            deadline = time.monotonic() + 15
+            while answer is None and time.monotonic() < deadline:
+                for reply in session.get("irvs/kitchen/act", payload=json.dumps(request), timeout=5.0):
+                    if reply.ok:
+                        answer = json.loads(reply.ok.payload.to_bytes())
+                if answer is None:
+                    time.sleep(0.2)
+        assert answer is not None, "no Zenoh reply through the router"
+        assert answer["actions"] == act.json()["actions"]
+
+        server.send_signal(signal.SIGTERM)
+        assert server.wait(timeout=30) == 0, _output(server)
+    finally:
+        if server.poll() is None:
+            server.kill()
+            server.wait()
+
+
+def _output(server: subprocess.Popen[str]) -> str:
+    if server.poll() is None:
+        server.kill()
+    out, _ = server.communicate(timeout=10)
+    return out[-3000:]
+
+
+def test_dockerfile_is_what_was_replayed() -> None:
+    # A guard for the replay above: it reads the same file the image is built from.
+    assert DOCKERFILE.name == "Dockerfile" and stages()[0].name == "build"
