@@ -106,13 +106,13 @@ def card_free(env_id: str | None) -> dict[str, Any]:
     return {"obs_dim": int(flatten_observation(obs, keys).shape[0]), "obs_keys": keys, "env_id": env_id}
 
 
-def _open_policy(args: argparse.Namespace, settings: SamplerSettings) -> tuple[Any, dict[str, Any], str]:
+def _open_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], str]:
     """(policy, card, transport label) for the chosen transport."""
     card = load_card(args.card, args.api_key, args.timeout) if args.card else None
     if args.server:
         from clients.http import HttpPolicy
 
-        policy = HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout, settings=settings)
+        policy = HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout)
         return policy, card if card is not None else policy.card(), "http"
     if not args.name:
         raise ValueError(
@@ -120,9 +120,7 @@ def _open_policy(args: argparse.Namespace, settings: SamplerSettings) -> tuple[A
         )
     from clients.zenoh_policy import ZenohPolicy
 
-    policy = ZenohPolicy(
-        args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout, settings=settings
-    )
+    policy = ZenohPolicy(args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout)
     return policy, card if card is not None else card_free(args.env), f"zenoh-{args.mode}"
 
 
@@ -153,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     policy = None
     try:
-        policy, card, transport = _open_policy(args, settings)
+        policy, card, transport = _open_policy(args)
         env_id = args.env or card.get("env_id")
         if not env_id:
             raise ValueError("the model card records no environment; pass --env with a gymnasium id")
@@ -170,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
             record_paths=args.plot is not None,
             progress=not args.quiet,
             on_episode=None if args.quiet else lambda stats: tqdm.write(_row(stats)),
+            **settings.to_payload(),
         )
     except PolicyError as exc:
         print(f"irvs-sim: error: {exc}", file=sys.stderr)
