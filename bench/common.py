@@ -1,0 +1,140 @@
+"""Shared benchmark helpers: an untrained model of a given size exported through the trainer's own exporter,
+the fp32 GEMM roofline, table printing."""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# FrankaKitchen's sizes: 59-D observations, 9-D joint-velocity actions.
+OBS_DIM, ACT_DIM = 59, 9
+
+
+def build_policy(
+    width: int,
+    depth: int,
+    *,
+    algo: str = "irvs",
+    steps: int = 100,
+    num_samples: int = 64,
+    obs_dim: int = OBS_DIM,
+    act_dim: int = ACT_DIM,
+    seed: int = 0,
+):
+    """An untrained (random-weight) policy of the given size; speed does not depend on the weights."""
+    import torch
+
+    from service.normalization import Normalization
+    from service.sampler_spec import SamplerSpec
+    from trainer.algos import build_algorithm
+    from trainer.config import NetworkConfig, TrainConfig
+    from trainer.run import DatasetInfo, TrainedPolicy
+
+    torch.manual_seed(seed)
+    config = TrainConfig(
+        algo=algo,
+        network=NetworkConfig(width=width, depth=depth, spectral_norm=True),
+        inference=SamplerSpec(steps=steps, num_samples=num_samples),
+    )
+    norm = Normalization(
+        obs_mean=(0.0,) * obs_dim, obs_std=(1.0,) * obs_dim, action_low=(-1.0,) * act_dim,
+        action_high=(1.0,) * act_dim, return_low=0.0, return_high=4.0,
+    )  # fmt: skip
+    algorithm = build_algorithm(config, obs_dim, act_dim, norm)
+    with torch.no_grad():  # one forward materialises the spectral-norm estimates
+        algorithm.net(torch.zeros(1, obs_dim), torch.zeros(1, 2, algorithm.y_dim))
+    algorithm.eval()
+    info = DatasetInfo(
+        dataset_id="bench/random-v0",
+        source="none",
+        env_id=None,
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        horizon=280,
+    )
+    return TrainedPolicy(config, algorithm, norm, info, 0, Path("bench"))
+
+
+def export_bench_model(out: Path, width: int, depth: int, **kwargs: Any) -> Path:
+    from trainer.export import export_policy
+
+    return export_policy(build_policy(width, depth, **kwargs), out)
+
+
+def gemm_roofline(
+    threads: int, m: int = 4096, k: int = 2048, n: int = 2048, repeats: int = 3
+) -> dict[str, float]:
+    """fp32 GFLOP/s of numpy's and ONNX Runtime's GEMM on [m, k] x [k, n] (best of `repeats`)."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((m, k), dtype=np.float32)
+    b = rng.standard_normal((k, n), dtype=np.float32)
+    flops = 2.0 * m * k * n
+
+    def best(fn) -> float:
+        fn()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return flops / min(times) / 1e9
+
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k]),
+         helper.make_tensor_value_info("b", TensorProto.FLOAT, [k, n])],
+        [helper.make_tensor_value_info("c", TensorProto.FLOAT, [m, n])],
+    )  # fmt: skip
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    _ = onnx  # the graph is built with onnx.helper
+    return {
+        "numpy": best(lambda: a @ b),
+        "onnxruntime": best(lambda: session.run(None, {"a": a, "b": b})),
+    }
+
+
+def machine() -> dict[str, Any]:
+    import os
+
+    import onnxruntime
+
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "onnxruntime": onnxruntime.__version__,
+    }
+
+
+def print_table(headers: list[str], rows: list[list[Any]]) -> None:
+    cells = [[str(h) for h in headers]] + [[_fmt(c) for c in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+    for j, row in enumerate(cells):
+        print("  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)))
+        if j == 0:
+            print("  ".join("-" * w for w in widths))
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 100 else f"{value:.0f}"
+    return str(value)
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n")
+    print(f"wrote {path}")

@@ -1,0 +1,255 @@
+"""HTTP and Zenoh benchmark: `irvs-service` as its own process, one-row /act requests at concurrency 1, 8 and 64,
+with dynamic batching on (--max-batch 64 --max-delay-ms 2) and off (--max-batch 1); then Zenoh query round
+trips against the batching-on server. The in-process sampler time of one request is measured beside it.
+
+    python -m bench.http --json bench/results/http.json
+
+The default model is the `cpu` preset's size (256x2 energy net, 50 steps, 32 chains), untrained: speed does not
+depend on the weights. Clients run in this process (asyncio + httpx for HTTP, threads for Zenoh), on the same
+machine as the server, so they share its cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from bench.common import export_bench_model, machine, print_table, write_json
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Server:
+    def __init__(self, model: Path, threads: int, extra: list[str]) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "--model", str(model), "--port", str(self.port), "--threads",
+             str(threads), "--log-level", "warning", "--queue-limit", "4096", *extra],
+            cwd=ROOT,
+        )  # fmt: skip
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("irvs-service did not become ready")
+            time.sleep(0.2)
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(60)
+
+
+def summarise(latencies: list[float], elapsed: float) -> dict[str, float]:
+    lat = np.asarray(latencies) * 1000
+    return {
+        "requests": len(lat),
+        "requests_per_s": len(lat) / elapsed,
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+    }
+
+
+async def http_load(url: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
+    latencies: list[float] = []
+    remaining = total
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
+
+        async def worker() -> None:
+            nonlocal remaining
+            while remaining > 0:
+                remaining -= 1
+                start = time.perf_counter()
+                resp = await client.post("/act", json=body)
+                latencies.append(time.perf_counter() - start)
+                if resp.status_code != 200:
+                    raise RuntimeError(f"/act answered {resp.status_code}: {resp.text}")
+
+        for _ in range(2):  # warm the connections
+            await client.post("/act", json=body)
+        start = time.perf_counter()
+        await asyncio.gather(*(worker() for _ in range(concurrency)))
+        elapsed = time.perf_counter() - start
+    return summarise(latencies, elapsed)
+
+
+def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(config)
+    payload = json.dumps(body)
+    key = f"irvs/{name}/act"
+    latencies: list[float] = []
+    lock = threading.Lock()
+    counter = [total]
+
+    def one() -> float:
+        start = time.perf_counter()
+        replies = list(session.get(key, payload=payload, timeout=120))
+        if len(replies) != 1 or replies[0].ok is None:
+            raise RuntimeError(f"zenoh query got {len(replies)} replies")
+        return time.perf_counter() - start
+
+    def worker() -> None:
+        while True:
+            with lock:
+                if counter[0] <= 0:
+                    return
+                counter[0] -= 1
+            latency = one()
+            with lock:
+                latencies.append(latency)
+
+    try:
+        time.sleep(0.5)
+        for _ in range(3):
+            one()
+        threads = [threading.Thread(target=worker) for _ in range(concurrency)]
+        start = time.perf_counter()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        elapsed = time.perf_counter() - start
+    finally:
+        session.close()
+    return summarise(latencies, elapsed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.http", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--depth", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--num-samples", type=int, default=32)
+    parser.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads of the server")
+    parser.add_argument("--concurrency", default="1,8,64")
+    parser.add_argument(
+        "--requests", type=int, default=256, help="requests per measurement (at least 4 per client)"
+    )
+    parser.add_argument("--json", type=Path, default=Path("bench/results/http.json"))
+    args = parser.parse_args(argv)
+    levels = [int(c) for c in args.concurrency.split(",")]
+
+    from service.model import load_model
+    from service.sampler import Sampler
+
+    tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
+    model = export_bench_model(tmp / "bench.onnx", args.width, args.depth, steps=args.steps,
+                               num_samples=args.num_samples)  # fmt: skip
+    rng = np.random.default_rng(0)
+    body = {"observations": rng.standard_normal((1, 59)).round(4).tolist()}
+
+    # The in-process reference: one request's sampler call, same threads, same settings.
+    sampler = Sampler(load_model(model, threads=args.threads))
+    obs = np.asarray(body["observations"], dtype=np.float32)
+    sampler.sample(obs, seed=0)
+    times = []
+    for i in range(50):
+        start = time.perf_counter()
+        sampler.sample(obs, seed=i)
+        times.append(time.perf_counter() - start)
+    in_process_ms = float(np.median(times) * 1000)
+    del sampler
+    print(f"in-process sampler, one request: median {in_process_ms:.2f} ms", flush=True)
+
+    results: list[dict] = []
+    zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    modes = {
+        "on": ["--max-batch", "64", "--max-delay-ms", "2", "--zenoh-listen", zenoh_endpoint],
+        "off": ["--max-batch", "1", "--no-zenoh"],
+    }
+    for mode, extra in modes.items():
+        server = Server(model, args.threads, extra)
+        try:
+            for c in levels:
+                total = max(args.requests, 4 * c)
+                stats = asyncio.run(http_load(server.url, body, c, total))
+                results.append({"transport": "http", "batching": mode, "concurrency": c, **stats})
+                print(f"http batching {mode} c={c}: {stats['requests_per_s']:.1f} req/s, p50 "
+                      f"{stats['p50_ms']:.2f} ms, p99 {stats['p99_ms']:.2f} ms", flush=True)  # fmt: skip
+            if mode == "on":
+                for c in levels:
+                    total = max(args.requests, 4 * c)
+                    stats = zenoh_load(zenoh_endpoint, "bench", body, c, total)
+                    results.append({"transport": "zenoh-query", "batching": mode, "concurrency": c, **stats})
+                    print(f"zenoh query c={c}: {stats['requests_per_s']:.1f} req/s, p50 {stats['p50_ms']:.2f} ms, "
+                          f"p99 {stats['p99_ms']:.2f} ms", flush=True)  # fmt: skip
+        finally:
+            server.stop()
+
+    def find(transport: str, mode: str, c: int) -> dict | None:
+        return next((r for r in results if (r["transport"], r["batching"], r["concurrency"]) == (transport, mode, c)),
+                    None)  # fmt: skip
+
+    print(f"\n{args.width}x{args.depth} energy net, {args.steps} steps, {args.num_samples} chains, one-row requests, "
+          f"server threads {args.threads}; in-process sampler {in_process_ms:.2f} ms per request")  # fmt: skip
+    print_table(
+        ["transport", "batching", "concurrency", "req/s", "p50 ms", "p99 ms"],
+        [[r["transport"], r["batching"], r["concurrency"], r["requests_per_s"], r["p50_ms"], r["p99_ms"]]
+         for r in results],
+    )  # fmt: skip
+    targets = {}
+    on64, off64 = find("http", "on", max(levels)), find("http", "off", max(levels))
+    if on64 and off64:
+        ratio = on64["requests_per_s"] / off64["requests_per_s"]
+        targets["batching_speedup_at_max_concurrency"] = {"value": ratio, "target": 3.0, "met": ratio >= 3.0}
+        print(f"batching on / off at concurrency {max(levels)}: {ratio:.2f}x (target >= 3x: "
+              f"{'met' if ratio >= 3 else 'MISSED'})")  # fmt: skip
+    on1 = find("http", "on", 1)
+    if on1:
+        gap = on1["p50_ms"] - in_process_ms
+        targets["p50_gap_at_concurrency_1_ms"] = {"value": gap, "target": 3.0, "met": gap <= 3.0}
+        print(f"p50 at concurrency 1 minus in-process sampler time: {gap:.2f} ms (target <= 3 ms: "
+              f"{'met' if gap <= 3 else 'MISSED'})")  # fmt: skip
+    write_json(
+        args.json,
+        {
+            "benchmark": "http",
+            "command": "python -m bench.http " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "net": {
+                "width": args.width,
+                "depth": args.depth,
+                "steps": args.steps,
+                "num_samples": args.num_samples,
+            },
+            "server_threads": args.threads,
+            "in_process_sampler_ms": in_process_ms,
+            "machine": machine() | {"load_avg": os.getloadavg()},
+            "results": results,
+            "targets": targets,
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
