@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 # Experiment command modules under trainer/commands/, each exposing `add_parser(subparsers)`.
-EXPERIMENTS = ("reproduce_didactic",)
+EXPERIMENTS = ("reproduce_didactic", "reproduce_navigation", "reproduce_robotic")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
