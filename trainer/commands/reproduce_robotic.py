@@ -29,6 +29,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="only the 50-episode noise-free kitchen controller check (about 2 CPU minutes)",
     )
     parser.add_argument("--skip-controller", action="store_true", help="skip the controller check")
+    parser.add_argument(
+        "--doc-only",
+        action="store_true",
+        help="rewrite the doc from WORK/results.json of an earlier run (no data, training or rollouts)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
@@ -44,6 +49,14 @@ def run(args: argparse.Namespace) -> int:
             )
         )
         return 0
+    if args.doc_only:
+        results_file = args.work / "results.json"
+        if not results_file.is_file():
+            raise FileNotFoundError(f"{results_file} does not exist; run `trainer reproduce robotic` first")
+        results = json.loads(results_file.read_text())
+        doc = write_doc(results, args.docs / "robotic.md", command=results.get("command", _command(args)))
+        print(f"wrote {doc}")
+        return 0
     if args.steps is not None:
         config.train.optim.steps = args.steps
     if args.datasets:
@@ -56,7 +69,13 @@ def run(args: argparse.Namespace) -> int:
         config.datasets = [d for d in config.datasets if d.name in wanted]
     if args.algos:
         config.algos = tuple(args.algos.split(","))
-    results = run_robotic(args.work, config, progress=not args.quiet, skip_controller=args.skip_controller)
+    results = run_robotic(
+        args.work,
+        config,
+        progress=not args.quiet,
+        skip_controller=args.skip_controller,
+        command=_command(args),
+    )
     doc = write_doc(results, args.docs / "robotic.md", command=_command(args))
     print(f"wrote {doc}")
     return 0

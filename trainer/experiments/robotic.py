@@ -199,10 +199,16 @@ def train_and_eval(
 
 
 def run_robotic(
-    work: Path, config: RoboticConfig, *, progress: bool = True, skip_controller: bool = False
+    work: Path,
+    config: RoboticConfig,
+    *,
+    progress: bool = True,
+    skip_controller: bool = False,
+    command: str = "trainer reproduce robotic",
 ) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {
+        "command": command,
         "config": {
             "datasets": [asdict(d) for d in config.datasets],
             "algos": list(config.algos),
@@ -258,6 +264,14 @@ def _table(results: dict[str, Any]) -> list[str]:
                 f"{np.mean([r['eval_cpu_seconds'] for r in rows]):.0f} |"
             )
     return lines
+
+
+def best_kitchen_run(results: dict[str, Any]) -> str | None:
+    """The key (dataset/algo/seed) of the kitchen run with the highest mean return (ties: the first listed)."""
+    kitchen = {k: r for k, r in results["runs"].items() if r["dataset"].startswith("kitchen")}
+    if not kitchen:
+        return None
+    return max(kitchen, key=lambda k: kitchen[k]["mean_return"])
 
 
 def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
@@ -317,6 +331,47 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         f"eta_inv {train['inference']['eta_inv']} (IRvS), RvS eta_inv = 10",
         f"- RvS: {train['rvs']['num_atoms']}-atom p(G|s), {train['rvs']['width']}×{train['rvs']['depth']} MLPs; "
         f"returns: {train['data']['return_definition']}",
+        "",
+    ]
+    best = best_kitchen_run(results)
+    if best is not None:
+        row = results["runs"][best]
+        lines += [
+            "## kitchen.onnx",
+            "",
+            f"The best kitchen run above is `{best}` (mean return {row['mean_return']:.2f} tasks over "
+            f"{results['config']['eval_episodes']} episodes). It is exported, served and driven with:",
+            "",
+            "```bash",
+            f"trainer export runs/robotic/runs/{best} -o models/kitchen.onnx --check",
+            "irvs-service --model models/kitchen.onnx --port 8000 &",
+            "irvs-sim --server http://127.0.0.1:8000 --episodes 5   # FrankaKitchen-v1, tasks from the card",
+            "```",
+            "",
+        ]
+    lines += [
+        "## What the datasets are",
+        "",
+        "- PointMaze (`trainer datagen pointmaze`): a BFS waypoint planner over the maze cells and a PD "
+        "controller a = 10·(waypoint − position) − velocity, Gaussian action noise, clipped to the box. "
+        "`mixed` is a third expert (σ 0.1), a third noisy (σ 0.5), a third goal-agnostic wandering to random "
+        "cells. Sparse reward, so the return counts steps at the goal; σ 0.5 barely slows the PD controller, so "
+        "the spread of returns comes from the wandering third. Reference scores: the mean return of a "
+        "uniform random policy (min) and of the noise-free planner (max) on 20 episodes each.",
+        "- FrankaKitchen (`trainer datagen kitchen`): the scripted damped-least-squares IK controller above "
+        "with action noise σ 0.05. `complete`: microwave, kettle, light switch, slide cabinet in order; "
+        "`partial`: half the episodes all four in order, the rest one to three of them then goal-agnostic "
+        "reaching; `mixed`: one to three in random orders, never all four. Only the four target tasks are "
+        "scripted (D4RL's partial/mixed also touch other objects; here that role is played by reaching "
+        "motions). At σ 0.1 the script mostly finishes three of the four in the 280-step limit, so the "
+        "default is 0.05.",
+        "",
+        "## Paper-size configuration (documented, not run here)",
+        "",
+        "`trainer fit --preset paper` gives the appendix's 512×8 energy net, 100-step Langevin, batch 512 and "
+        "100k steps. By FLOP count one such IRvS step is about 2,500× a step of the configuration above "
+        "(width² × depth 64×, counter-example Langevin steps 10×, batch 4×), and it runs 100× as many steps, "
+        "so the paper-size numbers are not reproduced here; the numbers above are for the CPU size only.",
         "",
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
