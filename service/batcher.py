@@ -2,8 +2,8 @@
 
 Producers (HTTP handlers on the event loop, Zenoh callbacks on Zenoh's threads) call `submit`, which never blocks:
 it either enqueues the job and returns a `concurrent.futures.Future`, or raises `Overloaded` at once (queue full
-or draining). One worker thread takes the first waiting job, gathers more for up to `max_delay` or until
-`max_batch` rows, and runs the sampler once per group of jobs that share sampler settings (the tilt and the seed
+or draining). One worker thread takes the first waiting job, gathers more for up to `max_delay` (when recent
+traffic suggests company; a lone client is not made to wait) or until `max_batch` rows, and runs the sampler once per group of jobs that share sampler settings (the tilt and the seed
 may differ within a group: they are per-request). The event loop never runs the sampler, so health probes
 answer while it works. Every accepted job's future is completed exactly once, with a result or the exception.
 """
@@ -88,13 +88,21 @@ class Batcher:
         self._intake = threading.Lock()
         self._pending = 0
         self._thread: threading.Thread | None = None
+        # Recent traffic, read by the worker only: jobs in the last call, when it finished.
+        self._last_jobs = 0
+        self._idle_since = float("-inf")
 
     # ----------------------------------------------------------------------------------------- lifecycle
+
+    def accept(self) -> None:
+        """Open intake (start() does this too); jobs submitted before start() wait for the worker."""
+        with self._intake:
+            self._accepting = True
 
     def start(self) -> None:
         if self._thread is not None:
             return
-        self._accepting = True
+        self.accept()
         self._thread = threading.Thread(target=self._run, name="irvs-batcher", daemon=True)
         self._thread.start()
 
@@ -176,7 +184,7 @@ class Batcher:
                 continue
             assert isinstance(first, Job)
             batch, rows = [first], first.rows
-            deadline = first.arrived + self.max_delay_s
+            deadline = first.arrived + (self.max_delay_s if self._expect_company(first) else 0.0)
             while rows < self.max_batch:
                 try:
                     nxt = self._next(deadline - time.perf_counter())
@@ -191,7 +199,15 @@ class Batcher:
                     break
                 batch.append(nxt)
                 rows += nxt.rows
+            self._last_jobs = len(batch)
             self._serve(batch)
+
+    def _expect_company(self, first: Job) -> bool:
+        """Wait the batching window only when traffic suggests others will join: the last call merged several
+        requests, or this one arrived while the worker was busy. A lone client (one request at a time, each
+        after the previous answer) is served at once instead of paying the window on every request; a burst
+        on an idle service is served as its first request alone plus the rest merged."""
+        return self._last_jobs > 1 or first.arrived < self._idle_since
 
     def _serve(self, batch: list[Job]) -> None:
         with self._intake:
@@ -213,10 +229,13 @@ class Batcher:
             result = self.sampler.sample_segments(obs, jobs[0].spec, segments)
         except Exception as exc:  # every accepted request gets an answer, also when the sampler fails
             logger.exception("sampler call failed for %d requests", len(jobs))
+            self._idle_since = time.perf_counter()
             for job in jobs:
                 _resolve(job.future, exception=exc)
             return
-        elapsed = time.perf_counter() - start
+        # Before any answer goes out: a request sent in reply to one of these answers arrives after this mark.
+        self._idle_since = time.perf_counter()
+        elapsed = self._idle_since - start
         rows = len(obs)
         if self.metrics is not None:
             self.metrics.batch_rows.observe(rows)

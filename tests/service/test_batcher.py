@@ -26,9 +26,10 @@ def _obs(rows: int) -> np.ndarray:
 
 def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.2, queue_limit=100, metrics=ServiceMetrics())
+    batcher.accept()
+    futures = [batcher.submit(_obs(3), SPEC, seed=i) for i in range(5)]
     batcher.start()
     try:
-        futures = [batcher.submit(_obs(3), SPEC, seed=i) for i in range(5)]
         outs = [f.result(timeout=30) for f in futures]
     finally:
         assert batcher.stop()
@@ -41,11 +42,12 @@ def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
 
 def test_different_sampler_settings_are_served_by_separate_calls(sampler):
     batcher = Batcher(sampler, max_batch=64, max_delay_s=0.2, queue_limit=100)
+    batcher.accept()
+    a = batcher.submit(_obs(1), SPEC, seed=1)
+    b = batcher.submit(_obs(1), SPEC.replace(num_samples=6), seed=1)
+    c = batcher.submit(_obs(1), SPEC.replace(eta_inv=3.0), seed=1)
     batcher.start()
     try:
-        a = batcher.submit(_obs(1), SPEC, seed=1)
-        b = batcher.submit(_obs(1), SPEC.replace(num_samples=6), seed=1)
-        c = batcher.submit(_obs(1), SPEC.replace(eta_inv=3.0), seed=1)
         outs = [f.result(timeout=30) for f in (a, b, c)]
     finally:
         batcher.stop()
@@ -55,13 +57,12 @@ def test_different_sampler_settings_are_served_by_separate_calls(sampler):
 
 def test_full_queue_refuses_at_once_and_stop_drains_what_was_accepted(sampler):
     batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=3, metrics=ServiceMetrics())
-    # Not started yet: nothing is taken, so the bound is exact.
-    batcher._accepting = True
+    # Intake open, worker not started: nothing is taken, so the bound is exact.
+    batcher.accept()
     futures = [batcher.submit(_obs(1), SPEC) for _ in range(3)]
     with pytest.raises(Overloaded, match="queue is full") as refused:
         batcher.submit(_obs(1), SPEC)
     assert refused.value.headers == {"Retry-After": "1"}
-    batcher._accepting = False
     batcher.start()
     assert batcher.stop(timeout_s=30)
     assert all(f.done() and f.result().result.actions.shape == (1, 2) for f in futures)
@@ -80,5 +81,16 @@ def test_a_failing_sampler_call_answers_every_job_with_the_error(sampler):
                 f.result(timeout=10)
         # The worker survives and keeps serving.
         assert batcher.submit(_obs(1), SPEC).result(timeout=10).result.actions.shape == (1, 2)
+    finally:
+        batcher.stop()
+
+
+def test_a_lone_client_is_not_made_to_wait_the_batching_window(sampler):
+    batcher = Batcher(sampler, max_batch=64, max_delay_s=0.5, queue_limit=10)
+    batcher.start()
+    try:
+        for _ in range(3):  # one request at a time, as a single closed-loop client sends them
+            out = batcher.submit(_obs(1), SPEC).result(timeout=10)
+            assert out.queue_s < 0.25, f"a lone request waited {out.queue_s:.3f} s"
     finally:
         batcher.stop()
