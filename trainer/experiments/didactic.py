@@ -60,6 +60,7 @@ class DidacticConfig:
             ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=30)),
             inference=SamplerSpec(steps=50, num_samples=32),
             log_every=25,
+            threads=1,
             checkpoint_every=500,
         )
     )
@@ -85,8 +86,18 @@ def run_didactic(
     fit_start = time.perf_counter()
     fit(train_config, out_dir / "run", progress=progress)
     fit_seconds = time.perf_counter() - fit_start
-    policy = load_policy(out_dir / "run")
+    results = evaluate_didactic(load_policy(out_dir / "run"), config, docs_dir, progress=progress)
+    results["fit_seconds"] = fit_seconds
+    results["total_seconds"] = time.perf_counter() - started
+    (docs_dir / "didactic.json").write_text(json.dumps(results, indent=2) + "\n")
+    return results
 
+
+def evaluate_didactic(
+    policy: TrainedPolicy, config: DidacticConfig, docs_dir: Path, *, progress: bool = True
+) -> dict[str, Any]:
+    """Rollouts and Figure 2 panels of every setting for a trained policy."""
+    train_config = policy.config
     results: dict[str, Any] = {
         "config": {
             "episodes": config.episodes,
@@ -94,7 +105,6 @@ def run_didactic(
             "rollouts": config.rollouts,
             "train": train_config.to_dict(),
         },
-        "fit_seconds": fit_seconds,
         "settings": [],
     }
     for setting in config.settings:
@@ -122,9 +132,7 @@ def run_didactic(
                 "figure": f"didactic_{tag}.png",
             }
         )
-    plot_learning_curve(out_dir / "run" / "metrics.jsonl", docs_dir / "didactic_learning_curve.png")
-    results["total_seconds"] = time.perf_counter() - started
-    (docs_dir / "didactic.json").write_text(json.dumps(results, indent=2) + "\n")
+    plot_learning_curve(policy.run_dir / "metrics.jsonl", docs_dir / "didactic_learning_curve.png")
     return results
 
 
@@ -197,7 +205,8 @@ def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> 
         [np.histogram(angle.ravel(), bins=bins, weights=density[:, :, k].ravel())[0] for k in range(len(gs))],
         1,
     )
-    axes[2].pcolormesh(bins, g_raw, joint.T, shading="auto", cmap="magma")
+    centres = (bins[:-1] + bins[1:]) / 2
+    axes[2].pcolormesh(centres, g_raw, joint.T, shading="auto", cmap="magma")
     axes[2].axvline(np.pi / 4, color="w", ls=":", lw=1)
     axes[2].set(
         xlabel="action angle atan2(dy, dx)", ylabel="G (raw)", title="(iii) p(angle, G | s0) (tilted)"
@@ -230,3 +239,107 @@ def plot_learning_curve(metrics_file: Path, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------------ the doc
+def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """The issue's acceptance claims, each (statement, holds, measured)."""
+    by_eta = {s["eta_inv"]: s for s in results["settings"]}
+    out: list[tuple[str, bool, str]] = []
+    if 0.0 in by_eta:
+        fr = by_eta[0.0]["goal_fractions"]
+        shares = [fr[name] for name in GOAL_NAMES]
+        out.append(
+            (
+                "eta_inv = 0 (softmax): each goal reached 25% +- 8% of the time",
+                all(abs(x - 0.25) <= 0.08 for x in shares),
+                ", ".join(f"{name}: {x:.1%}" for name, x in zip(GOAL_NAMES, shares, strict=True)),
+            )
+        )
+        mass = by_eta[0.0]["p_return_at_s0"]["mass_near"]
+        total = sum(mass.values())
+        out.append(
+            (
+                "eta_inv = 0: p(G | s0) has its mass on the four returns (>= 80% within 0.125 of them, "
+                "each >= 5%)",
+                total >= 0.8 and min(mass.values()) >= 0.05,
+                ", ".join(f"G={k}: {v:.1%}" for k, v in mass.items()) + f" (total {total:.1%})",
+            )
+        )
+    if 5.0 in by_eta:
+        fr = by_eta[5.0]["goal_fractions"]
+        out.append(
+            ("eta_inv = 5: the +1 goal in at least 80%", fr[GOAL_NAMES[0]] >= 0.8, f"{fr[GOAL_NAMES[0]]:.1%}")
+        )
+    worst = max(s["goal_fractions"]["none"] for s in results["settings"])
+    out.append(
+        ("at most 10% of rollouts end without a goal (every setting)", worst <= 0.10, f"worst {worst:.1%}")
+    )
+    return out
+
+
+def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
+    train = results["config"]["train"]
+    net, ebm, opt, inf = train["network"], train["ebm"], train["optim"], train["inference"]
+    lines = [
+        "# Didactic example: the four-goal room (paper section 3.2, Figure 2)",
+        "",
+        f"Regenerate everything on this page (numbers, JSON and PNGs) with `{command}`"
+        + (
+            " (`--quick` is a smoke run; the figures below come from the full command)"
+            if "--quick" in command
+            else ""
+        )
+        + ".",
+        "",
+        "**Setup.** `irvs/FourGoalRoom-v0`: a point in [-1, 1]^2, s' = s + 0.1 a, goals at the corners with rewards "
+        "+1 (top right), +1/2 (top left), -1/4 (bottom right), -1 (bottom left), reached within 0.15; episodes "
+        "start uniformly in [-0.1, 0.1]^2 and are truncated after 50 steps. The dataset "
+        f"({results['config']['episodes']} episodes) comes from a behaviour policy that heads to a uniformly chosen "
+        "goal with Gaussian action noise (std 0.3), so 25% of the episodes are optimal. G is the cumulative "
+        "return-to-go (the figure's non-discounted return).",
+        "",
+        "**What was chosen for a 2-core CPU.** Energy net "
+        f"{net['width']}x{net['depth']} (residual, spectral norm), batch {opt['batch_size']}, "
+        f"{opt['steps']} gradient steps (the paper's count for this example), lr {opt['lr']} decayed x0.99 every 100 "
+        f"steps, {ebm['num_counter_examples']} counter-examples from {ebm['train_sampler']['steps']} Langevin steps "
+        "(the paper uses 100: the counter-example chain is the cost of training, and 30 steps were enough here); "
+        f"inference {inf['num_samples']} chains x {inf['steps']} steps. "
+        f"Training took {results['fit_seconds']:.0f} s, the whole command {results['total_seconds']:.0f} s.",
+        "",
+        "**Selection rule.** eta_inv = 0 is a claim about the sampled distribution p(a, G | s), so its rollouts and "
+        "policy panel draw one chain per state from softmax(-E) (`select=softmax`); eta_inv = 5 takes the chain "
+        "of lowest tilted energy E - eta_inv G (`select=argmin`). Panels (ii) and (iii) are not sampled: they are "
+        "the model's own density exp(-E + eta_inv G) on a 61x61x81 grid over (a, G) at s0 = (0, 0), "
+        "marginalised.",
+        "",
+        "## Claims",
+        "",
+        "| claim | holds | measured |",
+        "| --- | --- | --- |",
+    ]
+    for statement, holds, measured in claims(results):
+        lines.append(f"| {statement} | {'yes' if holds else '**no**'} | {measured} |")
+    lines += ["", f"## Rollouts ({results['config']['rollouts']} per setting, from the start region)", ""]
+    lines.append("| eta_inv | select | " + " | ".join(GOAL_NAMES) + " | no goal | mean return | mean steps |")
+    lines.append("| --- | --- |" + " --- |" * (len(GOAL_NAMES) + 3))
+    for s in results["settings"]:
+        fr = s["goal_fractions"]
+        cells = " | ".join(f"{fr[name]:.1%}" for name in GOAL_NAMES)
+        lines.append(
+            f"| {s['eta_inv']:g} | {s['select']} | {cells} | {fr['none']:.1%} | {s['mean_return']:+.3f} | "
+            f"{s['mean_steps']:.1f} |"
+        )
+    lines += ["", "## Figure 2", ""]
+    for s in results["settings"]:
+        lines += [
+            f"eta_inv = {s['eta_inv']:g} ({s['select']}): (i) the chosen action at a grid of states, coloured by "
+            "the predicted G; (ii) p(G | s0) tilted by exp(eta_inv G); (iii) the joint over (action angle, G).",
+            "",
+            f"![eta_inv = {s['eta_inv']:g}](didactic/{s['figure']})",
+            "",
+        ]
+    lines += ["Training curves:", "", "![learning curve](didactic/didactic_learning_curve.png)", ""]
+    lines += ["Raw results: [`didactic/didactic.json`](didactic/didactic.json).", ""]
+    path.write_text("\n".join(lines))
+    return path
