@@ -2,6 +2,7 @@
 sim clients can import them too).
 
     irvs/FourGoalRoom-v0   the didactic four-goal room (paper section 3.2)
+    irvs/LeftmostGoal-v0   the left-most-goal navigation task in D dimensions (paper section 5.1)
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 FOUR_GOAL_ROOM = "irvs/FourGoalRoom-v0"
+LEFTMOST_GOAL = "irvs/LeftmostGoal-v0"
 
 
 def register_envs() -> None:
@@ -18,6 +20,12 @@ def register_envs() -> None:
             id=FOUR_GOAL_ROOM,
             entry_point="trainer.envs.four_goal_room:FourGoalRoomEnv",
             max_episode_steps=50,
+        )
+    if LEFTMOST_GOAL not in gym.registry:
+        gym.register(
+            id=LEFTMOST_GOAL,
+            entry_point="trainer.envs.leftmost_goal:LeftmostGoalEnv",
+            max_episode_steps=5,
         )
 
 

@@ -1,0 +1,68 @@
+"""`trainer reproduce navigation`: the paper's left-most-goal experiments (section 5.1, Figure 4)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "navigation",
+        help="the left-most-goal navigation task: IRvS vs RvS vs BC on delta, D and epsilon (section 5.1)",
+        description="Generate the left-most-goal datasets (100,000 demonstrations each), train IRvS, explicit "
+        "RvS (eta_inv = 10) and BC on every setting and seed, choose IRvS's eta_inv on a separate seed and "
+        "separate episodes, roll out the test episodes in lockstep, draw the plots and rewrite "
+        "docs/results/navigation.md. Finished runs in --work are reused, so an interrupted run resumes.",
+    )
+    parser.add_argument("--work", type=Path, default=Path("runs/navigation"), help="folder for data and runs")
+    parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where the doc and PNGs go")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="one seed (eta_inv chosen on separate episodes of it), 300 test episodes, fewer steps: ~10 min",
+    )
+    parser.add_argument("--seeds", type=int, nargs="+", help="training seeds (default 0 1 2; --quick: 0)")
+    parser.add_argument("--episodes", type=int, help="test episodes per run (default 1000; --quick: 300)")
+    parser.add_argument("--irvs-steps", type=int, help="IRvS gradient steps")
+    parser.add_argument("--explicit-steps", type=int, help="RvS and BC gradient steps")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from trainer.experiments.navigation import NavigationConfig, quick_config, run_navigation, write_doc
+
+    config = quick_config() if args.quick else NavigationConfig()
+    changes: dict = {}
+    if args.seeds:
+        changes["seeds"] = tuple(args.seeds)
+    if args.episodes is not None:
+        changes["test_episodes"] = args.episodes
+    if args.irvs_steps is not None:
+        changes["irvs_steps"] = args.irvs_steps
+    if args.explicit_steps is not None:
+        changes["explicit_steps"] = args.explicit_steps
+    config = dataclasses.replace(config, **changes)
+    results = run_navigation(args.work, args.docs / "navigation", config, progress=not args.quiet)
+    doc = write_doc(results, args.docs / "navigation.md", command=_command(args))
+    print(f"wrote {doc}")
+    return 0
+
+
+def _command(args: argparse.Namespace) -> str:
+    parts = ["trainer reproduce navigation"]
+    if args.quick:
+        parts.append("--quick")
+    if args.seeds:
+        parts.append("--seeds " + " ".join(str(s) for s in args.seeds))
+    for flag, value in (
+        ("--episodes", args.episodes),
+        ("--irvs-steps", args.irvs_steps),
+        ("--explicit-steps", args.explicit_steps),
+    ):
+        if value is not None:
+            parts.append(f"{flag} {value}")
+    return " ".join(parts)
