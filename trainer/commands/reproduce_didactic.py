@@ -14,7 +14,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "for eta_inv = 0 (softmax selection: a draw from p(a, G | s)) and eta_inv = 5 (argmin), draw the "
         "Figure 2 panels and rewrite docs/results/didactic.md. About 10 minutes on 2 CPU cores.",
     )
-    parser.add_argument("--work", type=Path, default=Path("runs/didactic"), help="folder for data and the run")
+    parser.add_argument(
+        "--work", type=Path, default=Path("runs/didactic"), help="folder for data and the run"
+    )
     parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where the doc and PNGs go")
     parser.add_argument("--seed", type=int, default=0, help="seed of data, training and rollouts")
     parser.add_argument("--steps", type=int, help="gradient steps (default: the experiment's 2000)")
