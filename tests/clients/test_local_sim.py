@@ -89,3 +89,11 @@ def test_dict_observations_are_flattened_in_the_card_order() -> None:
 def test_request_seeds_differ_per_step_and_episode() -> None:
     seeds = {request_seed(0, e, s) for e in range(5) for s in range(50)}
     assert len(seeds) == 250 and request_seed(1, 2, 3) == request_seed(1, 2, 3)
+
+
+def test_max_hz_caps_the_step_rate(local_irvs: LocalPolicy) -> None:
+    report = run_episodes(
+        local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), episodes=1, max_hz=100.0, progress=False
+    )
+    steps = report.results[0].steps
+    assert report.steps_per_s <= 105.0 and (steps < 10 or report.steps_per_s > 50.0)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -78,3 +81,12 @@ def test_retry_after_reads_seconds_and_dates() -> None:
 def test_http_config_refuses_a_url_without_scheme() -> None:
     with pytest.raises(ValueError, match="http://"):
         HttpConfig("127.0.0.1:8000")
+
+
+def test_the_clients_import_neither_torch_nor_onnxruntime() -> None:
+    code = (
+        "import sys, clients.http, clients.zenoh_policy, clients.sim, clients.sim_cli, clients.controller, "
+        "clients.local; print(sorted(m for m in ('torch', 'onnxruntime', 'fastapi', 'onnx') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
