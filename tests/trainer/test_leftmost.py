@@ -4,6 +4,7 @@ pipeline end to end (tiny sizes)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -148,20 +149,21 @@ def test_experiment_pipeline_writes_tables_plots_and_doc(tmp_path) -> None:
         explicit_steps=10,
         trajectory_starts=3,
     )
-    docs = tmp_path / "docs"
-    results = run_navigation(tmp_path / "work", docs / "navigation", config)
+    docs = tmp_path / "docs" / "navigation"
+    results = run_navigation(tmp_path / "work", docs, config, command="trainer reproduce navigation --x")
     for exp in ("delta", "dim", "radius"):
-        row = results["experiments"][exp][0]
+        row = results[exp]["rows"][0]
         assert set(row["algos"]) == {"irvs", "rvs", "bc"}
         assert 0.0 <= row["algos"]["irvs"]["mean"] <= 1.0
         assert row["irvs_selection"]["eta_inv"] in (1.0, 10.0)
-    doc = write_doc(results, docs / "navigation.md", command="trainer reproduce navigation --test")
-    text = doc.read_text()
-    assert "### Discontinuity" in text and "| 0.0001 |" in text
+    (docs / "notes.md").write_text("A written note.")
+    text = write_doc(docs, tmp_path / "docs" / "navigation.md").read_text()
+    assert "### Discontinuity" in text and "| 0.0001 |" in text and "A written note." in text
+    assert "`trainer reproduce navigation --x`" in text
     for png in ("success.png", "trajectories.png"):
-        assert (docs / "navigation" / png).stat().st_size > 10_000
-    saved = json.loads((docs / "navigation" / "navigation.json").read_text())
-    assert saved["config"]["test_episodes"] == 20
-    # A second run with the same settings reuses the trained runs instead of training again.
-    again = run_navigation(tmp_path / "work", docs / "navigation", config)
-    assert again["timings"]["train"] == 0.0
+        assert (docs / png).stat().st_size > 10_000
+    assert json.loads((docs / "dim.json").read_text())["config"]["test_episodes"] == 20
+    # Running one experiment again with the same settings reuses the trained runs and keeps the other files.
+    again = run_navigation(tmp_path / "work", docs, replace(config, experiments=("dim",)))
+    assert set(again) == {"dim"} and again["dim"]["timings"]["train"] == 0.0
+    assert (docs / "delta.json").is_file()

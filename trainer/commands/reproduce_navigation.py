@@ -22,6 +22,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="one seed (eta_inv chosen on separate episodes of it), 300 test episodes, fewer steps: ~10 min",
     )
+    parser.add_argument(
+        "--experiments",
+        nargs="+",
+        choices=("delta", "dim", "radius"),
+        help="experiments to run (default all); the doc keeps the others' latest results",
+    )
     parser.add_argument("--seeds", type=int, nargs="+", help="training seeds (default 0 1 2; --quick: 0)")
     parser.add_argument("--episodes", type=int, help="test episodes per run (default 1000; --quick: 300)")
     parser.add_argument("--irvs-steps", type=int, help="IRvS gradient steps")
@@ -37,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
 
     config = quick_config() if args.quick else NavigationConfig()
     changes: dict = {}
+    if args.experiments:
+        changes["experiments"] = tuple(args.experiments)
     if args.seeds:
         changes["seeds"] = tuple(args.seeds)
     if args.episodes is not None:
@@ -46,8 +54,9 @@ def run(args: argparse.Namespace) -> int:
     if args.explicit_steps is not None:
         changes["explicit_steps"] = args.explicit_steps
     config = dataclasses.replace(config, **changes)
-    results = run_navigation(args.work, args.docs / "navigation", config, progress=not args.quiet)
-    doc = write_doc(results, args.docs / "navigation.md", command=_command(args))
+    docs_dir = args.docs / "navigation"
+    run_navigation(args.work, docs_dir, config, command=_command(args), progress=not args.quiet)
+    doc = write_doc(docs_dir, args.docs / "navigation.md")
     print(f"wrote {doc}")
     return 0
 
@@ -56,6 +65,8 @@ def _command(args: argparse.Namespace) -> str:
     parts = ["trainer reproduce navigation"]
     if args.quick:
         parts.append("--quick")
+    if args.experiments:
+        parts.append("--experiments " + " ".join(args.experiments))
     if args.seeds:
         parts.append("--seeds " + " ".join(str(s) for s in args.seeds))
     for flag, value in (

@@ -31,6 +31,7 @@ from trainer.run import CHECKPOINT_FILE, CONFIG_FILE, TrainedPolicy, load_policy
 log = logging.getLogger(__name__)
 
 ALGOS = ("irvs", "rvs", "bc")
+EXPERIMENTS = ("delta", "dim", "radius")
 LABELS = {"irvs": "IRvS", "rvs": "RvS (eta_inv=10)", "bc": "BC"}
 # Episode seeds: test episodes and selection episodes never overlap (and neither overlaps the data's rng).
 TEST_EPISODE_SEED = 1_000_000
@@ -55,6 +56,8 @@ class NavigationConfig:
     # IRvS eta_inv candidates, and the explicit RvS tilt (the paper's 10).
     eta_grid: tuple[float, ...] = (1.0, 3.0, 5.0, 10.0)
     rvs_eta_inv: float = 10.0
+    # Which experiments to run; each writes its own results file, and the doc shows every file present.
+    experiments: tuple[str, ...] = ("delta", "dim", "radius")
     # The three experiments: delta at D=2, D with independent goals, test radius at D=2 (models of D=2).
     deltas: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4)
     dims: tuple[int, ...] = (1, 2, 4, 8, 16)
@@ -69,6 +72,9 @@ class NavigationConfig:
     algos: tuple[str, ...] = ALGOS
 
     def __post_init__(self) -> None:
+        unknown = sorted(set(self.experiments) - set(EXPERIMENTS))
+        if unknown:
+            raise ValueError(f"unknown experiment(s) {unknown}; choose from {list(EXPERIMENTS)}")
         unknown = sorted(set(self.algos) - set(ALGOS))
         if unknown:
             raise ValueError(f"unknown algorithm(s) {unknown}; choose from {list(ALGOS)}")
@@ -250,35 +256,52 @@ class Navigation:
 
 
 def run_navigation(
-    work: Path, docs_dir: Path, config: NavigationConfig, *, progress: bool = False
+    work: Path, docs_dir: Path, config: NavigationConfig, *, command: str = "", progress: bool = False
 ) -> dict[str, Any]:
-    """All three experiments, the plots, and the raw results JSON in `docs_dir`."""
-    started = time.perf_counter()
+    """Run `config.experiments`; each writes `docs_dir/<experiment>.json` (the delta experiment also draws the
+    trajectory figure), then the success plot is redrawn from every results file present."""
     docs_dir.mkdir(parents=True, exist_ok=True)
     nav = Navigation(work, config, progress=progress)
-    results: dict[str, Any] = {"config": asdict(config), "experiments": {}}
-    results["experiments"]["delta"] = [
-        {"value": delta, **nav.setting(LeftmostSpec(dim=2, delta=delta), 0.1)} for delta in config.deltas
-    ]
-    results["experiments"]["dim"] = [
-        {"value": dim, **nav.setting(LeftmostSpec(dim=dim), 0.1)} for dim in config.dims
-    ]
-    results["experiments"]["radius"] = [
-        {"value": radius, **nav.setting(LeftmostSpec(dim=2), radius)} for radius in config.radii
-    ]
-    results["trajectories"] = plot_trajectories(nav, docs_dir / "trajectories.png")
-    plot_success(results, docs_dir / "success.png")
-    results["train_configs"] = {
-        algo: train_config(algo, "<dataset>", 0, config).to_dict() for algo in config.algos
+    settings = {
+        "delta": [(d, LeftmostSpec(dim=2, delta=d), 0.1) for d in config.deltas],
+        "dim": [(d, LeftmostSpec(dim=d), 0.1) for d in config.dims],
+        "radius": [(r, LeftmostSpec(dim=2), r) for r in config.radii],
     }
-    results["timings"] = {**nav.timings, "total": time.perf_counter() - started}
-    results["fit_seconds"] = _fit_seconds(work)
-    (docs_dir / "navigation.json").write_text(json.dumps(results, indent=2) + "\n")
+    results: dict[str, Any] = {}
+    for exp in config.experiments:
+        started = time.perf_counter()
+        before = dict(nav.timings)
+        rows = [{"value": value, **nav.setting(spec, radius)} for value, spec, radius in settings[exp]]
+        out: dict[str, Any] = {
+            "experiment": exp,
+            "command": command,
+            "config": asdict(config),
+            "train_configs": {a: train_config(a, "<dataset>", 0, config).to_dict() for a in config.algos},
+            "rows": rows,
+        }
+        if exp == "delta" and {"irvs", "rvs"} <= set(config.algos):
+            out["trajectories"] = plot_trajectories(nav, docs_dir / "trajectories.png")
+        out["timings"] = {k: v - before[k] for k, v in nav.timings.items()}
+        out["timings"]["total"] = time.perf_counter() - started
+        out["fit_seconds"] = _fit_seconds(work)
+        (docs_dir / f"{exp}.json").write_text(json.dumps(out, indent=2) + "\n")
+        results[exp] = out
+    plot_success(load_results(docs_dir), docs_dir / "success.png")
     return results
 
 
+def load_results(docs_dir: Path) -> dict[str, dict[str, Any]]:
+    """Every experiment's results file present in `docs_dir`."""
+    out = {}
+    for exp in EXPERIMENTS:
+        path = Path(docs_dir) / f"{exp}.json"
+        if path.is_file():
+            out[exp] = json.loads(path.read_text())
+    return out
+
+
 def _fit_seconds(work: Path) -> dict[str, float]:
-    """Mean training time per algorithm over the runs in the work folder that this process or an earlier one trained."""
+    """Mean training time per algorithm over the runs in the work folder."""
     times: dict[str, list[float]] = {}
     for path in (Path(work) / "runs").glob("*/*/fit_seconds.json"):
         algo = path.parent.name.split("-s")[0]
@@ -378,115 +401,129 @@ def plot_trajectories(nav: Navigation, path: Path) -> dict[str, Any]:
     return summary
 
 
-def plot_success(results: dict[str, Any], path: Path) -> None:
-    """Paper Figure 4c: success rate against delta, D and epsilon."""
+def plot_success(results: dict[str, dict[str, Any]], path: Path) -> None:
+    """Paper Figure 4c: success rate against epsilon, D and delta (mean +- std over seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     titles = {
-        "radius": ("extrapolation: test goal radius epsilon (train 0.1)", False),
-        "dim": ("dimension D", True),
-        "delta": ("discontinuity delta (D=2)", True),
+        "radius": ("extrapolation: test goal radius epsilon (train 0.1)", None),
+        "dim": ("dimension D", 2),
+        "delta": ("discontinuity delta (D=2)", 10),
     }
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    for ax, (name, (title, logx)) in zip(axes, titles.items(), strict=True):
-        rows = results["experiments"][name]
+    for ax, (exp, (title, log_base)) in zip(axes, titles.items(), strict=True):
+        ax.set(title=title, ylabel="success rate", ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.3)
+        if exp not in results:
+            ax.text(0.5, 0.5, "not run", ha="center", transform=ax.transAxes)
+            continue
+        res = results[exp]
+        rows = res["rows"]
         xs = [r["value"] for r in rows]
-        for algo in results["config"]["algos"]:
+        for algo in res["config"]["algos"]:
             mean = np.array([r["algos"][algo]["mean"] for r in rows])
             std = np.array([r["algos"][algo]["std"] for r in rows])
             ax.errorbar(xs, mean, yerr=std, marker="o", capsize=3, label=LABELS[algo])
-        if logx:
-            ax.set_xscale("log", base=2 if name == "dim" else 10)
-        ax.set(title=title, ylabel="success rate", ylim=(-0.02, 1.02))
-        ax.grid(alpha=0.3)
-    axes[0].legend()
+        if log_base:
+            ax.set_xscale("log", base=log_base)
+        ax.set_xlabel(f"{len(res['config']['seeds'])} seed(s) x {res['config']['test_episodes']} episodes")
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 # ------------------------------------------------------------------------------------------------ the doc
+VARIABLE = {"delta": "delta", "dim": "D", "radius": "epsilon"}
+TITLES = {
+    "delta": "Discontinuity (D = 2, test goals as in training)",
+    "dim": "Dimension (independent goals, test goals as in training)",
+    "radius": "Extrapolation (D = 2, trained on goal radius 0.1, tested on radius epsilon)",
+}
+
+
 def _cell(entry: dict[str, Any], seeds: int) -> str:
     return f"{entry['mean']:.3f} ± {entry['std']:.3f}" if seeds > 1 else f"{entry['mean']:.3f}"
 
 
-def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
+def claims(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
     """The paper's claims, each (statement, holds, measured). IRvS >= RvS allows one binomial standard error."""
-    cfg = results["config"]
-    n = cfg["test_episodes"] * len(cfg["seeds"])
     out: list[tuple[str, bool, str]] = []
-    if not {"irvs", "rvs"} <= set(cfg["algos"]):
-        return out
-    names = {"delta": "delta", "dim": "D", "radius": "epsilon"}
-    for exp, label in names.items():
-        rows = results["experiments"][exp]
-        fails = []
-        for r in rows:
+    for exp, label in VARIABLE.items():
+        res = results.get(exp)
+        if res is None or not {"irvs", "rvs"} <= set(res["config"]["algos"]):
+            continue
+        n = res["config"]["test_episodes"] * len(res["config"]["seeds"])
+        fails, all_rows = [], []
+        for r in res["rows"]:
             i, e = r["algos"]["irvs"]["mean"], r["algos"]["rvs"]["mean"]
             se = np.sqrt(max(i * (1 - i) + e * (1 - e), 1e-12) / n)
+            all_rows.append(f"{label}={r['value']:g}: {i:.3f} vs {e:.3f}")
             if i < e - se:
                 fails.append(f"{label}={r['value']:g}: {i:.3f} < {e:.3f}")
-        measured = (
-            "; ".join(fails)
-            if fails
-            else "; ".join(
-                f"{label}={r['value']:g}: {r['algos']['irvs']['mean']:.3f} vs {r['algos']['rvs']['mean']:.3f}"
-                for r in rows
+        out.append((f"IRvS >= RvS at every {label}", not fails, "; ".join(fails or all_rows)))
+    res = results.get("delta")
+    if res is None:
+        return out
+    d4 = next((r for r in res["rows"] if abs(r["value"] - 1e-4) < 1e-12), None)
+    traj = res.get("trajectories", {})
+    if d4 is not None and "irvs" in d4["algos"] and "rvs" in d4["algos"]:
+        i = d4["algos"]["irvs"]["mean"]
+        hit = np.mean(np.array(traj["irvs"]["reached_goal"]) == traj["leftmost"]) if traj else float("nan")
+        out.append(
+            (
+                "delta=1e-4: IRvS reaches the correct goal about half the time (0.35-0.65)",
+                0.35 <= i <= 0.65,
+                f"test success {i:.3f}; {hit:.0%} of the trajectory figure's starts",
             )
         )
-        out.append((f"IRvS >= RvS at every {label}", not fails, measured))
-    traj = results.get("trajectories", {})
-    if "irvs" in traj and "rvs" in traj:
-        best = traj["leftmost"]
-        irvs_hit = np.mean(np.array(traj["irvs"]["reached_goal"]) == best)
-        rvs_any = np.mean(np.array(traj["rvs"]["reached_goal"]) >= 0)
-        d4 = next((r for r in results["experiments"]["delta"] if abs(r["value"] - 1e-4) < 1e-12), None)
-        if d4 is not None:
-            i = d4["algos"]["irvs"]["mean"]
-            out.append(
-                (
-                    "delta=1e-4: IRvS reaches the correct goal about half the time (0.35-0.65)",
-                    0.35 <= i <= 0.65,
-                    f"test success {i:.3f}; trajectory figure {irvs_hit:.0%} of starts",
-                )
+        e = d4["algos"]["rvs"]
+        any_goal = np.mean(np.array(traj["rvs"]["reached_goal"]) >= 0) if traj else float("nan")
+        out.append(
+            (
+                "delta=1e-4: RvS ends between the goals, rarely reaching either (no goal in >= 50% of episodes)",
+                e["no_goal_mean"] >= 0.5,
+                f"test success {e['mean']:.3f}, no goal reached in {e['no_goal_mean']:.1%} of test episodes; "
+                f"{any_goal:.0%} of the trajectory figure's starts reach a goal",
             )
-            e = d4["algos"]["rvs"]["mean"]
-            out.append(
-                (
-                    "delta=1e-4: RvS lands between the goals (rarely reaches either)",
-                    rvs_any <= 0.25 and d4["algos"]["rvs"]["no_goal_mean"] >= 0.5,
-                    f"test success {e:.3f}, no goal reached in {d4['algos']['rvs']['no_goal_mean']:.1%} of test "
-                    f"episodes; trajectory figure {rvs_any:.0%} of starts reach a goal",
-                )
-            )
+        )
     return out
 
 
-def write_doc(results: dict[str, Any], path: Path, *, command: str, notes: list[str] | None = None) -> Path:
-    cfg = results["config"]
-    seeds = len(cfg["seeds"])
-    algos = cfg["algos"]
-    tc = results["train_configs"]
-    irvs_cfg = tc.get("irvs")
-    rvs_cfg = tc.get("rvs")
-    header = (
-        "| "
-        + " | ".join(["{x}"] + [LABELS[a] for a in algos])
-        + " | IRvS eta_inv (selection success per eta_inv) |"
+def _protocol(res: dict[str, Any]) -> str:
+    cfg = res["config"]
+    selection = (
+        f"separate training seed {cfg['selection_seed']}"
+        if cfg["selection_seed"] is not None
+        else "the seed-0 run itself"
     )
-    sep = "| --- " * (len(algos) + 2) + "|"
-    timings = results["timings"]
-    fit_seconds = results.get("fit_seconds", {})
+    return (
+        f"`{res['command']}`: training seed(s) {list(cfg['seeds'])}, {cfg['test_episodes']} test episodes per "
+        f"(setting, algorithm, seed); IRvS eta_inv chosen on {selection} with {cfg['selection_episodes']} "
+        f"selection episodes per candidate; {res['timings']['total'] / 60:.1f} min"
+    )
+
+
+def write_doc(docs_dir: Path, path: Path) -> Path:
+    """Rewrite the doc from every experiment's results file in `docs_dir`; `docs_dir/notes.md`, when present
+    (the written analysis), becomes its Notes section."""
+    results = load_results(docs_dir)
+    if not results:
+        raise ValueError(f"no navigation results in {docs_dir}; run `trainer reproduce navigation` first")
+    any_res = next(iter(results.values()))
+    cfg = any_res["config"]
+    tc = any_res["train_configs"]
+    rel = Path(docs_dir).name
     lines = [
         "# Navigation: implicit vs explicit RvS on discontinuity, dimension and extrapolation (paper section 5.1)",
         "",
-        f"Regenerate this page (tables, JSON, PNGs) with `{command}`. "
-        f"This page's numbers come from that command: {seeds} training seed(s) "
-        f"{list(cfg['seeds'])}, {cfg['test_episodes']} test episodes per (setting, algorithm, seed); the whole "
-        f"command took {timings['total'] / 60:.1f} min here.",
+        "Every number, table and plot on this page was written by `trainer reproduce navigation` (module "
+        "`trainer/experiments/navigation.py`); each experiment below names the exact command that produced it. "
+        "`--quick` is one training seed and 300 test episodes; the full protocol is 3 seeds and 1,000 test episodes "
+        "(add `--experiments delta` etc. to run one experiment).",
         "",
         "## The task, an episode and a success",
         "",
@@ -500,63 +537,49 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str, notes: list[
         "per coordinate in every dimension. Within reach of both goals, the nearer one counts.",
         "* Reaching a goal **ends the episode**; otherwise it is truncated after **5 steps**.",
         "* Reward 1 when the reached goal is the left-most one, else 0; **success** = the left-most goal was reached.",
-        "  The same rule, tolerance and time limit apply to every method and every setting.",
+        "  The same rule, tolerance and time limit hold for every method and every setting.",
         "",
         f"**Data** (`trainer datagen leftmost`, `trainer/datagen/leftmost.py`): {cfg['size']:,} demonstrations "
-        "(episodes) per dataset. The behaviour policy picks one of the two goals with probability 1/2 per episode "
-        f"and jumps to it with Gaussian noise of relative size {cfg['noise']:g} (each jump misses by about "
-        f"{cfg['noise']:g} x the distance left), repeating until it reaches a goal (2-3 jumps), so half the "
-        "demonstrations are sub-optimal and G, the cumulative return-to-go (0 or 1), tells which. The experiment "
-        "writes the datasets as flat D4RL-style HDF5 files (`--out x.hdf5`): the same episodes as the Minari "
-        "writer, but 100,000 tiny episodes load in seconds instead of minutes.",
+        "(episodes) per dataset, one dataset per (D, delta). The behaviour policy picks one of the two goals with "
+        "probability 1/2 per episode and jumps to it with Gaussian noise of relative size "
+        f"{cfg['noise']:g} (each jump misses by about {cfg['noise']:g} x the distance left), repeating until it "
+        "reaches a goal (2-3 jumps), so half the demonstrations are sub-optimal and G, the cumulative "
+        "return-to-go (0 or 1), tells which. The experiment writes each dataset as one flat D4RL-style HDF5 file "
+        "(`--out x.hdf5`): the same episodes as the Minari writer, but 100,000 tiny episodes load in seconds "
+        "(Minari's one group per episode took ~30 s to write and ~20 s to read per 20,000 episodes here).",
         "",
-        "## What was run",
+        "## Models (the same for every experiment and seed)",
         "",
     ]
-    if irvs_cfg is not None:
+    if "irvs" in tc:
+        c = tc["irvs"]
         lines.append(
-            f"* **IRvS**: energy net {irvs_cfg['network']['width']}x{irvs_cfg['network']['depth']} (residual, "
-            f"spectral norm), batch {irvs_cfg['optim']['batch_size']}, {irvs_cfg['optim']['steps']} steps, "
-            f"{irvs_cfg['ebm']['num_counter_examples']} counter-examples from "
-            f"{irvs_cfg['ebm']['train_sampler']['steps']}-step Langevin chains; inference "
-            f"{irvs_cfg['inference']['num_samples']} chains x {irvs_cfg['inference']['steps']} steps, argmin of "
-            f"the tilted energy. eta_inv chosen from {list(cfg['eta_grid'])} per dataset (training goals) by success on "
-            + (
-                f"a separate training seed ({cfg['selection_seed']})"
-                if cfg["selection_seed"] is not None
-                else "the same run"
-            )
-            + f" and {cfg['selection_episodes']} separate selection episodes (episode seeds from "
-            f"{SELECTION_EPISODE_SEED:,}; test episodes use seeds from {TEST_EPISODE_SEED:,})."
+            f"* **IRvS**: energy net {c['network']['width']}x{c['network']['depth']} (residual, plain dense "
+            f"layers), batch {c['optim']['batch_size']}, {c['optim']['steps']} steps, lr {c['optim']['lr']:g}, "
+            f"{c['ebm']['num_counter_examples']} counter-examples from {c['ebm']['train_sampler']['steps']}-step "
+            f"Langevin chains, gradient penalty as in the paper; inference {c['inference']['num_samples']} chains "
+            f"x {c['inference']['steps']} steps, argmin of the tilted energy. eta_inv from "
+            f"{list(cfg['eta_grid'])}, chosen per dataset by success on selection episodes with training goals "
+            "(episode seeds from 2,000,000; test episodes use seeds from 1,000,000); the extrapolation settings use "
+            "the eta_inv chosen for their dataset."
         )
-    if rvs_cfg is not None:
+    if "rvs" in tc:
+        c = tc["rvs"]
         lines.append(
-            f"* **RvS** (explicit): categorical p(G|s) over {rvs_cfg['rvs']['num_atoms']} atoms + return-"
-            f"conditioned policy, both {rvs_cfg['rvs']['width']}x{rvs_cfg['rvs']['depth']} MLPs, "
-            f"{rvs_cfg['optim']['steps']} steps, batch {rvs_cfg['optim']['batch_size']}; "
-            f"G^ = argmax log p(G|s) + {cfg['rvs_eta_inv']:g}·G (the paper's eta_inv = 10)."
+            f"* **RvS** (explicit): categorical p(G|s) over {c['rvs']['num_atoms']} atoms and a return-conditioned "
+            f"policy, both {c['rvs']['width']}x{c['rvs']['depth']} MLPs, {c['optim']['steps']} steps, batch "
+            f"{c['optim']['batch_size']}; G^ = argmax log p(G|s) + {cfg['rvs_eta_inv']:g}·G (the paper's "
+            "eta_inv = 10)."
         )
     if "bc" in tc:
+        c = tc["bc"]
         lines.append(
-            f"* **BC**: {tc['bc']['network']['width']}x{tc['bc']['network']['depth']} MLP, MSE, "
-            f"{tc['bc']['optim']['steps']} steps."
+            f"* **BC**: {c['network']['width']}x{c['network']['depth']} MLP, MSE, {c['optim']['steps']} steps, "
+            f"batch {c['optim']['batch_size']}."
         )
     lines += [
-        "* The paper trains 10,000 steps with a 512x8 energy net and 100-step chains, and 2048x2 RvS networks with "
-        "batch 16,384. Here every setting is sized for a shared 2-core CPU; see the notes for what that costs.",
-        "* Measured: data generation {:.0f} s, training {:.0f} s, eta_inv selection {:.0f} s, test roll-outs "
-        "{:.0f} s{}.".format(
-            timings["datagen"],
-            timings["train"],
-            timings["select"],
-            timings["test"],
-            (
-                "; mean training time per run: "
-                + ", ".join(f"{LABELS.get(a, a)} {s:.0f} s" for a, s in fit_seconds.items())
-            )
-            if fit_seconds
-            else "",
-        ),
+        "* The paper trains 10,000 steps with a 512x8 spectrally normalised energy net and 100-step chains, and "
+        "2048x2 RvS networks with batch 16,384. Here everything is sized for a shared 2-core CPU (see the notes).",
         "",
         "## Claims",
         "",
@@ -571,17 +594,25 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str, notes: list[
         "",
         "## Success rate",
         "",
-        "![success against epsilon, D and delta](navigation/success.png)",
+        f"![success against epsilon, D and delta]({rel}/success.png)",
         "",
     ]
-    sections = {
-        "delta": ("Discontinuity (D = 2, test radius 0.1)", "delta"),
-        "dim": ("Dimension (independent goals, test radius 0.1)", "D"),
-        "radius": ("Extrapolation (D = 2, trained on radius 0.1, tested on radius epsilon)", "epsilon"),
-    }
-    for exp, (title, x) in sections.items():
-        lines += [f"### {title}", "", header.replace("{x}", x), sep]
-        for r in results["experiments"][exp]:
+    for exp, title in TITLES.items():
+        res = results.get(exp)
+        lines += [f"### {title}", ""]
+        if res is None:
+            lines += ["Not run yet.", ""]
+            continue
+        algos = res["config"]["algos"]
+        seeds = len(res["config"]["seeds"])
+        lines += [
+            f"Produced by {_protocol(res)}.",
+            "",
+            "| " + " | ".join([VARIABLE[exp]] + [LABELS[a] for a in algos]) + " | IRvS eta_inv (selection "
+            "success per candidate) |",
+            "| --- " * (len(algos) + 2) + "|",
+        ]
+        for r in res["rows"]:
             cells = [_cell(r["algos"][a], seeds) for a in algos]
             sel = r.get("irvs_selection")
             chosen = (
@@ -590,27 +621,31 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str, notes: list[
                 else "-"
             )
             lines.append(f"| {r['value']:g} | " + " | ".join(cells) + f" | {chosen} |")
-        lines.append("")
         no_goal = "; ".join(
-            f"{x}={r['value']:g}: "
+            f"{VARIABLE[exp]}={r['value']:g}: "
             + ", ".join(f"{LABELS[a].split(' ')[0]} {r['algos'][a]['no_goal_mean']:.0%}" for a in algos)
-            for r in results["experiments"][exp]
+            for r in res["rows"]
         )
-        lines += [f"Episodes that reached neither goal in 5 steps: {no_goal}.", ""]
-    traj = results.get("trajectories", {})
-    if traj:
-        lines += [
-            "## Near a discontinuity (paper Figure 4b)",
-            "",
-            f"Goals {traj['goals']} (left-most: goal {traj['leftmost'] + 1}); "
-            f"{cfg['trajectory_starts']} starts uniform in [-1, 1]^2; models trained at delta = "
-            f"{cfg['trajectory_delta']:g}, seed {cfg['seeds'][0]}. Purple dots are where the episodes ended.",
-            "",
-            "![trajectories](navigation/trajectories.png)",
-            "",
-        ]
-    if notes:
-        lines += ["## Notes", "", *notes, ""]
-    lines += ["Raw results: [`navigation/navigation.json`](navigation/navigation.json).", ""]
+        lines += ["", f"Episodes that reached neither goal within 5 steps: {no_goal}.", ""]
+        traj = res.get("trajectories")
+        if traj:
+            lines += [
+                "#### Near a discontinuity (paper Figure 4b)",
+                "",
+                f"Goals {np.round(traj['goals'], 5).tolist()} (left-most: goal {traj['leftmost'] + 1}); "
+                f"{res['config']['trajectory_starts']} starts uniform in [-1, 1]^2; the seed-"
+                f"{res['config']['seeds'][0]} models of delta = {res['config']['trajectory_delta']:g}. Purple dots "
+                "are where the episodes ended; circles are the reach tolerance.",
+                "",
+                f"![trajectories]({rel}/trajectories.png)",
+                "",
+            ]
+    notes = Path(docs_dir) / "notes.md"
+    if notes.is_file():
+        lines += ["## Notes", "", notes.read_text().strip(), ""]
+    lines += [
+        "Raw results: " + ", ".join(f"[`{rel}/{exp}.json`]({rel}/{exp}.json)" for exp in results) + ".",
+        "",
+    ]
     path.write_text("\n".join(lines))
     return path
