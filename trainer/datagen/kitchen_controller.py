@@ -4,12 +4,11 @@ target is computed from the live MuJoCo state, so the script follows the object 
 damped-least-squares IK (trainer.datagen.kitchen_ik) in the env's joint-velocity action space.
 
 Tasks (D4RL's "complete" order is microwave, kettle, light switch, slide cabinet):
-    microwave      fingers straddle the vertical handle; the hand follows the door's arc about its hinge
+    microwave      fingers close round the vertical handle; the hand follows (and turns with) the door's arc
     kettle         fingers close round the handle bar (wrist turned 90 degrees); lift, carry to the back burner,
                    set down, let go
     light switch   closed fingers push the lever about its hinge
     slide cabinet  fingers straddle the vertical handle and slide it along the rail
-    hinge cabinet  fingers hook the right door's handle and follow its arc (used by the partial/mixed data)
 """
 
 from __future__ import annotations
@@ -170,8 +169,11 @@ def task_phases(task: str, rot0: np.ndarray) -> list[Phase]:
             ),
         ]
     if task == "kettle":
-        grip = rot0 @ _about_z(-np.pi / 2)
+        # Turned -90 degrees about the hand's own approach axis (right-multiplied), so the fingers close
+        # vertically round the horizontal bar; +90 would run joint 7 into its limit.
+        grip = rot0 @ rot_z(-np.pi / 2)
         handle = Frozen(lambda ik: ik.site_pos("kettle_site"))
+        # qpos 23:26 is the kettle free joint's position (OBS_ELEMENT_INDICES['kettle'][:3] in the env).
         body = Frozen(lambda ik: ik.data.qpos[23:26].copy())
         lift = np.array([0.0, 0.0, 0.1])
 
@@ -213,15 +215,7 @@ def task_phases(task: str, rot0: np.ndarray) -> list[Phase]:
             _slide_follow("slide_cabinet", 0.42, rot0, FINGER_OPEN, 0.1, 40, enough=0.1),
             _back_off(rot0, FINGER_OPEN, 0.1 * back),
         ]
-    raise ValueError(f"no script for task {task!r}; scripted tasks: {', '.join(SCRIPTED_TASKS)}")
-
-
-SCRIPTED_TASKS = COMPLETE_ORDER
-
-
-def _about_z(angle: float) -> np.ndarray:
-    """Rotation about the hand's own approach (local z) axis, applied on the right."""
-    return rot_z(angle)
+    raise ValueError(f"no script for task {task!r}; scripted tasks: {', '.join(COMPLETE_ORDER)}")
 
 
 class KitchenController:
