@@ -64,6 +64,9 @@ services:
       - tcp/router:7447
       - --name
       - ${IRVS_MODEL_NAME:-kitchen}
+      # Over Zenoh the card (environment, observation key order, reference scores) comes from the service's HTTP side.
+      - --card
+      - http://service:8000/v1/model
       - --episodes
       - "${IRVS_SIM_EPISODES:-10}"
       - --out
