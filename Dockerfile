@@ -16,12 +16,13 @@ WORKDIR /src
 # Pinned dependencies in their own layer: rebuilt only when the pins change, not on every source edit.
 COPY deploy/requirements-service.txt deploy/
 RUN pip install --no-cache-dir -r deploy/requirements-service.txt
-# Only service/ is copied, so the wheel holds the service package alone; the pins already satisfy the extra.
+# Only service/ is copied, so the wheel holds the service package alone (the pins already satisfy the extra);
+# drop the console scripts it declares for the packages left out.
 COPY pyproject.toml README.md ./
 COPY service/ service/
 RUN pip install --no-cache-dir "./[service]" \
     && pip check \
-    && rm /opt/venv/bin/trainer
+    && rm /opt/venv/bin/trainer /opt/venv/bin/irvs-sim
 
 FROM ${PYTHON_IMAGE} AS service
 LABEL org.opencontainers.image.title="irvs-service" \

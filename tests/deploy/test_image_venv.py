@@ -159,6 +159,14 @@ def test_replay_ran_the_dockerfile_installs(image_venv: ImageVenv) -> None:
     assert "pip check" in image_venv.log
 
 
+def test_every_console_script_left_in_the_image_runs(image_venv: ImageVenv) -> None:
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    left = [name for name in scripts if (image_venv.bin / name).exists()]
+    assert left == ["irvs-service"], f"scripts the image cannot run must be removed in the Dockerfile: {left}"
+    done = subprocess.run([str(image_venv.bin / "irvs-service"), "--help"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
 @pytest.mark.parametrize("module", ["torch", "mujoco", "gymnasium", "trainer", "clients"])
 def test_heavy_and_foreign_packages_are_absent(image_venv: ImageVenv, module: str) -> None:
     probe = f"import importlib.util, sys; sys.exit(importlib.util.find_spec({module!r}) is not None)"
