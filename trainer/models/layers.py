@@ -33,7 +33,11 @@ def dense(in_dim: int, out_dim: int, *, bias: bool = True, spectral_norm: bool =
 
 
 def fold_spectral_norm(module: nn.Module) -> nn.Module:
-    """Replace every spectral-norm parametrisation by its current value W / sigma (in place), for export."""
+    """Replace every spectral-norm parametrisation by its current value W / sigma (in place), for export.
+
+    Fold a model rebuilt from its state dict, never a `copy.deepcopy`: a deep copy shares the class torch
+    generates for a parametrised module, and removing the parametrisation from one breaks the other.
+    """
     for layer in module.modules():
         if isinstance(layer, nn.Linear) and parametrize.is_parametrized(layer, "weight"):
             parametrize.remove_parametrizations(layer, "weight", leave_parametrized=True)
