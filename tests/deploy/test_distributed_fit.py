@@ -109,6 +109,13 @@ def test_two_ranks_stay_equal_and_resume_in_one_process(tmp_path: Path, dataset:
     assert [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()][-1] == 9
     assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 9
 
+    # And it exports to a model the service loads, like any single-process run.
+    from service.model import load_model
+    from trainer.export import export_run
+
+    served = load_model(export_run(run, tmp_path / "ddp.onnx"))
+    assert served.card.algorithm == "irvs"
+
 
 def test_uneven_batch_split_is_refused(
     tmp_path: Path, dataset: Path, monkeypatch: pytest.MonkeyPatch
