@@ -22,6 +22,7 @@ import numpy as np
 
 from clients.errors import PolicyError
 from clients.policy import Policy
+from service.observations import flatten_observation
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,8 @@ class ControllerConfig:
     fallback: Fallback = "hold"
     # Outstanding requests allowed (requests past their deadline keep a slot until they finish).
     max_in_flight: int = 2
+    # Key order for dict observations (the model card's obs_keys); None: get_observation gives a flat vector.
+    obs_keys: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0:
@@ -129,10 +132,10 @@ class FixedRateController:
         self._last = np.zeros(self.config.act_dim, dtype=np.float32)
         self.policy.reset()
 
-    def _ask(self, obs: Any, deadline: float) -> _Answer:
+    def _ask(self, obs: np.ndarray, deadline: float) -> _Answer:
         start = time.monotonic()
         try:
-            result = self.policy.infer(np.asarray(obs, dtype=np.float32)[None], **self.infer_settings)
+            result = self.policy.infer(obs[None], **self.infer_settings)
         finally:
             finished = time.monotonic()
             with self._lock:
@@ -160,7 +163,8 @@ class FixedRateController:
         """One tick: returns True when the policy's answer was applied, False when the fallback was."""
         tick_start = time.monotonic() if tick_start is None else tick_start
         deadline = tick_start + self.config.deadline
-        obs = self.get_observation()
+        keys = list(self.config.obs_keys) if self.config.obs_keys else None
+        obs = flatten_observation(self.get_observation(), keys)
         action: np.ndarray | None = None
         with self._lock:
             free = self._in_flight < self.config.max_in_flight
@@ -172,7 +176,7 @@ class FixedRateController:
         in_time = action is not None
         if action is None:
             self.stats.misses += 1
-            action = self._last if self.config.fallback == "hold" else np.zeros_like(self._last)
+            action = self._last.copy() if self.config.fallback == "hold" else np.zeros_like(self._last)
         else:
             self.stats.applied += 1
             self._last = np.asarray(action, dtype=np.float32)

@@ -45,6 +45,29 @@ def test_the_loop_keeps_its_rate_and_applies_answers(service: RunningService) ->
     assert summary["latency_p50_ms"] < 45.0
 
 
+def test_dict_observations_are_flattened_in_the_given_key_order(service: RunningService) -> None:
+    plant = Plant()
+    seen: list[np.ndarray] = []
+
+    class Recording(HttpPolicy):
+        def infer(self, observations, **settings):
+            seen.append(np.array(observations))
+            return super().infer(observations, **settings)
+
+    def observe() -> dict:
+        x, y = plant.get_observation()
+        return {"x": np.array([x]), "y": np.array([y]), "ignored": np.zeros(3)}
+
+    with Recording(service.url) as policy:
+        config = ControllerConfig(RATE_HZ, act_dim=2, obs_keys=("y", "x"))
+        with FixedRateController(policy, observe, plant.apply_action, config, seed=0) as controller:
+            stats = controller.run(ticks=5)
+    assert stats.applied >= 4 and seen[0].shape == (1, 2)
+    # The plant starts at the origin: the second observation is the first action's step, as (y, x).
+    position = np.clip(0.05 * plant.applied[0], -1.0, 1.0).astype(np.float32)
+    np.testing.assert_array_equal(seen[1][0], position[::-1])
+
+
 @pytest.mark.parametrize("fallback", ["hold", "zero"])
 def test_a_slow_service_gets_the_fallback_and_late_answers_are_dropped(
     service: RunningService, fallback: str
