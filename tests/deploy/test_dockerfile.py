@@ -3,8 +3,10 @@ the service extra of pyproject.toml."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -119,3 +121,28 @@ def test_pins_cover_the_service_extra_and_nothing_heavy() -> None:
     for heavy in ("torch", "mujoco", "gymnasium", "minari", "h5py", "matplotlib"):
         assert heavy not in pins, f"{heavy} is pinned for the service image, which must not carry it"
     assert project["version"] in " ".join(label.args for label in stages()[-1].all("LABEL"))
+
+
+def test_sim_image_sources_suffice_for_irvs_sim() -> None:
+    """irvs-sim with the torch-free environments imports only files deploy/sim.Dockerfile copies, and neither
+    torch nor ONNX Runtime (blocked here, as they are absent from that image)."""
+    copied = [s for c in stages(SIM_DOCKERFILE)[0].all("COPY") for s in c.args.split()[:-1]]
+    probe = (
+        "import sys, json\n"
+        "for name in ('torch', 'onnxruntime', 'minari'): sys.modules[name] = None\n"
+        "import clients.sim_cli, clients.http, clients.zenoh_policy\n"
+        "from trainer.envs import make_env\n"
+        "make_env('irvs/FourGoalRoom-v0').reset(seed=0)\n"
+        "ours = [m.__file__ for n, m in list(sys.modules.items())\n"
+        "        if n.split('.')[0] in ('clients', 'service', 'trainer') and getattr(m, '__file__', None)]\n"
+        "print(json.dumps(ours))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    for file in json.loads(done.stdout.splitlines()[-1]):
+        relative = Path(file).resolve().relative_to(ROOT).as_posix()
+        assert any(relative == s or relative.startswith(s.rstrip("/") + "/") for s in copied), (
+            f"irvs-sim imports {relative}, which deploy/sim.Dockerfile does not copy"
+        )
