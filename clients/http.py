@@ -104,9 +104,7 @@ class _Attempts:
     def wait_refused(self, exc: Exception) -> float:
         wait = self.backoff()
         if time.monotonic() + wait >= self.end:
-            raise PolicyConnectionError(
-                f"cannot reach {self.config.url} ({exc}); is irvs-service running there?"
-            ) from exc
+            raise _unreachable(self.config, exc) from exc
         return wait
 
     def elapsed_ms(self) -> float:
@@ -121,6 +119,10 @@ def _result_or_raise(response: httpx.Response, attempts: _Attempts) -> ActResult
         return parse_response(body, latency_ms=attempts.elapsed_ms())
     except ValueError as exc:
         raise ServiceError(response.status_code, str(exc)) from None
+
+
+def _unreachable(config: HttpConfig, exc: Exception) -> PolicyConnectionError:
+    return PolicyConnectionError(f"cannot reach {config.url} ({exc}); is irvs-service running there?")
 
 
 def _get_json(response: httpx.Response) -> Any:
@@ -169,7 +171,10 @@ class HttpPolicy:
 
     def card(self) -> dict[str, Any]:
         """The model card (GET /v1/model) as a dict."""
-        return _get_json(self._client.get("/v1/model", timeout=self.config.timeout))
+        try:
+            return _get_json(self._client.get("/v1/model", timeout=self.config.timeout))
+        except httpx.TransportError as exc:
+            raise _unreachable(self.config, exc) from None
 
     def ready(self) -> bool:
         try:
@@ -238,7 +243,11 @@ class AsyncHttpPolicy:
         """Nothing to forget: the service is stateless per request."""
 
     async def card(self) -> dict[str, Any]:
-        return _get_json(await self._client.get("/v1/model", timeout=self.config.timeout))
+        """The model card (GET /v1/model) as a dict."""
+        try:
+            return _get_json(await self._client.get("/v1/model", timeout=self.config.timeout))
+        except httpx.TransportError as exc:
+            raise _unreachable(self.config, exc) from None
 
     async def aclose(self) -> None:
         await self._client.aclose()

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from clients.sim_cli import main
-from tests.clients.conftest import RunningService
+from tests.clients.conftest import RunningService, free_port
 
 EPISODES = 3
 
@@ -54,5 +54,7 @@ def test_errors_are_one_line_and_a_nonzero_exit(
     assert "--zenoh needs --name" in capsys.readouterr().err
     assert main(["--server", service.url, "--env", "PointMaze_UMaze-v3", "--episodes", "1", "--quiet"]) == 2
     assert "records no obs_keys" in capsys.readouterr().err
+    assert main(["--server", f"http://127.0.0.1:{free_port()}", "--quiet"]) == 1
+    assert "is irvs-service running there?" in capsys.readouterr().err
     assert main(["--server", service.url, "--env", "Pendulum-v1", "--episodes", "1", "--quiet"]) == 2
     assert "expects obs_dim 2" in capsys.readouterr().err
