@@ -12,7 +12,7 @@ import logging
 import sys
 
 # Subcommand modules, in the order `trainer --help` lists them.
-COMMANDS = ("datagen", "fit", "eval", "export", "reproduce", "quickstart")
+COMMANDS = ("datagen", "fit", "eval", "export", "reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:
