@@ -51,24 +51,38 @@ def _wheelhouse() -> Path:
     key = hashlib.sha256(
         "\n".join([PINS.read_text(), *build_requires, sysconfig.get_platform(), sys.version]).encode()
     ).hexdigest()[:16]
+    if os.environ.get("IRVS_WHEELHOUSE"):
+        return Path(os.environ["IRVS_WHEELHOUSE"])  # prepared by hand: used as it is, never filled or removed
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    folder = Path(os.environ.get("IRVS_WHEELHOUSE") or cache / "irvs" / f"wheelhouse-{key}")
-    done = folder / ".complete"
-    if not done.is_file():
-        folder.mkdir(parents=True, exist_ok=True)
-        command = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--no-deps"]
-        fetched = subprocess.run(
-            [*command, "--dest", str(folder), "-r", str(PINS), *build_requires],
-            capture_output=True,
-            text=True,
-            timeout=600,
+    folder = cache / "irvs" / f"wheelhouse-{key}"
+    if (folder / ".complete").is_file():
+        return folder
+    # Filled in a private folder and renamed into place, so concurrent test sessions never see half of one.
+    partial = folder.with_name(f"{folder.name}.partial-{os.getpid()}")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    command = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--no-deps"]
+    fetched = subprocess.run(
+        [*command, "--dest", str(partial), "-r", str(PINS), *build_requires],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if fetched.returncode != 0:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise AssertionError(
+            f"could not fill the wheelhouse {folder} (needs the package index once, or a folder of the pinned "
+            f"wheels and the build backend in $IRVS_WHEELHOUSE): {fetched.stderr[-2000:]}"
         )
-        if fetched.returncode != 0:
-            raise AssertionError(
-                f"could not fill the wheelhouse {folder} (needs the package index once, or a copy of it in "
-                f"$IRVS_WHEELHOUSE): {fetched.stderr[-2000:]}"
-            )
-        done.write_text("\n".join(build_requires) + "\n")
+    (partial / ".complete").write_text("\n".join(build_requires) + "\n")
+    try:
+        partial.rename(folder)
+    except OSError:  # another session finished first (or a stale incomplete folder is in the way)
+        if not (folder / ".complete").is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            partial.rename(folder)
+        else:
+            shutil.rmtree(partial, ignore_errors=True)
     return folder
 
 
