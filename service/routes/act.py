@@ -29,8 +29,10 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     tags=["inference"],
     summary="Actions for a batch of raw observations (tilted Langevin sampling for energy models)",
 )
-async def act(request: ActRequest, runtime: RuntimeDep) -> ActResponse:
-    return await runtime.act(request)
+async def act(request: ActRequest, runtime: RuntimeDep) -> Response:
+    answer = await runtime.act(request)
+    # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
+    return Response(answer.model_dump_json(), media_type="application/json")
 
 
 @router.get("/v1/model", tags=["model"], summary="The served model's card")

@@ -11,11 +11,12 @@ from service.errors import Unauthorized
 from service.runtime import Runtime
 
 
-def get_runtime(request: Request) -> Runtime:
+# Async dependencies: FastAPI would run plain `def` ones in a thread pool, two thread hops per request.
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
-def require_api_key(request: Request) -> None:
+async def require_api_key(request: Request) -> None:
     """With an API key configured, refuse requests without `Authorization: Bearer KEY` (401)."""
     key = request.app.state.settings.api_key
     if key is None:
