@@ -21,6 +21,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of data, training and rollouts")
     parser.add_argument("--steps", type=int, help="gradient steps (default: the experiment's 2000)")
     parser.add_argument("--rollouts", type=int, default=200, help="rollouts per setting (default 200)")
+    parser.add_argument("--width", type=int, help="energy-net width (default: the experiment's 128)")
+    parser.add_argument("--depth", type=int, help="energy-net depth, even (default: the experiment's)")
     parser.add_argument("--quick", action="store_true", help="a 2-minute smoke run: 300 steps, 50 rollouts")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
@@ -30,6 +32,10 @@ def run(args: argparse.Namespace) -> int:
     from trainer.experiments.didactic import DidacticConfig, run_didactic, write_doc
 
     config = DidacticConfig(seed=args.seed, rollouts=50 if args.quick else args.rollouts)
+    if args.width is not None:
+        config.train.network.width = args.width
+    if args.depth is not None:
+        config.train.network.depth = args.depth
     if args.steps is not None:
         config.train.optim.steps = args.steps
     elif args.quick:
@@ -46,8 +52,9 @@ def _command(args: argparse.Namespace) -> str:
         parts.append("--quick")
     if args.seed:
         parts.append(f"--seed {args.seed}")
-    if args.steps is not None:
-        parts.append(f"--steps {args.steps}")
+    for flag in ("steps", "width", "depth"):
+        if getattr(args, flag) is not None:
+            parts.append(f"--{flag} {getattr(args, flag)}")
     if args.rollouts != 200 and not args.quick:
         parts.append(f"--rollouts {args.rollouts}")
     return " ".join(parts)

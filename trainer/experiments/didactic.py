@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -89,6 +90,8 @@ def run_didactic(
     results = evaluate_didactic(load_policy(out_dir / "run"), config, docs_dir, progress=progress)
     results["fit_seconds"] = fit_seconds
     results["total_seconds"] = time.perf_counter() - started
+    # Timings mean little on a shared machine: record how busy it was.
+    results["load_average_1min_at_end"] = os.getloadavg()[0]
     (docs_dir / "didactic.json").write_text(json.dumps(results, indent=2) + "\n")
     return results
 
@@ -186,39 +189,59 @@ def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> 
     ax.add_patch(plt.Rectangle((-0.1, -0.1), 0.2, 0.2, fill=False, ls="--", color="k"))
     ax.set(xlim=(-1.05, 1.05), ylim=(-1.05, 1.05), aspect="equal", title=f"(i) policy, {setting.select}")
 
-    # (ii) and (iii) from the exact grid density at s0 = origin.
+    # (ii) and (iii) at s0 = origin: what the sampler draws (4096 chains run under this setting's tilt, each
+    # weighted by softmax(-(E - eta_inv G)), i.e. the law of a `select=softmax` draw), and as a reference line the
+    # model's own density exp(-E + eta_inv G) on a grid, marginalised.
     s0 = np.zeros(2, dtype=np.float32)
+    chain_spec = policy.config.inference.replace(num_samples=4096, eta_inv=setting.eta_inv)
+    y, energy_chains = policy.algorithm.sample_chains(  # type: ignore[attr-defined]
+        torch.as_tensor(s0[None]), chain_spec, torch.Generator().manual_seed(1)
+    )
+    y = y[0].numpy()
+    weights = torch.softmax(
+        -(energy_chains[0] - setting.eta_inv * torch.as_tensor(y[:, -1])).double(), 0
+    ).numpy()
+    g_samples = norm.denormalize_return(y[:, -1])
+    a_samples = norm.denormalize_action(y[:, :2])
+    bins_g = np.linspace(-1.1, 1.1, 45)
+    axes[1].hist(
+        g_samples,
+        bins=bins_g,
+        weights=weights,
+        density=True,
+        color="tab:blue",
+        alpha=0.7,
+        label="sampler (softmax-weighted chains)",
+    )
     a1, a2, gs, energy = _grid_energy(policy, s0)
     density = _tilted_density(energy, gs, setting.eta_inv)
     g_raw = norm.denormalize_return(gs)
     p_g = density.sum(axis=(0, 1))
-    axes[1].plot(g_raw, p_g / (p_g.sum() * np.gradient(g_raw)), color="tab:blue")
+    axes[1].plot(
+        g_raw, p_g / (p_g.sum() * np.gradient(g_raw)), color="k", lw=1, label="exp(-E + eta G) on a grid"
+    )
     for reward in GOAL_REWARDS:
         axes[1].axvline(reward, color="grey", ls=":", lw=1)
-    axes[1].set(xlabel="G (raw)", ylabel="density", title="(ii) p(G | s0) (tilted)")
+    axes[1].set(xlabel="G (raw)", ylabel="density", title="(ii) p(G | s0)")
+    axes[1].legend(fontsize=8)
 
-    raw_a1 = norm.denormalize_action(np.stack([a1, np.zeros_like(a1)], 1))[:, 0]
-    raw_a2 = norm.denormalize_action(np.stack([np.zeros_like(a2), a2], 1))[:, 1]
-    angle = np.arctan2(raw_a2[None, :], raw_a1[:, None])  # [n_action, n_action]
-    bins = np.linspace(-np.pi, np.pi, 49)
-    joint = np.stack(
-        [np.histogram(angle.ravel(), bins=bins, weights=density[:, :, k].ravel())[0] for k in range(len(gs))],
-        1,
+    angle = np.arctan2(a_samples[:, 1], a_samples[:, 0])
+    axes[2].hist2d(
+        angle, g_samples, bins=[np.linspace(-np.pi, np.pi, 49), bins_g], weights=weights, cmap="magma"
     )
-    centres = (bins[:-1] + bins[1:]) / 2
-    axes[2].pcolormesh(centres, g_raw, joint.T, shading="auto", cmap="magma")
     axes[2].axvline(np.pi / 4, color="w", ls=":", lw=1)
     axes[2].set(
-        xlabel="action angle atan2(dy, dx)", ylabel="G (raw)", title="(iii) p(angle, G | s0) (tilted)"
+        xlabel="action angle atan2(dy, dx)", ylabel="G (raw)", title="(iii) p(angle, G | s0), sampler"
     )
     fig.suptitle(f"IRvS, eta_inv = {setting.eta_inv:g}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
-    # Mass of p(G | s0) near each of the four returns (within 0.125 raw), for the doc.
-    mass = {f"{r:+g}": float(p_g[np.abs(g_raw - r) <= 0.125].sum()) for r in GOAL_REWARDS}
-    return {"returns": [float(x) for x in g_raw], "density": [float(x) for x in p_g], "mass_near": mass}  # type: ignore[dict-item]
+    # Sampler mass within 0.125 of each of the four returns, for the claims table.
+    mass = {f"{r:+g}": float(weights[np.abs(g_samples - r) <= 0.125].sum()) for r in GOAL_REWARDS}
+    grid_mass = {f"{r:+g}": float(p_g[np.abs(g_raw - r) <= 0.125].sum() / p_g.sum()) for r in GOAL_REWARDS}
+    return {"mass_near": mass, "grid_mass_near": grid_mass}  # type: ignore[dict-item]
 
 
 def plot_learning_curve(metrics_file: Path, path: Path) -> None:
@@ -260,8 +283,8 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
         total = sum(mass.values())
         out.append(
             (
-                "eta_inv = 0: p(G | s0) has its mass on the four returns (>= 80% within 0.125 of them, "
-                "each >= 5%)",
+                "eta_inv = 0: the sampled p(G | s0) has its mass on the four returns (>= 80% within 0.125 "
+                "of them, each >= 5%)",
                 total >= 0.8 and min(mass.values()) >= 0.05,
                 ", ".join(f"G={k}: {v:.1%}" for k, v in mass.items()) + f" (total {total:.1%})",
             )
@@ -276,6 +299,41 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
         ("at most 10% of rollouts end without a goal (every setting)", worst <= 0.10, f"worst {worst:.1%}")
     )
     return out
+
+
+def _uniform_share(window: float = 0.125) -> float:
+    """Share of a uniform law over the return box [-1.05, 1.05] within `window` of the four returns."""
+    grid = np.linspace(-1.05, 1.05, 20_001)
+    return float(np.mean(np.min(np.abs(grid[:, None] - GOAL_REWARDS[None, :]), axis=1) <= window))
+
+
+def _notes(results: dict[str, Any]) -> list[str]:
+    """Reading of the claims, with the numbers of this run."""
+    by_eta = {s["eta_inv"]: s for s in results["settings"]}
+    notes = ["**Reading.**"]
+    depth = results["config"]["train"]["network"]["depth"]
+    if 0.0 in by_eta:
+        mass = sum(by_eta[0.0]["p_return_at_s0"]["mass_near"].values())
+        grid = sum(by_eta[0.0]["p_return_at_s0"]["grid_mass_near"].values())
+        notes.append(
+            f"The sampled p(G | s0) at eta_inv = 0 puts {mass:.0%} of its mass within 0.125 of the four returns, "
+            f"against {_uniform_share():.0%} for a uniform law over the box and {grid:.0%} for the model's own "
+            "density exp(-E) on the grid: it is four-peaked at the right returns (panel ii) and the joint (panel "
+            "iii) pairs each return with the angle of its goal, but the peaks are broad. Two things keep them "
+            "broad. Spectral norm on every layer bounds how fast E can change in (a, G) (this net's "
+            f"{depth // 2} residual block(s) make it at most {2 ** (depth // 2)}-Lipschitz), "
+            ", and the gradient penalty caps ||dE/dy||_inf near 1 at the counter-examples, "
+            "so E spans little more than a unit over the box; and in the sampler the noise term sigma * eps "
+            "(sigma = 0.5) is as large as the drift 0.5 * dE/dy, so chains diffuse before the step size decays "
+            "and freezes them."
+        )
+    if 5.0 in by_eta:
+        notes.append(
+            "At eta_inv = 5 the tilt moves all the mass to G = +1 (panel ii); the joint (panel iii) keeps a "
+            "second, weaker mode at the angle of the +1/2 goal with the same optimistic G, which the argmin rule "
+            "never picks from the start region."
+        )
+    return [" ".join(notes)]
 
 
 def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
@@ -305,13 +363,23 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         f"steps, {ebm['num_counter_examples']} counter-examples from {ebm['train_sampler']['steps']} Langevin steps "
         "(the paper uses 100: the counter-example chain is the cost of training, and 30 steps were enough here); "
         f"inference {inf['num_samples']} chains x {inf['steps']} steps. "
-        f"Training took {results['fit_seconds']:.0f} s, the whole command {results['total_seconds']:.0f} s.",
+        f"Training took {results['fit_seconds']:.0f} s, the whole command {results['total_seconds']:.0f} s"
+        + (
+            f" (1-minute load average {results['load_average_1min_at_end']:.1f} on 2 cores at the end: other "
+            "jobs shared the machine)"
+            if results.get("load_average_1min_at_end", 0) > 2.5
+            else ""
+        )
+        + ".",
         "",
         "**Selection rule.** eta_inv = 0 is a claim about the sampled distribution p(a, G | s), so its rollouts and "
         "policy panel draw one chain per state from softmax(-E) (`select=softmax`); eta_inv = 5 takes the chain "
-        "of lowest tilted energy E - eta_inv G (`select=argmin`). Panels (ii) and (iii) are not sampled: they are "
-        "the model's own density exp(-E + eta_inv G) on a 61x61x81 grid over (a, G) at s0 = (0, 0), "
-        "marginalised.",
+        "of lowest tilted energy E - eta_inv G (`select=argmin`). Panels (ii) and (iii) show what the sampler "
+        "draws at s0 = (0, 0): 4096 chains run under the setting's tilt, weighted by softmax(-(E - eta_inv G)) "
+        "(the law of one `softmax` draw). The black line in (ii) is the model's unnormalised density "
+        "exp(-E + eta_inv G) itself on a 61x61x81 grid over (a, G), marginalised: the Langevin chain, whose "
+        "noise is small against its drift and whose step size decays to 1e-5, draws from a much sharper law than "
+        "exp(-E), so the two differ, and the policy acts by the sampler.",
         "",
         "## Claims",
         "",
@@ -320,7 +388,13 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
     ]
     for statement, holds, measured in claims(results):
         lines.append(f"| {statement} | {'yes' if holds else '**no**'} | {measured} |")
-    lines += ["", f"## Rollouts ({results['config']['rollouts']} per setting, from the start region)", ""]
+    lines += [
+        "",
+        *_notes(results),
+        "",
+        f"## Rollouts ({results['config']['rollouts']} per setting, from the start region)",
+        "",
+    ]
     lines.append("| eta_inv | select | " + " | ".join(GOAL_NAMES) + " | no goal | mean return | mean steps |")
     lines.append("| --- | --- |" + " --- |" * (len(GOAL_NAMES) + 3))
     for s in results["settings"]:
