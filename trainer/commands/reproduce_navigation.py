@@ -20,13 +20,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help="one seed (eta_inv chosen on separate episodes of it), 300 test episodes, fewer steps: ~10 min",
+        help="one seed (eta_inv chosen on separate episodes of it) and 300 test episodes; same training as the "
+        "full protocol (~10 CPU-minutes)",
     )
     parser.add_argument(
         "--experiments",
         nargs="+",
         choices=("delta", "dim", "radius"),
         help="experiments to run (default all); the doc keeps the others' latest results",
+    )
+    parser.add_argument("--deltas", type=float, nargs="+", help="delta values (default 1e-1 1e-2 1e-3 1e-4)")
+    parser.add_argument("--dims", type=int, nargs="+", help="dimensions (default 1 2 4 8 16)")
+    parser.add_argument(
+        "--radii", type=float, nargs="+", help="test goal radii (default 0.1 0.2 0.4 0.7 1.0)"
     )
     parser.add_argument("--seeds", type=int, nargs="+", help="training seeds (default 0 1 2; --quick: 0)")
     parser.add_argument("--episodes", type=int, help="test episodes per run (default 1000; --quick: 300)")
@@ -45,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
     changes: dict = {}
     if args.experiments:
         changes["experiments"] = tuple(args.experiments)
-    if args.seeds:
-        changes["seeds"] = tuple(args.seeds)
+    for name in ("deltas", "dims", "radii", "seeds"):
+        if getattr(args, name):
+            changes[name] = tuple(getattr(args, name))
     if args.episodes is not None:
         changes["test_episodes"] = args.episodes
     if args.irvs_steps is not None:
@@ -63,12 +70,15 @@ def run(args: argparse.Namespace) -> int:
 
 def _command(args: argparse.Namespace) -> str:
     parts = ["trainer reproduce navigation"]
+    if args.work != Path("runs/navigation"):
+        parts.append(f"--work {args.work}")
     if args.quick:
         parts.append("--quick")
     if args.experiments:
         parts.append("--experiments " + " ".join(args.experiments))
-    if args.seeds:
-        parts.append("--seeds " + " ".join(str(s) for s in args.seeds))
+    for name in ("deltas", "dims", "radii", "seeds"):
+        if getattr(args, name):
+            parts.append(f"--{name} " + " ".join(f"{v:g}" for v in getattr(args, name)))
     for flag, value in (
         ("--episodes", args.episodes),
         ("--irvs-steps", args.irvs_steps),
