@@ -5,14 +5,13 @@ trips against the batching-on server. The in-process sampler time of one request
     python -m bench.http --json bench/results/http.json
 
 The default model is the `cpu` preset's size (256x2 energy net, 50 steps, 32 chains), untrained: speed does not
-depend on the weights. Clients run in this process (asyncio + httpx for HTTP, threads for Zenoh), on the same
+depend on the weights. Clients run in this process (threads with httpx's sync client for HTTP, threads for Zenoh), on the same
 machine as the server, so they share its cores.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import signal
@@ -79,28 +78,39 @@ def summarise(latencies: list[float], elapsed: float, sampler_ms: list[float]) -
     }
 
 
-async def http_load(url: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
+def http_load(url: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
+    """`concurrency` threads, each sending its next request when the last is answered, over one keep-alive pool.
+    (Threads with httpx's sync client: its per-request cost here is a fraction of the async client's.)"""
     latencies: list[float] = []
     sampler_ms: list[float] = []
-    remaining = total
+    lock = threading.Lock()
+    remaining = [total]
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as client:
+    with httpx.Client(base_url=url, timeout=120, limits=limits) as client:
 
-        async def worker() -> None:
-            nonlocal remaining
-            while remaining > 0:
-                remaining -= 1
+        def worker() -> None:
+            while True:
+                with lock:
+                    if remaining[0] <= 0:
+                        return
+                    remaining[0] -= 1
                 start = time.perf_counter()
-                resp = await client.post("/act", json=body)
-                latencies.append(time.perf_counter() - start)
+                resp = client.post("/act", json=body)
+                latency = time.perf_counter() - start
                 if resp.status_code != 200:
                     raise RuntimeError(f"/act answered {resp.status_code}: {resp.text}")
-                sampler_ms.append(resp.json()["timing"]["sampler_ms"])
+                with lock:
+                    latencies.append(latency)
+                    sampler_ms.append(resp.json()["timing"]["sampler_ms"])
 
-        for _ in range(2):  # warm the connections
-            await client.post("/act", json=body)
+        for _ in range(2):  # warm the connection
+            client.post("/act", json=body)
+        threads = [threading.Thread(target=worker) for _ in range(concurrency)]
         start = time.perf_counter()
-        await asyncio.gather(*(worker() for _ in range(concurrency)))
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
         elapsed = time.perf_counter() - start
     return summarise(latencies, elapsed, sampler_ms)
 
@@ -188,8 +198,21 @@ def main(argv: list[str] | None = None) -> int:
         sampler.sample(obs, seed=i)
         times.append(time.perf_counter() - start)
     in_process_ms = float(np.median(times) * 1000)
+    # What merging can gain at most: the sampler's cost per row alone vs in a 64-row call (the batching ceiling).
+    merged = np.repeat(obs, 64, axis=0)
+    sampler.sample(merged, seed=0)
+    merged_times = []
+    for i in range(3):
+        start = time.perf_counter()
+        sampler.sample(merged, seed=i)
+        merged_times.append(time.perf_counter() - start)
+    merged_row_ms = float(np.median(merged_times) * 1000 / 64)
     del sampler
-    print(f"in-process sampler, one request: median {in_process_ms:.2f} ms", flush=True)
+    print(
+        f"in-process sampler, one request: median {in_process_ms:.2f} ms; per row in a 64-row call "
+        f"{merged_row_ms:.2f} ms (merging can gain at most {in_process_ms / merged_row_ms:.2f}x)",
+        flush=True,
+    )
 
     results: list[dict] = []
     zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -202,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for c in levels:
                 total = max(args.requests, 4 * c)
-                stats = asyncio.run(http_load(server.url, body, c, total))
+                stats = http_load(server.url, body, c, total)
                 results.append({"transport": "http", "batching": mode, "concurrency": c, **stats})
                 print(f"http batching {mode} c={c}: {stats['requests_per_s']:.1f} req/s, p50 "
                       f"{stats['p50_ms']:.2f} ms, p99 {stats['p99_ms']:.2f} ms", flush=True)  # fmt: skip
@@ -259,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
             },
             "server_threads": args.threads,
             "in_process_sampler_ms": in_process_ms,
+            "in_process_row_ms_in_64_row_call": merged_row_ms,
+            "merge_gain_ceiling": in_process_ms / merged_row_ms,
             "machine": machine() | {"load_avg": os.getloadavg()},
             "results": results,
             "targets": targets,

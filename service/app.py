@@ -3,6 +3,7 @@ the lifespan and kept on `app.state`, and torn down there (stop intake, answer w
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import time
@@ -53,7 +54,7 @@ def create_app(settings: ServiceSettings, model: ServedModel | None = None) -> F
             # Order matters: no new Zenoh requests, answer everything queued (HTTP and Zenoh), then close Zenoh.
             if channel is not None:
                 channel.stop_intake()
-            drained = runtime.stop()
+            drained = await asyncio.to_thread(runtime.stop)
             if channel is not None:
                 channel.close()
             logger.info("stopped %s (%s)", runtime.name, "drained" if drained else "drain timed out")
