@@ -55,8 +55,8 @@ def torch_eager_sampler(net, spec, has_return: bool):
     return run
 
 
-def best_time(fn, repeats: int) -> float:
-    fn()  # warm-up: buffers, kernels, allocator
+def best_time(fn, repeats: int, warmup=None) -> float:
+    (warmup or fn)()  # warm-up: buffers, kernels, allocator
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     spec = sampler.default_spec.replace(steps=args.steps)
     net = fold_spectral_norm(policy.algorithm.net)
     eager = torch_eager_sampler(net, spec, has_return=True)
+    eager_short = torch_eager_sampler(net, spec.replace(steps=2), has_return=True)
     flops_chain_step = sampler.flops_per_chain_step()
     assert flops_chain_step is not None
 
@@ -109,8 +110,17 @@ def main(argv: list[str] | None = None) -> int:
         obs_t = torch.from_numpy(obs)
         init = torch.rand(batch, chains, sampler.y_dim) * 2.1 - 1.05
         gen = torch.Generator().manual_seed(0)
-        t_torch = best_time(lambda obs_t=obs_t, init=init, gen=gen: eager(obs_t, init, gen), args.repeats)
-        t_service = best_time(lambda obs=obs, case=case: sampler.sample(obs, case, seed=0), args.repeats)
+        short = case.replace(steps=2)  # warm-up on the same shapes, without paying a full chain
+        t_torch = best_time(
+            lambda obs_t=obs_t, init=init, gen=gen: eager(obs_t, init, gen),
+            args.repeats,
+            warmup=lambda obs_t=obs_t, init=init, gen=gen: eager_short(obs_t, init, gen),
+        )
+        t_service = best_time(
+            lambda obs=obs, case=case: sampler.sample(obs, case, seed=0),
+            args.repeats,
+            warmup=lambda obs=obs, short=short: sampler.sample(obs, short, seed=0),
+        )
         result = {
             "size": size, "states": batch, "chains": chains, "steps": args.steps,
             "torch_eager_s": t_torch, "service_s": t_service,
