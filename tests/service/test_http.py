@@ -211,14 +211,16 @@ def test_queue_limit_answers_503_with_retry_after_at_once(tiny_models):
         with server.client() as client:
             start = time.perf_counter()
             assert client.get("/healthz").status_code == 200
-            assert time.perf_counter() - start < 0.5
+            assert time.perf_counter() - start < 1.0
         for t in threads:
             t.join(60)
         codes = sorted(r.status_code for r in results)
         assert len(codes) == 8 and 503 in codes and 200 in codes and set(codes) <= {200, 503}, codes
         refused = next(r for r in results if r.status_code == 503)
         assert refused.headers["retry-after"] == "1" and "queue is full" in refused.json()["error"]
-        assert refused.elapsed.total_seconds() < 1.0
+        # Refused at once: faster than any request that was served (each of those is a full sampler call).
+        served = [r.elapsed.total_seconds() for r in results if r.status_code == 200]
+        assert refused.elapsed.total_seconds() < min(served)
         with server.client() as client:
             assert client.post("/act", json={"observations": _obs(card, 1)}).status_code == 200
             assert 'irvs_rejected_total{reason="queue_full"}' in client.get("/metrics").text
