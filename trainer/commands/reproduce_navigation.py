@@ -38,6 +38,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episodes", type=int, help="test episodes per run (default 1000; --quick: 300)")
     parser.add_argument("--irvs-steps", type=int, help="IRvS gradient steps")
     parser.add_argument("--explicit-steps", type=int, help="RvS and BC gradient steps")
+    parser.add_argument(
+        "--doc-only",
+        action="store_true",
+        help="run nothing: rewrite the doc from the results files already in --docs",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
@@ -62,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
         changes["explicit_steps"] = args.explicit_steps
     config = dataclasses.replace(config, **changes)
     docs_dir = args.docs / "navigation"
+    if args.doc_only:
+        print(f"wrote {write_doc(docs_dir, args.docs / 'navigation.md')}")
+        return 0
     run_navigation(args.work, docs_dir, config, command=_command(args), progress=not args.quiet)
     doc = write_doc(docs_dir, args.docs / "navigation.md")
     print(f"wrote {doc}")

@@ -131,6 +131,9 @@ class Navigation:
         self.work = Path(work)
         self.config = config
         self.progress = progress
+        # One thread: the roll-outs run outside any Trainer (which sets its own), and on a shared small CPU a
+        # second spinning thread costs more than it gains for these matrix sizes.
+        torch.set_num_threads(1)
         self.timings: dict[str, float] = {"datagen": 0.0, "train": 0.0, "select": 0.0, "test": 0.0}
         self._policies: dict[tuple[str, str, int], TrainedPolicy] = {}
         self._etas: dict[str, dict[str, Any]] = {}
@@ -199,9 +202,9 @@ class Navigation:
         (ties: the smaller eta_inv). The extrapolation settings reuse it: the test radius is not known in training."""
         if spec.dataset_id() in self._etas:
             return self._etas[spec.dataset_id()]
-        start = time.perf_counter()
         seed = self.config.selection_seed if self.config.selection_seed is not None else self.config.seeds[0]
         policy = self.policy(spec, "irvs", seed)
+        start = time.perf_counter()
         scores = {
             eta: self.success(
                 policy,
@@ -477,7 +480,9 @@ def claims(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
             (
                 "delta=1e-4: IRvS reaches the correct goal about half the time (0.35-0.65)",
                 0.35 <= i <= 0.65,
-                f"test success {i:.3f}; {hit:.0%} of the trajectory figure's starts",
+                f"test success {i:.3f}; of the episodes that reached a goal, "
+                f"{i / max(1e-9, 1 - d4['algos']['irvs']['no_goal_mean']):.0%} reached the left-most one; "
+                f"{hit:.0%} of the trajectory figure's starts",
             )
         )
         e = d4["algos"]["rvs"]
@@ -503,7 +508,12 @@ def _protocol(res: dict[str, Any]) -> str:
     return (
         f"`{res['command']}`: training seed(s) {list(cfg['seeds'])}, {cfg['test_episodes']} test episodes per "
         f"(setting, algorithm, seed); IRvS eta_inv chosen on {selection} with {cfg['selection_episodes']} "
-        f"selection episodes per candidate; {res['timings']['total'] / 60:.1f} min"
+        f"selection episodes per candidate; {res['timings']['total'] / 60:.1f} min wall time here"
+        + (
+            f", {res['timings']['train'] / 60:.1f} of them training"
+            if res["timings"]["train"]
+            else " (evaluation only: the trained runs were reused from an earlier run with the same configs)"
+        )
     )
 
 
