@@ -56,7 +56,7 @@ class DidacticConfig:
         default_factory=lambda: TrainConfig(
             algo="irvs",
             data=DataConfig(return_definition="cumulative"),
-            network=NetworkConfig(width=128, depth=2),
+            network=NetworkConfig(width=128, depth=4),
             optim=OptimConfig(batch_size=256, steps=2000, lr=1e-3),
             ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=30)),
             inference=SamplerSpec(steps=50, num_samples=32),
@@ -91,7 +91,7 @@ def run_didactic(
     results["fit_seconds"] = fit_seconds
     results["total_seconds"] = time.perf_counter() - started
     # Timings mean little on a shared machine: record how busy it was.
-    results["load_average_1min_at_end"] = os.getloadavg()[0]
+    results["load_average_at_end"] = list(os.getloadavg())
     (docs_dir / "didactic.json").write_text(json.dumps(results, indent=2) + "\n")
     return results
 
@@ -301,6 +301,19 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     return out
 
 
+# Earlier runs of this experiment with other settings, kept as a record (each line names its command).
+TRIED = [
+    "- `trainer reproduce didactic --depth 2` (a 128x2 net, one residual block, otherwise the same): eta_inv = 0 "
+    "reached the goals 31.5% / 17.5% / 20.0% / 31.0% (+1, +1/2, -1/4, -1; all inside 25% +- 8%), eta_inv = 5 "
+    "reached +1 in 100%, no rollout stalled; but the sampled p(G | s0) put only 72% of its mass within 0.125 of the "
+    "four returns (a uniform law: 40%). Doubling the depth (two residual blocks, so E may be 4- instead of "
+    "2-Lipschitz under spectral norm) sharpened the return peaks to the figures above, which is why depth 4 is the "
+    "default.",
+    "- A 1,500-step 128x2 run with the grid density exp(-E) in panel (ii) instead of the sampler's law: the grid "
+    "density of G at s0 was almost flat (0.45 to 0.49), which is what led to plotting what the sampler draws.",
+]
+
+
 def _uniform_share(window: float = 0.125) -> float:
     """Share of a uniform law over the return box [-1.05, 1.05] within `window` of the four returns."""
     grid = np.linspace(-1.05, 1.05, 20_001)
@@ -318,15 +331,32 @@ def _notes(results: dict[str, Any]) -> list[str]:
         notes.append(
             f"The sampled p(G | s0) at eta_inv = 0 puts {mass:.0%} of its mass within 0.125 of the four returns, "
             f"against {_uniform_share():.0%} for a uniform law over the box and {grid:.0%} for the model's own "
-            "density exp(-E) on the grid: it is four-peaked at the right returns (panel ii) and the joint (panel "
-            "iii) pairs each return with the angle of its goal, but the peaks are broad. Two things keep them "
-            "broad. Spectral norm on every layer bounds how fast E can change in (a, G) (this net's "
-            f"{depth // 2} residual block(s) make it at most {2 ** (depth // 2)}-Lipschitz), "
-            ", and the gradient penalty caps ||dE/dy||_inf near 1 at the counter-examples, "
-            "so E spans little more than a unit over the box; and in the sampler the noise term sigma * eps "
-            "(sigma = 0.5) is as large as the drift 0.5 * dE/dy, so chains diffuse before the step size decays "
-            "and freezes them."
+            "density exp(-E) on the grid, and the joint (panel iii) pairs each return with the angle of its goal."
         )
+        if mass < 0.8:
+            notes.append(
+                "The peaks are broad. Spectral norm on every layer bounds how fast E can change in (a, G) (this "
+                f"net's {depth // 2} residual block(s) make it at most {2 ** (depth // 2)}-Lipschitz), and the "
+                "gradient penalty caps ||dE/dy||_inf near 1 at the counter-examples; in the sampler the noise "
+                "sigma * eps (sigma = 0.5) is as large as the drift 0.5 * dE/dy, so chains diffuse before the step "
+                "size decays and freezes them."
+            )
+        notes.append(
+            "The exact grid density exp(-E) is much flatter than what the sampler draws: spectral norm keeps E "
+            "within about a unit over the box, and the chain, whose step size decays to 1e-5, concentrates on the "
+            "modes of E rather than sampling exp(-E) itself."
+        )
+    if 0.0 in by_eta:
+        fr = by_eta[0.0]["goal_fractions"]
+        outside = [f"{name} at {fr[name]:.1%}" for name in GOAL_NAMES if abs(fr[name] - 0.25) > 0.08]
+        if outside:
+            se = float(np.sqrt(0.25 * 0.75 / results["config"]["rollouts"]))
+            notes.append(
+                f"At eta_inv = 0 {', '.join(outside)} fall outside 25% +- 8% (one binomial standard error is "
+                f"{se:.1%} with {results['config']['rollouts']} rollouts). The policy re-draws a chain at every "
+                "step, so a goal's share is set by the first few draws near the start region, where the four "
+                "modes' weights under softmax(-E) are unequal by a few points; nothing holds a drawn goal fixed."
+            )
     if 5.0 in by_eta:
         notes.append(
             "At eta_inv = 5 the tilt moves all the mass to G = +1 (panel ii); the joint (panel iii) keeps a "
@@ -365,9 +395,11 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         f"inference {inf['num_samples']} chains x {inf['steps']} steps. "
         f"Training took {results['fit_seconds']:.0f} s, the whole command {results['total_seconds']:.0f} s"
         + (
-            f" (1-minute load average {results['load_average_1min_at_end']:.1f} on 2 cores at the end: other "
-            "jobs shared the machine)"
-            if results.get("load_average_1min_at_end", 0) > 2.5
+            " (load average {:.1f} / {:.1f} / {:.1f} over 1 / 5 / 15 minutes at the end, on 2 cores{})".format(
+                *results["load_average_at_end"],
+                ": other jobs shared the machine" if max(results["load_average_at_end"]) > 2.5 else "",
+            )
+            if "load_average_at_end" in results
             else ""
         )
         + ".",
@@ -414,6 +446,7 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
             "",
         ]
     lines += ["Training curves:", "", "![learning curve](didactic/didactic_learning_curve.png)", ""]
+    lines += ["## What else was tried", "", *TRIED, ""]
     lines += ["Raw results: [`didactic/didactic.json`](didactic/didactic.json).", ""]
     path.write_text("\n".join(lines))
     return path
