@@ -266,6 +266,33 @@ def _table(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _best_lines(results: dict[str, Any]) -> list[str]:
+    """One line per dataset naming the algorithm with the highest mean return over seeds."""
+    out, irvs_best = [], []
+    for name in results["datasets"]:
+        means = {}
+        for algo in results["config"]["algos"]:
+            rows = [
+                r["mean_return"]
+                for r in results["runs"].values()
+                if r["dataset"] == name and r["algo"] == algo
+            ]
+            if rows:
+                means[algo] = float(np.mean(rows))
+        if means:
+            best = max(means, key=lambda a: means[a])
+            ranked = ", ".join(f"{a} {means[a]:.2f}" for a in sorted(means, key=lambda a: -means[a]))
+            out.append(f"- {name}: best {best} ({ranked})")
+            if best == "irvs":
+                irvs_best.append(name)
+    verdict = (
+        f"IRvS is best on {', '.join(irvs_best)}"
+        if irvs_best
+        else "IRvS is best on none of them at this size, unlike in the paper's full-size runs"
+    )
+    return [f"Ranking by mean return over seeds ({verdict}):", "", *out]
+
+
 def best_kitchen_run(results: dict[str, Any]) -> str | None:
     """The key (dataset/algo/seed) of the kitchen run with the highest mean return (ties: the first listed)."""
     kitchen = {k: r for k, r in results["runs"].items() if r["dataset"].startswith("kitchen")}
@@ -279,7 +306,8 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
     lines = [
         "# Robotic results: PointMaze and FrankaKitchen datasets made here",
         "",
-        f"Regenerate with `{command}` (results also in `RUN/results.json`). Machine: {results['machine']}.",
+        f"Regenerate with `{command}` (raw results: `runs/robotic/results.json`). Machine: "
+        f"{results['machine']}.",
         "Every number below comes from that command's run; CPU seconds are process time of the single-threaded",
         "run (the box's 2 cores were shared with other work, so wall time was longer).",
         "",
@@ -320,6 +348,8 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         "",
         *_table(results),
         "",
+        *_best_lines(results),
+        "",
         "Configuration of every run (the CPU size; `--preset paper` of `trainer fit` is the paper's):",
         "",
         f"- network {train['network']['width']}×{train['network']['depth']} (spectral norm "
@@ -340,7 +370,8 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
             "## kitchen.onnx",
             "",
             f"The best kitchen run above is `{best}` (mean return {row['mean_return']:.2f} tasks over "
-            f"{results['config']['eval_episodes']} episodes). It is exported, served and driven with:",
+            f"{results['config']['eval_episodes']} episodes; picked on those same episodes, so the figure is "
+            "optimistic). It is exported, served and driven with:",
             "",
             "```bash",
             f"trainer export runs/robotic/runs/{best} -o models/kitchen.onnx --check",
