@@ -68,3 +68,14 @@ def test_datasets_load_back_with_spaces_scores_and_returns(tmp_path) -> None:
     # The complete episode ends when the fourth task is done; mixed never finishes all four.
     assert complete.episodes[0].total_reward == 4.0 and complete.episodes[0].terminated
     assert 0.0 < mixed.episodes[0].total_reward < 4.0
+
+
+def test_partial_dataset_loads_back(tmp_path) -> None:
+    data = load_offline_dataset(
+        str(generate_kitchen(str(tmp_path / "p"), variant="partial", episodes=1, seed=2, progress=False))
+    )
+    assert data.dataset_id == "irvs/kitchen/partial-v0"
+    assert (data.obs_dim, data.act_dim) == (81, 9)
+    plan = task_plan("partial", np.random.default_rng(2))
+    # An episode stops when its script (and, for fewer than four tasks, the reaching that follows) is over.
+    assert 0.0 <= data.episodes[0].total_reward <= len(plan)

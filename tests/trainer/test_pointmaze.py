@@ -98,3 +98,21 @@ def test_mixed_dataset_loads_back_with_spaces_scores_and_a_return_mix(tmp_path) 
     wandering = returns[[b == "wander" for b in behaviours]]
     assert len(goal_directed) and len(wandering)
     assert wandering.mean() < 0.5 * goal_directed.mean()
+
+
+@pytest.mark.parametrize("variant", ["expert", "noisy"])
+def test_goal_directed_datasets_beat_the_random_reference(tmp_path, variant: str) -> None:
+    path = generate_pointmaze(
+        str(tmp_path / variant),
+        maze="umaze",
+        variant=variant,
+        episodes=3,
+        seed=0,
+        ref_episodes=3,
+        progress=False,
+    )
+    data = load_offline_dataset(str(path))
+    assert data.dataset_id == f"irvs/pointmaze/umaze-{variant}-v0"
+    assert (data.obs_dim, data.act_dim) == (8, 2)
+    returns = np.array([e.total_reward for e in data.episodes])
+    assert returns.mean() > data.ref_min_score
