@@ -3,7 +3,6 @@ HDF5 files. Nothing is downloaded: a dataset that is not on disk is an error tha
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from dataclasses import dataclass, field
@@ -272,17 +271,18 @@ def _checked_episode(
     return episode
 
 
-def describe(dataset: OfflineDataset) -> str:
+def summarize(dataset: OfflineDataset) -> dict[str, Any]:
+    """Size, dimensions, return spread and reference scores of a dataset, for logs and result files."""
     returns = np.array([e.total_reward for e in dataset.episodes])
-    return json.dumps(
-        {
-            "dataset": dataset.dataset_id,
-            "episodes": len(dataset.episodes),
-            "transitions": dataset.num_transitions,
-            "obs_dim": dataset.obs_dim,
-            "act_dim": dataset.act_dim,
-            "return_mean": float(returns.mean()),
-            "return_min": float(returns.min()),
-            "return_max": float(returns.max()),
-        }
-    )
+    return {
+        "dataset": dataset.dataset_id,
+        "episodes": len(dataset.episodes),
+        "transitions": dataset.num_transitions,
+        "obs_dim": dataset.obs_dim,
+        "act_dim": dataset.act_dim,
+        "return_mean": float(returns.mean()),
+        "return_min": float(returns.min()),
+        "return_max": float(returns.max()),
+        "ref_min_score": dataset.ref_min_score,
+        "ref_max_score": dataset.ref_max_score,
+    }

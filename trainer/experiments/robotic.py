@@ -140,21 +140,11 @@ def generate(spec: DatasetSpec, root: Path, *, progress: bool = True) -> tuple[P
 
 
 def dataset_summary(path: Path) -> dict[str, Any]:
-    from trainer.data.loaders import load_offline_dataset
+    from trainer.data.loaders import load_offline_dataset, summarize
 
-    data = load_offline_dataset(str(path))
-    returns = np.array([e.total_reward for e in data.episodes])
-    return {
-        "episodes": len(data.episodes),
-        "transitions": data.num_transitions,
-        "obs_dim": data.obs_dim,
-        "act_dim": data.act_dim,
-        "return_mean": float(returns.mean()),
-        "return_min": float(returns.min()),
-        "return_max": float(returns.max()),
-        "ref_min_score": data.ref_min_score,
-        "ref_max_score": data.ref_max_score,
-    }
+    summary = summarize(load_offline_dataset(str(path)))
+    summary.pop("dataset")
+    return summary
 
 
 # ------------------------------------------------------------------------------------------------- runs
