@@ -70,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
     if args.doc_only:
         print(f"wrote {write_doc(docs_dir, args.docs / 'navigation.md')}")
         return 0
-    run_navigation(args.work, docs_dir, config, command=_command(args), progress=not args.quiet)
+    # --quick results live beside the full protocol's (navigation/quick/), and the doc shows both.
+    out_dir = docs_dir / "quick" if args.quick else docs_dir
+    run_navigation(args.work, out_dir, config, command=_command(args), progress=not args.quiet)
     doc = write_doc(docs_dir, args.docs / "navigation.md")
     print(f"wrote {doc}")
     return 0

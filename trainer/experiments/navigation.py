@@ -517,6 +517,55 @@ def _protocol(res: dict[str, Any]) -> str:
     )
 
 
+def _tables(results: dict[str, dict[str, Any]], rel: str, heading: str) -> list[str]:
+    """One table per experiment (with its command), the no-goal line and the trajectory figure."""
+    lines: list[str] = []
+    for exp, title in TITLES.items():
+        res = results.get(exp)
+        lines += [f"{heading} {title}", ""]
+        if res is None:
+            lines += ["Not run yet.", ""]
+            continue
+        algos = res["config"]["algos"]
+        seeds = len(res["config"]["seeds"])
+        lines += [
+            f"Produced by {_protocol(res)}.",
+            "",
+            "| " + " | ".join([VARIABLE[exp]] + [LABELS[a] for a in algos]) + " | IRvS eta_inv (selection "
+            "success per candidate) |",
+            "| --- " * (len(algos) + 2) + "|",
+        ]
+        for r in res["rows"]:
+            cells = [_cell(r["algos"][a], seeds) for a in algos]
+            sel = r.get("irvs_selection")
+            chosen = (
+                f"{sel['eta_inv']:g} (" + ", ".join(f"{k}: {v:.2f}" for k, v in sel["scores"].items()) + ")"
+                if sel
+                else "-"
+            )
+            lines.append(f"| {r['value']:g} | " + " | ".join(cells) + f" | {chosen} |")
+        no_goal = "; ".join(
+            f"{VARIABLE[exp]}={r['value']:g}: "
+            + ", ".join(f"{LABELS[a].split(' ')[0]} {r['algos'][a]['no_goal_mean']:.0%}" for a in algos)
+            for r in res["rows"]
+        )
+        lines += ["", f"Episodes that reached neither goal within 5 steps: {no_goal}.", ""]
+        traj = res.get("trajectories")
+        if traj:
+            lines += [
+                "#### Near a discontinuity (paper Figure 4b)",
+                "",
+                f"Goals {np.round(traj['goals'], 5).tolist()} (left-most: goal {traj['leftmost'] + 1}); "
+                f"{res['config']['trajectory_starts']} starts uniform in [-1, 1]^2; the seed-"
+                f"{res['config']['seeds'][0]} models of delta = {res['config']['trajectory_delta']:g}. Purple dots "
+                "are where the episodes ended; circles are the reach tolerance.",
+                "",
+                f"![trajectories]({rel}/trajectories.png)",
+                "",
+            ]
+    return lines
+
+
 def write_doc(docs_dir: Path, path: Path) -> Path:
     """Rewrite the doc from every experiment's results file in `docs_dir`; `docs_dir/notes.md`, when present
     (the written analysis), becomes its Notes section."""
@@ -556,7 +605,8 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
         "reaches a goal (2-3 jumps), so half the demonstrations are sub-optimal and G, the cumulative "
         "return-to-go (0 or 1), tells which. The experiment writes each dataset as one flat D4RL-style HDF5 file "
         "(`--out x.hdf5`): the same episodes as the Minari writer, but 100,000 tiny episodes load in seconds "
-        "(Minari's one group per episode took ~30 s to write and ~20 s to read per 20,000 episodes here).",
+        "(Minari's one group per episode took 32 s to write and 22 s to read back for 20,000 episodes in a "
+        "timing probe here: `generate_leftmost` into a folder, then `load_offline_dataset`, on the shared box).",
         "",
         "## Models (the same for every experiment and seed)",
         "",
@@ -607,49 +657,19 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
         f"![success against epsilon, D and delta]({rel}/success.png)",
         "",
     ]
-    for exp, title in TITLES.items():
-        res = results.get(exp)
-        lines += [f"### {title}", ""]
-        if res is None:
-            lines += ["Not run yet.", ""]
-            continue
-        algos = res["config"]["algos"]
-        seeds = len(res["config"]["seeds"])
+    lines += _tables(results, rel, "###")
+    quick = load_results(Path(docs_dir) / "quick")
+    if quick:
         lines += [
-            f"Produced by {_protocol(res)}.",
+            "## The --quick variant",
             "",
-            "| " + " | ".join([VARIABLE[exp]] + [LABELS[a] for a in algos]) + " | IRvS eta_inv (selection "
-            "success per candidate) |",
-            "| --- " * (len(algos) + 2) + "|",
+            "The same models' seed-0 runs with the quick protocol (one seed, 300 test episodes, eta_inv chosen on "
+            "separate episodes of the same run):",
+            "",
+            f"![quick: success against epsilon, D and delta]({rel}/quick/success.png)",
+            "",
         ]
-        for r in res["rows"]:
-            cells = [_cell(r["algos"][a], seeds) for a in algos]
-            sel = r.get("irvs_selection")
-            chosen = (
-                f"{sel['eta_inv']:g} (" + ", ".join(f"{k}: {v:.2f}" for k, v in sel["scores"].items()) + ")"
-                if sel
-                else "-"
-            )
-            lines.append(f"| {r['value']:g} | " + " | ".join(cells) + f" | {chosen} |")
-        no_goal = "; ".join(
-            f"{VARIABLE[exp]}={r['value']:g}: "
-            + ", ".join(f"{LABELS[a].split(' ')[0]} {r['algos'][a]['no_goal_mean']:.0%}" for a in algos)
-            for r in res["rows"]
-        )
-        lines += ["", f"Episodes that reached neither goal within 5 steps: {no_goal}.", ""]
-        traj = res.get("trajectories")
-        if traj:
-            lines += [
-                "#### Near a discontinuity (paper Figure 4b)",
-                "",
-                f"Goals {np.round(traj['goals'], 5).tolist()} (left-most: goal {traj['leftmost'] + 1}); "
-                f"{res['config']['trajectory_starts']} starts uniform in [-1, 1]^2; the seed-"
-                f"{res['config']['seeds'][0]} models of delta = {res['config']['trajectory_delta']:g}. Purple dots "
-                "are where the episodes ended; circles are the reach tolerance.",
-                "",
-                f"![trajectories]({rel}/trajectories.png)",
-                "",
-            ]
+        lines += _tables(quick, f"{rel}/quick", "###")
     notes = Path(docs_dir) / "notes.md"
     if notes.is_file():
         lines += ["## Notes", "", notes.read_text().strip(), ""]
