@@ -25,6 +25,7 @@ from service.sampler_spec import SamplerSpec
 from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, TrainConfig
 from trainer.envs.four_goal_room import GOAL_REWARDS, GOALS
 from trainer.evaluate import evaluate
+from trainer.experiments.report import claims_table
 from trainer.fit import fit
 from trainer.run import TrainedPolicy, load_policy
 
@@ -415,11 +416,8 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         "",
         "## Claims",
         "",
-        "| claim | holds | measured |",
-        "| --- | --- | --- |",
+        *claims_table(claims(results)),
     ]
-    for statement, holds, measured in claims(results):
-        lines.append(f"| {statement} | {'yes' if holds else '**no**'} | {measured} |")
     lines += [
         "",
         *_notes(results),

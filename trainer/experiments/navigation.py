@@ -25,6 +25,7 @@ from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, Rv
 from trainer.datagen.leftmost import DEFAULT_NOISE, LeftmostSpec, generate_leftmost
 from trainer.envs import LEFTMOST_GOAL, make_env
 from trainer.evaluate import act_raw, evaluate, policy_spec
+from trainer.experiments.report import claims_table
 from trainer.fit import fit
 from trainer.run import CHECKPOINT_FILE, CONFIG_FILE, TrainedPolicy, load_policy
 
@@ -643,11 +644,8 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
         "",
         "## Claims",
         "",
-        "| paper claim | holds here | measured |",
-        "| --- | --- | --- |",
+        *claims_table(claims(results), ("paper claim", "holds here", "measured")),
     ]
-    for statement, holds, measured in claims(results):
-        lines.append(f"| {statement} | {'yes' if holds else '**no**'} | {measured} |")
     lines += [
         "",
         "IRvS >= RvS is read with one binomial standard error of slack.",
