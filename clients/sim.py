@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from clients.policy import Policy
+from service.normalization import normalized_score
 from service.observations import flatten_dict_keys, flatten_observation
 
 log = logging.getLogger(__name__)
@@ -84,13 +85,6 @@ def is_success(info: dict[str, Any]) -> bool:
     if "tasks_to_complete" in info:
         return len(info["tasks_to_complete"]) == 0
     return False
-
-
-def normalized_score(total_return: float, card: dict[str, Any]) -> float | None:
-    low, high = card.get("ref_min_score"), card.get("ref_max_score")
-    if low is None or high is None or high == low:
-        return None
-    return 100.0 * (total_return - low) / (high - low)
 
 
 def _jsonable(value: Any) -> Any:
@@ -221,7 +215,9 @@ def run_episodes(
         success_rate=float(np.mean([r.success for r in results])),
         mean_return=float(returns.mean()),
         std_return=float(returns.std()),
-        normalized_score=normalized_score(float(returns.mean()), card),
+        normalized_score=normalized_score(
+            float(returns.mean()), card.get("ref_min_score"), card.get("ref_max_score")
+        ),
         mean_steps=float(np.mean([r.steps for r in results])),
         latency_p50_ms=p50,
         latency_p99_ms=p99,

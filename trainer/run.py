@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from service.normalization import Normalization
+from service.normalization import Normalization, normalized_score
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig
 from trainer.data.loaders import OfflineDataset
@@ -63,13 +63,7 @@ class DatasetInfo:
         )
 
     def normalized_score(self, total_return: float) -> float | None:
-        if (
-            self.ref_min_score is None
-            or self.ref_max_score is None
-            or self.ref_max_score == self.ref_min_score
-        ):
-            return None
-        return 100.0 * (total_return - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
+        return normalized_score(total_return, self.ref_min_score, self.ref_max_score)
 
 
 @dataclass
@@ -103,7 +97,3 @@ def load_policy(run_dir: Path | str) -> TrainedPolicy:
     algorithm.load_state_dict(checkpoint["model"])
     algorithm.eval()
     return TrainedPolicy(config, algorithm, normalization, dataset, int(checkpoint["step"]), run_dir)
-
-
-def dataset_info_dict(info: DatasetInfo) -> dict[str, Any]:
-    return asdict(info)

@@ -65,15 +65,6 @@ class OfflineDataset:
     def num_transitions(self) -> int:
         return sum(len(e) for e in self.episodes)
 
-    def normalized_score(self, total_return: float) -> float | None:
-        if (
-            self.ref_min_score is None
-            or self.ref_max_score is None
-            or self.ref_max_score == self.ref_min_score
-        ):
-            return None
-        return 100.0 * (total_return - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
-
 
 class DatasetError(ValueError):
     """A dataset is missing or malformed; the message says which and what to do."""

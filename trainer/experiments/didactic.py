@@ -343,8 +343,8 @@ def _notes(results: dict[str, Any]) -> list[str]:
                 "size decays and freezes them."
             )
         notes.append(
-            "The exact grid density exp(-E) is much flatter than what the sampler draws: spectral norm keeps E "
-            "within about a unit over the box, and the chain, whose step size decays to 1e-5, concentrates on the "
+            "The exact grid density exp(-E) is much flatter than what the sampler draws: spectral norm bounds how "
+            "fast E can change over the box, and the chain, whose step size decays to 1e-5, concentrates on the "
             "modes of E rather than sampling exp(-E) itself."
         )
     if 0.0 in by_eta:
@@ -392,7 +392,7 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         f"{net['width']}x{net['depth']} (residual, spectral norm), batch {opt['batch_size']}, "
         f"{opt['steps']} gradient steps (the paper's count for this example), lr {opt['lr']} decayed x0.99 every 100 "
         f"steps, {ebm['num_counter_examples']} counter-examples from {ebm['train_sampler']['steps']} Langevin steps "
-        "(the paper uses 100: the counter-example chain is the cost of training, and 30 steps were enough here); "
+        "(the paper uses 100; the counter-example chain is the cost of training, and 30 steps fit the time budget); "
         f"inference {inf['num_samples']} chains x {inf['steps']} steps. "
         f"Training took {results['fit_seconds']:.0f} s, the whole command {results['total_seconds']:.0f} s"
         + (

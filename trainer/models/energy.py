@@ -72,9 +72,3 @@ class EnergyNet(nn.Module):
     def forward(self, obs: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw obs [B, obs_dim], y [B, N, y_dim] -> (energy [B, N], dE/dy [B, N, y_dim])."""
         return self.energy_and_grad(self.encode_obs(obs), y)
-
-    @staticmethod
-    def flops_per_chain_step(width: int, depth: int, y_dim: int) -> float:
-        """Forward plus input-backward of one chain for one Langevin step (multiply-adds count 2)."""
-        dense_flops = 2 * width * width * depth + 2 * width * (y_dim + 1)
-        return 2.0 * dense_flops
