@@ -4,7 +4,8 @@ on the same weights, beside the machine's fp32 GEMM roofline measured in the sam
     python -m bench.sampler --threads 2 --json bench/results/sampler.json
 
 Each size B x N (states x chains) runs the full K-step tilted Langevin chain and the selection; the time is the
-best of --repeats (the machine is shared, the minimum is the least disturbed run). FLOPs count the forward and
+best of --repeats rounds in which torch and the service take turns (the machine is shared: the minimum is the
+least disturbed run, and taking turns puts a drift in load on both). FLOPs count the forward and
 input-backward of the energy net for every chain and step (4 * width^2 * depth per chain-step plus the small
 projections), as `Sampler.flops_per_chain_step`.
 """
@@ -55,14 +56,18 @@ def torch_eager_sampler(net, spec, has_return: bool):
     return run
 
 
-def best_time(fn, repeats: int, warmup=None) -> float:
-    (warmup or fn)()  # warm-up: buffers, kernels, allocator
-    times = []
+def best_times(fns: dict, repeats: int, warmups: dict) -> dict[str, float]:
+    """Best time of each function over `repeats` rounds, the functions taking turns within a round, so a drift in
+    the machine's load falls on all of them alike."""
+    for name in fns:
+        warmups[name]()  # buffers, kernels, allocator
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,16 +116,18 @@ def main(argv: list[str] | None = None) -> int:
         init = torch.rand(batch, chains, sampler.y_dim) * 2.1 - 1.05
         gen = torch.Generator().manual_seed(0)
         short = case.replace(steps=2)  # warm-up on the same shapes, without paying a full chain
-        t_torch = best_time(
-            lambda obs_t=obs_t, init=init, gen=gen: eager(obs_t, init, gen),
+        best = best_times(
+            {
+                "torch": lambda obs_t=obs_t, init=init, gen=gen: eager(obs_t, init, gen),
+                "service": lambda obs=obs, case=case: sampler.sample(obs, case, seed=0),
+            },
             args.repeats,
-            warmup=lambda obs_t=obs_t, init=init, gen=gen: eager_short(obs_t, init, gen),
+            {
+                "torch": lambda obs_t=obs_t, init=init, gen=gen: eager_short(obs_t, init, gen),
+                "service": lambda obs=obs, short=short: sampler.sample(obs, short, seed=0),
+            },
         )
-        t_service = best_time(
-            lambda obs=obs, case=case: sampler.sample(obs, case, seed=0),
-            args.repeats,
-            warmup=lambda obs=obs, short=short: sampler.sample(obs, short, seed=0),
-        )
+        t_torch, t_service = best["torch"], best["service"]
         result = {
             "size": size, "states": batch, "chains": chains, "steps": args.steps,
             "torch_eager_s": t_torch, "service_s": t_service,

@@ -17,6 +17,7 @@ The graph contract, per algorithm (B and N are dynamic; every tensor is float32)
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,10 +45,16 @@ class ModelContractError(ValueError):
 class ServedModel:
     path: Path
     card: ModelCard
+    # Runs a whole batch in one call, on `threads` intra-op threads.
     session: ort.InferenceSession
     # Name -> shape, None for dynamic dimensions.
     inputs: dict[str, tuple]
     outputs: dict[str, tuple]
+    # Threads the model may use: ORT's intra-op threads, or the sampler's tile workers.
+    threads: int = 1
+    # A one-thread session of the same graph for energy models when threads > 1: the sampler splits a large
+    # [B, N] block into row tiles and runs them concurrently on it, one tile per core (see service.sampler).
+    tile_session: ort.InferenceSession | None = None
 
 
 def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
@@ -80,9 +87,12 @@ def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
         raise ModelContractError(
             f"model file {path} does not exist; export one with `trainer export RUN -o {path}`"
         )
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     data = path.read_bytes()
     proto = _parse(path, data)
     card = read_card(proto, path)
+    threads = threads if threads is not None else available_cores()
     session = _open_session(path, data, threads)
     inputs = {arg.name: _shape(arg.shape) for arg in session.get_inputs()}
     outputs = {arg.name: _shape(arg.shape) for arg in session.get_outputs()}
@@ -90,8 +100,28 @@ def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
     want_in, want_out = expected_signature(card)
     _check_signature(path, "input", inputs, want_in, card)
     _check_signature(path, "output", outputs, want_out, card)
-    log.info("loaded %s model %s (obs_dim %d, act_dim %d)", card.algorithm, path, card.obs_dim, card.act_dim)
-    return ServedModel(path=path, card=card, session=session, inputs=inputs, outputs=outputs)
+    tile_session = _open_session(path, data, 1) if card.is_energy_model and threads > 1 else None
+    log.info(
+        "loaded %s model %s (obs_dim %d, act_dim %d, %d threads)",
+        card.algorithm, path, card.obs_dim, card.act_dim, threads,
+    )  # fmt: skip
+    return ServedModel(
+        path=path,
+        card=card,
+        session=session,
+        inputs=inputs,
+        outputs=outputs,
+        threads=threads,
+        tile_session=tile_session,
+    )
+
+
+def available_cores() -> int:
+    """CPUs this process may run on (its affinity mask, which containers and taskset narrow)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def read_card(proto: onnx.ModelProto, path: Path | str = "model") -> ModelCard:
@@ -135,11 +165,10 @@ def _parse(path: Path, data: bytes) -> onnx.ModelProto:
     return proto
 
 
-def _open_session(path: Path, data: bytes, threads: int | None) -> ort.InferenceSession:
+def _open_session(path: Path, data: bytes, threads: int) -> ort.InferenceSession:
     options = ort.SessionOptions()
-    if threads is not None:
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
     try:
         return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # ORT raises its own exception types for invalid graphs
@@ -198,6 +227,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "ModelContractError",
     "ServedModel",
+    "available_cores",
     "expected_signature",
     "load_model",
     "read_card",

@@ -10,14 +10,24 @@ Randomness is drawn per *segment* (one request's rows) from that request's own g
 (initial chains, then one noise block per step, then the softmax draw), so the same seed gives the same action
 whether the request was served alone or merged with others.
 
+Large blocks are tiled: with more than one thread, a block of at least `MIN_TILED_ROWS` chain rows is cut into
+tiles of about `TILE_ROWS` rows (whole states, or chain ranges of one state) that one-thread sessions evaluate
+concurrently, one per core. A tile's activations stay in that core's cache through the layers, and the cores never
+wait on each other inside a GEMM: on the paper's 512x8 net, 2 cores, 64x64 runs about 1.18x and 16x64 1.06x
+faster than one call on a two-thread session. Small blocks (a single robot's request) stay one multi-threaded
+call, which is faster there. Tiles change where the arithmetic runs, not the arithmetic: a test holds the results
+equal to one call's.
+
 Explicit models (bc, rvs, rvs-target) take their forward path: one call, no chains.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +41,33 @@ logger = logging.getLogger(__name__)
 
 # Buffer sets kept per (B, N) shape; batch shapes repeat, so a handful covers steady traffic.
 _MAX_CACHED_SHAPES = 8
+# Chain rows per tile: ~256 rows keep a 512-wide net's activations in a core's L2 (measured best of 128-1024).
+TILE_ROWS = 256
+# Smaller blocks run as one multi-threaded call: at 1x64 that is 1.25x faster than two 32-row tiles, and from
+# 256 to 512 rows the two are even (measured on the paper's 512x8 net, 2 cores).
+MIN_TILED_ROWS = 1024
+
+Tile = tuple[slice, slice]  # (states, chains) of the [B, N] block
+
+
+def plan_tiles(batch: int, chains: int, workers: int, target: int = TILE_ROWS) -> list[Tile]:
+    """Cut a [batch, chains] block into tiles of about `target` rows, at least `workers` of them when the block
+    allows; each tile is whole states or a chain range of one state, so its arrays are contiguous views."""
+    if batch == 1 or chains >= 2 * target:
+        # Chain ranges within each state.
+        parts = max(round(chains / target), 1)
+        if batch * parts < workers:
+            parts = min(chains, math.ceil(workers / batch))
+        edges = np.linspace(0, chains, parts + 1).round().astype(int)
+        return [
+            (slice(b, b + 1), slice(int(c0), int(c1)))
+            for b in range(batch)
+            for c0, c1 in zip(edges[:-1], edges[1:], strict=True)
+        ]
+    # Groups of whole states, as even as the state count allows.
+    count = min(batch, max(workers, round(batch * chains / target)))
+    edges = np.linspace(0, batch, count + 1).round().astype(int)
+    return [(slice(int(b0), int(b1)), slice(0, chains)) for b0, b1 in zip(edges[:-1], edges[1:], strict=True)]
 
 
 @dataclass
@@ -57,6 +94,11 @@ def segment_for(rows: int, eta_inv: float, seed: int | None) -> Segment:
     return Segment(rows=rows, eta_inv=float(eta_inv), rng=np.random.default_rng(seed))
 
 
+def _run_all(run, bindings: list[ort.IOBinding]) -> None:
+    for binding in bindings:
+        run(binding)
+
+
 class _Buffers:
     """Preallocated arrays for one (B, N) shape, bound once to the session's inputs and outputs."""
 
@@ -68,6 +110,7 @@ class _Buffers:
         obs_dim: int,
         act_dim: int,
         has_return: bool,
+        tiles: tuple[ort.InferenceSession, list[Tile]] | None = None,
     ) -> None:
         shape = (batch, chains)
         dim = act_dim + int(has_return)
@@ -88,17 +131,31 @@ class _Buffers:
             self.tilt = np.zeros((batch, 1, 1), dtype=np.float32)
             inputs["ret"] = self.ret
             outputs["grad_ret"] = self.grad_ret
-        self.binding = session.io_binding()
         # OrtValues over the numpy memory: ORT reads and writes these arrays in place (no copies per step).
-        self._values = []
-        for name, arr in inputs.items():
-            value = ort.OrtValue.ortvalue_from_numpy(arr)
-            self._values.append(value)
-            self.binding.bind_ortvalue_input(name, value)
-        for name, arr in outputs.items():
-            value = ort.OrtValue.ortvalue_from_numpy(arr)
-            self._values.append(value)
-            self.binding.bind_ortvalue_output(name, value)
+        self._values: list[ort.OrtValue] = []
+        self.binding = self._bind(session, inputs, outputs)
+        # One binding per tile, over views of the same arrays (obs rows of the tile's states).
+        self.tile_bindings: list[ort.IOBinding] = []
+        if tiles is not None:
+            tile_session, plan = tiles
+            for states, chain_range in plan:
+                view = {name: arr[states, chain_range] for name, arr in inputs.items() if name != "obs"}
+                view["obs"] = self.obs[states]
+                out = {name: arr[states, chain_range] for name, arr in outputs.items()}
+                self.tile_bindings.append(self._bind(tile_session, view, out))
+
+    def _bind(
+        self, session: ort.InferenceSession, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]
+    ) -> ort.IOBinding:
+        binding = session.io_binding()
+        for bind, arrays in ((binding.bind_ortvalue_input, inputs), (binding.bind_ortvalue_output, outputs)):
+            for name, arr in arrays.items():
+                # A view must be contiguous for ORT to address it in place.
+                assert arr.flags.c_contiguous, name
+                value = ort.OrtValue.ortvalue_from_numpy(arr)
+                self._values.append(value)
+                bind(name, value)
+        return binding
 
 
 class Sampler:
@@ -119,6 +176,9 @@ class Sampler:
         self._action_low = np.asarray(self.card.action_low, dtype=np.float32)
         self._action_high = np.asarray(self.card.action_high, dtype=np.float32)
         self._explicit_inputs = set(model.inputs)
+        # Tile workers (started on the first tiled block): one per thread the model may use.
+        self._workers = model.threads if model.tile_session is not None else 1
+        self._pool: ThreadPoolExecutor | None = None
 
     @property
     def default_spec(self) -> SamplerSpec:
@@ -191,8 +251,12 @@ class Sampler:
         key = (batch, chains)
         buf = self._buffers.get(key)
         if buf is None:
+            tiles = None
+            if self._workers > 1 and batch * chains >= MIN_TILED_ROWS:
+                assert self.model.tile_session is not None
+                tiles = (self.model.tile_session, plan_tiles(batch, chains, self._workers))
             buf = _Buffers(
-                self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return
+                self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles
             )
             self._buffers[key] = buf
             if len(self._buffers) > _MAX_CACHED_SHAPES:
@@ -268,10 +332,9 @@ class Sampler:
                 # d/dG of -eta_inv * G: the tilt sits on the return coordinate only.
                 buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
 
-        session, binding = self.model.session, buf.binding
         sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
         for k, alpha in enumerate(sizes):
-            session.run_with_iobinding(binding)
+            self._evaluate(buf)
             if noise is not None:
                 eps = noise[k]
             else:
@@ -308,8 +371,24 @@ class Sampler:
                     low,
                     high,
                 )
-        session.run_with_iobinding(binding)
+        self._evaluate(buf)
         return self._select(buf, segments, bounds, spec.select)
+
+    def _evaluate(self, buf: _Buffers) -> None:
+        """Energy and gradients of every chain, into the buffers: one call, or the tiles concurrently."""
+        if not buf.tile_bindings:
+            self.model.session.run_with_iobinding(buf.binding)
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self._workers - 1, thread_name_prefix="irvs-tile")
+        run = self.model.tile_session.run_with_iobinding  # type: ignore[union-attr]
+        # Tiles dealt round-robin to the workers; the calling thread takes the first share itself (one hand-off
+        # fewer per step, which matters at small blocks). ORT releases the GIL while it runs.
+        shares = [buf.tile_bindings[i :: self._workers] for i in range(self._workers)]
+        pending = [self._pool.submit(_run_all, run, share) for share in shares[1:] if share]
+        _run_all(run, shares[0])
+        for future in pending:
+            future.result()  # re-raises a tile's error
 
     @staticmethod
     def _step(
