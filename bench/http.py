@@ -1,17 +1,19 @@
-"""HTTP and Zenoh benchmark: `irvs-service` as its own process, one-row /act requests at concurrency 1, 8 and 64,
-with dynamic batching on (--max-batch 64 --max-delay-ms 2) and off (--max-batch 1); then Zenoh query round
-trips against the batching-on server. The in-process sampler time of one request is measured beside it.
+"""HTTP and Zenoh benchmark: two `irvs-service` processes, dynamic batching on (--max-batch 64 --max-delay-ms 2)
+and off (--max-batch 1), get one-row /act requests at concurrency 1, 8 and 64, taking turns for --rounds rounds
+(each keeps its best); then Zenoh query round trips against the batching-on server. The in-process sampler time
+of one request, and of one row inside a 64-row call (what merging can gain at most), are measured beside it.
 
     python -m bench.http --json bench/results/http.json
 
 The default model is the `cpu` preset's size (256x2 energy net, 50 steps, 32 chains), untrained: speed does not
-depend on the weights. Clients run in this process (threads with httpx's sync client for HTTP, threads for Zenoh), on the same
-machine as the server, so they share its cores.
+depend on the weights. Clients run in this process (keep-alive HTTP/1.1 connections on one asyncio loop; threads for
+Zenoh queries), on the same machine as the server, so they share its cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import signal
@@ -63,7 +65,9 @@ class Server:
         self.proc.wait(60)
 
 
-def summarise(latencies: list[float], elapsed: float, sampler_ms: list[float]) -> dict[str, float]:
+def summarise(
+    latencies: list[float], elapsed: float, sampler_ms: list[float], batch_rows: list[int]
+) -> dict[str, float]:
     lat = np.asarray(latencies) * 1000
     # The server reports the sampler call that served each request: latency minus that is the transport,
     # parsing and queueing overhead of the very same request (robust to load drifting during the run).
@@ -75,44 +79,67 @@ def summarise(latencies: list[float], elapsed: float, sampler_ms: list[float]) -
         "p99_ms": float(np.percentile(lat, 99)),
         "sampler_p50_ms": float(np.percentile(sampler_ms, 50)),
         "overhead_p50_ms": float(np.percentile(overhead, 50)),
+        # Rows in the sampler call that served each request: how much merging happened.
+        "batch_rows_p50": float(np.percentile(batch_rows, 50)),
     }
 
 
 def http_load(url: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
-    """`concurrency` threads, each sending its next request when the last is answered, over one keep-alive pool.
-    (Threads with httpx's sync client: its per-request cost here is a fraction of the async client's.)"""
+    """`concurrency` keep-alive connections, each sending its next request when the last is answered."""
+    return asyncio.run(_http_load(httpx.URL(url), json.dumps(body).encode(), concurrency, total))
+
+
+async def _http_load(url: httpx.URL, body: bytes, concurrency: int, total: int) -> dict[str, float]:
+    # A load generator should cost the machine as little as possible (the server shares its cores): plain
+    # HTTP/1.1 over asyncio streams, one event loop, like wrk. Every answer is still read whole and checked.
+    request = (
+        f"POST /act HTTP/1.1\r\nhost: {url.host}:{url.port}\r\ncontent-type: application/json\r\n"
+        f"content-length: {len(body)}\r\n\r\n"
+    ).encode() + body
     latencies: list[float] = []
-    sampler_ms: list[float] = []
-    lock = threading.Lock()
-    remaining = [total]
-    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    with httpx.Client(base_url=url, timeout=120, limits=limits) as client:
+    timings: list[dict] = []
+    remaining = total
 
-        def worker() -> None:
-            while True:
-                with lock:
-                    if remaining[0] <= 0:
-                        return
-                    remaining[0] -= 1
-                start = time.perf_counter()
-                resp = client.post("/act", json=body)
-                latency = time.perf_counter() - start
-                if resp.status_code != 200:
-                    raise RuntimeError(f"/act answered {resp.status_code}: {resp.text}")
-                with lock:
-                    latencies.append(latency)
-                    sampler_ms.append(resp.json()["timing"]["sampler_ms"])
-
-        for _ in range(2):  # warm the connection
-            client.post("/act", json=body)
-        threads = [threading.Thread(target=worker) for _ in range(concurrency)]
+    async def one(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> tuple[float, dict]:
         start = time.perf_counter()
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        writer.write(request)
+        status, payload = await _read_response(reader)
+        latency = time.perf_counter() - start
+        if status != 200:
+            raise RuntimeError(f"/act answered {status}: {payload[:300]!r}")
+        return latency, json.loads(payload)["timing"]
+
+    async def connection(streams: tuple[asyncio.StreamReader, asyncio.StreamWriter]) -> None:
+        nonlocal remaining
+        while remaining > 0:
+            remaining -= 1
+            latency, timing = await one(*streams)
+            latencies.append(latency)
+            timings.append(timing)
+
+    streams = [await asyncio.open_connection(url.host, url.port) for _ in range(concurrency)]
+    try:
+        await asyncio.gather(*(one(*s) for s in streams[:2]))  # warm the server's path
+        start = time.perf_counter()
+        await asyncio.gather(*(connection(s) for s in streams))
         elapsed = time.perf_counter() - start
-    return summarise(latencies, elapsed, sampler_ms)
+    finally:
+        for _, writer in streams:
+            writer.close()
+    return summarise(
+        latencies, elapsed, [t["sampler_ms"] for t in timings], [t["batch_rows"] for t in timings]
+    )
+
+
+async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split(" ", 2)[1])
+    headers = dict(line.split(":", 1) for line in lines[1:] if ":" in line)
+    length = next((v for k, v in headers.items() if k.strip().lower() == "content-length"), None)
+    if length is None:
+        raise RuntimeError("the server answered without content-length (chunked answers are not expected)")
+    return status, await reader.readexactly(int(length))
 
 
 def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
@@ -125,17 +152,17 @@ def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: in
     payload = json.dumps(body)
     key = f"irvs/{name}/act"
     latencies: list[float] = []
-    sampler_ms: list[float] = []
+    timings: list[dict] = []
     lock = threading.Lock()
     counter = [total]
 
-    def one() -> tuple[float, float]:
+    def one() -> tuple[float, dict]:
         start = time.perf_counter()
         replies = list(session.get(key, payload=payload, timeout=120))
         if len(replies) != 1 or replies[0].ok is None:
             raise RuntimeError(f"zenoh query got {len(replies)} replies")
         latency = time.perf_counter() - start
-        return latency, json.loads(replies[0].ok.payload.to_bytes())["timing"]["sampler_ms"]
+        return latency, json.loads(replies[0].ok.payload.to_bytes())["timing"]
 
     def worker() -> None:
         while True:
@@ -143,10 +170,10 @@ def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: in
                 if counter[0] <= 0:
                     return
                 counter[0] -= 1
-            latency, served_ms = one()
+            latency, timing = one()
             with lock:
                 latencies.append(latency)
-                sampler_ms.append(served_ms)
+                timings.append(timing)
 
     try:
         time.sleep(0.5)
@@ -161,7 +188,9 @@ def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: in
         elapsed = time.perf_counter() - start
     finally:
         session.close()
-    return summarise(latencies, elapsed, sampler_ms)
+    return summarise(
+        latencies, elapsed, [t["sampler_ms"] for t in timings], [t["batch_rows"] for t in timings]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,7 +202,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads of the server")
     parser.add_argument("--concurrency", default="1,8,64")
     parser.add_argument(
-        "--requests", type=int, default=256, help="requests per measurement (at least 4 per client)"
+        "--max-delay-ms", type=float, default=2.0, help="the batching window with batching on"
+    )
+    parser.add_argument(
+        "--requests", type=int, default=256, help="requests per measurement (at least 16 per HTTP client)"
+    )
+    parser.add_argument(
+        "--rounds", type=int, default=2, help="HTTP rounds per level, batching on and off in turn"
     )
     parser.add_argument("--json", type=Path, default=Path("bench/results/http.json"))
     args = parser.parse_args(argv)
@@ -217,26 +252,40 @@ def main(argv: list[str] | None = None) -> int:
     results: list[dict] = []
     zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
     modes = {
-        "on": ["--max-batch", "64", "--max-delay-ms", "2", "--zenoh-listen", zenoh_endpoint],
+        "on": [
+            "--max-batch",
+            "64",
+            "--max-delay-ms",
+            str(args.max_delay_ms),
+            "--zenoh-listen",
+            zenoh_endpoint,
+        ],
         "off": ["--max-batch", "1", "--no-zenoh"],
     }
-    for mode, extra in modes.items():
-        server = Server(model, args.threads, extra)
-        try:
-            for c in levels:
-                total = max(args.requests, 4 * c)
-                stats = http_load(server.url, body, c, total)
+    servers = {mode: Server(model, args.threads, extra) for mode, extra in modes.items()}
+    try:
+        for c in levels:
+            total = max(args.requests, 16 * c)
+            # Rounds in which the two servers take turns (the idle one waits on its socket): a drift in the
+            # machine's load falls on both; each keeps its best round.
+            best: dict[str, dict] = {}
+            for _ in range(args.rounds):
+                for mode, server in servers.items():
+                    stats = http_load(server.url, body, c, total)
+                    if mode not in best or stats["requests_per_s"] > best[mode]["requests_per_s"]:
+                        best[mode] = stats
+            for mode, stats in best.items():
                 results.append({"transport": "http", "batching": mode, "concurrency": c, **stats})
                 print(f"http batching {mode} c={c}: {stats['requests_per_s']:.1f} req/s, p50 "
                       f"{stats['p50_ms']:.2f} ms, p99 {stats['p99_ms']:.2f} ms", flush=True)  # fmt: skip
-            if mode == "on":
-                for c in levels:
-                    total = max(args.requests, 4 * c)
-                    stats = zenoh_load(zenoh_endpoint, "bench", body, c, total)
-                    results.append({"transport": "zenoh-query", "batching": mode, "concurrency": c, **stats})
-                    print(f"zenoh query c={c}: {stats['requests_per_s']:.1f} req/s, p50 {stats['p50_ms']:.2f} ms, "
-                          f"p99 {stats['p99_ms']:.2f} ms", flush=True)  # fmt: skip
-        finally:
+        for c in levels:
+            total = max(args.requests, 4 * c)
+            stats = zenoh_load(zenoh_endpoint, "bench", body, c, total)
+            results.append({"transport": "zenoh-query", "batching": "on", "concurrency": c, **stats})
+            print(f"zenoh query c={c}: {stats['requests_per_s']:.1f} req/s, p50 {stats['p50_ms']:.2f} ms, "
+                  f"p99 {stats['p99_ms']:.2f} ms", flush=True)  # fmt: skip
+    finally:
+        for server in servers.values():
             server.stop()
 
     def find(transport: str, mode: str, c: int) -> dict | None:
@@ -246,9 +295,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{args.width}x{args.depth} energy net, {args.steps} steps, {args.num_samples} chains, one-row requests, "
           f"server threads {args.threads}; in-process sampler {in_process_ms:.2f} ms per request")  # fmt: skip
     print_table(
-        ["transport", "batching", "concurrency", "req/s", "p50 ms", "p99 ms", "sampler p50 ms", "overhead p50 ms"],
+        ["transport", "batching", "concurrency", "req/s", "p50 ms", "p99 ms", "sampler p50 ms", "overhead p50 ms",
+         "batch rows p50"],
         [[r["transport"], r["batching"], r["concurrency"], r["requests_per_s"], r["p50_ms"], r["p99_ms"],
-          r["sampler_p50_ms"], r["overhead_p50_ms"]] for r in results],
+          r["sampler_p50_ms"], r["overhead_p50_ms"], r["batch_rows_p50"]] for r in results],
     )  # fmt: skip
     targets = {}
     on64, off64 = find("http", "on", max(levels)), find("http", "off", max(levels))

@@ -4,8 +4,8 @@ on the same weights, beside the machine's fp32 GEMM roofline measured in the sam
     python -m bench.sampler --threads 2 --json bench/results/sampler.json
 
 Each size B x N (states x chains) runs the full K-step tilted Langevin chain and the selection; the time is the
-best of --repeats rounds in which torch and the service take turns (the machine is shared: the minimum is the
-least disturbed run, and taking turns puts a drift in load on both). FLOPs count the forward and
+best of --repeats rounds in which torch and the service, each in a process of its own, take turns (the machine
+is shared: the minimum is the least disturbed run, and taking turns puts a drift in load on both). FLOPs count the forward and
 input-backward of the energy net for every chain and step (4 * width^2 * depth per chain-step plus the small
 projections), as `Sampler.flops_per_chain_step`.
 """
@@ -13,13 +13,15 @@ projections), as `Sampler.flops_per_chain_step`.
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
+import shutil
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from bench.common import build_policy, gemm_roofline, machine, print_table, write_json
+from bench.common import ACT_DIM, OBS_DIM, build_policy, gemm_roofline, machine, print_table, write_json
 
 DEFAULT_SIZES = "1x16,1x64,16x64,64x64"
 TARGET_SPEEDUP = {"1x16": 2.0, "1x64": 1.5, "64x64": 1.15}
@@ -56,17 +58,89 @@ def torch_eager_sampler(net, spec, has_return: bool):
     return run
 
 
-def best_times(fns: dict, repeats: int, warmups: dict) -> dict[str, float]:
-    """Best time of each function over `repeats` rounds, the functions taking turns within a round, so a drift in
-    the machine's load falls on all of them alike."""
-    for name in fns:
-        warmups[name]()  # buffers, kernels, allocator
-    best = dict.fromkeys(fns, float("inf"))
-    for _ in range(repeats):
-        for name, fn in fns.items():
+class Contender:
+    """One sampler in a process of its own, timing a size on request. Each contender gets the machine to itself
+    while it runs: the other waits on its pipe, so neither one's idle worker threads (torch's OpenMP pool, ONNX
+    Runtime's spinning intra-op threads) take cores from the other."""
+
+    def __init__(self, target, *args) -> None:
+        context = mp.get_context("spawn")
+        self.conn, child = context.Pipe()
+        self.proc = context.Process(target=target, args=(child, *args), daemon=True)
+        self.proc.start()
+        child.close()
+
+    def time(self, batch: int, chains: int, steps: int) -> float:
+        self.conn.send((batch, chains, steps))
+        answer = self.conn.recv()
+        if isinstance(answer, str):
+            raise RuntimeError(answer)
+        return answer
+
+    def close(self) -> None:
+        self.conn.send(None)
+        self.proc.join(30)
+
+
+def _serve(conn, make_runner) -> None:
+    """The worker loop: (batch, chains, steps) in, seconds of one full sampler call out."""
+    try:
+        run = make_runner()
+        rng = np.random.default_rng(0)
+        while (job := conn.recv()) is not None:
+            batch, chains, steps = job
+            obs = rng.standard_normal((batch, OBS_DIM)).astype(np.float32)
             start = time.perf_counter()
-            fn()
-            best[name] = min(best[name], time.perf_counter() - start)
+            run(obs, chains, steps)
+            conn.send(time.perf_counter() - start)
+    except Exception as exc:  # the parent reports it; a worker must not hang the benchmark
+        conn.send(f"{type(exc).__name__}: {exc}")
+
+
+def _torch_worker(conn, net_path: str, spec, threads: int) -> None:
+    def make():
+        import torch
+
+        torch.set_num_threads(threads)
+        net = torch.load(net_path, weights_only=False)
+        samplers: dict[int, object] = {}
+        generator = torch.Generator().manual_seed(0)
+
+        def run(obs: np.ndarray, chains: int, steps: int) -> None:
+            if steps not in samplers:
+                samplers[steps] = torch_eager_sampler(net, spec.replace(steps=steps), has_return=True)
+            init = torch.rand(len(obs), chains, ACT_DIM + 1, generator=generator) * 2.1 - 1.05
+            samplers[steps](torch.from_numpy(obs), init, generator)
+
+        return run
+
+    _serve(conn, make)
+
+
+def _service_worker(conn, model_path: str, spec, threads: int) -> None:
+    def make():
+        from service.model import load_model
+        from service.sampler import Sampler
+
+        sampler = Sampler(load_model(model_path, threads=threads))
+
+        def run(obs: np.ndarray, chains: int, steps: int) -> None:
+            sampler.sample(obs, spec.replace(num_samples=chains, steps=steps), seed=0)
+
+        return run
+
+    _serve(conn, make)
+
+
+def best_times(contenders: dict[str, Contender], batch: int, chains: int, steps: int, repeats: int):
+    """Best time of each contender over `repeats` rounds in which they take turns (a drift in the machine's load
+    falls on all of them alike); a 2-step call on the same shapes warms each up first."""
+    for contender in contenders.values():
+        contender.time(batch, chains, 2)
+    best = dict.fromkeys(contenders, float("inf"))
+    for _ in range(repeats):
+        for name, contender in contenders.items():
+            best[name] = min(best[name], contender.time(batch, chains, steps))
     return best
 
 
@@ -88,45 +162,34 @@ def main(argv: list[str] | None = None) -> int:
     from trainer.export import export_policy
     from trainer.models.layers import fold_spectral_norm
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(1)  # this process only builds and exports; the contenders run in their own
     policy = build_policy(args.width, args.depth, steps=args.steps)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = export_policy(policy, Path(tmp) / "bench.onnx")
-        sampler = Sampler(load_model(path, threads=args.threads))
+    tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
+    model_path = export_policy(policy, tmp / "bench.onnx")
+    net_path = tmp / "net.pt"
+    torch.save(fold_spectral_norm(policy.algorithm.net), net_path)
+    sampler = Sampler(load_model(model_path, threads=1))
     spec = sampler.default_spec.replace(steps=args.steps)
-    net = fold_spectral_norm(policy.algorithm.net)
-    eager = torch_eager_sampler(net, spec, has_return=True)
-    eager_short = torch_eager_sampler(net, spec.replace(steps=2), has_return=True)
     flops_chain_step = sampler.flops_per_chain_step()
     assert flops_chain_step is not None
+    y_dim = sampler.y_dim
+    del sampler
+    assert y_dim == ACT_DIM + 1
 
     roof_start = gemm_roofline(args.threads)
     print(
         f"fp32 GEMM 4096x2048x2048: numpy {roof_start['numpy']:.0f}, onnxruntime "
         f"{roof_start['onnxruntime']:.0f} GFLOP/s"
     )
+    contenders = {
+        "torch": Contender(_torch_worker, str(net_path), spec, args.threads),
+        "service": Contender(_service_worker, str(model_path), spec, args.threads),
+    }
     rows, results = [], []
-    rng = np.random.default_rng(0)
     for size in args.sizes.split(","):
         batch, chains = (int(x) for x in size.lower().split("x"))
-        obs = rng.standard_normal((batch, policy.dataset.obs_dim)).astype(np.float32)
-        case = spec.replace(num_samples=chains)
         flops = flops_chain_step * batch * chains * args.steps
-        obs_t = torch.from_numpy(obs)
-        init = torch.rand(batch, chains, sampler.y_dim) * 2.1 - 1.05
-        gen = torch.Generator().manual_seed(0)
-        short = case.replace(steps=2)  # warm-up on the same shapes, without paying a full chain
-        best = best_times(
-            {
-                "torch": lambda obs_t=obs_t, init=init, gen=gen: eager(obs_t, init, gen),
-                "service": lambda obs=obs, case=case: sampler.sample(obs, case, seed=0),
-            },
-            args.repeats,
-            {
-                "torch": lambda obs_t=obs_t, init=init, gen=gen: eager_short(obs_t, init, gen),
-                "service": lambda obs=obs, short=short: sampler.sample(obs, short, seed=0),
-            },
-        )
+        best = best_times(contenders, batch, chains, args.steps, args.repeats)
         t_torch, t_service = best["torch"], best["service"]
         result = {
             "size": size, "states": batch, "chains": chains, "steps": args.steps,
@@ -137,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
         }  # fmt: skip
         results.append(result)
         print(f"{size}: torch eager {t_torch * 1e3:.1f} ms, service {t_service * 1e3:.1f} ms", flush=True)
+    for contender in contenders.values():
+        contender.close()
+    shutil.rmtree(tmp, ignore_errors=True)
     roof_end = gemm_roofline(args.threads)
     roofline = max(*roof_start.values(), *roof_end.values())
     for r in results:
@@ -178,8 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "benchmark": "sampler",
             "command": "python -m bench.sampler " + " ".join(argv if argv is not None else __import__("sys").argv[1:]),
-            "net": {"width": args.width, "depth": args.depth, "obs_dim": policy.dataset.obs_dim,
-                    "act_dim": policy.dataset.act_dim},
+            "net": {"width": args.width, "depth": args.depth, "obs_dim": OBS_DIM, "act_dim": ACT_DIM},
             "threads": args.threads,
             "flops_per_chain_step": flops_chain_step,
             "roofline_gflops": roofline,
