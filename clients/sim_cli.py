@@ -13,7 +13,6 @@ from typing import Any
 from clients.errors import PolicyConnectionError, PolicyError, ServiceError
 from clients.policy import SamplerSettings, error_message
 from clients.sim import EpisodeStats, SimReport, plot_paths, run_episodes
-from service.observations import flatten_dict_keys, flatten_observation
 
 TABLE_HEADER = (
     f"{'episode':>7} {'seed':>6} {'return':>9} {'success':>7} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8}"
@@ -25,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="irvs-sim",
         description="Roll out episodes of a gymnasium environment (irvs/*, PointMaze, FrankaKitchen, ...) with "
         "one action request per step to irvs-service. Dict observations are flattened in the key order of the "
-        "model card (fetched from the service over HTTP, or given with --card). Prints one line per episode and a summary (with the normalised "
+        "model card (fetched from the service, over HTTP or Zenoh, or given with --card). Prints one line per episode and a summary (with the normalised "
         "score where the card knows reference scores) and writes a JSON report.",
     )
     where = parser.add_mutually_exclusive_group(required=True)
@@ -57,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--card",
         metavar="FILE|URL",
-        help="model card: a JSON file or a URL serving one (e.g. http://host:8000/v1/model); over HTTP the "
-        "default is the service's own, over Zenoh it is how the card's key order and scores are known",
+        help="model card: a JSON file or a URL serving one (e.g. http://host:8000/v1/model); default: the "
+        "service's own (GET /v1/model over HTTP, the irvs/<name>/model queryable over Zenoh)",
     )
     parser.add_argument("--out", type=Path, default=Path("sim-report.json"), help="JSON report to write")
     parser.add_argument("--plot", type=Path, help="PNG of the episode paths (first two observation numbers)")
@@ -87,25 +86,6 @@ def load_card(source: str, api_key: str | None = None, timeout: float = 10.0) ->
         raise ValueError(f"model card file {source} is not JSON: {exc}") from None
 
 
-def card_free(env_id: str | None) -> dict[str, Any]:
-    """Stand-in card when none is given over Zenoh: flat observations, or every dict key in sorted order (the
-    order the trainer flattens with), no width check, no reference scores."""
-    if not env_id:
-        raise ValueError("--zenoh without --card needs --env (the card is where the environment is recorded)")
-    from trainer.envs import make_env
-
-    env = make_env(env_id)
-    obs, _ = env.reset(seed=0)
-    env.close()
-    keys = flatten_dict_keys(obs) if isinstance(obs, dict) else None
-    logging.getLogger("irvs-sim").warning(
-        "no --card: flattening %s observations as %s; pass --card URL/v1/model to use the model's own order",
-        env_id,
-        keys or "a flat vector",
-    )
-    return {"obs_dim": int(flatten_observation(obs, keys).shape[0]), "obs_keys": keys, "env_id": env_id}
-
-
 def _open_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], str]:
     """(policy, card, transport label) for the chosen transport."""
     card = load_card(args.card, args.api_key, args.timeout) if args.card else None
@@ -121,7 +101,7 @@ def _open_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], str]:
     from clients.zenoh_policy import ZenohPolicy
 
     policy = ZenohPolicy(args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout)
-    return policy, card if card is not None else card_free(args.env), f"zenoh-{args.mode}"
+    return policy, card if card is not None else policy.card(), f"zenoh-{args.mode}"
 
 
 def _row(stats: EpisodeStats) -> str:

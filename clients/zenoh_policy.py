@@ -4,6 +4,8 @@
             an error on irvs/<name>/error/<client>. For sims and robots streaming observations.
     query   a get on the queryable irvs/<name>/act; the reply is the answer (or an error reply).
 
+`card()` gets the model card from the queryable irvs/<name>/model (the service's GET /v1/model over Zenoh).
+
 Both wait for the service to be matched on the network before the first request (a sample published before the
 peers have met is lost), and bound every call by a timeout.
 """
@@ -34,6 +36,10 @@ _FORBIDDEN_ID_CHARS = set("/*$?# ")
 
 def act_key(name: str) -> str:
     return f"irvs/{name}/act"
+
+
+def model_key(name: str) -> str:
+    return f"irvs/{name}/model"
 
 
 def obs_key(name: str, client: str) -> str:
@@ -225,6 +231,27 @@ class ZenohPolicy:
             if answer_id == request_id or (status == "error" and answer_id is None):
                 return status, raw
             log.debug("dropping a late answer %s on %s", answer_id, self.client_id)
+
+    def card(self) -> dict[str, Any]:
+        """The model card as a dict, from irvs/<name>/model. Retries until the service is found on the network
+        (a get before the peers have met reaches nobody) or the deadline passes."""
+        end = time.monotonic() + self.config.deadline
+        key = model_key(self.config.name)
+        while True:
+            timeout = max(0.05, min(self.config.timeout, end - time.monotonic()))
+            for reply in self._session.get(key, timeout=timeout):
+                if reply.ok is None:
+                    raise ServiceError(None, f"the card query on {key} failed: {_text(reply.err.payload)}")
+                card = _json_or_text(_text(reply.ok.payload))
+                if not isinstance(card, dict):
+                    raise ServiceError(None, f"unreadable model card on {key}: {str(card)[:200]}")
+                return card
+            if time.monotonic() >= end:
+                raise PolicyConnectionError(
+                    f"no irvs-service answered for the model card on {key} within {self.config.deadline:g} s; "
+                    "check the model name (--name) and the endpoint (--zenoh-listen)"
+                )
+            time.sleep(0.05)
 
     def reset(self) -> None:
         """Nothing to forget: the service is stateless per request."""

@@ -5,6 +5,8 @@
     irvs/<name>/error/<client>  ... or an ErrorResponse when the payload cannot be served
     irvs/<name>/act             queryable: a get() with an ActRequest payload gets the ActResponse as its reply
                                 (an error reply carrying an ErrorResponse when it cannot be served)
+    irvs/<name>/model           queryable: the model card (JSON, as GET /v1/model), so a Zenoh-only client knows
+                                the observation layout, bounds and reference scores
 
 Zenoh calls the handlers on its own threads; they only parse and enqueue (never run the sampler), and the answer
 is sent from the batcher's completion callback. A malformed payload is answered with an error and nothing else.
@@ -34,7 +36,13 @@ MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 def keys(name: str) -> dict[str, str]:
     """The key expressions of a served model (clients build theirs from the same function)."""
     root = f"irvs/{name}"
-    return {"obs": f"{root}/obs", "act": f"{root}/act", "error": f"{root}/error", "query": f"{root}/act"}
+    return {
+        "obs": f"{root}/obs",
+        "act": f"{root}/act",
+        "error": f"{root}/error",
+        "query": f"{root}/act",
+        "model": f"{root}/model",
+    }
 
 
 def zenoh_config(listen: list[str], connect: list[str]) -> zenoh.Config:
@@ -81,6 +89,7 @@ class ZenohChannel:
         self.session: zenoh.Session | None = None
         self._subscriber = None
         self._queryable = None
+        self._card_queryable = None
         self._lock = threading.Lock()
         self._open = False
 
@@ -88,11 +97,13 @@ class ZenohChannel:
         self.session = zenoh.open(zenoh_config(self.listen, self.connect))
         self._subscriber = self.session.declare_subscriber(f"{self.keys['obs']}/*", self._on_sample)
         self._queryable = self.session.declare_queryable(self.keys["query"], self._on_query)
+        self._card_queryable = self.session.declare_queryable(self.keys["model"], self._on_card_query)
         self._open = True
         logger.info(
-            "zenoh: subscribed to %s/*, queryable on %s (listen %s, connect %s)",
+            "zenoh: subscribed to %s/*, queryables on %s and %s (listen %s, connect %s)",
             self.keys["obs"],
             self.keys["query"],
+            self.keys["model"],
             self.listen or "default",
             self.connect or "default",
         )
@@ -103,7 +114,7 @@ class ZenohChannel:
             if not self._open:
                 return
             self._open = False
-            for entity in (self._subscriber, self._queryable):
+            for entity in (self._subscriber, self._queryable, self._card_queryable):
                 if entity is not None:
                     try:
                         entity.undeclare()
@@ -164,6 +175,20 @@ class ZenohChannel:
             self._reply_error(query, exc, _request_id(payload), start)
             return
         future.add_done_callback(lambda fut: self._reply(query, request, fut, start))
+
+    def _on_card_query(self, query: zenoh.Query) -> None:
+        start = time.perf_counter()
+        try:
+            query.reply(query.key_expr, self._card_json, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except zenoh.ZError:
+            logger.exception("zenoh: could not reply to a query on %s", query.key_expr)
+        finally:
+            query.drop()
+        self.runtime.metrics.observe_request("zenoh:model", 200, time.perf_counter() - start)
+
+    @property
+    def _card_json(self) -> str:
+        return self.runtime.model.card.model_dump_json()
 
     def _reply(self, query: zenoh.Query, request: ActRequest, future: Future, start: float) -> None:
         try:

@@ -86,3 +86,21 @@ def test_pub_sub_answers_per_client_and_survives_a_malformed_payload(zenoh_serve
     assert {e["id"] for e in errors} == {"bad", None} and any("NaN" in e["error"] for e in errors)
     assert sorted(a["id"] for a in acts) == ["r0", "r1", "r2"]
     assert all(len(a["actions"]) == 1 and a["model"] == name for a in acts)
+
+
+def test_the_model_card_is_served_over_zenoh_as_over_http(zenoh_server):
+    from clients.zenoh_policy import ZenohPolicy
+
+    server, session = zenoh_server
+    ok, card = _query(session, f"irvs/{server.settings.served_name}/model", "")
+    with server.client() as client:
+        assert ok and card == client.get("/v1/model").json()
+    # The client's card() finds the same one (and retries until the service is matched on a fresh session).
+    endpoint = server.settings.zenoh_listen[0]
+    with ZenohPolicy(server.settings.served_name, connect=endpoint, deadline=10) as policy:
+        assert policy.card() == card
+    from clients.errors import PolicyConnectionError
+
+    with ZenohPolicy("no-such-model", connect=endpoint, deadline=1) as policy:
+        with pytest.raises(PolicyConnectionError, match="no irvs-service answered"):
+            policy.card()
