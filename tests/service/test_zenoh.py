@@ -101,6 +101,8 @@ def test_the_model_card_is_served_over_zenoh_as_over_http(zenoh_server):
         assert policy.card() == card
     from clients.errors import PolicyConnectionError
 
-    with ZenohPolicy("no-such-model", connect=endpoint, deadline=1) as policy:
-        with pytest.raises(PolicyConnectionError, match="no irvs-service answered"):
-            policy.card()
+    with (
+        ZenohPolicy("no-such-model", connect=endpoint, deadline=1) as policy,
+        pytest.raises(PolicyConnectionError, match="no irvs-service answered"),
+    ):
+        policy.card()
