@@ -50,7 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--queue-limit", type=int, metavar="N", help="waiting requests before 503 + Retry-After (default 256)"
     )
     add("--api-key", metavar="KEY", help="require `Authorization: Bearer KEY` (health probes excepted)")
-    add("--threads", type=int, metavar="N", help="ONNX Runtime intra-op threads (default: one per core)")
+    add(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="cores the sampler may use: ONNX Runtime intra-op threads for small blocks, concurrent row tiles "
+        "for large ones (default: every CPU this process may run on)",
+    )
     add("--max-body-bytes", type=int, metavar="BYTES", help="largest request body (default 4 MiB)")
     add("--log-level", choices=["critical", "error", "warning", "info", "debug"], help="default info")
     return parser
