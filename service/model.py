@@ -52,8 +52,9 @@ class ServedModel:
     outputs: dict[str, tuple]
     # Threads the model may use: ORT's intra-op threads, or the sampler's tile workers.
     threads: int = 1
-    # A one-thread session of the same graph for energy models when threads > 1: the sampler splits a large
-    # [B, N] block into row tiles and runs them concurrently on it, one tile per core (see service.sampler).
+    # A one-thread session of the graph for energy models (`session` itself when threads == 1): the sampler
+    # splits a large [B, N] block into row tiles and runs them on it, concurrently when threads > 1, one tile per
+    # core (see service.sampler).
     tile_session: ort.InferenceSession | None = None
 
 
@@ -100,7 +101,9 @@ def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
     want_in, want_out = expected_signature(card)
     _check_signature(path, "input", inputs, want_in, card)
     _check_signature(path, "output", outputs, want_out, card)
-    tile_session = _open_session(path, data, 1) if card.is_energy_model and threads > 1 else None
+    tile_session = None
+    if card.is_energy_model:
+        tile_session = session if threads == 1 else _open_session(path, data, 1)
     log.info(
         "loaded %s model %s (obs_dim %d, act_dim %d, %d threads)",
         card.algorithm, path, card.obs_dim, card.act_dim, threads,

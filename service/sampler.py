@@ -10,12 +10,12 @@ Randomness is drawn per *segment* (one request's rows) from that request's own g
 (initial chains, then one noise block per step, then the softmax draw), so the same seed gives the same action
 whether the request was served alone or merged with others.
 
-Large blocks are tiled: with more than one thread, a block of at least `MIN_TILED_ROWS` chain rows is cut into
-tiles of about `TILE_ROWS` rows (whole states, or chain ranges of one state) that one-thread sessions evaluate
-concurrently, one per core. A tile's activations stay in that core's cache through the layers, and the cores never
-wait on each other inside a GEMM: on the paper's 512x8 net, 2 cores, 64x64 runs about 1.18x and 16x64 1.06x
-faster than one call on a two-thread session. Small blocks (a single robot's request) stay one multi-threaded
-call, which is faster there. Tiles change where the arithmetic runs, not the arithmetic: a test holds the results
+Large blocks are tiled: a block of at least `MIN_TILED_ROWS` chain rows is cut into tiles of about `TILE_ROWS`
+rows (whole states, or chain ranges of one state) that a one-thread session evaluates, concurrently when the
+sampler has more than one thread, one tile per core. A tile's activations stay in that core's cache through the
+layers, and the cores never wait on each other inside a GEMM: on the paper's 512x8 net, 30 steps, 64x64 ran 1.45x
+and 16x64 1.31x faster than one call on a two-thread session, and 1.19x / 1.08x on one thread. Small blocks (a
+single robot's request) stay one multi-threaded call, which is faster there. Tiles change where the arithmetic runs, not the arithmetic: a test holds the results
 equal to one call's.
 
 Explicit models (bc, rvs, rvs-target) take their forward path: one call, no chains.
@@ -177,7 +177,7 @@ class Sampler:
         self._action_high = np.asarray(self.card.action_high, dtype=np.float32)
         self._explicit_inputs = set(model.inputs)
         # Tile workers (started on the first tiled block): one per thread the model may use.
-        self._workers = model.threads if model.tile_session is not None else 1
+        self._workers = model.threads
         self._pool: ThreadPoolExecutor | None = None
 
     @property
@@ -252,8 +252,7 @@ class Sampler:
         buf = self._buffers.get(key)
         if buf is None:
             tiles = None
-            if self._workers > 1 and batch * chains >= MIN_TILED_ROWS:
-                assert self.model.tile_session is not None
+            if self.model.tile_session is not None and batch * chains >= MIN_TILED_ROWS:
                 tiles = (self.model.tile_session, plan_tiles(batch, chains, self._workers))
             buf = _Buffers(
                 self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles
@@ -379,13 +378,13 @@ class Sampler:
         if not buf.tile_bindings:
             self.model.session.run_with_iobinding(buf.binding)
             return
-        if self._pool is None:
+        if self._pool is None and self._workers > 1:
             self._pool = ThreadPoolExecutor(self._workers - 1, thread_name_prefix="irvs-tile")
         run = self.model.tile_session.run_with_iobinding  # type: ignore[union-attr]
         # Tiles dealt round-robin to the workers; the calling thread takes the first share itself (one hand-off
         # fewer per step, which matters at small blocks). ORT releases the GIL while it runs.
         shares = [buf.tile_bindings[i :: self._workers] for i in range(self._workers)]
-        pending = [self._pool.submit(_run_all, run, share) for share in shares[1:] if share]
+        pending = [self._pool.submit(_run_all, run, share) for share in shares[1:] if share]  # type: ignore[union-attr]
         _run_all(run, shares[0])
         for future in pending:
             future.result()  # re-raises a tile's error

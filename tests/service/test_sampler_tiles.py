@@ -40,17 +40,24 @@ def test_tiles_are_about_the_target_size():
 
 
 @pytest.mark.parametrize("algo", ["irvs", "ibc"])
-def test_a_tiled_block_gives_the_same_answer_as_one_call(tiny_models, algo):
-    one_call = Sampler(load_model(tiny_models[algo], threads=1))
-    tiled = Sampler(load_model(tiny_models[algo], threads=2))
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_tiled_block_gives_the_same_answer_as_one_call(tiny_models, algo, threads, monkeypatch):
+    import service.sampler
+
     spec = SamplerSpec(steps=5, num_samples=64)
     batch = MIN_TILED_ROWS // 64 + 3  # above the threshold, and not a multiple of the tile size
-    obs = np.random.default_rng(0).standard_normal((batch, one_call.obs_dim)).astype(np.float32)
+    model = load_model(tiny_models[algo], threads=threads)
+    obs = np.random.default_rng(0).standard_normal((batch, model.card.obs_dim)).astype(np.float32)
 
     def segments():  # fresh generators per call: two requests with their own seeds and tilts
         return [segment_for(5, 0.0, 1), segment_for(batch - 5, 2.0, 2)]
 
-    want = one_call.sample_segments(obs, spec, segments())
+    one_call = Sampler(model)
+    with monkeypatch.context() as patch:
+        patch.setattr(service.sampler, "MIN_TILED_ROWS", 10**9)
+        want = one_call.sample_segments(obs, spec, segments())
+    assert not one_call._buffers_for(batch, 64).tile_bindings
+    tiled = Sampler(model)
     got = tiled.sample_segments(obs, spec, segments())
     assert len(tiled._buffers_for(batch, 64).tile_bindings) >= 2
     np.testing.assert_array_equal(got.actions, want.actions)
