@@ -1,0 +1,44 @@
+"""The benchmark commands of docs/benchmarks.md run end to end on tiny sizes and write the JSON the doc quotes
+(the figures themselves come from full runs on a quiet machine, not from here)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bench import http as bench_http
+from bench import sampler as bench_sampler
+
+
+def test_sampler_benchmark_writes_every_size(tmp_path: Path) -> None:
+    out = tmp_path / "sampler.json"
+    argv = ["--width", "32", "--depth", "2", "--steps", "3", "--sizes", "1x4,3x8", "--repeats", "1",
+            "--threads", "1", "--json", str(out)]  # fmt: skip
+    assert bench_sampler.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert [r["size"] for r in report["results"]] == ["1x4", "3x8"]
+    for row in report["results"]:
+        assert row["torch_eager_s"] > 0 and row["service_s"] > 0 and row["speedup"] > 0
+    assert report["roofline_gflops"] > 0 and report["flops_per_chain_step"] > 0
+
+
+def test_http_benchmark_measures_both_modes_and_zenoh(tmp_path: Path) -> None:
+    out = tmp_path / "http.json"
+    argv = ["--width", "16", "--depth", "2", "--steps", "2", "--num-samples", "4", "--threads", "1",
+            "--concurrency", "1,3", "--requests", "12", "--rounds", "1", "--json", str(out)]  # fmt: skip
+    assert bench_http.main(argv) == 0
+    report = json.loads(out.read_text())
+    rows = {(r["transport"], r["batching"], r["concurrency"]): r for r in report["results"]}
+    assert set(rows) == {
+        (transport, mode, c)
+        for transport, mode in (("http", "on"), ("http", "off"), ("zenoh-query", "on"))
+        for c in (1, 3)
+    }
+    for row in rows.values():
+        assert row["requests"] >= 12 and row["requests_per_s"] > 0 and row["batch_rows_p50"] >= 1
+    assert rows[("http", "off", 3)]["batch_rows_p50"] == 1  # batching off never merges
+    assert report["merge_gain_ceiling"] > 0
+    assert set(report["targets"]) >= {
+        "batching_speedup_at_max_concurrency",
+        "overhead_p50_at_concurrency_1_ms",
+    }
