@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="N",
         help="cores the sampler may use: ONNX Runtime intra-op threads for small blocks, concurrent row tiles "
-        "for large ones (default: every CPU this process may run on)",
+        "for large ones (default: the CPUs this process may run on, capped by a cgroup CPU quota such as docker --cpus)",
     )
     add("--max-body-bytes", type=int, metavar="BYTES", help="largest request body (default 4 MiB)")
     add("--log-level", choices=["critical", "error", "warning", "info", "debug"], help="default info")

@@ -119,12 +119,34 @@ def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
     )
 
 
-def available_cores() -> int:
-    """CPUs this process may run on (its affinity mask, which containers and taskset narrow)."""
+def available_cores(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int:
+    """CPUs this process may use: its affinity mask (which taskset and cpusets narrow), capped by a cgroup CPU
+    quota (`docker run --cpus`, a Kubernetes CPU limit), which the mask does not show. A fractional quota
+    rounds down: a thread past the quota would be throttled at the end of every period."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+        cores = os.cpu_count() or 1
+    quota = cgroup_cpu_quota(cgroup_root)
+    if quota is not None:
+        cores = min(cores, int(quota))
+    return max(1, cores)
+
+
+def cgroup_cpu_quota(root: Path) -> float | None:
+    """The CPU quota in cores from cgroup v2 (`cpu.max`) or v1 (`cpu/cpu.cfs_quota_us`); None when unlimited or
+    unreadable."""
+    try:
+        quota, period = (root / "cpu.max").read_text().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        pass
+    try:
+        quota_us = int((root / "cpu" / "cpu.cfs_quota_us").read_text())
+        period_us = int((root / "cpu" / "cpu.cfs_period_us").read_text())
+    except (OSError, ValueError):
+        return None
+    return quota_us / period_us if quota_us > 0 and period_us > 0 else None
 
 
 def read_card(proto: onnx.ModelProto, path: Path | str = "model") -> ModelCard:
@@ -231,6 +253,7 @@ __all__ = [
     "ModelContractError",
     "ServedModel",
     "available_cores",
+    "cgroup_cpu_quota",
     "expected_signature",
     "load_model",
     "read_card",

@@ -33,7 +33,7 @@ class ServiceSettings(BaseSettings):
     queue_limit: int = Field(default=256, ge=1)
     # With a key, every endpoint but the health probes needs `Authorization: Bearer KEY`.
     api_key: SecretStr | None = None
-    # Cores the sampler may use (None: every CPU in the process's affinity mask); see service.sampler.
+    # Cores the sampler may use (None: service.model.available_cores, affinity mask capped by the cgroup quota).
     threads: int | None = Field(default=None, ge=1)
     # Largest accepted request body (413 past it).
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)

@@ -167,3 +167,23 @@ def test_a_card_that_is_not_json_is_refused(tiny_models, tmp_path):
     proto.metadata_props[0].value = "{not json"
     onnx.save(proto, str(tmp_path / "garbled.onnx"))
     _refused(tmp_path / "garbled.onnx", "unreadable model card")
+
+
+def test_available_cores_respects_a_cgroup_cpu_quota(tmp_path):
+    from service.model import available_cores, cgroup_cpu_quota
+
+    assert cgroup_cpu_quota(tmp_path) is None  # nothing readable: no quota
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert cgroup_cpu_quota(tmp_path) is None
+    (tmp_path / "cpu.max").write_text("150000 100000\n")
+    assert cgroup_cpu_quota(tmp_path) == 1.5
+    assert available_cores(tmp_path) == 1  # 1.5 cores: a second thread would be throttled
+    (tmp_path / "cpu.max").unlink()
+    v1 = tmp_path / "cpu"
+    v1.mkdir()
+    (v1 / "cpu.cfs_quota_us").write_text("-1\n")
+    (v1 / "cpu.cfs_period_us").write_text("100000\n")
+    assert cgroup_cpu_quota(tmp_path) is None
+    (v1 / "cpu.cfs_quota_us").write_text("400000\n")
+    assert cgroup_cpu_quota(tmp_path) == 4.0
+    assert 1 <= available_cores(tmp_path) <= 4
