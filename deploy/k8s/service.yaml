@@ -46,7 +46,7 @@ spec:
             # Replicas join the Zenoh router; robots and sims connect there too.
             - name: IRVS_ZENOH_CONNECT
               value: tcp/irvs-zenoh-router:7447
-            # One sampler thread per core of the CPU limit (the default would count the node's CPUs).
+            # One sampler thread per core of the CPU limit (the default reads the same limit from the cgroup).
             - name: IRVS_THREADS
               value: "2"
             - name: IRVS_DRAIN_TIMEOUT_S
