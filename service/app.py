@@ -16,6 +16,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.auth import ApiKeyMiddleware
 from service.errors import ServiceError, validation_message
 from service.model import ServedModel, load_model
 from service.routes import act, health, kserve
@@ -69,8 +70,11 @@ def create_app(settings: ServiceSettings, model: ServedModel | None = None) -> F
     app.include_router(act.router)
     app.include_router(kserve.router)
     _install_error_handlers(app)
-    # Added last = outermost: the metrics see every answer, 413s included.
+    # Added last = outermost: the metrics see every answer, 401s and 413s included; the key is checked before
+    # a body is read.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    if settings.api_key is not None:
+        app.add_middleware(ApiKeyMiddleware, key=settings.api_key.get_secret_value())
     app.add_middleware(MetricsMiddleware)
     return app
 

@@ -25,10 +25,6 @@ class NotFound(ServiceError):
     status = 404
 
 
-class Unauthorized(ServiceError):
-    status = 401
-
-
 class Overloaded(ServiceError):
     """The queue is full or the service is shutting down: retry later (503 with Retry-After)."""
 

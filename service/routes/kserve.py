@@ -11,11 +11,11 @@ import asyncio
 from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from pydantic import ValidationError
 
 from service.errors import BadRequest, NotFound
-from service.routes.deps import RuntimeDep, require_api_key
+from service.routes.deps import RuntimeDep
 from service.runtime import Runtime
 from service.schemas import (
     InferRequest,
@@ -26,7 +26,7 @@ from service.schemas import (
     TensorMetadata,
 )
 
-router = APIRouter(prefix="/v2", tags=["kserve-v2"], dependencies=[Depends(require_api_key)])
+router = APIRouter(prefix="/v2", tags=["kserve-v2"])
 
 MODEL_VERSION = "1"
 

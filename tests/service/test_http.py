@@ -236,5 +236,10 @@ def test_api_key_guards_everything_but_health(tiny_models):
         assert ok.status_code == 200
         for path in ("/v1/model", "/metrics", "/v2/models/bc"):
             assert client.get(path).status_code == 401, path
-        for path in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"):
+        for path in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready", "/openapi.json"):
             assert client.get(path).status_code == 200, path
+        # Default deny: an unknown path needs the key too, and the key is checked before any body is read.
+        assert client.get("/no-such-route").status_code == 401
+        huge = client.post("/act", content=b"x" * (server.settings.max_body_bytes + 1))
+        assert huge.status_code == 401 and huge.headers["www-authenticate"] == "Bearer"
+        assert "Authorization: Bearer" in huge.json()["error"]
