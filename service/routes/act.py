@@ -30,7 +30,7 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     summary="Actions for a batch of raw observations (tilted Langevin sampling for energy models)",
 )
 async def act(body: ActRequest, request: Request) -> Response:
-    # The runtime straight from app.state: the hot path skips dependency resolution (10% more requests/s).
+    # The runtime straight from app.state: the hot path skips dependency resolution.
     answer = await request.app.state.runtime.act(body)
     # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
     return Response(answer.model_dump_json(), media_type="application/json")
