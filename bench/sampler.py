@@ -4,8 +4,9 @@ on the same weights, beside the machine's fp32 GEMM roofline measured in the sam
     python -m bench.sampler --threads 2 --json bench/results/sampler.json
 
 Each size B x N (states x chains) runs the full K-step tilted Langevin chain and the selection; the time is the
-best of --repeats rounds in which torch and the service, each in a process of its own, take turns (the machine
-is shared: the minimum is the least disturbed run, and taking turns puts a drift in load on both). FLOPs count the forward and
+best of the rounds in which torch and the service, each in a process of its own, take turns (the machine is
+shared: the minimum is the least disturbed run, and taking turns puts a drift in load on both). There are at
+least --repeats rounds, and more for quick sizes (up to --min-seconds of run time each). FLOPs count the forward and
 input-backward of the energy net for every chain and step (4 * width^2 * depth per chain-step plus the small
 projections), as `Sampler.flops_per_chain_step`.
 """
@@ -132,16 +133,24 @@ def _service_worker(conn, model_path: str, spec, threads: int) -> None:
     _serve(conn, make)
 
 
-def best_times(contenders: dict[str, Contender], batch: int, chains: int, steps: int, repeats: int):
-    """Best time of each contender over `repeats` rounds in which they take turns (a drift in the machine's load
-    falls on all of them alike); a 2-step call on the same shapes warms each up first."""
+def best_times(
+    contenders: dict[str, Contender], batch: int, chains: int, steps: int, repeats: int, min_seconds: float
+) -> tuple[dict[str, float], int]:
+    """Best time of each contender over rounds in which they take turns (a drift in the machine's load falls on
+    all of them alike), and the number of rounds: at least `repeats`, and more for quick sizes until each
+    contender has run for about `min_seconds` (20 rounds at most), so a short call gets as many chances at a
+    quiet moment as a long one. A 2-step call on the same shapes warms each up first."""
     for contender in contenders.values():
         contender.time(batch, chains, 2)
     best = dict.fromkeys(contenders, float("inf"))
-    for _ in range(repeats):
+    rounds, total = 0, dict.fromkeys(contenders, 0.0)
+    while rounds < repeats or (rounds < 20 and min(total.values()) < min_seconds):
         for name, contender in contenders.items():
-            best[name] = min(best[name], contender.time(batch, chains, steps))
-    return best
+            elapsed = contender.time(batch, chains, steps)
+            best[name] = min(best[name], elapsed)
+            total[name] += elapsed
+        rounds += 1
+    return best, rounds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,7 +160,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--sizes", default=DEFAULT_SIZES, help="comma-separated BxN (states x chains)")
     parser.add_argument("--threads", type=int, default=2, help="threads for torch and ONNX Runtime alike")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="rounds per size at least")
+    parser.add_argument(
+        "--min-seconds",
+        type=float,
+        default=3.0,
+        help="more rounds for quick sizes, up to this much run time each",
+    )
     parser.add_argument("--json", type=Path, default=Path("bench/results/sampler.json"))
     args = parser.parse_args(argv)
 
@@ -189,17 +204,18 @@ def main(argv: list[str] | None = None) -> int:
     for size in args.sizes.split(","):
         batch, chains = (int(x) for x in size.lower().split("x"))
         flops = flops_chain_step * batch * chains * args.steps
-        best = best_times(contenders, batch, chains, args.steps, args.repeats)
+        best, rounds = best_times(contenders, batch, chains, args.steps, args.repeats, args.min_seconds)
         t_torch, t_service = best["torch"], best["service"]
         result = {
             "size": size, "states": batch, "chains": chains, "steps": args.steps,
             "torch_eager_s": t_torch, "service_s": t_service,
             "torch_eager_actions_per_s": batch / t_torch, "service_actions_per_s": batch / t_service,
             "torch_eager_gflops": flops / t_torch / 1e9, "service_gflops": flops / t_service / 1e9,
-            "speedup": t_torch / t_service,
+            "speedup": t_torch / t_service, "rounds": rounds,
         }  # fmt: skip
         results.append(result)
-        print(f"{size}: torch eager {t_torch * 1e3:.1f} ms, service {t_service * 1e3:.1f} ms", flush=True)
+        print(f"{size}: torch eager {t_torch * 1e3:.1f} ms, service {t_service * 1e3:.1f} ms (best of {rounds})",
+              flush=True)  # fmt: skip
     for contender in contenders.values():
         contender.close()
     shutil.rmtree(tmp, ignore_errors=True)

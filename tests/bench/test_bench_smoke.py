@@ -12,7 +12,7 @@ from bench import sampler as bench_sampler
 
 def test_sampler_benchmark_writes_every_size(tmp_path: Path) -> None:
     out = tmp_path / "sampler.json"
-    argv = ["--width", "32", "--depth", "2", "--steps", "3", "--sizes", "1x4,3x8", "--repeats", "1",
+    argv = ["--width", "32", "--depth", "2", "--steps", "3", "--sizes", "1x4,3x8", "--repeats", "1", "--min-seconds", "0.2",
             "--threads", "1", "--json", str(out)]  # fmt: skip
     assert bench_sampler.main(argv) == 0
     report = json.loads(out.read_text())
