@@ -13,10 +13,10 @@ whether the request was served alone or merged with others.
 Large blocks are tiled: a block of at least `MIN_TILED_ROWS` chain rows is cut into tiles of about `TILE_ROWS`
 rows (whole states, or chain ranges of one state) that a one-thread session evaluates, concurrently when the
 sampler has more than one thread, one tile per core. A tile's activations stay in that core's cache through the
-layers, and the cores never wait on each other inside a GEMM: on the paper's 512x8 net, 30 steps, 64x64 ran 1.45x
-and 16x64 1.31x faster than one call on a two-thread session, and 1.19x / 1.08x on one thread. Small blocks (a
-single robot's request) stay one multi-threaded call, which is faster there. Tiles change where the arithmetic runs, not the arithmetic: a test holds the results
-equal to one call's.
+layers, and the cores never wait on each other inside a GEMM: on the paper's 512x8 net, 64x64 ran 1.21x and
+16x64 1.06x faster than one call on a two-thread session, 1.17x / 1.07x on one thread (`python -m bench.tiles`).
+Small blocks (a single robot's request) stay one multi-threaded call, which is faster there. Tiles change where
+the arithmetic runs, not the arithmetic: a test holds the results equal to one call's.
 
 Explicit models (bc, rvs, rvs-target) take their forward path: one call, no chains.
 """
@@ -43,8 +43,8 @@ logger = logging.getLogger(__name__)
 _MAX_CACHED_SHAPES = 8
 # Chain rows per tile: ~256 rows keep a 512-wide net's activations in a core's L2 (measured best of 128-1024).
 TILE_ROWS = 256
-# Smaller blocks run as one multi-threaded call: at 1x64 that is 1.25x faster than two 32-row tiles, and from
-# 256 to 512 rows the two are even (measured on the paper's 512x8 net, 2 cores).
+# Smaller blocks run as one multi-threaded call: at 1x64 two 32-row tiles ran 0.79x as fast, and from 256 to 512
+# rows tiles gained 2-7% at most (the paper's 512x8 net, 2 cores: `python -m bench.tiles --min-rows 64 ...`).
 MIN_TILED_ROWS = 1024
 
 Tile = tuple[slice, slice]  # (states, chains) of the [B, N] block
@@ -161,8 +161,11 @@ class _Buffers:
 class Sampler:
     """Serves one loaded model: `sample(obs, spec)` for a single request, `sample_segments` for a merged batch."""
 
-    def __init__(self, model: ServedModel) -> None:
+    def __init__(self, model: ServedModel, *, min_tiled_rows: int | None = MIN_TILED_ROWS) -> None:
+        """Blocks of at least `min_tiled_rows` chain rows are tiled; None runs every block as one call (for
+        comparisons and for tuning the threshold on another CPU: `python -m bench.tiles`)."""
         self.model = model
+        self.min_tiled_rows = min_tiled_rows
         self.card: ModelCard = model.card
         self.norm = model.card.normalization
         self.obs_dim = model.card.obs_dim
@@ -252,7 +255,8 @@ class Sampler:
         buf = self._buffers.get(key)
         if buf is None:
             tiles = None
-            if self.model.tile_session is not None and batch * chains >= MIN_TILED_ROWS:
+            limit = self.min_tiled_rows
+            if limit is not None and self.model.tile_session is not None and batch * chains >= limit:
                 tiles = (self.model.tile_session, plan_tiles(batch, chains, self._workers))
             buf = _Buffers(
                 self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles

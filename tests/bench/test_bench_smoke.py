@@ -42,3 +42,15 @@ def test_http_benchmark_measures_both_modes_and_zenoh(tmp_path: Path) -> None:
         "batching_speedup_at_max_concurrency",
         "overhead_p50_at_concurrency_1_ms",
     }
+
+
+def test_tiles_benchmark_compares_tiles_with_one_call(tmp_path: Path) -> None:
+    from bench import tiles as bench_tiles
+
+    out = tmp_path / "tiles.json"
+    argv = ["--width", "32", "--depth", "2", "--steps", "2", "--sizes", "1x8,4x16", "--min-rows", "32",
+            "--threads", "2", "--rounds", "1", "--json", str(out)]  # fmt: skip
+    assert bench_tiles.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert [(r["size"], r["tiled"]) for r in report["results"]] == [("1x8", False), ("4x16", True)]
+    assert all(r["speedup"] > 0 for r in report["results"])

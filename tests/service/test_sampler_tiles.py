@@ -41,9 +41,7 @@ def test_tiles_are_about_the_target_size():
 
 @pytest.mark.parametrize("algo", ["irvs", "ibc"])
 @pytest.mark.parametrize("threads", [1, 2])
-def test_a_tiled_block_gives_the_same_answer_as_one_call(tiny_models, algo, threads, monkeypatch):
-    import service.sampler
-
+def test_a_tiled_block_gives_the_same_answer_as_one_call(tiny_models, algo, threads):
     spec = SamplerSpec(steps=5, num_samples=64)
     batch = MIN_TILED_ROWS // 64 + 3  # above the threshold, and not a multiple of the tile size
     model = load_model(tiny_models[algo], threads=threads)
@@ -52,10 +50,8 @@ def test_a_tiled_block_gives_the_same_answer_as_one_call(tiny_models, algo, thre
     def segments():  # fresh generators per call: two requests with their own seeds and tilts
         return [segment_for(5, 0.0, 1), segment_for(batch - 5, 2.0, 2)]
 
-    one_call = Sampler(model)
-    with monkeypatch.context() as patch:
-        patch.setattr(service.sampler, "MIN_TILED_ROWS", 10**9)
-        want = one_call.sample_segments(obs, spec, segments())
+    one_call = Sampler(model, min_tiled_rows=None)
+    want = one_call.sample_segments(obs, spec, segments())
     assert not one_call._buffers_for(batch, 64).tile_bindings
     tiled = Sampler(model)
     got = tiled.sample_segments(obs, spec, segments())
