@@ -64,9 +64,7 @@ services:
       - tcp/router:7447
       - --name
       - ${IRVS_MODEL_NAME:-kitchen}
-      # Over Zenoh the card (environment, observation key order, reference scores) comes from the service's HTTP side.
-      - --card
-      - http://service:8000/v1/model
+      # The card (environment, observation key order, reference scores) comes over Zenoh too: irvs/<name>/model.
       - --episodes
       - "${IRVS_SIM_EPISODES:-10}"
       - --out

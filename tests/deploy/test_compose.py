@@ -116,8 +116,8 @@ def test_sim_client_runs_irvs_sim_over_zenoh_once_the_service_is_ready(resolved:
     assert command[command.index("--zenoh") + 1] == "tcp/router:7447"
     # The name the sim asks for is the stem of the model file the service serves.
     assert command[command.index("--name") + 1] + ".onnx" == resolved["services"]["service"]["command"][1]
-    service_port = resolved["services"]["service"]["ports"][0]
-    assert command[command.index("--card") + 1] == f"http://service:{service_port}/v1/model"
+    # Everything goes through the router, the model card included (the service's irvs/<name>/model queryable).
+    assert "--card" not in command and "--server" not in command
     assert sim["depends_on"]["service"]["condition"] == "service_healthy"
     # irvs-sim's own parser accepts the command.
     from clients.sim_cli import build_parser
