@@ -27,7 +27,7 @@ import logging
 import math
 import threading
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -389,7 +389,11 @@ class Sampler:
         # fewer per step, which matters at small blocks). ORT releases the GIL while it runs.
         shares = [buf.tile_bindings[i :: self._workers] for i in range(self._workers)]
         pending = [self._pool.submit(_run_all, run, share) for share in shares[1:] if share]  # type: ignore[union-attr]
-        _run_all(run, shares[0])
+        try:
+            _run_all(run, shares[0])
+        finally:
+            # No tile may outlive the call, also when one fails: the next call reuses these buffers.
+            wait(pending)
         for future in pending:
             future.result()  # re-raises a tile's error
 
