@@ -65,6 +65,30 @@ class Server:
         self.proc.wait(60)
 
 
+def median_ms(call, repeats: int) -> float:
+    """Median wall time of `call(i)` for i in range(repeats), in ms, after one warm-up call."""
+    call(0)
+    times = []
+    for i in range(repeats):
+        start = time.perf_counter()
+        call(i)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1000)
+
+
+def in_process_reference(model: Path, threads: int, body: dict) -> tuple[float, float]:
+    """One request's sampler time (same threads, same settings), and the per-row time inside a 64-row call:
+    their ratio is what merging can gain at most (the batching ceiling)."""
+    from service.model import load_model
+    from service.sampler import Sampler
+
+    sampler = Sampler(load_model(model, threads=threads))
+    obs = np.asarray(body["observations"], dtype=np.float32)
+    merged = np.repeat(obs, 64, axis=0)
+    one = median_ms(lambda i: sampler.sample(obs, seed=i), 50)
+    return one, median_ms(lambda i: sampler.sample(merged, seed=i), 3) / 64
+
+
 def summarise(
     latencies: list[float], elapsed: float, sampler_ms: list[float], batch_rows: list[int]
 ) -> dict[str, float]:
@@ -214,35 +238,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     levels = [int(c) for c in args.concurrency.split(",")]
 
-    from service.model import load_model
-    from service.sampler import Sampler
-
     tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
     model = export_bench_model(tmp / "bench.onnx", args.width, args.depth, steps=args.steps,
                                num_samples=args.num_samples)  # fmt: skip
     rng = np.random.default_rng(0)
     body = {"observations": rng.standard_normal((1, 59)).round(4).tolist()}
 
-    # The in-process reference: one request's sampler call, same threads, same settings.
-    sampler = Sampler(load_model(model, threads=args.threads))
-    obs = np.asarray(body["observations"], dtype=np.float32)
-    sampler.sample(obs, seed=0)
-    times = []
-    for i in range(50):
-        start = time.perf_counter()
-        sampler.sample(obs, seed=i)
-        times.append(time.perf_counter() - start)
-    in_process_ms = float(np.median(times) * 1000)
-    # What merging can gain at most: the sampler's cost per row alone vs in a 64-row call (the batching ceiling).
-    merged = np.repeat(obs, 64, axis=0)
-    sampler.sample(merged, seed=0)
-    merged_times = []
-    for i in range(3):
-        start = time.perf_counter()
-        sampler.sample(merged, seed=i)
-        merged_times.append(time.perf_counter() - start)
-    merged_row_ms = float(np.median(merged_times) * 1000 / 64)
-    del sampler
+    in_process_ms, merged_row_ms = in_process_reference(model, args.threads, body)
     print(
         f"in-process sampler, one request: median {in_process_ms:.2f} ms; per row in a 64-row call "
         f"{merged_row_ms:.2f} ms (merging can gain at most {in_process_ms / merged_row_ms:.2f}x)",

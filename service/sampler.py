@@ -179,8 +179,7 @@ class Sampler:
         self._action_low = np.asarray(self.card.action_low, dtype=np.float32)
         self._action_high = np.asarray(self.card.action_high, dtype=np.float32)
         self._explicit_inputs = set(model.inputs)
-        # Tile workers (started on the first tiled block): one per thread the model may use.
-        self._workers = model.threads
+        # Tile workers besides the caller (started on the first tiled block): one per further thread.
         self._pool: ThreadPoolExecutor | None = None
 
     @property
@@ -257,7 +256,7 @@ class Sampler:
             tiles = None
             limit = self.min_tiled_rows
             if limit is not None and self.model.tile_session is not None and batch * chains >= limit:
-                tiles = (self.model.tile_session, plan_tiles(batch, chains, self._workers))
+                tiles = (self.model.tile_session, plan_tiles(batch, chains, self.model.threads))
             buf = _Buffers(
                 self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles
             )
@@ -382,12 +381,13 @@ class Sampler:
         if not buf.tile_bindings:
             self.model.session.run_with_iobinding(buf.binding)
             return
-        if self._pool is None and self._workers > 1:
-            self._pool = ThreadPoolExecutor(self._workers - 1, thread_name_prefix="irvs-tile")
+        workers = self.model.threads
+        if self._pool is None and workers > 1:
+            self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="irvs-tile")
         run = self.model.tile_session.run_with_iobinding  # type: ignore[union-attr]
         # Tiles dealt round-robin to the workers; the calling thread takes the first share itself (one hand-off
         # fewer per step, which matters at small blocks). ORT releases the GIL while it runs.
-        shares = [buf.tile_bindings[i :: self._workers] for i in range(self._workers)]
+        shares = [buf.tile_bindings[i::workers] for i in range(workers)]
         pending = [self._pool.submit(_run_all, run, share) for share in shares[1:] if share]  # type: ignore[union-attr]
         try:
             _run_all(run, shares[0])

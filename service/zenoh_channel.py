@@ -90,6 +90,8 @@ class ZenohChannel:
         self._subscriber = None
         self._queryable = None
         self._card_queryable = None
+        # The card never changes while the model is served: serialised once.
+        self._card_json = runtime.model.card.model_dump_json()
         self._lock = threading.Lock()
         self._open = False
 
@@ -185,10 +187,6 @@ class ZenohChannel:
         finally:
             query.drop()
         self.runtime.metrics.observe_request("zenoh:model", 200, time.perf_counter() - start)
-
-    @property
-    def _card_json(self) -> str:
-        return self.runtime.model.card.model_dump_json()
 
     def _reply(self, query: zenoh.Query, request: ActRequest, future: Future, start: float) -> None:
         try:
