@@ -30,7 +30,7 @@ def build_policy(
     import torch
 
     from service.normalization import Normalization
-    from service.sampler_spec import SamplerSpec
+    from service.protocol.sampler import SamplerSpec
     from trainer.algos import build_algorithm
     from trainer.config import NetworkConfig, TrainConfig
     from trainer.run import DatasetInfo, TrainedPolicy

@@ -30,9 +30,7 @@ class LocalPolicy:
     def infer(self, observations: Any, **settings: Any) -> ActResult:
         start = time.monotonic()
         merged = self.settings.merged(**settings)
-        spec = self._sampler.default_spec.replace(
-            eta_inv=merged.eta_inv, num_samples=merged.num_samples, steps=merged.steps, select=merged.select
-        )
+        spec = merged.apply(self._sampler.default_spec)
         out = self._sampler.sample(as_observation_batch(observations), spec, seed=merged.seed)
         elapsed = (time.monotonic() - start) * 1e3
         return ActResult(

@@ -7,47 +7,23 @@ the controller adapter work with any of them. Results are numpy arrays in raw un
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from pydantic import ValidationError
 
-from service.schemas import ActRequest, ActResponse
+from service.protocol.errors import validation_message
+from service.protocol.sampler import SamplerSettings
+from service.protocol.schemas import ActRequest, ActResponse
 
-
-@dataclass(frozen=True)
-class SamplerSettings:
-    """Per-request sampler settings; None leaves the model card's default in force."""
-
-    # Exponential tilt eta^-1 on the return coordinate (0: sample p(a, G | s)).
-    eta_inv: float | None = None
-    # Langevin chains per state.
-    num_samples: int | None = None
-    # Langevin steps.
-    steps: int | None = None
-    # Seed of the chains' start and noise: the same seed gives the same action.
-    seed: int | None = None
-    # How one chain per state is chosen.
-    select: Literal["argmin", "softmax"] | None = None
-
-    def merged(self, **overrides: Any) -> SamplerSettings:
-        """These settings with the non-None overrides applied."""
-        values = {k: getattr(self, k) for k in ("eta_inv", "num_samples", "steps", "seed", "select")}
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        return SamplerSettings(**values)
-
-    def to_payload(self) -> dict[str, Any]:
-        return {
-            k: v
-            for k, v in (
-                ("eta_inv", self.eta_inv),
-                ("num_samples", self.num_samples),
-                ("steps", self.steps),
-                ("seed", self.seed),
-                ("select", self.select),
-            )
-            if v is not None
-        }
+__all__ = [
+    "ActResult",
+    "Policy",
+    "SamplerSettings",
+    "as_observation_batch",
+    "build_request",
+    "parse_response",
+]
 
 
 @dataclass
@@ -103,8 +79,7 @@ def build_request(
     try:
         request = ActRequest(observations=batch.tolist(), id=request_id, **settings.to_payload())
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-        raise ValueError(f"the request would be refused: {problems}") from None
+        raise ValueError(f"the request would be refused: {validation_message(list(exc.errors()))}") from None
     return request.model_dump(exclude_none=True)
 
 

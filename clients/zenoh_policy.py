@@ -26,46 +26,12 @@ import zenoh
 from clients.errors import PolicyConnectionError, PolicyTimeoutError, ServiceBusyError, ServiceError
 from clients.http import DEFAULT_RETRY_S, MAX_BACKOFF_S
 from clients.policy import ActResult, SamplerSettings, build_request, error_message, parse_response
+from service.protocol.keys import ZenohKeys, check_name
+from service.protocol.zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
 
 ZenohMode = Literal["stream", "query"]
-# Client ids become one chunk of a key expression: no '/', '*', '$', '?' or '#'.
-_FORBIDDEN_ID_CHARS = set("/*$?# ")
-
-
-def act_key(name: str) -> str:
-    return f"irvs/{name}/act"
-
-
-def model_key(name: str) -> str:
-    return f"irvs/{name}/model"
-
-
-def obs_key(name: str, client: str) -> str:
-    return f"irvs/{name}/obs/{client}"
-
-
-def answer_key(name: str, client: str) -> str:
-    return f"irvs/{name}/act/{client}"
-
-
-def error_key(name: str, client: str) -> str:
-    return f"irvs/{name}/error/{client}"
-
-
-def zenoh_config(connect: list[str] | None = None, listen: list[str] | None = None) -> zenoh.Config:
-    """A peer config that connects (and listens) where told; multicast scouting stays off when endpoints are
-    given, so tests and robots do not discover strangers on the LAN."""
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("peer"))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect or listen:
-        config.insert_json5("scouting/multicast/enabled", "false")
-    return config
 
 
 @dataclass(frozen=True)
@@ -88,10 +54,9 @@ class ZenohClientConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("stream", "query"):
             raise ValueError(f"mode must be 'stream' or 'query', got {self.mode!r}")
-        if not self.name or _FORBIDDEN_ID_CHARS & set(self.name):
-            raise ValueError(f"model name {self.name!r} must be non-empty without any of / * $ ? # or spaces")
-        if self.client_id and _FORBIDDEN_ID_CHARS & set(self.client_id):
-            raise ValueError(f"client id {self.client_id!r} must not contain / * $ ? # or spaces")
+        check_name(self.name)
+        if self.client_id:
+            check_name(self.client_id, "client id")
         if self.timeout <= 0 or self.deadline <= 0:
             raise ValueError(f"timeout and deadline must be > 0, got {self.timeout}, {self.deadline}")
 
@@ -135,21 +100,24 @@ class ZenohPolicy:
         )
         self.settings = settings or SamplerSettings()
         self._own_session = session is None
-        self._session = session if session is not None else zenoh.open(zenoh_config(connect, listen))
+        self._session = (
+            session if session is not None else zenoh.open(zenoh_config(connect=connect, listen=listen))
+        )
         self._lock = threading.Lock()
         self._seq = 0
-        name, client = self.config.name, self.config.client_id
+        self.keys = ZenohKeys(self.config.name)
+        client = self.config.client_id
         if mode == "query":
-            self._querier = self._session.declare_querier(act_key(name), timeout=timeout)
+            self._querier = self._session.declare_querier(self.keys.query, timeout=timeout)
         else:
             self._answers: queue.Queue[tuple[str, str]] = queue.Queue()
-            self._publisher = self._session.declare_publisher(obs_key(name, client))
+            self._publisher = self._session.declare_publisher(self.keys.obs(client))
             self._subscribers = [
                 self._session.declare_subscriber(
-                    answer_key(name, client), lambda s: self._answers.put(("act", _text(s.payload)))
+                    self.keys.act(client), lambda s: self._answers.put(("act", _text(s.payload)))
                 ),
                 self._session.declare_subscriber(
-                    error_key(name, client), lambda s: self._answers.put(("error", _text(s.payload)))
+                    self.keys.error(client), lambda s: self._answers.put(("error", _text(s.payload)))
                 ),
             ]
 
@@ -209,7 +177,7 @@ class ZenohPolicy:
                 return "act", _json_or_text(_text(reply.ok.payload))
             return "error", _json_or_text(_text(reply.err.payload))
         raise PolicyTimeoutError(
-            f"no reply on {act_key(self.config.name)} within {self.config.timeout:g} s "
+            f"no reply on {self.keys.query} within {self.config.timeout:g} s "
             "(the service may be overloaded or gone)"
         )
 
@@ -221,7 +189,7 @@ class ZenohPolicy:
                 status, text = self._answers.get(timeout=max(0.0, wait_until - time.monotonic()))
             except queue.Empty:
                 raise PolicyTimeoutError(
-                    f"no answer on {answer_key(self.config.name, self.client_id)} within "
+                    f"no answer on {self.keys.act(self.client_id)} within "
                     f"{min(self.config.timeout, self.config.deadline):g} s (the service may be overloaded or gone)"
                 ) from None
             raw = _json_or_text(text)
@@ -236,7 +204,7 @@ class ZenohPolicy:
         """The model card as a dict, from irvs/<name>/model. Retries until the service is found on the network
         (a get before the peers have met reaches nobody) or the deadline passes."""
         end = time.monotonic() + self.config.deadline
-        key = model_key(self.config.name)
+        key = self.keys.model
         while True:
             timeout = max(0.05, min(self.config.timeout, end - time.monotonic()))
             for reply in self._session.get(key, timeout=timeout):

@@ -17,8 +17,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import ApiKeyMiddleware
-from service.errors import ServiceError, validation_message
+from service.errors import ServiceError
 from service.model import ServedModel, load_model
+from service.protocol.errors import validation_message
 from service.routes import act, health, kserve
 from service.runtime import Runtime
 from service.settings import ServiceSettings

@@ -22,8 +22,8 @@ import numpy as np
 
 from service.errors import Overloaded
 from service.metrics import ServiceMetrics
+from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler, SampleResult, segment_for
-from service.sampler_spec import SamplerSpec
 
 logger = logging.getLogger(__name__)
 

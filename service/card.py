@@ -12,7 +12,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.normalization import Normalization
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 
 CARD_KEY = "irvs"
 SCHEMA_VERSION = 1
@@ -20,30 +20,6 @@ SCHEMA_VERSION = 1
 AlgorithmName = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]
 ENERGY_ALGORITHMS = ("irvs", "ibc")
 RETURN_ALGORITHMS = ("irvs", "rvs", "rvs-target")
-
-
-class SamplerDefaults(BaseModel):
-    """The Langevin sampler's defaults for this model (see service.sampler_spec for the meaning of each)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    steps: int = Field(ge=0)
-    step_size_init: float = Field(ge=0)
-    step_size_final: float = Field(ge=0)
-    decay_power: float = Field(gt=0)
-    noise_scale: float = Field(ge=0)
-    delta_clip: float = Field(gt=0)
-    boundary_buffer: float = Field(ge=0)
-    num_samples: int = Field(ge=1)
-    eta_inv: float = Field(ge=0)
-    select: Literal["argmin", "softmax"]
-
-    @classmethod
-    def from_spec(cls, spec: SamplerSpec) -> SamplerDefaults:
-        return cls(**spec.to_dict())
-
-    def to_spec(self) -> SamplerSpec:
-        return SamplerSpec(**self.model_dump())
 
 
 class ReturnInfo(BaseModel):
@@ -85,7 +61,7 @@ class ModelCard(BaseModel):
     obs_mean: list[float]
     obs_std: list[float]
     returns: ReturnInfo | None = None
-    sampler: SamplerDefaults | None = None
+    sampler: SamplerSpec | None = None
     # Energy-model graph size (for FLOP accounting); None for explicit models.
     width: int | None = None
     depth: int | None = None

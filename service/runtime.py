@@ -10,14 +10,16 @@ import time
 from concurrent.futures import Future
 
 import numpy as np
+from pydantic import ValidationError
 
 from service.batcher import Batcher, BatchOutput
 from service.errors import BadRequest
 from service.metrics import ServiceMetrics
 from service.model import ServedModel
+from service.protocol.errors import validation_message
+from service.protocol.sampler import SamplerSettings, SamplerSpec
+from service.protocol.schemas import ActRequest, ActResponse, Timing
 from service.sampler import Sampler
-from service.sampler_spec import SamplerSpec
-from service.schemas import ActRequest, ActResponse, SamplerOverrides, Timing
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
@@ -61,16 +63,11 @@ class Runtime:
 
     # ----------------------------------------------------------------------------------------- requests
 
-    def spec_for(self, overrides: SamplerOverrides) -> SamplerSpec:
+    def spec_for(self, overrides: SamplerSettings) -> SamplerSpec:
         try:
-            return self.defaults.replace(
-                eta_inv=overrides.eta_inv,
-                num_samples=overrides.num_samples,
-                steps=overrides.steps,
-                select=overrides.select,
-            )
-        except ValueError as exc:
-            raise BadRequest(str(exc)) from None
+            return overrides.apply(self.defaults)
+        except ValidationError as exc:
+            raise BadRequest(validation_message(list(exc.errors()))) from None
 
     def observations(self, rows: list[list[float]] | np.ndarray) -> np.ndarray:
         obs = np.asarray(rows, dtype=np.float32)
@@ -96,7 +93,7 @@ class Runtime:
             raise BadRequest("observations hold NaN or Inf; send finite numbers only")
         return obs
 
-    def submit(self, obs: np.ndarray, overrides: SamplerOverrides) -> Future:
+    def submit(self, obs: np.ndarray, overrides: SamplerSettings) -> Future:
         """Check and enqueue; the future resolves to a BatchOutput. Raises BadRequest or Overloaded at once."""
         spec = self.spec_for(overrides)
         return self.batcher.submit(obs, spec, overrides.seed)

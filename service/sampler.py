@@ -1,6 +1,6 @@
 """The tilted Langevin sampler in numpy + ONNX Runtime: the service's hot path.
 
-It follows `service.sampler_spec` exactly (the torch twin is `trainer.langevin`; a test holds them equal under a
+It follows `service.protocol.sampler` exactly (the torch twin is `trainer.langevin`; a test holds them equal under a
 fixed noise sequence). Every chain of every state in the batch moves in one ONNX Runtime call per Langevin step:
 the graph evaluates E(s, y) and dE/dy for the whole [B, N] block, so the dense layers run as [B*N, width] GEMMs,
 which is where the speed is. The element-wise update runs in place on preallocated buffers that ONNX Runtime
@@ -35,7 +35,7 @@ import onnxruntime as ort
 
 from service.card import ModelCard
 from service.model import ServedModel
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 
 logger = logging.getLogger(__name__)
 
@@ -185,7 +185,7 @@ class Sampler:
     @property
     def default_spec(self) -> SamplerSpec:
         """The card's sampler defaults (the spec's own defaults for explicit models)."""
-        return self.card.sampler.to_spec() if self.card.sampler is not None else SamplerSpec()
+        return self.card.sampler if self.card.sampler is not None else SamplerSpec()
 
     def flops_per_chain_step(self) -> float | None:
         """Forward plus input-backward FLOPs of one chain for one step (None when the card has no net size)."""

@@ -9,6 +9,8 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.protocol.keys import check_name
+
 
 class ServiceSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="IRVS_", extra="forbid")
@@ -47,11 +49,7 @@ class ServiceSettings(BaseSettings):
     def _resolve_name(self) -> ServiceSettings:
         if self.name is None:
             self.name = self.model.stem
-        if not self.name or "/" in self.name or any(c in self.name for c in "*$?#"):
-            raise ValueError(
-                f"model name {self.name!r} cannot be used in URLs and Zenoh keys; pass --name with letters, "
-                "digits, '-', '_' or '.'"
-            )
+        check_name(self.name, hint="pass --name with a name that does; ")
         return self
 
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")

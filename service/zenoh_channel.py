@@ -1,12 +1,5 @@
-"""The Zenoh side of the service: pub-sub and request-reply over the same batcher as HTTP.
-
-    irvs/<name>/obs/<client>    a sim or robot publishes an ActRequest (JSON, the HTTP /act schema)
-    irvs/<name>/act/<client>    the service publishes the ActResponse
-    irvs/<name>/error/<client>  ... or an ErrorResponse when the payload cannot be served
-    irvs/<name>/act             queryable: a get() with an ActRequest payload gets the ActResponse as its reply
-                                (an error reply carrying an ErrorResponse when it cannot be served)
-    irvs/<name>/model           queryable: the model card (JSON, as GET /v1/model), so a Zenoh-only client knows
-                                the observation layout, bounds and reference scores
+"""The Zenoh side of the service: pub-sub and request-reply over the same batcher as HTTP, on the key
+expressions of `service.protocol.keys` (the payloads are the HTTP /act schemas).
 
 Zenoh calls the handlers on its own threads; they only parse and enqueue (never run the sampler), and the answer
 is sent from the batcher's completion callback. A malformed payload is answered with an error and nothing else.
@@ -23,38 +16,14 @@ from concurrent.futures import Future
 import zenoh
 from pydantic import ValidationError
 
-from service.errors import BadRequest, ServiceError, validation_message
+from service.errors import BadRequest, ServiceError
+from service.protocol.errors import validation_message
+from service.protocol.keys import MAX_PAYLOAD_BYTES, ZenohKeys
+from service.protocol.schemas import ActRequest, ErrorResponse
+from service.protocol.zenoh_config import zenoh_config
 from service.runtime import Runtime
-from service.schemas import ActRequest, ErrorResponse
 
 logger = logging.getLogger(__name__)
-
-# Payloads past this size are refused without parsing (the HTTP body limit's twin).
-MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
-
-
-def keys(name: str) -> dict[str, str]:
-    """The key expressions of a served model (clients build theirs from the same function)."""
-    root = f"irvs/{name}"
-    return {
-        "obs": f"{root}/obs",
-        "act": f"{root}/act",
-        "error": f"{root}/error",
-        "query": f"{root}/act",
-        "model": f"{root}/model",
-    }
-
-
-def zenoh_config(listen: list[str], connect: list[str]) -> zenoh.Config:
-    config = zenoh.Config()
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen or connect:
-        # Explicit endpoints mean an explicit topology: do not also discover (and be discovered by) strangers.
-        config.insert_json5("scouting/multicast/enabled", "false")
-    return config
 
 
 def parse_request(payload: bytes | None) -> ActRequest:
@@ -85,7 +54,7 @@ class ZenohChannel:
     def __init__(self, runtime: Runtime, *, listen: list[str], connect: list[str]) -> None:
         self.runtime = runtime
         self.listen, self.connect = listen, connect
-        self.keys = keys(runtime.name)
+        self.keys = ZenohKeys(runtime.name)
         self.session: zenoh.Session | None = None
         self._subscriber = None
         self._queryable = None
@@ -96,16 +65,16 @@ class ZenohChannel:
         self._open = False
 
     def start(self) -> None:
-        self.session = zenoh.open(zenoh_config(self.listen, self.connect))
-        self._subscriber = self.session.declare_subscriber(f"{self.keys['obs']}/*", self._on_sample)
-        self._queryable = self.session.declare_queryable(self.keys["query"], self._on_query)
-        self._card_queryable = self.session.declare_queryable(self.keys["model"], self._on_card_query)
+        self.session = zenoh.open(zenoh_config(connect=self.connect, listen=self.listen))
+        self._subscriber = self.session.declare_subscriber(self.keys.all_obs, self._on_sample)
+        self._queryable = self.session.declare_queryable(self.keys.query, self._on_query)
+        self._card_queryable = self.session.declare_queryable(self.keys.model, self._on_card_query)
         self._open = True
         logger.info(
-            "zenoh: subscribed to %s/*, queryables on %s and %s (listen %s, connect %s)",
-            self.keys["obs"],
-            self.keys["query"],
-            self.keys["model"],
+            "zenoh: subscribed to %s, queryables on %s and %s (listen %s, connect %s)",
+            self.keys.all_obs,
+            self.keys.query,
+            self.keys.model,
             self.listen or "default",
             self.connect or "default",
         )
@@ -133,7 +102,7 @@ class ZenohChannel:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         start = time.perf_counter()
-        client = str(sample.key_expr).rsplit("/", 1)[-1]
+        client = self.keys.client_of(str(sample.key_expr))
         payload = sample.payload.to_bytes()
         try:
             request = parse_request(payload)
@@ -149,12 +118,12 @@ class ZenohChannel:
         except Exception as exc:  # the sampler failed: the client still gets one answer
             self._publish_error(client, _as_service_error(exc), request.id, start)
             return
-        self._put(f"{self.keys['act']}/{client}", body)
+        self._put(self.keys.act(client), body)
         self.runtime.metrics.observe_request("zenoh:obs", 200, time.perf_counter() - start)
 
     def _publish_error(self, client: str, exc: ServiceError, request_id: str | None, start: float) -> None:
         body = ErrorResponse(error=exc.message, status=exc.status, id=request_id).model_dump_json()
-        self._put(f"{self.keys['error']}/{client}", body)
+        self._put(self.keys.error(client), body)
         self.runtime.metrics.observe_request("zenoh:obs", exc.status, time.perf_counter() - start)
 
     def _put(self, key: str, body: str) -> None:

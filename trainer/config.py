@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 
 ALGORITHMS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
 Algorithm = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]

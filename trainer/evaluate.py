@@ -12,7 +12,7 @@ import torch
 from tqdm import tqdm
 
 from service.observations import flatten_observation
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.envs import make_env
 from trainer.run import TrainedPolicy
 

@@ -17,7 +17,7 @@ import onnx
 import torch
 from torch import nn
 
-from service.card import CARD_KEY, ModelCard, ReturnInfo, SamplerDefaults, TrainingInfo
+from service.card import CARD_KEY, ModelCard, ReturnInfo, TrainingInfo
 from service.model import load_model
 from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy
@@ -89,7 +89,7 @@ def build_card(policy: TrainedPolicy) -> ModelCard:
             high=norm.return_high,
         )
     # rvs reads eta_inv from the sampler defaults too; bc and rvs-target have no sampler knob at all.
-    sampler = SamplerDefaults.from_spec(config.inference) if config.algo in ("irvs", "ibc", "rvs") else None
+    sampler = config.inference if config.algo in ("irvs", "ibc", "rvs") else None
     energy = config.is_energy_model
     return ModelCard(
         algorithm=config.algo,
@@ -226,7 +226,7 @@ def parity_error(policy: TrainedPolicy, path: Path | str, *, seed: int = 0) -> f
     (energy and both input gradients), explicit models against their torch forward pass."""
     import numpy as np
 
-    from service.sampler_spec import SamplerSpec
+    from service.protocol.sampler import SamplerSpec
 
     session = load_model(path).session
     names = [o.name for o in session.get_outputs()]

@@ -1,6 +1,6 @@
 """The tilted Langevin sampler in torch (training counter-examples and offline evaluation).
 
-The spec, its constants and its step-size schedule live in `service.sampler_spec`; the numpy/ONNX Runtime
+The spec, its constants and its step-size schedule live in `service.protocol.sampler`; the numpy/ONNX Runtime
 implementation in `service.sampler` follows the same spec and a test holds the two equal under fixed noise.
 Everything is vectorised over batch x chains: one call of `energy_grad` per step for all of them.
 """
@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import torch
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 
 EnergyGrad = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 

@@ -6,8 +6,8 @@ from typing import Any
 
 from fastapi import APIRouter, Request, Response
 
+from service.protocol.schemas import ActRequest, ActResponse, ErrorResponse
 from service.routes.deps import RuntimeDep
-from service.schemas import ActRequest, ActResponse, ErrorResponse
 
 router = APIRouter()
 

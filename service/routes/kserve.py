@@ -15,16 +15,17 @@ from fastapi import APIRouter
 from pydantic import ValidationError
 
 from service.errors import BadRequest, NotFound
-from service.routes.deps import RuntimeDep
-from service.runtime import Runtime
-from service.schemas import (
+from service.protocol.errors import validation_message
+from service.protocol.sampler import SamplerSettings
+from service.protocol.schemas import (
     InferRequest,
     InferResponse,
     InferTensor,
     ModelMetadata,
-    SamplerOverrides,
     TensorMetadata,
 )
+from service.routes.deps import RuntimeDep
+from service.runtime import Runtime
 
 router = APIRouter(prefix="/v2", tags=["kserve-v2"])
 
@@ -100,11 +101,9 @@ def _observations(runtime: Runtime, request: InferRequest) -> np.ndarray:
 async def infer(name: str, request: InferRequest, runtime: RuntimeDep) -> InferResponse:
     _check_name(runtime, name)
     try:
-        overrides = SamplerOverrides.model_validate(request.parameters or {})
+        overrides = SamplerSettings.model_validate(request.parameters or {})
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise BadRequest(f"parameters.{where}: {first['msg']}") from None
+        raise BadRequest(validation_message(list(exc.errors()), SamplerSettings, ("parameters",))) from None
     wanted = [o.get("name") for o in request.outputs] if request.outputs else _output_names(runtime)
     unknown = [n for n in wanted if n not in _output_names(runtime)]
     if unknown:

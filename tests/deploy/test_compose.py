@@ -155,7 +155,7 @@ def test_router_config_routes_a_query_between_two_peers() -> None:
     )  # loopback here instead of every interface
 
     def peer() -> zenoh.Session:
-        from clients.zenoh_policy import zenoh_config
+        from service.protocol.zenoh_config import zenoh_config
 
         return zenoh.open(zenoh_config(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
 

@@ -258,7 +258,7 @@ def test_entrypoint_serves_a_real_model_until_ready(
         assert act.json()["model"] == "kitchen"
 
         # A client that knows only the router's endpoint gets the same answer over Zenoh.
-        from clients.zenoh_policy import zenoh_config
+        from service.protocol.zenoh_config import zenoh_config
 
         with zenoh.open(zenoh_config(connect=[router], listen=["tcp/127.0.0.1:0"])) as session:
             answer = None

@@ -9,8 +9,8 @@ from service.batcher import Batcher
 from service.errors import Overloaded
 from service.metrics import ServiceMetrics
 from service.model import load_model
+from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
-from service.sampler_spec import SamplerSpec
 
 SPEC = SamplerSpec(steps=5, num_samples=4)
 

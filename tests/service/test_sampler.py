@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from service.model import load_model
+from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler, segment_for
-from service.sampler_spec import SamplerSpec
 
 SPEC = SamplerSpec(steps=10, num_samples=8)
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from service.model import load_model
+from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
-from service.sampler_spec import SamplerSpec
 from trainer.langevin import langevin, select_chains
 from trainer.run import load_policy
 

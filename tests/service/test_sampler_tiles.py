@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from service.model import load_model
+from service.protocol.sampler import SamplerSpec
 from service.sampler import MIN_TILED_ROWS, Sampler, plan_tiles, segment_for
-from service.sampler_spec import SamplerSpec
 
 
 def _rows(tiles, batch: int, chains: int) -> np.ndarray:

@@ -15,7 +15,7 @@ from torch.nn.utils import parametrize
 from service.card import CARD_KEY
 from service.model import load_model
 from service.normalization import Normalization
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.algos import build_algorithm
 from trainer.cli import main as trainer_main
 from trainer.config import NetworkConfig, merge, preset
@@ -170,7 +170,7 @@ def test_card_records_the_run(tiny_runs, tiny_models):
         assert card.env_id == "irvs/FourGoalRoom-v0"
         assert card.created_at
         if algo in ("irvs", "ibc"):
-            assert card.sampler.to_spec() == policy.config.inference
+            assert card.sampler == policy.config.inference
             assert (card.width, card.depth) == (policy.config.network.width, policy.config.network.depth)
         if algo == "rvs":
             assert card.sampler.eta_inv == 10.0

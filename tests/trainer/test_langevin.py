@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.langevin import langevin, select_chains, uniform_init
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.models.layers import ObsStandardizer
 
 

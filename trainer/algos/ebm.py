@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch.nn.utils import parametrize
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.algos.base import Algorithm, PolicyOutput
 from trainer.config import TrainConfig
 from trainer.langevin import langevin, select_chains, uniform_init

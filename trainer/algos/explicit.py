@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from service.normalization import Normalization
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.algos.base import Algorithm, PolicyOutput
 from trainer.config import TrainConfig
 from trainer.models.layers import MLP, ObsStandardizer

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, TrainConfig
 from trainer.envs.four_goal_room import GOAL_REWARDS, GOALS
 from trainer.evaluate import evaluate

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
 from trainer.datagen.leftmost import DEFAULT_NOISE, LeftmostSpec, generate_leftmost
 from trainer.envs import LEFTMOST_GOAL, make_env

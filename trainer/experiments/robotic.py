@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.sampler_spec import SamplerSpec
+from service.protocol.sampler import SamplerSpec
 from trainer.commands.fit import DEFAULT_ETA_INV
 from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
 

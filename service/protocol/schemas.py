@@ -1,40 +1,20 @@
-"""Request and response schemas of the service, shared by HTTP (`POST /act`, KServe v2) and Zenoh.
+"""Request, answer and error schemas of the service, shared by HTTP (`POST /act`, KServe v2) and Zenoh.
 
-Plain pydantic: clients import this module to build and read payloads, so it must not pull in FastAPI, ONNX
-Runtime or anything heavy.
+Plain pydantic: clients build and read payloads with these very classes, so a request the service would refuse
+fails in the client with the same rule.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-# Bounds on per-request sampler settings: past these a request is refused (422) instead of tying up the sampler.
-MAX_NUM_SAMPLES = 4096
-MAX_STEPS = 1000
-MAX_ETA_INV = 1e4
+from service.protocol.sampler import SamplerSettings
 
 
-class SamplerOverrides(BaseModel):
-    """Per-request sampler settings; None keeps the model card's default."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    # Exponential tilt on the predicted return (0: sample p(a, G | s) without preference for high return).
-    eta_inv: float | None = Field(default=None, ge=0, le=MAX_ETA_INV, allow_inf_nan=False)
-    # Langevin chains per observation.
-    num_samples: int | None = Field(default=None, ge=1, le=MAX_NUM_SAMPLES)
-    # Langevin steps.
-    steps: int | None = Field(default=None, ge=0, le=MAX_STEPS)
-    # Same seed, same observations and settings: same actions (also when merged with other requests).
-    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
-    # How one chain per observation is chosen.
-    select: Literal["argmin", "softmax"] | None = None
-
-
-class ActRequest(SamplerOverrides):
+class ActRequest(SamplerSettings):
     """`POST /act` and the Zenoh payload: a batch of raw observations, flattened in the card's key order."""
 
     # [B, obs_dim] raw observations.

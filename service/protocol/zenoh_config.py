@@ -1,0 +1,22 @@
+"""The Zenoh session configuration the service and the clients open: a peer that listens and connects where
+told. Explicit endpoints mean an explicit topology, so multicast scouting is off then (tests and robots never
+discover, or get discovered by, strangers on the LAN)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import zenoh
+
+
+def zenoh_config(connect: Sequence[str] | None = None, listen: Sequence[str] | None = None) -> zenoh.Config:
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("peer"))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect or listen:
+        config.insert_json5("scouting/multicast/enabled", "false")
+    return config
