@@ -119,7 +119,7 @@ def run_episodes(
     """Roll out `episodes` episodes (env seeds seed, seed+1, ...) with one policy call per step."""
     from tqdm import tqdm
 
-    from trainer.envs import make_env
+    from clients.envs import make_env
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

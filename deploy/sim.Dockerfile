@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # The irvs-sim client image: the sim extra (gymnasium, gymnasium-robotics, MuJoCo, httpx, eclipse-zenoh) and the
-# package's own environments (trainer/envs, torch-free). No torch, no ONNX Runtime. Built by deploy/compose.yaml:
+# package's own environments (clients/envs, torch-free). No torch, no ONNX Runtime. Built by deploy/compose.yaml:
 #   docker build -f deploy/sim.Dockerfile -t irvs-sim .
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
@@ -13,9 +13,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY service/ service/
 COPY clients/ clients/
-COPY trainer/__init__.py trainer/
-COPY trainer/envs/ trainer/envs/
-# The wheel carries the trainer's environments but not the trainer: drop the commands this image cannot run.
+# The wheel carries the service and the clients but not the trainer: drop the commands this image cannot run.
 RUN pip install --no-cache-dir "./[sim]" \
     && pip check \
     && rm /opt/venv/bin/trainer /opt/venv/bin/irvs-service

@@ -11,9 +11,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from clients.envs import make_env
 from service.observations import flatten_observation
 from service.protocol.sampler import SamplerSpec
-from trainer.envs import make_env
 from trainer.run import TrainedPolicy
 
 

@@ -8,11 +8,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from clients.envs import FOUR_GOAL_ROOM, make_env
 from clients.local import LocalPolicy
 from clients.policy import ActResult, as_observation_batch
 from clients.sim import plot_paths, request_seed, run_episodes
 from service.observations import flatten_observation
-from trainer.envs import FOUR_GOAL_ROOM, make_env
 
 
 @pytest.fixture(scope="module")

@@ -134,7 +134,7 @@ def test_sim_image_sources_suffice_for_irvs_sim() -> None:
         "import sys, json\n"
         "for name in ('torch', 'onnxruntime', 'minari'): sys.modules[name] = None\n"
         "import clients.sim_cli, clients.http, clients.zenoh_policy\n"
-        "from trainer.envs import make_env\n"
+        "from clients.envs import make_env\n"
         "make_env('irvs/FourGoalRoom-v0').reset(seed=0)\n"
         "ours = [m.__file__ for n, m in list(sys.modules.items())\n"
         "        if n.split('.')[0] in ('clients', 'service', 'trainer') and getattr(m, '__file__', None)]\n"

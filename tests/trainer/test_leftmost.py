@@ -9,10 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from clients.envs import LEFTMOST_GOAL, make_env
+from clients.envs.leftmost_goal import leftmost_index
 from trainer.data.loaders import load_offline_dataset
 from trainer.datagen.leftmost import LeftmostSpec, generate_leftmost, rollout_behaviour
-from trainer.envs import LEFTMOST_GOAL, make_env
-from trainer.envs.leftmost_goal import leftmost_index
 
 
 def _env(**kwargs):

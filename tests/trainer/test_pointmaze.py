@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from clients.envs import make_env
 from trainer.data.loaders import load_offline_dataset
 from trainer.datagen.maze_planner import MazeGeometry, WaypointController, distances_to, plan_path
 from trainer.datagen.pointmaze import (
@@ -14,7 +15,6 @@ from trainer.datagen.pointmaze import (
     generate_pointmaze,
     rollout,
 )
-from trainer.envs import make_env
 
 U_MAZE = [
     [1, 1, 1, 1, 1],

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from clients.envs import FOUR_GOAL_ROOM, make_env
+from clients.envs.four_goal_room import GOAL_REWARDS, behaviour_action
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
-from trainer.envs import FOUR_GOAL_ROOM, make_env
-from trainer.envs.four_goal_room import GOAL_REWARDS, behaviour_action
 
 DEFAULT_ID = "irvs/fourgoal/uniform-v0"
 

@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from clients.envs import make_env
 from trainer.datagen.kitchen_controller import COMPLETE_ORDER, KitchenController
 from trainer.datagen.kitchen_ik import FINGER_OPEN, FrankaIK
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
-from trainer.envs import make_env
 
 log = logging.getLogger(__name__)
 

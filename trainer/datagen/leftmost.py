@@ -4,7 +4,7 @@ distance left), repeating until it is
 within reach of a goal or the time limit ends the episode. Reaching the left-most goal is rewarded with 1, so
 about half the episodes are optimal and the return tells which.
 
-Episodes are rolled out all at once in numpy with the environment's own rules (`trainer.envs.leftmost_goal`), and
+Episodes are rolled out all at once in numpy with the environment's own rules (`clients.envs.leftmost_goal`), and
 a test holds the vectorised roll-out equal to stepping the gymnasium environment.
 """
 
@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
-from trainer.envs import LEFTMOST_GOAL, make_env
-from trainer.envs.leftmost_goal import (
+from clients.envs import LEFTMOST_GOAL, make_env
+from clients.envs.leftmost_goal import (
     START_RADIUS,
     TOLERANCE,
     behaviour_actions,
     leftmost_index,
     sample_goals,
 )
+from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
 
 log = logging.getLogger(__name__)
 

@@ -70,7 +70,7 @@ def write_minari_dataset(
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    from trainer.envs import make_env
+    from clients.envs import make_env
 
     if not records:
         raise ValueError("no episodes to write")

@@ -22,9 +22,9 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
+from clients.envs import make_env
 from trainer.datagen.maze_planner import MazeGeometry, WaypointController, free_cells
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
-from trainer.envs import make_env
 
 log = logging.getLogger(__name__)
 

@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from clients.envs.four_goal_room import GOAL_REWARDS, GOALS
 from service.protocol.sampler import SamplerSpec
 from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, TrainConfig
-from trainer.envs.four_goal_room import GOAL_REWARDS, GOALS
 from trainer.evaluate import evaluate
 from trainer.experiments.report import claims_table
 from trainer.fit import fit

@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from clients.envs import LEFTMOST_GOAL, make_env
 from service.protocol.sampler import SamplerSpec
 from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
 from trainer.datagen.leftmost import DEFAULT_NOISE, LeftmostSpec, generate_leftmost
-from trainer.envs import LEFTMOST_GOAL, make_env
 from trainer.evaluate import act_raw, evaluate, policy_spec
 from trainer.experiments.report import claims_table
 from trainer.fit import fit
@@ -587,7 +587,7 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
         "",
         "## The task, an episode and a success",
         "",
-        "`irvs/LeftmostGoal-v0` (`trainer/envs/leftmost_goal.py`): a point in D dimensions, start uniform in "
+        "`irvs/LeftmostGoal-v0` (`clients/envs/leftmost_goal.py`): a point in D dimensions, start uniform in "
         "[-1, 1]^D, two goals uniform in [-r, r]^D (r = 0.1 in training), linear dynamics s' = s + a with "
         "a in [-2, 2]^D. The state is (position, goal 1, goal 2), 3·D numbers; the optimal action is g* - s, g* the "
         "goal with the smaller first coordinate. With discontinuity delta, goal 2's first coordinate is goal 1's "

@@ -1,5 +1,5 @@
-"""Gymnasium environments of the paper's experiments, registered on import (numpy only: no torch here, so the
-sim clients can import them too).
+"""Gymnasium environments of the paper's experiments, registered on import. They live on the client side (numpy
+only), where every rollout runs: `irvs-sim`, the episode runner, and `trainer eval` as one more client.
 
     irvs/FourGoalRoom-v0   the didactic four-goal room (paper section 3.2)
     irvs/LeftmostGoal-v0   the left-most-goal navigation task in D dimensions (paper section 5.1)
@@ -18,13 +18,13 @@ def register_envs() -> None:
     if FOUR_GOAL_ROOM not in gym.registry:
         gym.register(
             id=FOUR_GOAL_ROOM,
-            entry_point="trainer.envs.four_goal_room:FourGoalRoomEnv",
+            entry_point="clients.envs.four_goal_room:FourGoalRoomEnv",
             max_episode_steps=50,
         )
     if LEFTMOST_GOAL not in gym.registry:
         gym.register(
             id=LEFTMOST_GOAL,
-            entry_point="trainer.envs.leftmost_goal:LeftmostGoalEnv",
+            entry_point="clients.envs.leftmost_goal:LeftmostGoalEnv",
             max_episode_steps=5,
         )
 
