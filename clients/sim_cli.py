@@ -12,7 +12,8 @@ from typing import Any
 
 from clients.errors import PolicyConnectionError, PolicyError, ServiceError
 from clients.policy import SamplerSettings, error_message
-from clients.sim import EpisodeStats, SimReport, plot_paths, run_episodes
+from clients.rollout import EpisodeStats, RolloutReport, run_episodes
+from clients.sim import plot_paths
 
 TABLE_HEADER = (
     f"{'episode':>7} {'seed':>6} {'return':>9} {'success':>7} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8}"
@@ -111,7 +112,7 @@ def _row(stats: EpisodeStats) -> str:
     )
 
 
-def _summary(report: SimReport) -> str:
+def _summary(report: RolloutReport) -> str:
     score = "" if report.normalized_score is None else f", normalised score {report.normalized_score:.1f}"
     return (
         f"{report.env_id} via {report.transport} ({report.model}): {report.episodes} episodes, "

@@ -12,13 +12,6 @@ import numpy as np
 MIN_RANGE = 1e-6
 
 
-def normalized_score(total_return: float, ref_min: float | None, ref_max: float | None) -> float | None:
-    """The D4RL normalised score 100 * (R - min) / (max - min); None without (distinct) reference scores."""
-    if ref_min is None or ref_max is None or ref_max == ref_min:
-        return None
-    return 100.0 * (total_return - ref_min) / (ref_max - ref_min)
-
-
 @dataclass(frozen=True)
 class Normalization:
     # Per-dimension observation mean and standard deviation (observations are standardised).

@@ -18,6 +18,9 @@ from service.protocol.sampler import SamplerSpec
 ALGORITHMS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
 Algorithm = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]
 ReturnDefinition = Literal["average", "cumulative"]
+# Inference tilt per algorithm where it differs from the sampler default: RvS's tilt lives on a 101-atom
+# categorical, and the paper uses eta_inv = 10 for it.
+DEFAULT_ETA_INV = {"rvs": 10.0}
 
 
 @dataclass

@@ -9,7 +9,8 @@ from typing import Any
 
 import torch
 
-from service.normalization import Normalization, normalized_score
+from clients.rollout import normalized_score
+from service.normalization import Normalization
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig
 from trainer.data.loaders import OfflineDataset

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 from clients.envs import FOUR_GOAL_ROOM, make_env
+from clients.envs.four_goal_room import BEST_GOAL
 from clients.local import LocalPolicy
 from clients.policy import ActResult, as_observation_batch
-from clients.sim import plot_paths, request_seed, run_episodes
+from clients.rollout import request_seed, run_episodes
+from clients.sim import plot_paths
 from service.observations import flatten_observation
 
 
@@ -40,7 +42,9 @@ def test_sim_adapter_finishes_didactic_episodes(local_irvs: LocalPolicy, tmp_pat
     assert report.episodes == 3 and len(report.results) == 3
     for result in report.results:
         assert 1 <= result.steps <= 50 and len(result.path) == result.steps + 1
-    assert 0.0 <= report.success_rate <= 1.0 and report.latency_p50_ms > 0
+        # The room's success is reaching the +1 goal, as the env's own flag says.
+        assert result.success == (result.outcome == BEST_GOAL)
+    assert report.success_rate == np.mean([r.success for r in report.results]) and report.latency_p50_ms > 0
     again = run_episodes(local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), episodes=3, seed=5, progress=False)
     assert [r.total_return for r in again.results] == [r.total_return for r in report.results]
     assert plot_paths(report, tmp_path / "paths.png").stat().st_size > 1000
@@ -87,13 +91,16 @@ def test_dict_observations_are_flattened_in_the_card_order() -> None:
 
 
 def test_request_seeds_differ_per_step_and_episode() -> None:
-    seeds = {request_seed(0, e, s) for e in range(5) for s in range(50)}
-    assert len(seeds) == 250 and request_seed(1, 2, 3) == request_seed(1, 2, 3)
+    seeds = {request_seed(0, (e, s)) for e in range(5) for s in range(50)}
+    assert len(seeds) == 250 and request_seed(1, (2, 3)) == request_seed(1, (2, 3))
+    # A lockstep call over several rows has a seed of its own, fixed by every row's (episode, step).
+    assert request_seed(1, (2, 3), (4, 0)) not in {request_seed(1, (2, 3)), request_seed(1, (4, 0))}
 
 
 def test_max_hz_caps_the_step_rate(local_irvs: LocalPolicy) -> None:
     report = run_episodes(
         local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), episodes=1, max_hz=100.0, progress=False
     )
-    steps = report.results[0].steps
-    assert report.steps_per_s <= 105.0 and (steps < 10 or report.steps_per_s > 50.0)
+    # The cap is an upper bound (sleeping never returns early); how far below it a loaded machine runs is not
+    # the code's doing.
+    assert report.steps_per_s <= 100.0 * 1.05

@@ -6,10 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from trainer.config import ALGORITHMS, TrainConfig, merge, preset
-
-# RvS's tilt lives on a 101-atom categorical; the paper uses eta_inv = 10 for it.
-DEFAULT_ETA_INV = {"rvs": 10.0}
+from trainer.config import ALGORITHMS, DEFAULT_ETA_INV, TrainConfig, merge, preset
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

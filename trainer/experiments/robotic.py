@@ -23,8 +23,15 @@ import numpy as np
 import torch
 
 from service.protocol.sampler import SamplerSpec
-from trainer.commands.fit import DEFAULT_ETA_INV
-from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
+from trainer.config import (
+    DEFAULT_ETA_INV,
+    DataConfig,
+    EBMConfig,
+    NetworkConfig,
+    OptimConfig,
+    RvSConfig,
+    TrainConfig,
+)
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +191,7 @@ def train_and_eval(
         "all_returns": returns.tolist(),
         "fit_cpu_seconds": fit_cpu,
         "eval_cpu_seconds": eval_cpu,
-        "eta_inv": report.eta_inv,
+        "eta_inv": report.settings["eta_inv"],
     }
 
 
