@@ -6,29 +6,34 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import ApiKeyMiddleware
 from service.errors import ServiceError
 from service.model import ServedModel, load_model
 from service.protocol.errors import validation_message
-from service.routes import act, health, kserve
+from service.routes import act, docs, health, kserve
 from service.runtime import Runtime
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
 
-def create_app(settings: ServiceSettings, model: ServedModel | None = None) -> FastAPI:
-    """The app for one model. Pass `model` when it is already loaded (the CLI checks it before any port opens)."""
+def create_app(
+    settings: ServiceSettings, model: ServedModel | None = None, zenoh_session: object | None = None
+) -> FastAPI:
+    """The app for one model. Pass `model` when it is already loaded (the CLI checks it before any port opens)
+    and `zenoh_session` when the Zenoh session is already open (the CLI opens it before the HTTP server)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -40,7 +45,12 @@ def create_app(settings: ServiceSettings, model: ServedModel | None = None) -> F
         if not settings.no_zenoh:
             from service.zenoh_channel import ZenohChannel
 
-            channel = ZenohChannel(runtime, listen=settings.zenoh_listen, connect=settings.zenoh_connect)
+            channel = ZenohChannel(
+                runtime,
+                listen=settings.zenoh_listen,
+                connect=settings.zenoh_connect,
+                session=zenoh_session,  # type: ignore[arg-type]
+            )
             channel.start()
         app.state.zenoh = channel
         logger.info(
@@ -53,27 +63,44 @@ def create_app(settings: ServiceSettings, model: ServedModel | None = None) -> F
         try:
             yield
         finally:
-            # Order matters: no new Zenoh requests, answer everything queued (HTTP and Zenoh), then close Zenoh.
+            # Order matters: no new Zenoh requests, answer everything queued (HTTP and Zenoh) by the one drain
+            # deadline (503 past it), then close Zenoh.
             if channel is not None:
                 channel.stop_intake()
             drained = await asyncio.to_thread(runtime.stop)
             if channel is not None:
                 channel.close()
-            logger.info("stopped %s (%s)", runtime.name, "drained" if drained else "drain timed out")
+            app.state.dropped = runtime.batcher.dropped
+            if drained:
+                logger.info("stopped %s: every accepted request was served", runtime.name)
+            else:
+                logger.error(
+                    "stopped %s: %d accepted requests were answered 503 at the drain deadline (%.1f s)",
+                    runtime.name,
+                    runtime.batcher.dropped,
+                    settings.drain_timeout_s,
+                )
 
     app = FastAPI(
         title="irvs-service",
         summary="Batched tilted Langevin inference for implicit (energy-based) offline RL policies.",
         lifespan=lifespan,
+        # Served from the installed fastapi-offline assets (service.routes.docs): nothing from a CDN.
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.settings = settings
-    app.include_router(health.router)
-    app.include_router(act.router)
-    app.include_router(kserve.router)
+    app.state.dropped = 0
+    routers = [health.router, act.router, kserve.router, docs.router]
+    for router in routers:
+        app.include_router(router)
+    app.state.route_templates = _templates(app, routers)
     _install_error_handlers(app)
     # Added last = outermost: the metrics see every answer, 401s and 413s included; the key is checked before
     # a body is read.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s
+    )
     if settings.api_key is not None:
         app.add_middleware(ApiKeyMiddleware, key=settings.api_key.get_secret_value())
     app.add_middleware(MetricsMiddleware)
@@ -81,10 +108,11 @@ def create_app(settings: ServiceSettings, model: ServedModel | None = None) -> F
 
 
 def request_stop(app: FastAPI) -> None:
-    """First step of a graceful stop (SIGTERM): close intake so new work is refused while queued work finishes."""
+    """First step of a graceful stop (SIGTERM): close intake so new work is refused while queued work finishes,
+    and start the one drain deadline (--drain-timeout-s) by which everything accepted is answered."""
     runtime: Runtime | None = getattr(app.state, "runtime", None)
     if runtime is not None:
-        runtime.ready = False
+        runtime.begin_drain()
     channel = getattr(app.state, "zenoh", None)
     if channel is not None:
         channel.stop_intake()
@@ -108,6 +136,9 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.detail == "There was an error parsing the body":
+            # FastAPI's answer to a body that is not UTF-8: the same 422 as any other body that is not JSON.
+            return error_json(422, "the request is not valid JSON (UTF-8); send a JSON object")
         return error_json(exc.status_code, str(exc.detail), getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
@@ -120,30 +151,47 @@ def _install_error_handlers(app: FastAPI) -> None:
 
 
 class BodyLimitMiddleware:
-    """Refuse bodies over `max_bytes` with 413 before anything parses them (Content-Length or streamed)."""
+    """Refuse bodies over `max_bytes` with 413 before anything parses them (Content-Length or streamed), and
+    bodies that do not arrive within `timeout_s` with 408. A POST without Content-Type is read as JSON (stock
+    inference clients send none)."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
-        self.app, self.max_bytes = app, max_bytes
+    def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float = 30.0) -> None:
+        self.app, self.max_bytes, self.timeout_s = app, max_bytes, timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        length = dict(scope["headers"]).get(b"content-length")
+        headers = dict(scope["headers"])
+        length = headers.get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.max_bytes:
-            await self._refuse(send)
+            await self._refuse(
+                send, 413, f"request body exceeds {self.max_bytes} bytes; send fewer observations per request"
+            )
             return
+        if scope["method"] == "POST" and b"content-type" not in headers:
+            scope["headers"] = [*scope["headers"], (b"content-type", b"application/json")]
         chunks: list[bytes] = []
         size = 0
         more = True
+        deadline = asyncio.get_running_loop().time() + self.timeout_s
         while more:
-            message = await receive()
+            try:
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
+            except TimeoutError:
+                await self._refuse(send, 408, f"the request body did not arrive within {self.timeout_s:g} s")
+                return
             if message["type"] == "http.disconnect":
                 return
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.max_bytes:
-                await self._refuse(send)
+                await self._refuse(
+                    send,
+                    413,
+                    f"request body exceeds {self.max_bytes} bytes; send fewer observations per request",
+                )
                 return
             chunks.append(chunk)
             more = message.get("more_body", False)
@@ -159,17 +207,12 @@ class BodyLimitMiddleware:
 
         await self.app(scope, replay, send)
 
-    async def _refuse(self, send: Send) -> None:
-        body = json.dumps(
-            {
-                "error": f"request body exceeds {self.max_bytes} bytes; send fewer observations per request",
-                "status": 413,
-            }
-        ).encode()
+    async def _refuse(self, send: Send, status: int, message: str) -> None:
+        body = json.dumps({"error": message, "status": status}).encode()
         await send(
             {
                 "type": "http.response.start",
-                "status": 413,
+                "status": status,
                 "headers": [
                     (b"content-type", b"application/json"),
                     (b"connection", b"close"),
@@ -202,8 +245,25 @@ class MetricsMiddleware:
         try:
             await self.app(scope, receive, send_wrapper)
         finally:
-            runtime = getattr(scope["app"].state, "runtime", None) if "app" in scope else None
+            app = scope.get("app")
+            runtime = getattr(app.state, "runtime", None) if app is not None else None
             if runtime is not None:
                 route = scope.get("route")
-                endpoint = getattr(route, "path", None) or "unmatched"
+                endpoint = getattr(route, "path", None) or _route_template(app, scope)
                 runtime.metrics.observe_request(endpoint, status, time.perf_counter() - start)
+
+
+def _route_template(app: FastAPI, scope: Scope) -> str:
+    """The route template of a request answered before routing (401, 408, 413) or by a route that does not
+    record itself in the scope; "unmatched" only for paths no route serves (404s), so labels stay bounded."""
+    path = scope.get("path", "")
+    for regex, template in getattr(app.state, "route_templates", ()):
+        if regex.match(path):
+            return template
+    return "unmatched"
+
+
+def _templates(app: FastAPI, routers: list[APIRouter]) -> list[tuple[re.Pattern[str], str]]:
+    paths = [app.openapi_url or "/openapi.json"]
+    paths += [route.path for router in routers for route in router.routes if hasattr(route, "path")]
+    return [(compile_path(path)[0], path) for path in dict.fromkeys(paths)]

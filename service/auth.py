@@ -21,9 +21,12 @@ OPEN_PATHS = frozenset(
         "/v2/health/ready",
         "/docs",
         "/docs/oauth2-redirect",
+        "/redoc",
         "/openapi.json",
     }
 )
+# The docs pages' scripts and styles (service.routes.docs).
+OPEN_PREFIXES = ("/docs/assets/",)
 
 
 class ApiKeyMiddleware:
@@ -32,7 +35,7 @@ class ApiKeyMiddleware:
         self._key = key.encode()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS or scope["path"].startswith(OPEN_PREFIXES):
             await self.app(scope, receive, send)
             return
         header = next((v for k, v in scope["headers"] if k == b"authorization"), None)

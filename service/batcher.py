@@ -1,15 +1,26 @@
 """Dynamic batching: concurrent requests merged into one sampler call.
 
 Producers (HTTP handlers on the event loop, Zenoh callbacks on Zenoh's threads) call `submit`, which never blocks:
-it either enqueues the job and returns a `concurrent.futures.Future`, or raises `Overloaded` at once (queue full
-or draining). One worker thread takes the first waiting job, gathers more for up to `max_delay` (when recent
-traffic suggests company; a lone client is not made to wait) or until `max_batch` rows, and runs the sampler once per group of jobs that share sampler settings (the tilt and the seed
+it either enqueues the job and returns a `concurrent.futures.Future`, or raises `Overloaded` at once (queue full,
+draining, or an estimated wait past the request's deadline). One worker thread takes the first waiting job, gathers
+more for up to `max_delay` (when recent traffic suggests company; a lone client is not made to wait) or until
+`max_batch` rows, and runs the sampler once per group of jobs that share sampler settings (the tilt and the seed
 may differ within a group: they are per-request). The event loop never runs the sampler, so health probes
 answer while it works. Every accepted job's future is completed exactly once, with a result or the exception.
+
+Bounded work and time. Each job carries its `work` (FLOPs for energy models, rows otherwise) and an optional
+absolute `deadline` (time.monotonic()). The worker measures its throughput (work per second of sampler call), so
+the queue's estimated wait is known (`estimated_wait_s`; readiness goes 503 past a bound). A reaper thread answers
+a job whose deadline passes while it waits (`DeadlineExceeded`, 504) and, once a drain deadline is set
+(`close_intake(deadline)`), every job still unanswered at that moment (`Overloaded`, 503, counted in `dropped`).
+A job whose caller has gone (`abandon`: the HTTP client disconnected) is skipped before it runs; a sampler call
+whose jobs are all gone or answered stops between Langevin steps.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import queue
 import threading
@@ -20,12 +31,27 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service.errors import Overloaded
+from service.errors import Overloaded, ServiceError
 from service.metrics import ServiceMetrics
 from service.protocol.sampler import SamplerSpec
-from service.sampler import Sampler, SampleResult, segment_for
+from service.sampler import Sampler, SampleResult, SamplingStopped, segment_for
 
 logger = logging.getLogger(__name__)
+
+# Weight of the newest call in the throughput estimate (exponential moving average).
+_RATE_WEIGHT = 0.3
+
+
+class DeadlineExceeded(ServiceError):
+    """The request's deadline passed before it could be served (504)."""
+
+    status = 504
+
+
+class ClientGone(ServiceError):
+    """The caller went away before its answer (nginx's 499: nobody reads it, the metrics count it)."""
+
+    status = 499
 
 
 @dataclass
@@ -38,13 +64,19 @@ class BatchOutput:
     batch_rows: int
 
 
-@dataclass
+@dataclass(eq=False)
 class Job:
     obs: np.ndarray
     spec: SamplerSpec
     seed: int | None
+    # Cost in the batcher's units (FLOPs for energy models, rows for explicit ones).
+    work: float = 0.0
+    # Absolute time.monotonic() by which the caller needs its answer; None: no deadline.
+    deadline: float | None = None
     future: Future = field(default_factory=Future)
-    arrived: float = field(default_factory=time.perf_counter)
+    arrived: float = field(default_factory=time.monotonic)
+    # Answered (or its caller gone) before the worker got to it: skip it, stop the call between steps.
+    gone: bool = False
 
     @property
     def rows(self) -> int:
@@ -85,9 +117,22 @@ class Batcher:
         self._queue: queue.Queue = queue.Queue(maxsize=queue_limit + 1)
         self._carry: deque[Job] = deque()
         self._accepting = False
+        # One lock for intake, the set of unanswered jobs, the work counters and the reaper's heap.
         self._intake = threading.Lock()
+        self._wake = threading.Condition(self._intake)
         self._pending = 0
+        self._live: set[Job] = set()
+        self._pending_work = 0.0
+        self._running: tuple[float, float] | None = None  # (work, started) of the call in progress
+        self._rate: float | None = None  # work per second of sampler call, measured
+        self._deadlines: list[tuple[float, int, Job]] = []
+        self._seq = itertools.count()
+        self._drain_deadline: float | None = None
+        self._reaper_stop = False
+        # Accepted jobs answered 503 because the drain deadline came first (the shutdown's true count).
+        self.dropped = 0
         self._thread: threading.Thread | None = None
+        self._reaper: threading.Thread | None = None
         # Recent traffic, read by the worker only: jobs in the last call, when it finished.
         self._last_jobs = 0
         self._idle_since = float("-inf")
@@ -105,23 +150,48 @@ class Batcher:
         self.accept()
         self._thread = threading.Thread(target=self._run, name="irvs-batcher", daemon=True)
         self._thread.start()
+        self._reaper = threading.Thread(target=self._reap, name="irvs-batcher-deadlines", daemon=True)
+        self._reaper.start()
 
-    def stop(self, timeout_s: float = 30.0) -> bool:
-        """Stop intake, answer everything already accepted, end the worker. True if it drained in time."""
+    def close_intake(self, deadline: float | None = None) -> None:
+        """Refuse new jobs (503); with `deadline` (time.monotonic()), every job still unanswered then is answered
+        503 and counted in `dropped`. Queued work keeps being served until then."""
         with self._intake:
             was_running = self._accepting
             self._accepting = False
+            if deadline is not None and (self._drain_deadline is None or deadline < self._drain_deadline):
+                self._drain_deadline = deadline
+            self._wake.notify_all()
+        if was_running and self._thread is not None:
+            self._queue.put(_STOP)
+
+    def stop(self, timeout_s: float = 30.0) -> bool:
+        """Stop intake, answer everything already accepted within `timeout_s` (503 past it), end the worker.
+        True if every accepted job was served (none dropped, the worker ended in time)."""
+        deadline = time.monotonic() + timeout_s
+        self.close_intake(deadline)
         if self._thread is None:
             return True
-        if was_running:
-            self._queue.put(_STOP)
         self._thread.join(timeout_s)
-        drained = not self._thread.is_alive()
-        if not drained:
+        finished = not self._thread.is_alive()
+        # Past the deadline the reaper has answered every job; give it a moment to finish doing so.
+        with self._intake:
+            self._reaper_stop = True
+            self._wake.notify_all()
+        if self._reaper is not None:
+            self._reaper.join(max(1.0, deadline - time.monotonic() + 1.0))
+        leftover = self._expire_all("the service is shutting down; retry on another replica", "drain")
+        if not finished:
             logger.error(
-                "batcher did not drain within %.1f s; %d requests unanswered", timeout_s, self._pending
+                "the sampler call in progress did not end within the drain deadline (%.1f s)", timeout_s
             )
-        return drained
+        if self.dropped:
+            logger.error(
+                "drain deadline (%.1f s) passed: %d accepted requests were answered 503 instead of served",
+                timeout_s,
+                self.dropped,
+            )
+        return finished and self.dropped == 0 and leftover == 0
 
     @property
     def accepting(self) -> bool:
@@ -132,11 +202,51 @@ class Batcher:
         """Requests accepted and not yet taken into a sampler call."""
         return self._pending
 
+    @property
+    def rate(self) -> float | None:
+        """Measured throughput: work units per second of sampler call (None before the first call)."""
+        return self._rate
+
+    def estimated_wait_s(self, now: float | None = None) -> float:
+        """Seconds a job submitted now would wait: queued work plus what is left of the running call, at the
+        measured throughput (0 before anything was measured)."""
+        with self._intake:
+            return self._estimated_wait_locked(time.monotonic() if now is None else now)
+
+    def _estimated_wait_locked(self, now: float) -> float:
+        if not self._rate:
+            return 0.0
+        wait = self._pending_work / self._rate
+        if self._running is not None:
+            work, started = self._running
+            wait += max(work / self._rate - (now - started), 0.0)
+        return wait
+
     # ------------------------------------------------------------------------------------------- intake
 
-    def submit(self, obs: np.ndarray, spec: SamplerSpec, seed: int | None = None) -> Future:
+    def submit(
+        self,
+        obs: np.ndarray,
+        spec: SamplerSpec,
+        seed: int | None = None,
+        *,
+        work: float = 0.0,
+        deadline: float | None = None,
+    ) -> Future:
         """Enqueue one request; its future resolves to a `BatchOutput`. Raises Overloaded without waiting."""
-        job = Job(obs=obs, spec=spec, seed=seed)
+        return self.submit_job(obs, spec, seed, work=work, deadline=deadline).future
+
+    def submit_job(
+        self,
+        obs: np.ndarray,
+        spec: SamplerSpec,
+        seed: int | None = None,
+        *,
+        work: float = 0.0,
+        deadline: float | None = None,
+    ) -> Job:
+        """As `submit`, returning the job (for `abandon`)."""
+        job = Job(obs=obs, spec=spec, seed=seed, work=work, deadline=deadline)
         with self._intake:
             if not self._accepting:
                 self._reject("draining")
@@ -149,18 +259,106 @@ class Batcher:
                     f"the request queue is full ({self.queue_limit} waiting); retry after {self.retry_after_s} s",
                     retry_after_s=self.retry_after_s,
                 )
+            if deadline is not None and self._rate:
+                wait = self._estimated_wait_locked(job.arrived) + work / self._rate
+                if job.arrived + wait > deadline:
+                    self._reject("deadline")
+                    raise Overloaded(
+                        f"the queue's estimated wait ({wait:.3f} s with this request) exceeds the request's "
+                        f"deadline ({deadline - job.arrived:.3f} s); retry later or on another replica",
+                        retry_after_s=self.retry_after_s,
+                    )
             self._pending += 1
+            self._pending_work += work
+            self._live.add(job)
             self._queue.put_nowait(job)
+            if deadline is not None:
+                heapq.heappush(self._deadlines, (deadline, next(self._seq), job))
+                self._wake.notify_all()
         self._set_depth()
-        return job.future
+        return job
+
+    def abandon(self, job: Job) -> None:
+        """The caller has gone: answer the job with `ClientGone` (nobody reads it) so it is never run."""
+        if self._finish(job, exception=ClientGone("the client closed the connection before its answer")):
+            self._drop("client_gone")
 
     def _reject(self, reason: str) -> None:
         if self.metrics is not None:
             self.metrics.rejected.labels(reason).inc()
 
+    def _drop(self, reason: str) -> None:
+        if self.metrics is not None:
+            self.metrics.dropped.labels(reason).inc()
+
     def _set_depth(self) -> None:
         if self.metrics is not None:
             self.metrics.queue_depth.set(self._pending)
+
+    # ------------------------------------------------------------------------------------------ answers
+
+    def _finish(
+        self, job: Job, value: BatchOutput | None = None, exception: BaseException | None = None
+    ) -> bool:
+        """Answer a job once; False if it was already answered."""
+        with self._intake:
+            if job not in self._live:
+                return False
+            self._live.discard(job)
+            job.gone = True
+        _resolve(job.future, value, exception)
+        return True
+
+    def _expire_all(self, message: str, reason: str) -> int:
+        with self._intake:
+            jobs = list(self._live)
+        count = 0
+        for job in jobs:
+            if self._finish(job, exception=Overloaded(message, retry_after_s=self.retry_after_s)):
+                count += 1
+                self._drop(reason)
+        if reason == "drain":
+            self.dropped += count
+        return count
+
+    def _reap(self) -> None:
+        """Answer jobs whose deadline passes while they wait, and everything left at the drain deadline."""
+        while True:
+            expired: list[Job] = []
+            drain_due = False
+            with self._intake:
+                if self._reaper_stop:
+                    return
+                now = time.monotonic()
+                while self._deadlines and self._deadlines[0][0] <= now:
+                    _, _, job = heapq.heappop(self._deadlines)
+                    if job in self._live:
+                        expired.append(job)
+                drain_due = (
+                    self._drain_deadline is not None and now >= self._drain_deadline and bool(self._live)
+                )
+                if not expired and not drain_due:
+                    wake = [self._deadlines[0][0]] if self._deadlines else []
+                    if self._drain_deadline is not None and now < self._drain_deadline:
+                        wake.append(self._drain_deadline)
+                    self._wake.wait(max(min(wake) - now, 0.001) if wake else None)
+                    continue
+            for job in expired:
+                budget = job.deadline - job.arrived if job.deadline is not None else 0.0
+                if self._finish(
+                    job,
+                    exception=DeadlineExceeded(
+                        f"the request's deadline ({1000 * budget:.0f} ms) passed before it was served; "
+                        "allow more time, ask for less work, or retry"
+                    ),
+                ):
+                    self._drop("deadline")
+            if drain_due:
+                self._expire_all(
+                    "the service is shutting down and could not serve this request in time; retry on another "
+                    "replica",
+                    "drain",
+                )
 
     # ------------------------------------------------------------------------------------------- worker
 
@@ -187,7 +385,7 @@ class Batcher:
             deadline = first.arrived + (self.max_delay_s if self._expect_company(first) else 0.0)
             while rows < self.max_batch:
                 try:
-                    nxt = self._next(deadline - time.perf_counter())
+                    nxt = self._next(deadline - time.monotonic())
                 except queue.Empty:
                     break
                 if nxt is _STOP:
@@ -212,31 +410,58 @@ class Batcher:
     def _serve(self, batch: list[Job]) -> None:
         with self._intake:
             self._pending -= len(batch)
+            self._pending_work = max(self._pending_work - sum(job.work for job in batch), 0.0)
+            # Jobs already answered (deadline, drain) or whose caller gave up are skipped; so is a cancelled future.
+            live = [job for job in batch if job in self._live and not job.future.cancelled()]
+            self._running = (sum(job.work for job in live), time.monotonic())
         self._set_depth()
-        # A job whose caller gave up (cancelled future) is dropped here; the rest can no longer be cancelled.
-        live = [job for job in batch if job.future.set_running_or_notify_cancel()]
         groups: dict[SamplerSpec, list[Job]] = {}
         for job in live:
             groups.setdefault(job.group_key, []).append(job)
-        for jobs in groups.values():
-            self._serve_group(jobs)
+        try:
+            for jobs in groups.values():
+                self._serve_group(jobs)
+        finally:
+            with self._intake:
+                self._running = None
 
     def _serve_group(self, jobs: list[Job]) -> None:
-        start = time.perf_counter()
+        start = time.monotonic()
+
+        def should_stop() -> bool:
+            # Read without the lock: a stale False costs one more step.
+            return all(job.gone for job in jobs)
+
         try:
             obs = jobs[0].obs if len(jobs) == 1 else np.concatenate([job.obs for job in jobs])
             segments = [segment_for(job.rows, job.spec.eta_inv, job.seed) for job in jobs]
-            result = self.sampler.sample_segments(obs, jobs[0].spec, segments)
+            result = self.sampler.sample_segments(obs, jobs[0].spec, segments, should_stop=should_stop)
+        except SamplingStopped as stopped:
+            # Every job of the call was answered (deadline, drain) or abandoned: nothing more to say.
+            self._idle_since = time.monotonic()
+            logger.info(
+                "sampler call for %d requests stopped after %d steps: nobody waits for it",
+                len(jobs),
+                stopped.steps_done,
+            )
+            return
         except Exception as exc:  # every accepted request gets an answer, also when the sampler fails
             logger.exception("sampler call failed for %d requests", len(jobs))
-            self._idle_since = time.perf_counter()
+            self._idle_since = time.monotonic()
             for job in jobs:
-                _resolve(job.future, exception=exc)
+                self._finish(job, exception=exc)
             return
         # Before any answer goes out: a request sent in reply to one of these answers arrives after this mark.
-        self._idle_since = time.perf_counter()
+        self._idle_since = time.monotonic()
         elapsed = self._idle_since - start
         rows = len(obs)
+        work = sum(job.work for job in jobs)
+        if work > 0 and elapsed > 0:
+            rate = work / elapsed
+            with self._intake:
+                self._rate = (
+                    rate if self._rate is None else (1 - _RATE_WEIGHT) * self._rate + _RATE_WEIGHT * rate
+                )
         if self.metrics is not None:
             self.metrics.batch_rows.observe(rows)
             self.metrics.batch_requests.observe(len(jobs))
@@ -250,7 +475,7 @@ class Batcher:
                 returns=None if result.returns is None else result.returns[part],
                 energies=None if result.energies is None else result.energies[part],
             )
-            _resolve(job.future, BatchOutput(share, start - job.arrived, elapsed, rows))
+            self._finish(job, BatchOutput(share, start - job.arrived, elapsed, rows))
 
 
 def _resolve(
@@ -261,5 +486,5 @@ def _resolve(
             future.set_exception(exception)
         else:
             future.set_result(value)
-    except InvalidStateError:  # already resolved: nothing more to say
+    except InvalidStateError:  # already resolved or cancelled by its caller: nothing more to say
         pass

@@ -1,16 +1,28 @@
 """`irvs-service --model PATH ...`: serve an exported model; `irvs-service inspect model.onnx` checks and describes
-one. Every serving flag has an IRVS_* environment twin (flags win)."""
+one. Every serving flag has an IRVS_* environment twin (flags win).
+
+Exit codes: 0 served and stopped with every accepted request served (or inspect succeeded); 1 could not start
+serving (HTTP or Zenoh port in use, Zenoh failed to open); 2 usage or model error (no --model, a missing,
+unreadable or invalid model file, a bad flag value); 3 stopped, but accepted requests were answered 503 at the
+drain deadline (their count is printed).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import signal
+import socket
 import sys
-import threading
-from types import FrameType
 
 SUBCOMMANDS = {"inspect": "check a model file against the contract and print its card and graph signature"}
+
+EXIT_CODES = (
+    "exit codes: 0 stopped with every accepted request served; 1 could not start serving (a port in use, Zenoh "
+    "failed to open); 2 usage or model error (no --model, a missing or invalid model file, a bad value); 3 "
+    "stopped, but accepted requests were answered 503 at the drain deadline"
+)
+EXIT_OK, EXIT_START, EXIT_USAGE, EXIT_DROPPED = 0, 1, 2, 3
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Serve an ONNX policy exported by `trainer export` over HTTP (POST /act, KServe v2) and "
         "Zenoh. Every flag has an environment twin: --max-batch is IRVS_MAX_BATCH, and so on. Subcommands: "
         + "; ".join(f"{name}: {text}" for name, text in SUBCOMMANDS.items()),
+        epilog=EXIT_CODES,
     )
     add = parser.add_argument
     add("--model", help="ONNX file written by `trainer export` (IRVS_MODEL)")
@@ -38,7 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="Zenoh endpoint (router or peer) to connect to (repeatable)",
     )
-    add("--no-zenoh", action="store_const", const=True, help="serve HTTP only")
+    add(
+        "--zenoh",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="serve Zenoh as well as HTTP (default); --no-zenoh serves HTTP only (IRVS_NO_ZENOH=1), and --zenoh "
+        "overrides that environment setting",
+    )
     add("--max-batch", type=int, metavar="ROWS", help="most observation rows per sampler call (default 64)")
     add(
         "--max-delay-ms",
@@ -58,6 +77,41 @@ def build_parser() -> argparse.ArgumentParser:
         "for large ones (default: the CPUs this process may run on, capped by a cgroup CPU quota such as docker --cpus)",
     )
     add("--max-body-bytes", type=int, metavar="BYTES", help="largest request body (default 4 MiB)")
+    add(
+        "--max-work-gflop",
+        type=float,
+        metavar="GFLOP",
+        help="largest sampling work one request may ask for: rows x chains x (steps + 1) x FLOPs per chain-step "
+        "(from the card's net size); past it 422 (default 5000)",
+    )
+    add(
+        "--drain-timeout-s",
+        type=float,
+        metavar="S",
+        help="the one shutdown deadline: on SIGTERM everything accepted is served, or answered 503 once this "
+        "many seconds have passed; keep it below the orchestrator's grace period (default 30)",
+    )
+    add(
+        "--max-queue-wait-s",
+        type=float,
+        metavar="S",
+        help="/readyz answers 503 while the queue's estimated wait exceeds this (default 10)",
+    )
+    add("--header-timeout-s", type=float, metavar="S", help="time to send the request head (default 10)")
+    add("--body-timeout-s", type=float, metavar="S", help="time to send the request body (default 30)")
+    add(
+        "--keep-alive-s",
+        type=float,
+        metavar="S",
+        help="idle time before a keep-alive connection closes (default 5)",
+    )
+    add(
+        "--max-connections",
+        type=int,
+        metavar="N",
+        help="open HTTP connections; past it the longest-idle one is closed, or the new one refused with 503 "
+        "(default 1000)",
+    )
     add("--log-level", choices=["critical", "error", "warning", "info", "debug"], help="default info")
     return parser
 
@@ -68,6 +122,8 @@ def _settings(args: argparse.Namespace):
     from service.settings import ServiceSettings
 
     given = {k: v for k, v in vars(args).items() if v is not None}
+    if "zenoh" in given:
+        given["no_zenoh"] = not given.pop("zenoh")
     try:
         return ServiceSettings(**given)
     except ValidationError as exc:
@@ -76,57 +132,120 @@ def _settings(args: argparse.Namespace):
         message = str(first["msg"]).removeprefix("Value error, ")
         if first["type"] == "missing" and field == "model":
             message = "a model is required: pass --model PATH or set IRVS_MODEL"
-            raise SystemExit(f"irvs-service: error: {message}") from None
-        raise SystemExit(f"irvs-service: error: {field.replace('_', '-')}: {message}") from None
+            raise UsageError(message) from None
+        raise UsageError(f"--{field.replace('_', '-')}: {message}") from None
+
+
+class UsageError(Exception):
+    pass
+
+
+def _error(message: str, code: int) -> int:
+    print(f"irvs-service: error: {message}", file=sys.stderr)
+    return code
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    """The HTTP listening socket, bound before anything else starts, so a busy port is one line."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise OSError(
+            f"cannot listen for HTTP on {host}:{port} ({exc.strerror}); is another irvs-service running there? "
+            "Pass --port or stop it"
+        ) from None
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
 
 
 def serve(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    settings = _settings(args)
+    try:
+        settings = _settings(args)
+    except UsageError as exc:
+        return _error(str(exc), EXIT_USAGE)
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
 
-    import uvicorn
-
-    from service.app import create_app, request_stop
+    from service.app import create_app
     from service.model import ModelContractError, load_model
+    from service.server import Server, server_config
 
-    # Check the model before any port opens: a bad file exits non-zero with one sentence.
+    # Check the model before any port opens: a bad file exits 2 with one sentence.
     try:
         model = load_model(settings.model, threads=settings.threads)
     except ModelContractError as exc:
-        print(f"irvs-service: error: {exc}", file=sys.stderr)
-        return 2
-    app = create_app(settings, model)
+        return _error(str(exc), EXIT_USAGE)
+    try:
+        sock = _bind(settings.host, settings.port)
+    except OSError as exc:
+        return _error(str(exc), EXIT_START)
+    session = None
+    if not settings.no_zenoh:
+        from service.zenoh_channel import ZenohStartError, open_session
 
-    class Server(uvicorn.Server):
-        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-            if not self.should_exit:
-                # Close intake (readiness, Zenoh) at once; off the signal handler, which must not take locks.
-                threading.Thread(target=request_stop, args=(app,), daemon=True).start()
-            super().handle_exit(sig, frame)
+        try:
+            session = open_session(settings)
+        except ZenohStartError as exc:
+            sock.close()
+            return _error(str(exc), EXIT_START)
+    app = create_app(settings, model, zenoh_session=session)
+    server = Server(server_config(app, settings))
+    # uvicorn re-raises the signal it stopped on once it has shut down; the exit code is ours to give.
+    signal.signal(signal.SIGTERM, lambda *_: None)
+    signal.signal(signal.SIGINT, lambda *_: None)
+    server.run(sockets=[sock])
+    if not server.started:
+        return EXIT_START
+    dropped = getattr(app.state, "dropped", 0)
+    if dropped:
+        return _error(
+            f"{dropped} accepted requests were answered 503 at the drain deadline "
+            f"({settings.drain_timeout_s:g} s) instead of served",
+            EXIT_DROPPED,
+        )
+    return EXIT_OK
 
-    config = uvicorn.Config(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        timeout_graceful_shutdown=int(settings.drain_timeout_s),
-    )
-    server = Server(config)
-    # uvicorn re-raises the signal it shut down on; a SIGTERM-initiated drain is a clean exit.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    server.run()
-    return 0 if server.started else 1
+
+# Flags of the serving parser that take a value (so a token after one is not a subcommand).
+def _valued_flags() -> set[str]:
+    parser = build_parser()
+    return {
+        opt
+        for action in parser._actions
+        if action.nargs != 0 and action.option_strings
+        for opt in action.option_strings
+    }
+
+
+def _subcommand(argv: list[str]) -> int | None:
+    """Index of a subcommand token anywhere in argv (not the value of a flag), else None."""
+    valued = _valued_flags()
+    skip = False
+    for i, token in enumerate(argv):
+        if skip:
+            skip = False
+            continue
+        if token in SUBCOMMANDS:
+            return i
+        if token in valued:
+            skip = True
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "inspect":
+    where = _subcommand(argv)
+    if where is not None:
         from service.inspect import main_inspect
 
-        return main_inspect(argv[1:])
+        return main_inspect(argv[:where] + argv[where + 1 :])
     return serve(argv)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -65,19 +66,38 @@ def build_parser() -> argparse.ArgumentParser:
         description="Check an exported model against the serving contract and print its card and graph "
         "signature. Exits 2 with one sentence naming the problem if the file cannot be served.",
     )
-    parser.add_argument("model", type=Path, help="ONNX file written by `trainer export`")
+    parser.add_argument("model", type=Path, nargs="?", help="ONNX file written by `trainer export`")
+    parser.add_argument(
+        "--model",
+        dest="model_flag",
+        type=Path,
+        metavar="PATH",
+        help="the same, as irvs-service takes it (IRVS_MODEL)",
+    )
     parser.add_argument("--card-json", action="store_true", help="print only the card, as JSON")
     return parser
 
 
 def main_inspect(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    model = (
+        args.model
+        or args.model_flag
+        or (Path(os.environ["IRVS_MODEL"]) if os.environ.get("IRVS_MODEL") else None)
+    )
+    if model is None:
+        print("irvs-service inspect: error: a model is required: pass PATH or --model PATH", file=sys.stderr)
+        return 2
     try:
-        if args.card_json:
-            print(load_model(args.model).card.to_json())
-        else:
-            print(describe_model(args.model))
+        text = load_model(model).card.to_json() if args.card_json else describe_model(model)
     except ModelContractError as exc:
         print(f"irvs-service inspect: error: {exc}", file=sys.stderr)
         return 2
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # The reader (`| head`) closed the pipe: not an error. Point stdout at /dev/null so the interpreter's
+        # final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0

@@ -49,8 +49,20 @@ class ServiceMetrics:
         )
         self.rejected = Counter(
             "irvs_rejected_total",
-            "Requests refused before the sampler, by reason (queue_full, draining).",
+            "Requests refused at once, by reason (queue_full, draining, deadline: the estimated wait exceeds it, work: over the per-request budget).",
             ["reason"],
+            registry=self.registry,
+        )
+
+        self.dropped = Counter(
+            "irvs_dropped_total",
+            "Accepted requests answered without being served, by reason (client_gone, deadline, drain).",
+            ["reason"],
+            registry=self.registry,
+        )
+        self.estimated_wait = Gauge(
+            "irvs_estimated_wait_seconds",
+            "The queue's estimated wait: queued work over the measured sampler throughput.",
             registry=self.registry,
         )
 

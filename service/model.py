@@ -84,6 +84,15 @@ def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
 def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
     """Read, check and open a model file; raise ModelContractError saying what is wrong with it."""
     path = Path(path)
+    if path.is_dir():
+        raise ModelContractError(
+            f"model path {path} is a directory, not a model file; pass the .onnx file written by `trainer export`"
+            + (
+                f" (this folder holds {', '.join(sorted(p.name for p in path.glob('*.onnx'))[:5])})"
+                if any(path.glob("*.onnx"))
+                else ""
+            )
+        )
     if not path.is_file():
         raise ModelContractError(
             f"model file {path} does not exist; export one with `trainer export RUN -o {path}`"

@@ -6,13 +6,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
+from collections.abc import Awaitable, Callable
 from concurrent.futures import Future
+from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
 
-from service.batcher import Batcher, BatchOutput
+from service.batcher import Batcher, BatchOutput, ClientGone, Job
 from service.errors import BadRequest
 from service.metrics import ServiceMetrics
 from service.model import ServedModel
@@ -44,6 +47,12 @@ class Runtime:
             retry_after_s=settings.retry_after_s,
         )
         self.ready = False
+        # FLOPs of one chain for one Langevin step (energy models with a recorded net size), else None.
+        self.flops_per_chain_step = (
+            self.sampler.flops_per_chain_step() if model.card.is_energy_model else None
+        )
+        # Set once by begin_drain (SIGTERM): time.monotonic() by which everything accepted is answered.
+        self.drain_deadline: float | None = None
 
     # ---------------------------------------------------------------------------------------- lifecycle
 
@@ -56,10 +65,37 @@ class Runtime:
         logger.info("warm-up call of %s took %.1f ms", self.name, 1000 * (time.perf_counter() - start))
         self.ready = True
 
-    def stop(self) -> bool:
-        """Stop intake and answer what is queued."""
+    def begin_drain(self) -> None:
+        """First step of a stop: readiness 503, intake closed, and the one drain deadline set (from now)."""
         self.ready = False
-        return self.batcher.stop(self.settings.drain_timeout_s)
+        if self.drain_deadline is None:
+            self.drain_deadline = time.monotonic() + self.settings.drain_timeout_s
+        self.batcher.close_intake(self.drain_deadline)
+
+    def stop(self) -> bool:
+        """Answer what is queued until the drain deadline (503 past it). True if nothing was dropped."""
+        self.begin_drain()
+        assert self.drain_deadline is not None
+        return self.batcher.stop(max(self.drain_deadline - time.monotonic(), 0.0))
+
+    @property
+    def draining(self) -> bool:
+        return self.drain_deadline is not None
+
+    def readiness(self) -> tuple[bool, str]:
+        """(ready, why not): warming up, draining, or busy (estimated queue wait over --max-queue-wait-s)."""
+        if self.draining or (self.ready and not self.batcher.accepting):
+            return False, "draining"
+        if not self.ready:
+            return False, "warming up"
+        wait = self.batcher.estimated_wait_s()
+        self.metrics.estimated_wait.set(wait)
+        if wait > self.settings.max_queue_wait_s:
+            return (
+                False,
+                f"busy: estimated queue wait {wait:.1f} s exceeds {self.settings.max_queue_wait_s:g} s",
+            )
+        return True, "ready"
 
     # ----------------------------------------------------------------------------------------- requests
 
@@ -93,13 +129,66 @@ class Runtime:
             raise BadRequest("observations hold NaN or Inf; send finite numbers only")
         return obs
 
+    def work(self, rows: int, spec: SamplerSpec) -> float:
+        """The batcher's cost of a request: FLOPs (rows x chains x (steps + 1) x FLOPs per chain-step) for energy
+        models with a known net size, else its rows."""
+        if self.flops_per_chain_step is None:
+            return float(rows)
+        return rows * spec.num_samples * (spec.steps + 1) * self.flops_per_chain_step
+
+    def check_budget(self, rows: int, spec: SamplerSpec) -> float:
+        work = self.work(rows, spec)
+        if self.flops_per_chain_step is not None and work > self.settings.max_work_gflop * 1e9:
+            self.metrics.rejected.labels("work").inc()
+            raise BadRequest(
+                f"this request asks for {work / 1e9:,.0f} GFLOP of sampling ({rows} rows x {spec.num_samples} "
+                f"chains x {spec.steps + 1} steps x {self.flops_per_chain_step / 1e6:.3g} MFLOP per chain-step), "
+                f"over the per-request budget of {self.settings.max_work_gflop:,.0f} GFLOP (--max-work-gflop); "
+                "send fewer rows, chains (num_samples) or steps"
+            )
+        return work
+
+    def submit_job(
+        self, obs: np.ndarray, overrides: SamplerSettings, deadline_ms: float | None = None
+    ) -> Job:
+        """Check and enqueue. Raises BadRequest (settings, work budget) or Overloaded at once."""
+        spec = self.spec_for(overrides)
+        work = self.check_budget(len(obs), spec)
+        if deadline_ms is None:
+            deadline_ms = getattr(overrides, "deadline_ms", None)
+        deadline = None
+        if deadline_ms is not None:
+            if not math.isfinite(deadline_ms) or deadline_ms <= 0:
+                raise BadRequest(f"deadline_ms must be a positive number of milliseconds, got {deadline_ms}")
+            deadline = time.monotonic() + deadline_ms / 1000.0
+        return self.batcher.submit_job(obs, spec, overrides.seed, work=work, deadline=deadline)
+
     def submit(self, obs: np.ndarray, overrides: SamplerSettings) -> Future:
         """Check and enqueue; the future resolves to a BatchOutput. Raises BadRequest or Overloaded at once."""
-        spec = self.spec_for(overrides)
-        return self.batcher.submit(obs, spec, overrides.seed)
+        return self.submit_job(obs, overrides).future
 
     def submit_act(self, request: ActRequest) -> Future:
         return self.submit(self.observations(request.observations), request)
+
+    async def wait(
+        self, job: Job, receive: Callable[[], Awaitable[dict[str, Any]]] | None = None
+    ) -> BatchOutput:
+        """The HTTP side of a job: await its answer off the event loop. With the request's ASGI `receive`, a
+        client that disconnects first abandons the job (it is dropped before it runs, or its call stops between
+        steps once nobody waits for it) and ClientGone is raised."""
+        answer = asyncio.wrap_future(job.future)
+        if receive is None:
+            return await answer
+        gone = asyncio.ensure_future(_disconnected(receive))
+        try:
+            await asyncio.wait({answer, gone}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            gone.cancel()
+        if answer.done():
+            return answer.result()
+        self.batcher.abandon(job)
+        answer.cancel()
+        raise ClientGone("the client closed the connection before its answer")
 
     def act_response(self, out: BatchOutput, request_id: str | None = None) -> ActResponse:
         result = out.result
@@ -116,7 +205,18 @@ class Runtime:
             id=request_id,
         )
 
-    async def act(self, request: ActRequest) -> ActResponse:
+    async def act(
+        self, request: ActRequest, receive: Callable[[], Awaitable[dict[str, Any]]] | None = None
+    ) -> ActResponse:
         """The HTTP path: await the batcher without blocking the event loop."""
-        out = await asyncio.wrap_future(self.submit_act(request))
+        job = self.submit_job(self.observations(request.observations), request)
+        out = await self.wait(job, receive)
         return self.act_response(out, request.id)
+
+
+async def _disconnected(receive: Callable[[], Awaitable[dict[str, Any]]]) -> None:
+    """Returns when the ASGI server reports the client gone (the body has been read already)."""
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return

@@ -27,6 +27,7 @@ import logging
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
@@ -68,6 +69,14 @@ def plan_tiles(batch: int, chains: int, workers: int, target: int = TILE_ROWS) -
     count = min(batch, max(workers, round(batch * chains / target)))
     edges = np.linspace(0, batch, count + 1).round().astype(int)
     return [(slice(int(b0), int(b1)), slice(0, chains)) for b0, b1 in zip(edges[:-1], edges[1:], strict=True)]
+
+
+class SamplingStopped(Exception):
+    """`should_stop` said yes between two Langevin steps: nobody waits for this call's result any more."""
+
+    def __init__(self, steps_done: int) -> None:
+        super().__init__(f"sampling stopped after {steps_done} steps")
+        self.steps_done = steps_done
 
 
 @dataclass
@@ -224,9 +233,11 @@ class Sampler:
         *,
         init: np.ndarray | None = None,
         noise: np.ndarray | None = None,
+        should_stop: Callable[[], bool] | None = None,
     ) -> SampleResult:
         """One call for a merged batch: `segments` partition the rows of `obs` (in order), each with its own tilt
-        and generator. `spec.eta_inv` is ignored in favour of the segments'."""
+        and generator. `spec.eta_inv` is ignored in favour of the segments'. `should_stop`, asked between
+        Langevin steps, ends the call with `SamplingStopped` (its callers have gone)."""
         obs = self._check_obs(obs)
         if sum(seg.rows for seg in segments) != len(obs):
             raise ValueError(
@@ -235,7 +246,7 @@ class Sampler:
         with self._lock:
             if not self.is_energy:
                 return self._explicit(obs, segments)
-            return self._langevin(obs, spec, segments, init, noise)
+            return self._langevin(obs, spec, segments, init, noise, should_stop)
 
     # ---------------------------------------------------------------------------------------------- checks
 
@@ -299,6 +310,7 @@ class Sampler:
         segments: list[Segment],
         init: np.ndarray | None,
         noise: np.ndarray | None,
+        should_stop: Callable[[], bool] | None = None,
     ) -> SampleResult:
         batch, chains, dim, act = len(obs), spec.num_samples, self.y_dim, self.act_dim
         sizes = spec.step_sizes()
@@ -336,6 +348,8 @@ class Sampler:
 
         sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
         for k, alpha in enumerate(sizes):
+            if should_stop is not None and should_stop():
+                raise SamplingStopped(k)
             self._evaluate(buf)
             if noise is not None:
                 eps = noise[k]

@@ -41,8 +41,22 @@ class ServiceSettings(BaseSettings):
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)
     # Seconds a client is told to wait after a 503.
     retry_after_s: int = Field(default=1, ge=1)
-    # Seconds the shutdown waits for in-flight work before giving up.
+    # One shutdown deadline (SIGTERM): everything accepted is answered, or 503 once this many seconds have passed.
+    # Keep it below the orchestrator's grace period minus any preStop pause (the manifests: 45 s - 5 s > 30 s + 2 s).
     drain_timeout_s: float = Field(default=30.0, gt=0)
+    # Largest work one request may ask for, in GFLOP (rows x chains x (steps + 1) x FLOPs per chain-step from the
+    # card's net size); past it the request is refused with 422. The default request of any preset is far below.
+    max_work_gflop: float = Field(default=5000.0, gt=0)
+    # /readyz answers 503 while the queue's estimated wait (queued work / measured sampler throughput) exceeds this.
+    max_queue_wait_s: float = Field(default=10.0, gt=0)
+    # Connection hygiene (HTTP): seconds to send the request line and headers, to send the body, and to stay idle
+    # on a keep-alive connection; the most open connections (past it the oldest one still sending headers is
+    # closed, or the new one is refused with 503); the largest request head.
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    body_timeout_s: float = Field(default=30.0, gt=0)
+    keep_alive_s: float = Field(default=5.0, gt=0)
+    max_connections: int = Field(default=1000, ge=8)
+    max_header_bytes: int = Field(default=16 * 1024, ge=1024)
     log_level: str = "info"
 
     @model_validator(mode="after")

@@ -26,6 +26,27 @@ from service.runtime import Runtime
 logger = logging.getLogger(__name__)
 
 
+class ZenohStartError(RuntimeError):
+    """The Zenoh session could not be opened (one sentence: which endpoint, why)."""
+
+
+def open_session(settings) -> zenoh.Session:
+    """Open the service's Zenoh session from its settings, or raise ZenohStartError in one sentence."""
+    try:
+        return zenoh.open(zenoh_config(connect=settings.zenoh_connect, listen=settings.zenoh_listen))
+    except zenoh.ZError as exc:
+        text = str(exc)
+        busy = "Address already in use" in text or "AddrInUse" in text
+        where = ", ".join(settings.zenoh_listen) or "Zenoh's default endpoints"
+        if busy:
+            raise ZenohStartError(
+                f"cannot listen for Zenoh on {where}: the address is in use (another irvs-service or a Zenoh "
+                "router?); pass --zenoh-listen with a free port, or --no-zenoh"
+            ) from None
+        first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+        raise ZenohStartError(f"cannot open the Zenoh session (listen {where}): {first[:300]}") from None
+
+
 def parse_request(payload: bytes | None) -> ActRequest:
     """An ActRequest from a Zenoh payload, or BadRequest saying what is wrong with it."""
     if payload is None or not payload:
@@ -51,11 +72,20 @@ def _request_id(payload: bytes | None) -> str | None:
 
 
 class ZenohChannel:
-    def __init__(self, runtime: Runtime, *, listen: list[str], connect: list[str]) -> None:
+    def __init__(
+        self,
+        runtime: Runtime,
+        *,
+        listen: list[str],
+        connect: list[str],
+        session: zenoh.Session | None = None,
+    ) -> None:
+        """`session`: one already opened (the CLI opens it before the HTTP server starts, so a busy port is one
+        line); otherwise start() opens it."""
         self.runtime = runtime
         self.listen, self.connect = listen, connect
         self.keys = ZenohKeys(runtime.name)
-        self.session: zenoh.Session | None = None
+        self.session: zenoh.Session | None = session
         self._subscriber = None
         self._queryable = None
         self._card_queryable = None
@@ -65,7 +95,8 @@ class ZenohChannel:
         self._open = False
 
     def start(self) -> None:
-        self.session = zenoh.open(zenoh_config(connect=self.connect, listen=self.listen))
+        if self.session is None:
+            self.session = zenoh.open(zenoh_config(connect=self.connect, listen=self.listen))
         self._subscriber = self.session.declare_subscriber(self.keys.all_obs, self._on_sample)
         self._queryable = self.session.declare_queryable(self.keys.query, self._on_query)
         self._card_queryable = self.session.declare_queryable(self.keys.model, self._on_card_query)

@@ -31,7 +31,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 )
 async def act(body: ActRequest, request: Request) -> Response:
     # The runtime straight from app.state: the hot path skips dependency resolution.
-    answer = await request.app.state.runtime.act(body)
+    # With the ASGI receive, a client that disconnects abandons its job (dropped before it runs).
+    answer = await request.app.state.runtime.act(body, request.receive)
     # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
     return Response(answer.model_dump_json(), media_type="application/json")
 

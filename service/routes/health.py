@@ -11,10 +11,10 @@ router = APIRouter(tags=["health"])
 
 
 def _ready_response(runtime) -> JSONResponse:
-    if runtime.ready and runtime.batcher.accepting:
+    ok, why = runtime.readiness()
+    if ok:
         return JSONResponse({"status": "ready", "model": runtime.name})
-    reason = "draining" if runtime.ready or not runtime.batcher.accepting else "warming up"
-    return JSONResponse({"status": reason, "model": runtime.name}, status_code=503)
+    return JSONResponse({"status": why, "model": runtime.name}, status_code=503)
 
 
 @router.get("/healthz", summary="The process is alive and its event loop answers")
@@ -22,7 +22,11 @@ async def healthz() -> dict[str, str]:
     return {"status": "alive"}
 
 
-@router.get("/readyz", summary="The model is loaded, a warm-up call is done and intake is open")
+@router.get(
+    "/readyz",
+    summary="The model is loaded, a warm-up call is done, intake is open and the queue's estimated wait is "
+    "within --max-queue-wait-s",
+)
 async def readyz(runtime: RuntimeDep) -> JSONResponse:
     return _ready_response(runtime)
 
@@ -34,5 +38,5 @@ async def v2_live() -> dict[str, bool]:
 
 @router.get("/v2/health/ready", summary="KServe v2 readiness")
 async def v2_ready(runtime: RuntimeDep) -> JSONResponse:
-    ok = runtime.ready and runtime.batcher.accepting
+    ok, _ = runtime.readiness()
     return JSONResponse({"ready": ok}, status_code=200 if ok else 503)

@@ -12,9 +12,9 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 
 from service.app import create_app
+from service.server import Server, server_config
 from service.settings import ServiceSettings
 
 
@@ -29,8 +29,8 @@ class LiveServer:
         self.settings = settings
         self.app = create_app(settings)
         self.url = f"http://127.0.0.1:{settings.port}"
-        config = uvicorn.Config(self.app, host="127.0.0.1", port=settings.port, log_level="warning")
-        self.server = uvicorn.Server(config)
+        # The service's own server settings (guarded protocol, timeouts, connection bound), as the CLI uses them.
+        self.server = Server(server_config(self.app, settings, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def start(self) -> LiveServer:

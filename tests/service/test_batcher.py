@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -92,5 +94,77 @@ def test_a_lone_client_is_not_made_to_wait_the_batching_window(sampler):
         for _ in range(3):  # one request at a time, as a single closed-loop client sends them
             out = batcher.submit(_obs(1), SPEC).result(timeout=10)
             assert out.queue_s < 0.25, f"a lone request waited {out.queue_s:.3f} s"
+    finally:
+        batcher.stop()
+
+
+# ----------------------------------------------------------------------------- deadlines, abandon, drain
+
+# Much longer than the reaper's reaction on any machine: 1 row x 4096 chains x 1001 steps of the tiny net.
+LONG = SamplerSpec(steps=1000, num_samples=4096)
+
+
+def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_still_runs(sampler):
+    from service.batcher import ClientGone, DeadlineExceeded
+
+    batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
+    batcher.start()
+    try:
+        long = batcher.submit_job(_obs(1), LONG, seed=0)
+        short = batcher.submit_job(_obs(1), SPEC, seed=1, deadline=time.monotonic() + 0.001)
+        with pytest.raises(DeadlineExceeded, match="deadline"):
+            short.future.result(timeout=30)
+        assert not long.future.done(), "the call ahead should still be running"
+        # Its caller gives up: the call stops between steps and the worker is free for the next job.
+        batcher.abandon(long)
+        with pytest.raises(ClientGone):
+            long.future.result(timeout=1)
+        assert batcher.submit(_obs(1), SPEC).result(timeout=30).result.actions.shape == (1, 2)
+    finally:
+        batcher.stop()
+    text = batcher.metrics.render().decode()
+    assert 'irvs_dropped_total{reason="deadline"} 1.0' in text
+    assert 'irvs_dropped_total{reason="client_gone"} 1.0' in text
+
+
+def test_the_sampler_stops_between_steps_when_asked(sampler):
+    from service.sampler import SamplingStopped, segment_for
+
+    asked = []
+
+    def should_stop() -> bool:
+        asked.append(1)
+        return len(asked) > 3
+
+    with pytest.raises(SamplingStopped) as stopped:
+        sampler.sample_segments(_obs(1), LONG, [segment_for(1, 1.0, 0)], should_stop=should_stop)
+    assert stopped.value.steps_done == 3
+    # The buffers are intact: the next call serves normally.
+    assert sampler.sample(_obs(1), SPEC, seed=0).actions.shape == (1, 2)
+
+
+def test_the_drain_deadline_answers_every_accepted_job_503_and_counts_it(sampler):
+    batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
+    batcher.start()
+    jobs = [batcher.submit_job(_obs(1), LONG, seed=i) for i in range(4)]
+    assert not batcher.stop(timeout_s=0.01)
+    for job in jobs:
+        with pytest.raises(Overloaded, match="shutting down"):
+            job.future.result(timeout=1)
+    assert batcher.dropped == 4
+    assert 'irvs_dropped_total{reason="drain"} 4.0' in batcher.metrics.render().decode()
+
+
+def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
+    batcher.start()
+    try:
+        assert batcher.estimated_wait_s() == 0.0  # nothing measured yet
+        batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=30)
+        assert batcher.rate is not None and batcher.rate > 0
+        with pytest.raises(Overloaded, match="estimated wait"):
+            batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + 1e-9)
+        # Without a deadline the same job is taken.
+        assert batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=30).result.actions.shape == (1, 2)
     finally:
         batcher.stop()

@@ -97,4 +97,116 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
             proc.kill()
     assert codes == [200] * 5, (codes, err[-2000:])
     assert proc.returncode == 0, err[-2000:]
-    assert "drained" in err and not _listening(port) and not _listening(zenoh_port)
+    assert "every accepted request was served" in err and not _listening(port) and not _listening(zenoh_port)
+
+
+def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 60.0) -> None:
+    deadline = time.monotonic() + limit_s
+    while True:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() else ""
+        time.sleep(0.1)
+
+
+def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_counts_what_it_dropped(
+    tiny_models,
+):
+    port = free_port()
+    proc = _start(
+        "--model", str(tiny_models["irvs"]), "--port", str(port), "--no-zenoh", "--max-batch", "1",
+        "--threads", "1", "--drain-timeout-s", "1",
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    heavy = {"observations": [[0.0, 0.0]], "num_samples": 512, "steps": 200}
+    codes: list[int] = []
+    bodies: list[dict] = []
+    lock = threading.Lock()
+    try:
+        _wait_ready(proc, url)
+
+        def call(i: int) -> None:
+            resp = httpx.post(f"{url}/act", json={**heavy, "seed": i}, timeout=120)
+            with lock:
+                codes.append(resp.status_code)
+                bodies.append(resp.json())
+
+        threads = [threading.Thread(target=call, args=(i,)) for i in range(64)]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 30
+        while True:
+            text = httpx.get(f"{url}/metrics", timeout=5).text
+            depth = float(re.search(r"^irvs_queue_depth ([0-9.]+)$", text, re.MULTILINE).group(1))
+            if depth >= 32 or time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
+        assert depth >= 32, "the heavy requests never queued up"
+        proc.send_signal(signal.SIGTERM)
+        for t in threads:
+            t.join(120)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert len(codes) == 64 and set(codes) <= {200, 503}, (sorted(set(codes)), err[-2000:])
+    assert "Traceback" not in err
+    dropped = codes.count(503)
+    assert all("shutting down" in b["error"] for b, c in zip(bodies, codes, strict=True) if c == 503)
+    if dropped:
+        # The exit code says work was dropped, and the count is the true one.
+        assert proc.returncode == 3, err[-2000:]
+        assert f"{dropped} accepted requests were answered 503 at the drain deadline" in err
+    else:
+        assert proc.returncode == 0 and "every accepted request was served" in err
+
+
+def test_exit_codes_inspect_anywhere_zenoh_switch_and_busy_ports(tiny_models, tmp_path):
+    model = str(tiny_models["irvs"])
+    # No model and a missing model are the same kind of mistake: exit 2, one sentence each.
+    env = {k: v for k, v in os.environ.items() if k != "IRVS_MODEL"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "--no-zenoh"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "a model is required" in proc.stderr and "Traceback" not in proc.stderr
+    proc = _start("--model", str(tmp_path), "--no-zenoh")
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "is a directory" in err
+    # inspect as a later argument, with --model, and into a pipe that closes early.
+    for args in (["--model", model, "inspect"], ["inspect", "--model", model], ["inspect", model]):
+        proc = _start(*args)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0 and "algorithm  irvs" in out, (args, err)
+    shell = subprocess.run(
+        f"{sys.executable} -m service.cli inspect {model} | head -n 1", shell=True, cwd=ROOT, capture_output=True,
+        text=True, timeout=60,
+    )  # fmt: skip
+    assert (
+        shell.stdout.startswith("model ")
+        and "BrokenPipeError" not in shell.stderr
+        and "Traceback" not in shell.stderr
+    )
+    # A busy HTTP port, and a busy Zenoh port (with IRVS_NO_ZENOH=1 switched back on by --zenoh): one line, exit 1.
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        busy = taken.getsockname()[1]
+        proc = _start("--model", model, "--port", str(busy), "--no-zenoh")
+        _, err = proc.communicate(timeout=60)
+        assert (
+            proc.returncode == 1 and "cannot listen for HTTP" in err and len(err.strip().splitlines()) <= 2
+        ), err
+        proc = _start(
+            "--model", model, "--port", str(free_port()), "--zenoh", "--zenoh-listen", f"tcp/127.0.0.1:{busy}",
+            env={"IRVS_NO_ZENOH": "1"},
+        )  # fmt: skip
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 1 and "cannot listen for Zenoh" in err and "Traceback" not in err, err

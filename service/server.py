@@ -1,0 +1,297 @@
+"""The HTTP server around the app: uvicorn on asyncio and h11, plus the connection hygiene uvicorn leaves out.
+
+uvicorn closes an idle keep-alive connection (`--keep-alive-s`) but has no deadline for a request's head and no
+bound on open connections, so slow or silent sockets pile up until the process runs out of file descriptors.
+`GuardedH11Protocol` adds:
+
+- a head timeout (`--header-timeout-s`): a connection that has not sent a complete request line and headers in
+  time is closed (with a JSON 408 if it sent part of one);
+- a connection bound (`--max-connections`): past it, the connection that has waited longest without a request in
+  progress (idle or still sending its head) is closed to make room, so a flood of slow sockets evicts itself and
+  probes still get in; only when every connection is busy with a request is the new one refused (JSON 503);
+- JSON bodies for the protocol-level errors (a malformed or oversized head: 400).
+
+The body has its own deadline (`--body-timeout-s`, in `service.app.BodyLimitMiddleware`). Errors accepting a
+connection (out of file descriptors) and malformed-request warnings are logged at most once per interval, with a
+count of what was suppressed. `Server` also starts the drain on SIGTERM (`service.app.request_stop`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import resource
+import threading
+import time
+from types import FrameType
+from typing import Any
+
+import uvicorn
+from fastapi import FastAPI
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from service.settings import ServiceSettings
+
+logger = logging.getLogger(__name__)
+
+# At most one line per this many seconds for each kind of noisy event.
+LOG_EVERY_S = 10.0
+# File descriptors kept for everything that is not an HTTP connection (model, Zenoh, logs, the listener).
+_FD_RESERVE = 64
+
+
+def _raw_json_response(status: int, reason: str, message: str, extra: str = "") -> bytes:
+    body = json.dumps({"error": message, "status": status}).encode()
+    head = (
+        f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/json\r\ncontent-length: {len(body)}\r\n"
+        f"connection: close\r\n{extra}\r\n"
+    ).encode()
+    return head + body
+
+
+class RateLimitedLog:
+    """Log a recurring event once per `every_s`, saying how many were suppressed in between."""
+
+    def __init__(self, log: logging.Logger, every_s: float = LOG_EVERY_S) -> None:
+        self.log, self.every_s = log, every_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, level: int, message: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(key, float("-inf")) < self.every_s:
+                self._suppressed[key] = self._suppressed.get(key, 0) + 1
+                return
+            self._last[key] = now
+            suppressed = self._suppressed.pop(key, 0)
+        if suppressed:
+            message += f" ({suppressed} more in the last {self.every_s:g} s)"
+        self.log.log(level, message)
+
+
+_noisy = RateLimitedLog(logger)
+
+
+class _RateLimitFilter(logging.Filter):
+    """uvicorn warns once per malformed request; under a flood that is the log's whole content."""
+
+    NOISY = ("Invalid HTTP request received.", "Exceeded concurrency limit.")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if message in self.NOISY:
+            _noisy(message, record.levelno, f"uvicorn: {message}")
+            return False
+        return True
+
+
+class GuardedH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with a head timeout, a connection bound and JSON protocol errors."""
+
+    header_timeout_s = 10.0
+    max_connections = 1000
+    max_header_bytes = 16 * 1024
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        self._head_timer: asyncio.TimerHandle | None = None
+        self._head_bytes = 0
+        self._refused = False
+        # When this connection started waiting for a request (None while one is in progress).
+        self.waiting_since: float | None = time.monotonic()
+        super().connection_made(transport)
+        if len(self.connections) > self.max_connections and not self._evict_one():
+            self._refused = True
+            _noisy(
+                "refused",
+                logging.WARNING,
+                f"refusing connections: {self.max_connections} are busy with requests",
+            )
+            transport.write(
+                _raw_json_response(
+                    503,
+                    "Service Unavailable",
+                    f"the server has {self.max_connections} connections busy with requests; retry shortly",
+                    "retry-after: 1\r\n",
+                )
+            )
+            transport.close()
+            return
+        self._arm_head_timer()
+
+    def _evict_one(self) -> bool:
+        oldest: GuardedH11Protocol | None = None
+        for conn in self.connections:
+            if conn is self or not isinstance(conn, GuardedH11Protocol) or conn.waiting_since is None:
+                continue
+            if conn.transport is None or conn.transport.is_closing():
+                continue
+            if oldest is None or conn.waiting_since < oldest.waiting_since:  # type: ignore[operator]
+                oldest = conn
+        if oldest is None:
+            return False
+        _noisy(
+            "evict",
+            logging.WARNING,
+            f"{self.max_connections} connections open: closing the longest-waiting one without a request",
+        )
+        oldest.close_waiting()
+        return True
+
+    def close_waiting(self) -> None:
+        """Close a connection that has no request in progress (answering 408 if it sent part of a head)."""
+        self._cancel_head_timer()
+        if self.transport.is_closing():
+            return
+        if self._head_bytes:
+            self.transport.write(
+                _raw_json_response(
+                    408,
+                    "Request Timeout",
+                    f"the request line and headers did not arrive within {self.header_timeout_s:g} s",
+                )
+            )
+        self.transport.close()
+
+    def data_received(self, data: bytes) -> None:
+        if self._refused:
+            return
+        if self.waiting_since is not None:
+            self._head_bytes += len(data)
+        super().data_received(data)
+        if self.cycle is not None and not self.cycle.response_complete:
+            # A request is in progress: its body has its own deadline (BodyLimitMiddleware).
+            self.waiting_since = None
+            self._cancel_head_timer()
+        elif self._head_timer is None and not self.transport.is_closing():
+            self._arm_head_timer()
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        if not self.transport.is_closing() and (self.cycle is None or self.cycle.response_complete):
+            # Idle on a keep-alive connection: uvicorn's keep-alive timer runs; a new head starts the head timer.
+            self.waiting_since = time.monotonic()
+            self._head_bytes = 0
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_head_timer()
+        super().connection_lost(exc)
+
+    def _arm_head_timer(self) -> None:
+        self._cancel_head_timer()
+        self._head_timer = self.loop.call_later(self.header_timeout_s, self._head_timeout)
+
+    def _cancel_head_timer(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _head_timeout(self) -> None:
+        self._head_timer = None
+        if self.cycle is not None and not self.cycle.response_complete:
+            return
+        if self.waiting_since is not None and self._head_bytes == 0 and self.cycle is not None:
+            # Idle after a response: uvicorn's keep-alive timer owns this case.
+            return
+        self.close_waiting()
+
+    def send_400_response(self, msg: str) -> None:
+        self.transport.write(
+            _raw_json_response(
+                400,
+                "Bad Request",
+                "the request is not valid HTTP/1.1 (malformed request line or headers, or a head over "
+                f"{self.max_header_bytes} bytes)",
+            )
+        )
+        self.transport.close()
+
+
+def _guarded_protocol(settings: ServiceSettings) -> type[GuardedH11Protocol]:
+    return type(
+        "ServiceH11Protocol",
+        (GuardedH11Protocol,),
+        {
+            "header_timeout_s": settings.header_timeout_s,
+            "max_connections": settings.max_connections,
+            "max_header_bytes": settings.max_header_bytes,
+        },
+    )
+
+
+def connection_limit(wanted: int) -> int:
+    """The connection bound the process's file-descriptor limit allows (raising the soft limit if need be)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    need = wanted + _FD_RESERVE
+    if soft != resource.RLIM_INFINITY and soft < need:
+        target = need if hard == resource.RLIM_INFINITY else min(need, hard)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError):
+            pass
+    if soft != resource.RLIM_INFINITY and soft < need:
+        allowed = max(soft - _FD_RESERVE, 8)
+        logger.warning(
+            "the file-descriptor limit (%d) allows %d connections, not the %d of --max-connections",
+            soft,
+            allowed,
+            wanted,
+        )
+        return allowed
+    return wanted
+
+
+def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
+    """uvicorn's settings for the service: asyncio and the guarded h11 protocol (the same with or without
+    uvloop/httptools installed), the keep-alive and head limits, and a graceful-shutdown timeout that never
+    cuts a request short before the drain deadline has answered it (the lifespan drain owns the deadline)."""
+    settings = settings.model_copy(update={"max_connections": connection_limit(settings.max_connections)})
+    values: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level,
+        "loop": "asyncio",
+        "http": _guarded_protocol(settings),
+        "timeout_keep_alive": max(int(round(settings.keep_alive_s)), 1),
+        "h11_max_incomplete_event_size": settings.max_header_bytes,
+        "timeout_graceful_shutdown": int(settings.drain_timeout_s) + 2,
+        "server_header": False,
+        **overrides,
+    }
+    return uvicorn.Config(app, **values)
+
+
+def _loop_exception_handler(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+    message = str(context.get("message", ""))
+    if "socket.accept() out of system resource" in message:
+        exc = context.get("exception")
+        _noisy(
+            "accept",
+            logging.ERROR,
+            f"cannot accept connections: {exc}; lower --max-connections or raise the file-descriptor limit",
+        )
+        return
+    loop.default_exception_handler(context)
+
+
+class Server(uvicorn.Server):
+    """uvicorn's server; SIGTERM/SIGINT also closes intake at once (readiness, Zenoh, the batcher's drain
+    deadline), off the signal handler, which must not take locks."""
+
+    def __init__(self, config: uvicorn.Config) -> None:
+        super().__init__(config)
+        logging.getLogger("uvicorn.error").addFilter(_RateLimitFilter())
+
+    async def startup(self, sockets: list | None = None) -> None:
+        asyncio.get_running_loop().set_exception_handler(_loop_exception_handler)
+        await super().startup(sockets)
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        if not self.should_exit:
+            from service.app import request_stop
+
+            threading.Thread(target=request_stop, args=(self.config.app,), daemon=True).start()
+        super().handle_exit(sig, frame)

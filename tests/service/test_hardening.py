@@ -1,0 +1,223 @@
+"""The service under hostile and heavy traffic, against a real uvicorn: the work budget, clients that leave,
+slow and silent connections, malformed heads, readiness under load, metrics labels, offline API docs."""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import time
+
+import httpx
+import pytest
+
+from tests.service.conftest import live_server
+
+# The small request (64 rows, 4096 chains, 1000 steps) that used to hold a server for half an hour.
+HEAVY = {"observations": [[0.0, 0.0]] * 64, "num_samples": 4096, "steps": 1000}
+# One request that keeps the tiny model's sampler busy far longer than any probe takes.
+LONG = {"observations": [[0.0, 0.0]], "num_samples": 4096, "steps": 1000}
+
+
+def _recv_all(sock: socket.socket, limit_s: float = 30.0) -> bytes:
+    sock.settimeout(limit_s)
+    chunks = []
+    while True:
+        try:
+            chunk = sock.recv(65536)
+        except (ConnectionResetError, TimeoutError):
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _json_body(raw: bytes) -> tuple[int, dict]:
+    head, _, body = raw.partition(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    return status, json.loads(body)
+
+
+def _metric(text: str, name: str, **labels: str) -> float:
+    inner = ",".join(f'{k}="{v}"' for k, v in labels.items())
+    match = re.search(rf"^{re.escape(name)}{{{re.escape(inner)}}} ([0-9.e+-]+)$", text, re.MULTILINE)
+    return float(match.group(1)) if match else 0.0
+
+
+def _wait_until(predicate, limit_s: float = 30.0, every_s: float = 0.02) -> bool:
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(every_s)
+    return predicate()
+
+
+def test_a_request_over_the_work_budget_is_refused_naming_the_budget(tiny_models):
+    with live_server(tiny_models["irvs"], max_work_gflop=1.0) as server, server.client() as client:
+        body = json.dumps(HEAVY, separators=(",", ":"))
+        assert len(body) < 700  # a few hundred bytes, well inside every size cap
+        resp = client.post("/act", content=body, headers={"content-type": "application/json"})
+        assert resp.status_code == 422
+        message = resp.json()["error"]
+        assert "GFLOP" in message and "--max-work-gflop" in message and "64 rows x 4096 chains" in message
+        # The model's default request is far inside the budget.
+        assert client.post("/act", json={"observations": [[0.0, 0.0]]}).status_code == 200
+        text = client.get("/metrics").text
+        assert _metric(text, "irvs_rejected_total", reason="work") == 1.0
+
+
+def test_a_client_that_disconnects_has_its_job_dropped_and_the_next_request_is_served(tiny_models):
+    with live_server(tiny_models["irvs"], max_batch=1) as server, server.client() as client:
+        body = json.dumps(LONG).encode()
+        sock = socket.create_connection(("127.0.0.1", server.settings.port))
+        sock.sendall(
+            b"POST /act HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n"
+            + f"content-length: {len(body)}\r\n\r\n".encode()
+            + body
+        )
+        assert _wait_until(
+            lambda: server.runtime.batcher._running is not None or server.runtime.batcher.depth
+        )
+        sock.close()
+        assert _wait_until(
+            lambda: _metric(client.get("/metrics").text, "irvs_dropped_total", reason="client_gone") == 1.0
+        )
+        # The abandoned call stops between steps; the worker serves the next request.
+        resp = client.post("/act", json={"observations": [[0.0, 0.0]], "seed": 1})
+        assert resp.status_code == 200, resp.text
+
+
+def test_a_flood_of_slow_connections_evicts_itself_and_healthz_keeps_answering(tiny_models):
+    # Far more slow sockets than the bound; a long head timeout, so eviction (not the timer) protects.
+    with live_server(tiny_models["irvs"], max_connections=32, header_timeout_s=120.0) as server:
+        flood: list[socket.socket] = []
+        try:
+            for i in range(300):
+                sock = socket.create_connection(("127.0.0.1", server.settings.port))
+                if i % 2:
+                    sock.sendall(b"GET /healthz HTTP/1.1\r\nhost: x\r\n")  # a head that never ends
+                flood.append(sock)
+            answered = 0
+            with server.client() as client:
+                for _ in range(20):
+                    resp = client.get("/healthz", headers={"connection": "close"})
+                    answered += resp.status_code == 200
+            assert answered == 20
+            assert len(server.server.server_state.connections) <= 32 + 1
+            # The evicted slow sockets were closed by the server (EOF, or a 408 for a partial head).
+            closed = 0
+            for sock in flood[:100]:
+                sock.setblocking(False)
+                try:
+                    data = sock.recv(4096)
+                    closed += data == b"" or data.startswith(b"HTTP/1.1 408")
+                except BlockingIOError:
+                    pass
+                except ConnectionResetError:
+                    closed += 1
+            assert closed > 0
+        finally:
+            for sock in flood:
+                sock.close()
+
+
+def test_slow_heads_and_bodies_get_a_json_408_and_silent_sockets_are_closed(tiny_models):
+    with live_server(tiny_models["irvs"], header_timeout_s=0.3, body_timeout_s=0.3) as server:
+        port = server.settings.port
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.sendall(b"POST /act HTTP/1.1\r\nhost: x\r\n")
+            status, body = _json_body(_recv_all(sock))
+            assert status == 408 and "headers did not arrive" in body["error"]
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            assert _recv_all(sock) == b""  # silent: closed without a word
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.sendall(b'POST /act HTTP/1.1\r\nhost: x\r\ncontent-length: 100\r\n\r\n{"observ')
+            status, body = _json_body(_recv_all(sock))
+            assert status == 408 and "body did not arrive" in body["error"]
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.sendall(b"GARBAGE\x00\r\n\r\n")
+            status, body = _json_body(_recv_all(sock))
+            assert status == 400 and "not valid HTTP/1.1" in body["error"]
+        with httpx.Client(base_url=server.url, timeout=30) as client:
+            assert client.get("/healthz").status_code == 200
+
+
+def test_readyz_says_busy_while_the_estimated_wait_exceeds_the_bound(tiny_models):
+    with (
+        live_server(tiny_models["irvs"], max_batch=1, max_queue_wait_s=0.001) as server,
+        server.client() as c,
+    ):
+        assert c.get("/readyz").status_code == 200
+        # Measure the throughput with one call, then queue a long job behind a long job.
+        assert (
+            c.post("/act", json={"observations": [[0.0, 0.0]], "num_samples": 64, "steps": 50}).status_code
+            == 200
+        )
+        jobs = [
+            server.runtime.submit_job(server.runtime.observations([[0.0, 0.0]]), _overrides(LONG))
+            for _ in range(2)
+        ]
+        try:
+            busy = c.get("/readyz")
+            assert busy.status_code == 503 and busy.json()["status"].startswith("busy: estimated queue wait")
+            assert c.get("/v2/health/ready").status_code == 503
+        finally:
+            for job in jobs:
+                server.runtime.batcher.abandon(job)
+        assert _wait_until(lambda: c.get("/readyz").status_code == 200)
+
+
+def _overrides(body: dict):
+    from service.protocol.sampler import SamplerSettings
+
+    return SamplerSettings(num_samples=body["num_samples"], steps=body["steps"])
+
+
+def test_metrics_label_docs_openapi_and_413_by_route(tiny_models):
+    with live_server(tiny_models["irvs"], max_body_bytes=1024) as server, server.client() as client:
+        assert client.get("/docs").status_code == 200
+        assert client.get("/openapi.json").status_code == 200
+        assert client.post("/act", content=b"[" * 2048).status_code == 413
+        assert client.get("/no/such/path").status_code == 404
+        text = client.get("/metrics").text
+        assert _metric(text, "irvs_requests_total", endpoint="/docs", status="200") == 1.0
+        assert _metric(text, "irvs_requests_total", endpoint="/openapi.json", status="200") == 1.0
+        assert _metric(text, "irvs_requests_total", endpoint="/act", status="413") == 1.0
+        assert _metric(text, "irvs_requests_total", endpoint="unmatched", status="404") == 1.0
+
+
+def test_docs_and_redoc_load_their_assets_from_the_service_and_need_no_key(tiny_models):
+    with live_server(tiny_models["bc"], api_key="s3cret") as server, server.client() as client:
+        for page, asset in (("/docs", "swagger-ui-bundle.js"), ("/redoc", "redoc.standalone.js")):
+            html = client.get(page)
+            assert html.status_code == 200, page
+            scripts = re.findall(r'(?:src|href)="([^"]+)"', html.text)
+            assert scripts and all(s.startswith("/") for s in scripts), scripts  # nothing from another host
+            assert f"/docs/assets/{asset}" in scripts
+            for url in scripts:
+                resp = client.get(url)
+                assert resp.status_code == 200 and len(resp.content) > 1000, url
+        assert client.get("/docs/assets/nope.js").status_code == 404
+        assert client.get("/v1/model").status_code == 401
+
+
+def test_a_body_that_is_not_utf8_gets_the_same_422_as_malformed_json(irvs_server):
+    with irvs_server.client() as client:
+        bad = client.post("/act", content=b"\xff\xfe{", headers={"content-type": "application/json"})
+        malformed = client.post("/act", content=b"{nope", headers={"content-type": "application/json"})
+        assert bad.status_code == malformed.status_code == 422
+        assert "not valid JSON" in bad.json()["error"]
+        # No Content-Type at all is read as JSON.
+        none = client.post("/act", content=json.dumps({"observations": [[0.0, 0.0]]}).encode())
+        assert none.status_code == 200, none.text
+
+
+@pytest.mark.parametrize("kind", ["dir", "missing"])
+def test_a_directory_or_a_missing_file_as_model_says_which(tmp_path, kind):
+    from service.model import ModelContractError, load_model
+
+    path = tmp_path if kind == "dir" else tmp_path / "missing.onnx"
+    with pytest.raises(ModelContractError, match="is a directory" if kind == "dir" else "does not exist"):
+        load_model(path)
