@@ -183,11 +183,22 @@ class HttpPolicy:
             return False
 
     def wait_ready(self, timeout: float = 30.0) -> None:
-        """Block until /readyz answers 200, or raise PolicyTimeoutError."""
+        """Block until /readyz answers 200 (the service is up and warmed up), or raise PolicyConnectionError
+        once `timeout` seconds have passed."""
         end = time.monotonic() + timeout
-        while not self.ready():
-            if time.monotonic() > end:
-                raise PolicyTimeoutError(f"{self.config.url} was not ready within {timeout:g} s")
+        while True:
+            remaining = end - time.monotonic()
+            try:
+                status = self._client.get("/readyz", timeout=max(0.1, min(self.config.timeout, remaining)))
+                if status.status_code == 200:
+                    return
+                seen = f"/readyz answered {status.status_code}"
+            except httpx.TransportError as exc:
+                seen = str(exc) or type(exc).__name__
+            if time.monotonic() + 0.1 >= end:
+                raise PolicyConnectionError(
+                    f"{self.config.url} was not ready within {timeout:g} s ({seen}); is irvs-service running there?"
+                )
             time.sleep(0.1)
 
     def close(self) -> None:

@@ -15,6 +15,11 @@ from clients.policy import SamplerSettings, error_message
 from clients.rollout import EpisodeStats, RolloutReport, run_episodes
 from clients.sim import plot_paths
 
+# Seconds irvs-sim waits for a service that is still starting (loading and warming up its model).
+DEFAULT_WAIT_S = 30.0
+DEFAULT_REPORT = "sim-report.json"
+# Exit codes: 0 done, 1 the service failed or could not be reached, 2 bad arguments or input, 130 interrupted.
+
 TABLE_HEADER = (
     f"{'episode':>7} {'seed':>6} {'return':>9} {'success':>7} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8}"
 )
@@ -25,8 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="irvs-sim",
         description="Roll out episodes of a gymnasium environment (irvs/*, PointMaze, FrankaKitchen, ...) with "
         "one action request per step to irvs-service. Dict observations are flattened in the key order of the "
-        "model card (fetched from the service, over HTTP or Zenoh, or given with --card). Prints one line per episode and a summary (with the normalised "
-        "score where the card knows reference scores) and writes a JSON report.",
+        "model card (fetched from the service, over HTTP or Zenoh, or given with --card). Waits up to --wait "
+        "seconds for a service that is still starting. Prints one line per episode and a summary (with the "
+        "normalised score where the card knows reference scores) and writes a JSON report (--out; default "
+        f"./{DEFAULT_REPORT}, never over an earlier one).",
+        epilog="exit codes: 0 done; 1 the service failed or was not ready within --wait; 2 bad arguments or "
+        "input (unknown environment, observations of another width, unreadable card); 130 interrupted",
     )
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--server", metavar="URL", help="service base URL, e.g. http://127.0.0.1:8000")
@@ -53,14 +62,30 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--api-key", default=os.environ.get("IRVS_API_KEY"), help="bearer key (default $IRVS_API_KEY)"
     )
-    parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one answer")
+    parser.add_argument(
+        "--timeout", type=float, default=10.0, help="seconds to wait for one answer (default 10)"
+    )
+    parser.add_argument(
+        "--wait",
+        type=float,
+        default=DEFAULT_WAIT_S,
+        metavar="SECONDS",
+        help=f"seconds to wait for the service to be ready before giving up (default {DEFAULT_WAIT_S:g}): over "
+        "HTTP until /readyz answers 200, over Zenoh until the model card's queryable answers",
+    )
     parser.add_argument(
         "--card",
         metavar="FILE|URL",
         help="model card: a JSON file or a URL serving one (e.g. http://host:8000/v1/model); default: the "
         "service's own (GET /v1/model over HTTP, the irvs/<name>/model queryable over Zenoh)",
     )
-    parser.add_argument("--out", type=Path, default=Path("sim-report.json"), help="JSON report to write")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help=f"JSON report to write (default: ./{DEFAULT_REPORT}, or the first free ./sim-report-N.json if that "
+        "exists: an earlier report is never overwritten; an explicit --out that exists is replaced, and the "
+        "output says so)",
+    )
     parser.add_argument("--plot", type=Path, help="PNG of the episode paths (first two observation numbers)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no per-episode lines")
     return parser
@@ -87,22 +112,49 @@ def load_card(source: str, api_key: str | None = None, timeout: float = 10.0) ->
         raise ValueError(f"model card file {source} is not JSON: {exc}") from None
 
 
-def _open_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any], str]:
-    """(policy, card, transport label) for the chosen transport."""
-    card = load_card(args.card, args.api_key, args.timeout) if args.card else None
+def _open_policy(args: argparse.Namespace) -> tuple[Any, str]:
+    """(policy, transport label) for the chosen transport."""
     if args.server:
         from clients.http import HttpPolicy
 
-        policy = HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout)
-        return policy, card if card is not None else policy.card(), "http"
+        return HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout), "http"
     if not args.name:
         raise ValueError(
             "--zenoh needs --name (the served model name: irvs-service --name, or the file's stem)"
         )
     from clients.zenoh_policy import ZenohPolicy
 
-    policy = ZenohPolicy(args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout)
-    return policy, card if card is not None else policy.card(), f"zenoh-{args.mode}"
+    return ZenohPolicy(
+        args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout
+    ), f"zenoh-{args.mode}"
+
+
+def _wait_and_card(policy: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """Wait up to --wait seconds for the service, then the card (--card, else the service's own)."""
+    if args.server:
+        policy.wait_ready(args.wait)
+        return load_card(args.card, args.api_key, args.timeout) if args.card else policy.card()
+    card = policy.card(wait=args.wait)  # the card's queryable answering is the Zenoh side's readiness
+    return load_card(args.card, args.api_key, args.timeout) if args.card else card
+
+
+def report_path(out: Path | None) -> tuple[Path, bool]:
+    """(where the report goes, whether that replaces an existing file). Without --out: ./sim-report.json, or
+    the first free ./sim-report-N.json, so an earlier report is never overwritten."""
+    if out is not None:
+        return out, out.exists()
+    candidate, n = Path(DEFAULT_REPORT), 1
+    while candidate.exists():
+        n += 1
+        candidate = Path(f"sim-report-{n}.json")
+    return candidate, False
+
+
+def _error(exc: BaseException) -> str:
+    message = f"irvs-sim: error: {exc}"
+    if isinstance(exc, ServiceError) and exc.status == 401:
+        message += "; pass the service's key with --api-key KEY or the IRVS_API_KEY environment variable"
+    return message
 
 
 def _row(stats: EpisodeStats) -> str:
@@ -130,9 +182,13 @@ def main(argv: list[str] | None = None) -> int:
     settings = SamplerSettings(
         eta_inv=args.eta_inv, num_samples=args.num_samples, steps=args.steps, select=args.select
     )
+    if args.wait < 0:
+        print(f"irvs-sim: error: --wait must be >= 0, got {args.wait:g}", file=sys.stderr)
+        return 2
     policy = None
     try:
-        policy, card, transport = _open_policy(args)
+        policy, transport = _open_policy(args)
+        card = _wait_and_card(policy, args)
         env_id = args.env or card.get("env_id")
         if not env_id:
             raise ValueError("the model card records no environment; pass --env with a gymnasium id")
@@ -152,10 +208,10 @@ def main(argv: list[str] | None = None) -> int:
             **settings.to_payload(),
         )
     except PolicyError as exc:
-        print(f"irvs-sim: error: {exc}", file=sys.stderr)
+        print(_error(exc), file=sys.stderr)
         return 1
     except (ValueError, KeyError, FileNotFoundError) as exc:
-        print(f"irvs-sim: error: {exc}", file=sys.stderr)
+        print(_error(exc), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("irvs-sim: interrupted", file=sys.stderr)
@@ -163,10 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if policy is not None:
             policy.close()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(report.to_json() + "\n")
+    out, replaces = report_path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(report.to_json() + "\n")
     print(_summary(report))
-    print(f"report: {args.out}")
+    print(f"report: {out}" + (" (replaced the earlier file)" if replaces else ""))
     if args.plot is not None:
         print(f"plot: {plot_paths(report, args.plot)}")
     return 0

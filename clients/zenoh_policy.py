@@ -100,26 +100,34 @@ class ZenohPolicy:
         )
         self.settings = settings or SamplerSettings()
         self._own_session = session is None
-        self._session = (
+        self._session: zenoh.Session | None = (
             session if session is not None else zenoh.open(zenoh_config(connect=connect, listen=listen))
         )
         self._lock = threading.Lock()
         self._seq = 0
+        self._entities: list[Any] = []
         self.keys = ZenohKeys(self.config.name)
+        try:
+            self._declare(self._session, mode, timeout)
+        except BaseException:
+            self.close()  # a half-built client must not leave a session running (the process would not exit)
+            raise
+
+    def _declare(self, session: zenoh.Session, mode: ZenohMode, timeout: float) -> None:
         client = self.config.client_id
         if mode == "query":
-            self._querier = self._session.declare_querier(self.keys.query, timeout=timeout)
-        else:
-            self._answers: queue.Queue[tuple[str, str]] = queue.Queue()
-            self._publisher = self._session.declare_publisher(self.keys.obs(client))
-            self._subscribers = [
-                self._session.declare_subscriber(
-                    self.keys.act(client), lambda s: self._answers.put(("act", _text(s.payload)))
-                ),
-                self._session.declare_subscriber(
-                    self.keys.error(client), lambda s: self._answers.put(("error", _text(s.payload)))
-                ),
-            ]
+            self._querier = session.declare_querier(self.keys.query, timeout=timeout)
+            self._entities.append(self._querier)
+            return
+        self._answers: queue.Queue[tuple[str, str]] = queue.Queue()
+        self._publisher = session.declare_publisher(self.keys.obs(client))
+        self._entities.append(self._publisher)
+        for kind, key in (("act", self.keys.act(client)), ("error", self.keys.error(client))):
+            self._entities.append(
+                session.declare_subscriber(
+                    key, lambda s, kind=kind: self._answers.put((kind, _text(s.payload)))
+                )
+            )
 
     @property
     def client_id(self) -> str:
@@ -200,10 +208,11 @@ class ZenohPolicy:
                 return status, raw
             log.debug("dropping a late answer %s on %s", answer_id, self.client_id)
 
-    def card(self) -> dict[str, Any]:
+    def card(self, wait: float | None = None) -> dict[str, Any]:
         """The model card as a dict, from irvs/<name>/model. Retries until the service is found on the network
-        (a get before the peers have met reaches nobody) or the deadline passes."""
-        end = time.monotonic() + self.config.deadline
+        (a get before the peers have met reaches nobody) or `wait` seconds (default: the deadline) pass."""
+        wait = self.config.deadline if wait is None else wait
+        end = time.monotonic() + wait
         key = self.keys.model
         while True:
             timeout = max(0.05, min(self.config.timeout, end - time.monotonic()))
@@ -216,7 +225,7 @@ class ZenohPolicy:
                 return card
             if time.monotonic() >= end:
                 raise PolicyConnectionError(
-                    f"no irvs-service answered for the model card on {key} within {self.config.deadline:g} s; "
+                    f"no irvs-service answered for the model card on {key} within {wait:g} s; "
                     "check the model name (--name) and the endpoint (--zenoh-listen)"
                 )
             time.sleep(0.05)
@@ -225,14 +234,17 @@ class ZenohPolicy:
         """Nothing to forget: the service is stateless per request."""
 
     def close(self) -> None:
-        if self.config.mode == "query":
-            self._querier.undeclare()
-        else:
-            for sub in self._subscribers:
-                sub.undeclare()
-            self._publisher.undeclare()
-        if self._own_session:
-            self._session.close()
+        """Undeclare everything and close the session this client opened (idempotent). Until then Zenoh's
+        threads keep the process alive, so every way out of a client, errors included, must pass here."""
+        entities, self._entities = self._entities, []
+        for entity in entities:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                log.debug("could not undeclare %s", entity)
+        session, self._session = self._session, None
+        if session is not None and self._own_session:
+            session.close()
 
     def __enter__(self) -> ZenohPolicy:
         return self

@@ -33,7 +33,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     MUJOCO_GL=disable
-# The JSON report (--out, default sim-report.json) lands here; mount a folder to keep it.
+# The JSON report (--out, default sim-report.json, never over an earlier one) lands here; mount a folder to keep it.
 WORKDIR /reports
 USER 10001:10001
 ENTRYPOINT ["irvs-sim"]

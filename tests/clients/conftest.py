@@ -36,9 +36,17 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def start_service(model: Path, log_dir: Path, *extra: str, name: str = "tiny") -> Iterator[RunningService]:
-    """Start `irvs-service` on loopback, wait for /readyz, and stop it with SIGTERM afterwards (it must exit 0)."""
-    port, zport = free_port(), free_port()
+def start_service(
+    model: Path,
+    log_dir: Path,
+    *extra: str,
+    name: str = "tiny",
+    port: int | None = None,
+    zport: int | None = None,
+) -> Iterator[RunningService]:
+    """Start `irvs-service` on loopback (on `port` and Zenoh `zport`, default free ones), wait for /readyz, and stop
+    it with SIGTERM afterwards (it must exit 0)."""
+    port, zport = port or free_port(), zport or free_port()
     log = log_dir / f"service-{port}.log"
     cmd = [
         sys.executable,
