@@ -3,6 +3,7 @@ only), where every rollout runs: `irvs-sim`, the episode runner, and `trainer ev
 
     irvs/FourGoalRoom-v0   the didactic four-goal room (paper section 3.2)
     irvs/LeftmostGoal-v0   the left-most-goal navigation task in D dimensions (paper section 5.1)
+    irvs/FrankaKitchen-v1  gymnasium-robotics' FrankaKitchen-v1 with seeded initial-state noise (`reset_noise`)
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import gymnasium as gym
 
 FOUR_GOAL_ROOM = "irvs/FourGoalRoom-v0"
 LEFTMOST_GOAL = "irvs/LeftmostGoal-v0"
+KITCHEN = "irvs/FrankaKitchen-v1"
 
 
 def register_envs() -> None:
@@ -26,6 +28,12 @@ def register_envs() -> None:
             id=LEFTMOST_GOAL,
             entry_point="clients.envs.leftmost_goal:LeftmostGoalEnv",
             max_episode_steps=5,
+        )
+    if KITCHEN not in gym.registry:
+        gym.register(
+            id=KITCHEN,
+            entry_point="clients.envs.reset_noise:make_kitchen",
+            max_episode_steps=280,
         )
 
 

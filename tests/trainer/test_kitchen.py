@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from clients.envs import make_env
+from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.data.loaders import load_offline_dataset
 from trainer.datagen.kitchen import COMPLETE_ORDER, generate_kitchen, make_kitchen_env, run_episode, task_plan
 from trainer.datagen.kitchen_ik import FrankaIK, rot_z, rotvec_between
@@ -14,6 +16,23 @@ from trainer.datagen.kitchen_ik import FrankaIK, rot_z, rotvec_between
 def test_rotvec_between_recovers_a_turn() -> None:
     np.testing.assert_allclose(rotvec_between(np.eye(3), rot_z(0.7)), [0.0, 0.0, 0.7], atol=1e-9)
     np.testing.assert_allclose(rotvec_between(rot_z(0.3), rot_z(0.3)), np.zeros(3), atol=1e-9)
+
+
+def test_reset_noise_gives_each_seed_its_own_start() -> None:
+    env = make_kitchen_env()
+    starts = [np.array(env.reset(seed=s)[0]["observation"]) for s in (0, 1, 0)]
+    qpos = np.array(env.unwrapped.data.qpos)
+    env.close()
+    # Seeds differ by more than the env's own observation noise (0.001 rad on the robot); a seed repeats.
+    assert np.abs(starts[0][:9] - starts[1][:9]).max() > 0.01
+    np.testing.assert_array_equal(starts[0], starts[2])
+    plain = make_env("FrankaKitchen-v1", tasks_to_complete=list(COMPLETE_ORDER))
+    plain.reset(seed=0)
+    moved = np.abs(qpos[:7] - np.array(plain.unwrapped.data.qpos)[:7])
+    plain.close()
+    assert 0 < moved.max() <= 0.05 + 1e-9  # robot ratio 0.5 x pos_noise_amp 0.1
+    with pytest.raises(ValueError, match="reset_noise key"):
+        make_env("irvs/FrankaKitchen-v1", tasks_to_complete=["microwave"], reset_noise={"arm": 1.0})
 
 
 def test_ik_moves_the_hand_to_a_target() -> None:
@@ -58,8 +77,9 @@ def test_datasets_load_back_with_spaces_scores_and_returns(tmp_path) -> None:
         str(generate_kitchen(str(tmp_path / "m"), variant="mixed", episodes=1, seed=1, progress=False))
     )
     for data in (complete, mixed):
-        assert data.env_id == "FrankaKitchen-v1"
+        assert data.env_id == "irvs/FrankaKitchen-v1"
         assert data.env_kwargs["tasks_to_complete"] == list(COMPLETE_ORDER)
+        assert data.env_kwargs["reset_noise"] == DEFAULT_RESET_NOISE
         # achieved_goal (11) + desired_goal (11) + observation (59), flattened in sorted key order.
         assert data.obs_keys[0] == "achieved_goal/kettle" and data.obs_keys[-1] == "observation"
         assert (data.obs_dim, data.act_dim) == (81, 9)
@@ -68,6 +88,8 @@ def test_datasets_load_back_with_spaces_scores_and_returns(tmp_path) -> None:
     # The complete episode ends when the fourth task is done; mixed never finishes all four.
     assert complete.episodes[0].total_reward == 4.0 and complete.episodes[0].terminated
     assert 0.0 < mixed.episodes[0].total_reward < 4.0
+    # A mixed episode runs to the env's own 280-step limit (a time-limit truncation), as evaluation does.
+    assert len(mixed.episodes[0]) == 280 and not mixed.episodes[0].terminated
 
 
 def test_partial_dataset_loads_back(tmp_path) -> None:

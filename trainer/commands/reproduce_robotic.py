@@ -1,4 +1,5 @@
-"""`trainer reproduce robotic`: PointMaze and FrankaKitchen datasets made here; IRvS, IBC, BC and RvS on each."""
+"""`trainer reproduce robotic`: PointMaze and FrankaKitchen datasets made here; IRvS, IBC, BC, RvS and d3rlpy's
+IQL, TD3+BC and CQL at one CPU budget, selected on separate seeds and episodes."""
 
 from __future__ import annotations
 
@@ -10,38 +11,66 @@ from pathlib import Path
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "robotic",
-        help="PointMaze and FrankaKitchen: controller check, datasets, IRvS/IBC/BC/RvS (docs/results/robotic.md)",
-        description="Check the scripted kitchen controller over 50 noise-free seeded episodes, generate the "
-        "PointMaze and kitchen datasets, train IRvS, IBC, BC and RvS (eta_inv = 10) on each for 3 seeds, "
-        "evaluate 20 episodes per run, and rewrite docs/results/robotic.md with the config and CPU time of "
-        "each run. Sized for a 2-core CPU; see the doc for the time it took.",
+        help="PointMaze and FrankaKitchen: every method at one CPU budget (docs/results/robotic.md)",
+        description="Check the scripted kitchen controller, generate the PointMaze and kitchen datasets, train "
+        "IRvS, IBC, BC, RvS and (with the 'baselines' extra) d3rlpy's IQL, TD3+BC and CQL for the same CPU seconds "
+        "each, pick eta_inv on a separate seed and separate episodes, test 3 seeds x 50 episodes, and write "
+        "docs/results/robotic.md, docs/results/robotic/results.json and one learning-curve PNG per dataset. "
+        "Fits and evaluations are cached under --work: a stopped run resumes, --doc-only retrains nothing.",
     )
-    parser.add_argument("--work", type=Path, default=Path("runs/robotic"), help="folder for data and runs")
-    parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where robotic.md goes")
-    parser.add_argument("--steps", type=int, help="gradient steps per run (default 1000)")
-    parser.add_argument("--seeds", type=int, default=3, help="training seeds per cell (default 3)")
-    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per run (default 20)")
-    parser.add_argument("--datasets", help="comma-separated subset of the dataset names (default: all four)")
-    parser.add_argument("--algos", help="comma-separated subset of irvs,ibc,bc,rvs (default: all)")
     parser.add_argument(
-        "--controller-only",
-        action="store_true",
-        help="only the 50-episode noise-free kitchen controller check (about 2 CPU minutes)",
+        "--work", type=Path, default=Path("runs/robotic"), help="cache of data, runs and evals"
     )
+    parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where robotic.md goes")
+    parser.add_argument("--cpu-seconds", type=float, help="training CPU seconds per run (default 120)")
+    parser.add_argument("--seeds", type=int, default=3, help="tested training seeds per cell (default 3)")
+    parser.add_argument(
+        "--episodes", type=int, default=50, help="test episodes per training seed (default 50)"
+    )
+    parser.add_argument(
+        "--selection-episodes", type=int, help="selection episodes per candidate (default 20)"
+    )
+    parser.add_argument(
+        "--curve-fractions", help="comma-separated fractions of the budget for the curve (default 0.25,0.5)"
+    )
+    parser.add_argument("--datasets", help="comma-separated subset of the dataset names (default: all)")
+    parser.add_argument(
+        "--algos", help="comma-separated subset of irvs,ibc,bc,rvs,iql,td3bc,cql (default: all)"
+    )
+    parser.add_argument(
+        "--reduced",
+        help="a sentence the page prints to say how this run is smaller than the full protocol",
+    )
+    parser.add_argument("--controller-only", action="store_true", help="only the kitchen controller check")
     parser.add_argument("--skip-controller", action="store_true", help="skip the controller check")
     parser.add_argument(
         "--doc-only",
         action="store_true",
-        help="rewrite the doc from WORK/results.json of an earlier run (no data, training or rollouts)",
+        help="rewrite the page from docs/results/robotic/results.json (no data, training or rollouts)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.experiments.robotic import RoboticConfig, check_kitchen_controller, run_robotic, write_doc
+    from trainer.experiments.robotic import (
+        RoboticConfig,
+        check_kitchen_controller,
+        run_robotic,
+        write_doc,
+        write_results_json,
+    )
 
-    config = RoboticConfig(seeds=tuple(range(args.seeds)), eval_episodes=args.episodes)
+    page = args.docs / "robotic.md"
+    folder = args.docs / "robotic"
+    if args.doc_only:
+        results_file = folder / "results.json"
+        if not results_file.is_file():
+            raise FileNotFoundError(f"{results_file} does not exist; run `trainer reproduce robotic` first")
+        results = json.loads(results_file.read_text())
+        print(f"wrote {write_doc(results, page, command=results['command'])}")
+        return 0
+    config = RoboticConfig(seeds=tuple(range(args.seeds)), test_episodes=args.episodes)
     if args.controller_only:
         print(
             json.dumps(
@@ -49,16 +78,19 @@ def run(args: argparse.Namespace) -> int:
             )
         )
         return 0
-    if args.doc_only:
-        results_file = args.work / "results.json"
-        if not results_file.is_file():
-            raise FileNotFoundError(f"{results_file} does not exist; run `trainer reproduce robotic` first")
-        results = json.loads(results_file.read_text())
-        doc = write_doc(results, args.docs / "robotic.md", command=results.get("command", _command(args)))
-        print(f"wrote {doc}")
-        return 0
-    if args.steps is not None:
-        config.train.optim.steps = args.steps
+    if args.cpu_seconds is not None:
+        if args.cpu_seconds <= 0:
+            raise ValueError(f"--cpu-seconds must be > 0, got {args.cpu_seconds}")
+        config.cpu_seconds = args.cpu_seconds
+    if args.selection_episodes is not None:
+        config.selection_episodes = args.selection_episodes
+    if args.curve_fractions:
+        fractions = tuple(float(f) for f in args.curve_fractions.split(","))
+        if not all(0 < f < 1 for f in fractions):
+            raise ValueError(
+                f"--curve-fractions must lie strictly between 0 and 1, got {args.curve_fractions}"
+            )
+        config.curve_fractions = fractions
     if args.datasets:
         wanted = args.datasets.split(",")
         unknown = sorted(set(wanted) - {d.name for d in config.datasets})
@@ -68,27 +100,43 @@ def run(args: argparse.Namespace) -> int:
             )
         config.datasets = [d for d in config.datasets if d.name in wanted]
     if args.algos:
-        config.algos = tuple(args.algos.split(","))
+        algos = tuple(args.algos.split(","))
+        unknown = sorted(set(algos) - set(config.algos))
+        if unknown:
+            raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(config.algos)}")
+        config.algos = algos
+    command = _command(args)
+
+    def write(results: dict) -> None:
+        results["config"]["reduced"] = args.reduced
+        write_results_json(results, folder)
+        write_doc(results, page, command=command)
+
     results = run_robotic(
         args.work,
         config,
         progress=not args.quiet,
         skip_controller=args.skip_controller,
-        command=_command(args),
+        command=command,
+        on_dataset=write,
     )
-    doc = write_doc(results, args.docs / "robotic.md", command=_command(args))
-    print(f"wrote {doc}")
+    write(results)
+    print(f"wrote {page} and {folder / 'results.json'}")
     return 0
 
 
 def _command(args: argparse.Namespace) -> str:
     parts = ["trainer reproduce robotic"]
-    if args.steps is not None:
-        parts.append(f"--steps {args.steps}")
+    if args.cpu_seconds is not None:
+        parts.append(f"--cpu-seconds {args.cpu_seconds:g}")
     if args.seeds != 3:
         parts.append(f"--seeds {args.seeds}")
-    if args.episodes != 20:
+    if args.episodes != 50:
         parts.append(f"--episodes {args.episodes}")
+    if args.selection_episodes is not None:
+        parts.append(f"--selection-episodes {args.selection_episodes}")
+    if args.curve_fractions:
+        parts.append(f"--curve-fractions {args.curve_fractions}")
     if args.datasets:
         parts.append(f"--datasets {args.datasets}")
     if args.algos:

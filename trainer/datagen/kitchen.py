@@ -1,6 +1,9 @@
 """FrankaKitchen-v1 datasets made the way D4RL's three kitchen datasets are split, from the scripted controller
 (trainer.datagen.kitchen_controller) with Gaussian action noise instead of human teleoperation.
 
+Every episode starts from a seeded perturbation of the env's fixed reset state (clients.envs.reset_noise: robot
+joints up to 0.05 rad, kettle and slide cabinet up to 5 mm), so no two episodes are alike.
+
 The env is made with the four D4RL target tasks (microwave, kettle, light switch, slide cabinet), so the reward is
 the number of target tasks completed at that step (each counts once) and an episode's return is 0-4.
 
@@ -24,14 +27,20 @@ import numpy as np
 from tqdm import tqdm
 
 from clients.envs import make_env
+from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.datagen.kitchen_controller import COMPLETE_ORDER, KitchenController
 from trainer.datagen.kitchen_ik import FINGER_OPEN, FrankaIK
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
 
 log = logging.getLogger(__name__)
 
-ENV_ID = "FrankaKitchen-v1"
-ENV_KWARGS: dict[str, Any] = {"tasks_to_complete": list(COMPLETE_ORDER)}
+ENV_ID = "irvs/FrankaKitchen-v1"
+# Seeded initial-state noise (clients.envs.reset_noise): every episode starts from its own perturbed state, and
+# evaluation, which makes the env from the dataset's kwargs, draws its starts the same way.
+ENV_KWARGS: dict[str, Any] = {
+    "tasks_to_complete": list(COMPLETE_ORDER),
+    "reset_noise": dict(DEFAULT_RESET_NOISE),
+}
 VARIANTS = ("complete", "partial", "mixed")
 # Hand positions for goal-agnostic reaching: a box in front of the counter, clear of the objects' handles.
 WANDER_LOW = np.array([-0.6, 0.1, 1.9])
@@ -42,8 +51,9 @@ WANDER_STEPS = 25
 # Std of the Gaussian action noise (action units). At 0.05 the script still finishes all four tasks within the
 # 280-step limit; at 0.1 it mostly finishes three.
 DEFAULT_NOISE = 0.05
-# Steps of each episode that the partial/mixed reaching fills up to (the env's limit is 280).
-MIXED_EPISODE_STEPS = 200
+# Steps of each episode that the partial/mixed reaching fills up to: the env's own limit, so these episodes end
+# where evaluation episodes end (a time-limit truncation at 280), not earlier.
+MIXED_EPISODE_STEPS = 280
 
 
 def default_id(variant: str) -> str:

@@ -1,16 +1,21 @@
-"""The robotic results: PointMaze and FrankaKitchen datasets made here, IRvS against IBC, BC and RvS (eta_inv = 10).
+"""The robotic results: PointMaze and FrankaKitchen datasets made here; IRvS against IBC, BC, RvS and d3rlpy's
+IQL, TD3+BC and CQL at an equal CPU budget.
 
-`trainer reproduce robotic` (1) checks the scripted kitchen controller noise-free over seeded episodes, (2)
-generates the datasets, (3) trains every algorithm on every dataset for every seed (one torch thread each, one at
-a time), (4) evaluates each run over seeded episodes and (5) rewrites docs/results/robotic.md with the config and
-the CPU time (process time of this single-threaded process) of every run.
+`trainer reproduce robotic` (1) checks the scripted kitchen controller over seeded (initial-state noise, no
+action noise) episodes, (2) generates the datasets, (3) for every dataset: trains every method on a separate
+selection seed and picks eta_inv (IRvS, RvS) on separate selection episodes, then trains every method on each test
+seed for the same CPU seconds (process time, one torch thread), saving it at fractions of the budget, and
+evaluates the final model on the test episodes and the earlier ones on fewer (the learning curve), (4) writes
+docs/results/robotic.md, docs/results/robotic/results.json (one row per dataset, method and seed) and one
+learning-curve PNG per dataset.
 
-The configuration is sized for a shared 2-core CPU; the paper-size configuration (`--preset paper` of
-`trainer fit`: a 512x8 energy net, 100 Langevin steps, batch 512, 100k steps) is documented, not run here.
+Every fit and every evaluation is cached under WORK (keyed by what it depends on), so a stopped run resumes
+where it was and `--doc-only` rewrites the page from the results JSON without training.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import platform
@@ -23,17 +28,25 @@ import numpy as np
 import torch
 
 from service.protocol.sampler import SamplerSpec
-from trainer.config import (
-    DEFAULT_ETA_INV,
-    DataConfig,
-    EBMConfig,
-    NetworkConfig,
-    OptimConfig,
-    RvSConfig,
-    TrainConfig,
-)
+from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
 
 log = logging.getLogger(__name__)
+
+PROJECT_ALGOS = ("irvs", "ibc", "bc", "rvs")
+D3RLPY_ALGOS = ("iql", "td3bc", "cql")
+LABELS = {
+    "irvs": "IRvS",
+    "ibc": "IBC",
+    "bc": "BC",
+    "rvs": "RvS",
+    "iql": "IQL (d3rlpy)",
+    "td3bc": "TD3+BC (d3rlpy)",
+    "cql": "CQL (d3rlpy)",
+}
+# Environment seeds: test episodes of training seed s are TEST_SEED_BASE + 1000 s + i; selection episodes are
+# SELECTION_SEED_BASE + i; the two ranges never meet (and neither meets the data's seeds, 0 .. episodes).
+TEST_SEED_BASE = 100_000
+SELECTION_SEED_BASE = 900_000
 
 
 @dataclass
@@ -50,38 +63,73 @@ class DatasetSpec:
     maze: str = "umaze"
 
 
+def _energy_overrides() -> dict[str, Any]:
+    # At 128x2 spectral norm caps the energy's slope and the margin-1 gradient penalty caps dE/dG near 1, so the
+    # tilt overrides the likelihood of G (docs/results/navigation.md); both off at this size.
+    return {"network": {"spectral_norm": False}, "ebm": {"grad_penalty_weight": 0.0}}
+
+
 @dataclass
 class RoboticConfig:
     datasets: list[DatasetSpec] = field(
         default_factory=lambda: [
             DatasetSpec("pointmaze-umaze-mixed", "pointmaze", "mixed", 300),
-            DatasetSpec("kitchen-complete", "kitchen", "complete", 60),
-            DatasetSpec("kitchen-partial", "kitchen", "partial", 60),
-            DatasetSpec("kitchen-mixed", "kitchen", "mixed", 60),
+            DatasetSpec("pointmaze-medium-mixed", "pointmaze", "mixed", 300, maze="medium"),
+            # D4RL's kitchen-partial and kitchen-mixed hold about 600 demonstrations each.
+            DatasetSpec("kitchen-partial", "kitchen", "partial", 600),
+            DatasetSpec("kitchen-mixed", "kitchen", "mixed", 600),
         ]
     )
-    algos: tuple[str, ...] = ("irvs", "ibc", "bc", "rvs")
+    algos: tuple[str, ...] = PROJECT_ALGOS + D3RLPY_ALGOS
+    # Training seeds whose models are tested.
     seeds: tuple[int, ...] = (0, 1, 2)
-    # Evaluation episodes per run (seeds 100_000 + run seed * 1000 + i).
-    eval_episodes: int = 20
-    # Noise-free controller-check episodes (seeds 0 .. n-1).
+    # The training seed of the selection runs (never tested).
+    selection_seed: int = 100
+    # Training budget of every run: CPU seconds of process time on one torch thread (data loading excluded).
+    cpu_seconds: float = 120.0
+    # Fractions of the budget at which a model is also saved and scored (the learning curve).
+    curve_fractions: tuple[float, ...] = (0.25, 0.5)
+    # Test episodes per training seed (final models) and per curve point.
+    test_episodes: int = 50
+    curve_episodes: int = 10
+    # Selection episodes per candidate setting.
+    selection_episodes: int = 20
+    # eta_inv candidates per return-conditioned method, picked on the selection seed and episodes.
+    eta_grid: dict[str, tuple[float, ...]] = field(
+        default_factory=lambda: {"irvs": (0.0, 1.0, 3.0, 10.0), "rvs": (1.0, 10.0, 100.0)}
+    )
+    # Seeded controller-check episodes (seeds 0 .. n-1).
     controller_episodes: int = 50
-    # Shared training settings of every run (algo, dataset and seed are filled in per run).
+    # d3rlpy batch size (its default).
+    d3rlpy_batch_size: int = 256
+    # Shared settings of the project's methods (algo, dataset and seed are filled in per run; optim.steps is
+    # only a cap: the CPU budget ends a run).
     train: TrainConfig = field(
         default_factory=lambda: TrainConfig(
             data=DataConfig(return_definition="average"),
-            # 128x2 with 10-step counter-examples: about 0.025 CPU s a step for the energy models here
-            # (256x2 with 20 steps took 0.4 s), so a cell of 3 seeds fits in a few CPU minutes.
             network=NetworkConfig(width=128, depth=2),
-            optim=OptimConfig(batch_size=128, steps=1000),
+            optim=OptimConfig(batch_size=128, steps=10_000_000),
             ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=10)),
             rvs=RvSConfig(width=256, depth=2),
             inference=SamplerSpec(steps=20, num_samples=32),
             log_every=50,
-            checkpoint_every=1000,
+            checkpoint_every=10_000_000,
             threads=1,
         )
     )
+
+    def train_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
+        from trainer.config import merge
+
+        overrides: dict[str, Any] = {"algo": algo, "dataset": str(dataset), "seed": seed}
+        if algo in ("irvs", "ibc"):
+            overrides.update(_energy_overrides())
+        return merge(self.train, overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["train"] = self.train.to_dict()
+        return out
 
 
 # ------------------------------------------------------------------------------------------- controller
@@ -128,13 +176,25 @@ def _task_completion_step(record: Any, task: str) -> int | None:
 
 
 # ---------------------------------------------------------------------------------------------- datasets
+# Bump when a generator changes what it writes, so cached datasets are made again.
+DATA_VERSION = 2
+
+
 def generate(spec: DatasetSpec, root: Path, *, progress: bool = True) -> tuple[Path, float]:
-    """Generate one dataset under root/<name>; returns (path, CPU seconds)."""
+    """Generate one dataset under root/<name> (or reuse the one there made from the same spec); returns (path,
+    CPU seconds it took to make)."""
     from trainer.datagen.kitchen import generate_kitchen
     from trainer.datagen.pointmaze import generate_pointmaze
 
+    folder = root / spec.name
+    stamp = folder / "spec.json"
+    wanted = {**asdict(spec), "data_version": DATA_VERSION}
+    if stamp.is_file():
+        made = json.loads(stamp.read_text())
+        if made.get("spec") == wanted:
+            return Path(made["path"]), float(made["cpu_seconds"])
     started = time.process_time()
-    out = str(root / spec.name)
+    out = str(folder / "dataset")
     if spec.kind == "kitchen":
         path = generate_kitchen(out, variant=spec.variant, episodes=spec.episodes, progress=progress)
     elif spec.kind == "pointmaze":
@@ -143,56 +203,220 @@ def generate(spec: DatasetSpec, root: Path, *, progress: bool = True) -> tuple[P
         )
     else:
         raise ValueError(f"dataset kind must be 'kitchen' or 'pointmaze', got {spec.kind!r}")
-    return path, time.process_time() - started
-
-
-def dataset_summary(path: Path) -> dict[str, Any]:
-    from trainer.data.loaders import load_offline_dataset, summarize
-
-    summary = summarize(load_offline_dataset(str(path)))
-    summary.pop("dataset")
-    return summary
+    cpu = time.process_time() - started
+    stamp.write_text(json.dumps({"spec": wanted, "path": str(path), "cpu_seconds": cpu}, indent=2) + "\n")
+    return path, cpu
 
 
 # ------------------------------------------------------------------------------------------------- runs
-def train_and_eval(
-    config: RoboticConfig, dataset: Path, algo: str, seed: int, run_dir: Path, *, progress: bool = True
-) -> dict[str, Any]:
-    from trainer.config import merge
-    from trainer.evaluate import evaluate
-    from trainer.fit import fit
+def _key(payload: Any) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _point_name(fraction: float) -> str:
+    return f"at-{fraction:g}"
+
+
+def _train_project(config: TrainConfig, run_dir: Path, cpu_seconds: float, fractions: list[float]) -> dict:
+    """Train one of the project's methods until `cpu_seconds` of process time; a run folder per fraction."""
+    from trainer.fit import Trainer
+    from trainer.run import CHECKPOINT_FILE, CONFIG_FILE, DATASET_FILE, save_json
+
+    torch.set_num_threads(1)
+    trainer = Trainer(config, run_dir)
+    points = []
+    started = time.process_time()
+    marks = list(fractions)
+    while marks:
+        trainer.train_step()
+        spent = time.process_time() - started
+        while marks and spent >= marks[0] * cpu_seconds:
+            fraction = marks.pop(0)
+            point = run_dir / _point_name(fraction)
+            point.mkdir(parents=True, exist_ok=True)
+            saved = config.to_dict()
+            saved["optim"]["steps"] = trainer.step
+            (point / CONFIG_FILE).write_text(json.dumps(saved, indent=2) + "\n")
+            save_json(point / DATASET_FILE, trainer.dataset_info.__dict__)
+            torch.save(trainer.state_dict(), point / CHECKPOINT_FILE)
+            points.append({"fraction": fraction, "steps": trainer.step, "cpu_seconds": spent})
+    batch = config.optim.batch_size
+    return {"steps": trainer.step, "batch_size": batch, "samples": trainer.step * batch, "points": points}
+
+
+def _train_d3rlpy(
+    algo: str, dataset: Path, seed: int, run_dir: Path, cfg: RoboticConfig, fractions: list[float]
+):
+    from trainer.data.loaders import load_offline_dataset
+    from trainer.offline_rl import train_for
+
+    torch.set_num_threads(1)
+    run = train_for(
+        algo,
+        load_offline_dataset(str(dataset)),
+        run_dir,
+        seed=seed,
+        cpu_seconds=cfg.cpu_seconds,
+        fractions=tuple(fractions),
+        batch_size=cfg.d3rlpy_batch_size,
+        data=cfg.train.data,
+    )
+    points = [
+        {"fraction": c["fraction"], "steps": c["steps"], "cpu_seconds": c["cpu_seconds"], "file": c["file"]}
+        for c in run.checkpoints
+    ]
+    batch = cfg.d3rlpy_batch_size
+    return {"steps": run.steps, "batch_size": batch, "samples": run.steps * batch, "points": points}
+
+
+def fit_cached(cfg: RoboticConfig, dataset: Path, algo: str, seed: int, work: Path) -> dict[str, Any]:
+    """Train (or find) one run; its folder is keyed by everything the fit depends on."""
+    fractions = sorted(set(cfg.curve_fractions) | {1.0})
+    if algo in PROJECT_ALGOS:
+        payload = {"train": cfg.train_config(algo, dataset, seed).to_dict()}
+    elif algo in D3RLPY_ALGOS:
+        payload = {"algo": algo, "dataset": str(dataset), "seed": seed, "batch": cfg.d3rlpy_batch_size}
+    else:
+        raise ValueError(f"unknown method {algo!r}; choose from {', '.join(PROJECT_ALGOS + D3RLPY_ALGOS)}")
+    payload.update({"cpu_seconds": cfg.cpu_seconds, "fractions": fractions})
+    run_dir = work / "runs" / dataset.parent.name / algo / f"seed{seed}-{_key(payload)}"
+    done = run_dir / "fit.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if algo in PROJECT_ALGOS:
+        info = _train_project(cfg.train_config(algo, dataset, seed), run_dir, cfg.cpu_seconds, fractions)
+    else:
+        info = _train_d3rlpy(algo, dataset, seed, run_dir, cfg, fractions)
+    info.update({"algo": algo, "seed": seed, "run_dir": str(run_dir), "budget_cpu_seconds": cfg.cpu_seconds})
+    done.write_text(json.dumps(info, indent=2) + "\n")
+    log.info("fit %s seed %d: %d steps in %.0f CPU s", algo, seed, info["steps"], cfg.cpu_seconds)
+    return info
+
+
+def _load(fit: dict[str, Any], fraction: float) -> Any:
+    from trainer.offline_rl import load_d3rlpy_policy
     from trainer.run import load_policy
 
-    overrides: dict[str, Any] = {"algo": algo, "dataset": str(dataset), "seed": seed}
-    if algo in DEFAULT_ETA_INV:
-        overrides["inference"] = {"eta_inv": DEFAULT_ETA_INV[algo]}
-    train = merge(config.train, overrides)
-    torch.set_num_threads(1)
-    started = time.process_time()
-    fit(train, run_dir, progress=progress)
-    fit_cpu = time.process_time() - started
-    policy = load_policy(run_dir)
-    started = time.process_time()
-    report = evaluate(
-        policy,
-        episodes=config.eval_episodes,
-        seed=100_000 + seed * 1000,
-        parallel=config.eval_episodes,
-        progress=progress,
-    )
-    eval_cpu = time.process_time() - started
-    returns = np.array([r.total_return for r in report.results])
-    return {
-        "algo": algo,
+    run_dir = Path(fit["run_dir"])
+    if fit["algo"] in D3RLPY_ALGOS:
+        point = next(p for p in fit["points"] if p["fraction"] == fraction)
+        return load_d3rlpy_policy(run_dir, point["file"])
+    return load_policy(run_dir / _point_name(fraction))
+
+
+def evaluate_cached(
+    fit: dict[str, Any], fraction: float, *, seed: int, episodes: int, eta_inv: float | None, work: Path
+) -> dict[str, Any]:
+    """Roll out one saved model on env seeds seed .. seed + episodes - 1 (cached)."""
+    from trainer.evaluate import evaluate
+
+    payload = {
+        "run": fit["run_dir"],
+        "fraction": fraction,
         "seed": seed,
+        "episodes": episodes,
+        "eta": eta_inv,
+    }
+    file = work / "evals" / f"{_key(payload)}.json"
+    if file.is_file():
+        return json.loads(file.read_text())
+    torch.set_num_threads(1)
+    policy = _load(fit, fraction)
+    overrides = {} if eta_inv is None else {"eta_inv": eta_inv}
+    started = time.process_time()
+    report = evaluate(policy, episodes=episodes, seed=seed, parallel=episodes, progress=False, **overrides)
+    returns = [r.total_return for r in report.results]
+    out = {
+        **payload,
         "mean_return": report.mean_return,
         "normalized_score": report.normalized_score,
         "success_rate": report.success_rate,
-        "all_returns": returns.tolist(),
-        "fit_cpu_seconds": fit_cpu,
-        "eval_cpu_seconds": eval_cpu,
-        "eta_inv": report.settings["eta_inv"],
+        "returns": returns,
+        "eval_cpu_seconds": time.process_time() - started,
     }
+    file.parent.mkdir(parents=True, exist_ok=True)
+    file.write_text(json.dumps(out) + "\n")
+    return out
+
+
+def select_eta(
+    cfg: RoboticConfig, dataset: Path, algo: str, work: Path
+) -> tuple[float | None, dict[str, float]]:
+    """eta_inv of `algo` picked on the selection seed's model and the selection episodes (None: no choice)."""
+    grid = cfg.eta_grid.get(algo)
+    if not grid:
+        return None, {}
+    fit = fit_cached(cfg, dataset, algo, cfg.selection_seed, work)
+    scores = {
+        str(eta): evaluate_cached(
+            fit, 1.0, seed=SELECTION_SEED_BASE, episodes=cfg.selection_episodes, eta_inv=eta, work=work
+        )["mean_return"]
+        for eta in grid
+    }
+    best = max(grid, key=lambda eta: scores[str(eta)])  # ties: the first listed
+    return float(best), scores
+
+
+def run_dataset(cfg: RoboticConfig, spec: DatasetSpec, path: Path, work: Path) -> dict[str, Any]:
+    """Selection, test runs and curves of every method on one dataset; rows for the results JSON."""
+    rows, selection = [], {}
+    for algo in cfg.algos:
+        eta, scores = select_eta(cfg, path, algo, work)
+        if scores:
+            selection[algo] = {"eta_inv": eta, "selection_returns": scores}
+        for seed in cfg.seeds:
+            fit = fit_cached(cfg, path, algo, seed, work)
+            base = TEST_SEED_BASE + 1000 * seed
+            test = evaluate_cached(fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work)
+            curve = []
+            for point in fit["points"]:
+                if point["fraction"] == 1.0:
+                    score = test
+                else:
+                    score = evaluate_cached(
+                        fit, point["fraction"], seed=base, episodes=cfg.curve_episodes, eta_inv=eta, work=work
+                    )
+                curve.append(
+                    {
+                        "fraction": point["fraction"],
+                        "cpu_seconds": point["cpu_seconds"],
+                        "steps": point["steps"],
+                        "mean_return": score["mean_return"],
+                        "normalized_score": score["normalized_score"],
+                        "episodes": len(score["returns"]),
+                    }
+                )
+            row = {
+                "dataset": spec.name,
+                "algo": algo,
+                "seed": seed,
+                "eta_inv": eta,
+                "budget_cpu_seconds": cfg.cpu_seconds,
+                "steps": fit["steps"],
+                "batch_size": fit["batch_size"],
+                "samples": fit["samples"],
+                "test_env_seeds": [base, base + cfg.test_episodes - 1],
+                "mean_return": test["mean_return"],
+                "normalized_score": test["normalized_score"],
+                "success_rate": test["success_rate"],
+                "returns": test["returns"],
+                "eval_cpu_seconds": test["eval_cpu_seconds"],
+                "curve": curve,
+                "run_dir": fit["run_dir"],
+            }
+            if algo == "irvs" and spec.kind == "kitchen":
+                row["selection_return"] = evaluate_cached(
+                    fit,
+                    1.0,
+                    seed=SELECTION_SEED_BASE,
+                    episodes=cfg.selection_episodes,
+                    eta_inv=eta,
+                    work=work,
+                )["mean_return"]
+            rows.append(row)
+            log.info("%s %s seed %d: return %.3f", spec.name, algo, seed, row["mean_return"])
+    return {"rows": rows, "selection": selection}
 
 
 def run_robotic(
@@ -202,204 +426,319 @@ def run_robotic(
     progress: bool = True,
     skip_controller: bool = False,
     command: str = "trainer reproduce robotic",
+    on_dataset: Any = None,
 ) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {
         "command": command,
-        "config": {
-            "datasets": [asdict(d) for d in config.datasets],
-            "algos": list(config.algos),
-            "seeds": list(config.seeds),
-            "eval_episodes": config.eval_episodes,
-            "train": config.train.to_dict(),
-        },
-        "machine": f"{platform.processor() or platform.machine()}, torch threads 1",
+        "config": config.to_dict(),
+        "machine": machine(),
+        "controller": None,
         "datasets": {},
-        "runs": {},
+        "selection": {},
+        "rows": [],
     }
     if not skip_controller:
-        results["controller"] = check_kitchen_controller(config.controller_episodes, progress=progress)
-        log.info("controller: %s", results["controller"])
+        file = work / f"controller-{config.controller_episodes}-v{DATA_VERSION}.json"
+        if not file.is_file():
+            file.write_text(
+                json.dumps(check_kitchen_controller(config.controller_episodes, progress=progress))
+            )
+        results["controller"] = json.loads(file.read_text())
     for spec in config.datasets:
         path, cpu = generate(spec, work / "data", progress=progress)
-        results["datasets"][spec.name] = {**asdict(spec), "path": str(path), "cpu_seconds": cpu}
-        results["datasets"][spec.name].update(dataset_summary(path))
-        for algo in config.algos:
-            for seed in config.seeds:
-                key = f"{spec.name}/{algo}/{seed}"
-                row = train_and_eval(
-                    config, path, algo, seed, work / "runs" / spec.name / algo / str(seed), progress=progress
-                )
-                results["runs"][key] = {"dataset": spec.name, **row}
-                log.info("%s: return %.3f (fit %.0f s CPU)", key, row["mean_return"], row["fit_cpu_seconds"])
-                (work / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (work / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+        results["datasets"][spec.name] = {**asdict(spec), "cpu_seconds": cpu, **dataset_stats(path)}
+        done = run_dataset(config, spec, path, work)
+        results["rows"] += done["rows"]
+        results["selection"][spec.name] = done["selection"]
+        if on_dataset is not None:
+            on_dataset(results)
     return results
 
 
-# -------------------------------------------------------------------------------------------------- doc
-def _table(results: dict[str, Any]) -> list[str]:
-    lines = [
-        "| dataset | algorithm | mean return (± std over seeds) | tasks completed (kitchen, 0-4) | "
-        "normalised score | fit CPU s / run | eval CPU s / run |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    datasets = list(results["datasets"])
-    algos = results["config"]["algos"]
-    for name in datasets:
-        for algo in algos:
-            rows = [r for r in results["runs"].values() if r["dataset"] == name and r["algo"] == algo]
-            if not rows:
-                continue
-            means = np.array([r["mean_return"] for r in rows])
-            scores = [r["normalized_score"] for r in rows if r["normalized_score"] is not None]
-            tasks = f"{means.mean():.2f}" if name.startswith("kitchen") else "-"
-            score = f"{np.mean(scores):.1f}" if scores else "-"
-            lines.append(
-                f"| {name} | {algo} | {means.mean():.2f} ± {means.std():.2f} (n={len(rows)}) | {tasks} | "
-                f"{score} | {np.mean([r['fit_cpu_seconds'] for r in rows]):.0f} | "
-                f"{np.mean([r['eval_cpu_seconds'] for r in rows]):.0f} |"
-            )
-    return lines
-
-
-def _best_lines(results: dict[str, Any]) -> list[str]:
-    """One line per dataset naming the algorithm with the highest mean return over seeds."""
-    out, irvs_best = [], []
-    for name in results["datasets"]:
-        means = {}
-        for algo in results["config"]["algos"]:
-            rows = [
-                r["mean_return"]
-                for r in results["runs"].values()
-                if r["dataset"] == name and r["algo"] == algo
-            ]
-            if rows:
-                means[algo] = float(np.mean(rows))
-        if means:
-            best = max(means, key=lambda a: means[a])
-            ranked = ", ".join(f"{a} {means[a]:.2f}" for a in sorted(means, key=lambda a: -means[a]))
-            out.append(f"- {name}: best {best} ({ranked})")
-            if best == "irvs":
-                irvs_best.append(name)
-    verdict = (
-        f"IRvS is best on {', '.join(irvs_best)}"
-        if irvs_best
-        else "IRvS is best on none of them at this size, unlike in the paper's full-size runs"
+def machine() -> str:
+    flags = []
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+        flags = [f for f in ("amx_bf16", "amx_int8", "avx512_bf16") if f in cpuinfo]
+    except OSError:
+        pass
+    return (
+        f"{platform.processor() or platform.machine()}, CPU flags {', '.join(flags) or 'none of amx/avx512_bf16'}, "
+        "one torch thread per run"
     )
-    return [f"Ranking by mean return over seeds ({verdict}):", "", *out]
 
 
-def best_kitchen_run(results: dict[str, Any]) -> str | None:
-    """The key (dataset/algo/seed) of the kitchen run with the highest mean return (ties: the first listed)."""
-    kitchen = {k: r for k, r in results["runs"].items() if r["dataset"].startswith("kitchen")}
-    if not kitchen:
+def dataset_stats(path: Path) -> dict[str, Any]:
+    """What the page says about a dataset: size, return spread and (kitchen) how many episodes hold k tasks."""
+    from trainer.data.loaders import load_offline_dataset, summarize
+
+    data = load_offline_dataset(str(path))
+    summary = summarize(data)
+    summary.pop("dataset")
+    returns = np.array([e.total_reward for e in data.episodes])
+    lengths = np.array([len(e) for e in data.episodes])
+    summary.update(
+        {
+            "mean_length": float(lengths.mean()),
+            "terminated": int(sum(e.terminated for e in data.episodes)),
+            "env_id": data.env_id,
+            "reset_noise": data.env_kwargs.get("reset_noise"),
+        }
+    )
+    if data.env_id and "Kitchen" in data.env_id:
+        summary["episodes_by_tasks"] = {str(k): int((returns == k).sum()) for k in range(5)}
+    return summary
+
+
+# -------------------------------------------------------------------------------------------------- doc
+def _stats(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error over seeds."""
+    arr = np.asarray(values, dtype=float)
+    se = float(arr.std(ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
+    return float(arr.mean()), se
+
+
+def _score(row: dict[str, Any]) -> float:
+    return row["normalized_score"] if row["normalized_score"] is not None else row["mean_return"]
+
+
+def cells(results: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
+    """dataset -> method -> mean and standard error of the normalised score over seeds, and the rest."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for row in results["rows"]:
+        out.setdefault(row["dataset"], {}).setdefault(row["algo"], {"rows": []})["rows"].append(row)
+    for methods in out.values():
+        for cell in methods.values():
+            rows = cell["rows"]
+            cell["score"], cell["se"] = _stats([_score(r) for r in rows])
+            cell["return"], cell["return_se"] = _stats([r["mean_return"] for r in rows])
+            cell["steps"] = float(np.mean([r["steps"] for r in rows]))
+            cell["samples"] = float(np.mean([r["samples"] for r in rows]))
+            cell["success"] = float(np.mean([r["success_rate"] for r in rows]))
+    return out
+
+
+def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """Per dataset: IRvS >= every other method within one standard error of the difference."""
+    out = []
+    for name, methods in cells(results).items():
+        if "irvs" not in methods or len(methods) < 2:
+            continue
+        irvs = methods["irvs"]
+        behind = []
+        for algo, cell in methods.items():
+            if algo == "irvs":
+                continue
+            slack = float(np.hypot(irvs["se"], cell["se"]))
+            if irvs["score"] < cell["score"] - slack:
+                behind.append(f"{LABELS[algo]} {cell['score']:.1f} ± {cell['se']:.1f}")
+        best_other = max((a for a in methods if a != "irvs"), key=lambda a: methods[a]["score"])
+        measured = (
+            f"IRvS {irvs['score']:.1f} ± {irvs['se']:.1f}; best other {LABELS[best_other]} "
+            f"{methods[best_other]['score']:.1f} ± {methods[best_other]['se']:.1f}"
+        )
+        if behind:
+            measured += "; ahead of IRvS by more than the slack: " + ", ".join(behind)
+        out.append((f"{name}: IRvS ≥ every other method (one SE of slack)", not behind, measured))
+    return out
+
+
+def plot_curves(results: dict[str, Any], folder: Path) -> list[Path]:
+    """One PNG per dataset: normalised score against training CPU seconds, every method on one axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    for name, methods in cells(results).items():
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        for algo, cell in methods.items():
+            fractions = sorted({p["fraction"] for r in cell["rows"] for p in r["curve"]})
+            xs, ys, es = [], [], []
+            for fraction in fractions:
+                points = [p for r in cell["rows"] for p in r["curve"] if p["fraction"] == fraction]
+                xs.append(float(np.mean([p["cpu_seconds"] for p in points])))
+                mean, se = _stats(
+                    [
+                        p["normalized_score"] if p["normalized_score"] is not None else p["mean_return"]
+                        for p in points
+                    ]
+                )
+                ys.append(mean)
+                es.append(se)
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(algo, algo))
+        ax.set_xlabel("training CPU seconds (one thread)")
+        ax.set_ylabel("normalised score")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        file = folder / f"{name}-curve.png"
+        fig.savefig(file, dpi=100)
+        plt.close(fig)
+        files.append(file)
+    return files
+
+
+def best_kitchen_irvs(results: dict[str, Any]) -> dict[str, Any] | None:
+    """The kitchen IRvS row with the highest return on the selection episodes (never on test episodes)."""
+    rows = [r for r in results["rows"] if r["algo"] == "irvs" and "selection_return" in r]
+    if not rows:
         return None
-    return max(kitchen, key=lambda k: kitchen[k]["mean_return"])
+    return max(rows, key=lambda r: r["selection_return"])
+
+
+def write_results_json(results: dict[str, Any], folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    file = folder / "results.json"
+    file.write_text(json.dumps(results, indent=1) + "\n")
+    return file
 
 
 def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
-    train = results["config"]["train"]
+    cfg = results["config"]
+    train = cfg["train"]
+    folder = path.parent / "robotic"
+    curves = plot_curves(results, folder)
+    table = cells(results)
     lines = [
-        "# Robotic results: PointMaze and FrankaKitchen datasets made here",
+        "# Robotic results: PointMaze and FrankaKitchen, every method at the same CPU budget",
         "",
-        f"Regenerate with `{command}` (raw results: `runs/robotic/results.json`). Machine: "
-        f"{results['machine']}.",
-        "Every number below comes from that command's run; CPU seconds are process time of the single-threaded",
-        "run (the box's 2 cores were shared with other work, so wall time was longer).",
+        f"Regenerate with `{command}`; `trainer reproduce robotic --doc-only` rewrites this page from "
+        "`docs/results/robotic/results.json` (one row per dataset, method and training seed) without training. "
+        f"Machine: {results['machine']}.",
+        "",
+        "## Protocol",
+        "",
+        f"- **Budget**: every run trains for **{cfg['cpu_seconds']:.0f} CPU seconds** (process time, one torch "
+        "thread, data loading excluded), whatever its steps cost; the tables give the steps and samples that "
+        "bought.",
+        f"- **Seeds**: training seeds {', '.join(map(str, cfg['seeds']))} are tested; seed {cfg['selection_seed']} "
+        f"only selects. eta_inv is picked per dataset on the selection seed's model over {cfg['selection_episodes']} "
+        f"selection episodes (env seeds {SELECTION_SEED_BASE}+): IRvS from {list(cfg['eta_grid'].get('irvs', []))}, "
+        f"RvS from {list(cfg['eta_grid'].get('rvs', []))}. Nothing else is tuned: the other settings are the "
+        "configuration below and d3rlpy 2.7.0's defaults.",
+        f"- **Test**: {cfg['test_episodes']} episodes per training seed (env seeds {TEST_SEED_BASE} + 1000·seed + i, "
+        "disjoint from the selection episodes and the data's seeds); score = mean over episodes, then mean ± "
+        "standard error over the training seeds. Normalised score = 100·(R − min)/(max − min) with the dataset's "
+        "reference scores (kitchen 0 / 4, so 25 per task).",
+        f"- **Curves**: models saved at {', '.join(f'{f:g}' for f in cfg['curve_fractions'])} of the budget are "
+        f"scored on the first {cfg['curve_episodes']} test episodes of their seed; the last point is the test "
+        "score.",
+        "- **Same data, units, rollouts for all**: d3rlpy's algorithms get the project's episodes (its own loader, "
+        "Minari's extra observation dropped), the project's observation standardisation and min-max action "
+        "scaling (d3rlpy's `StandardObservationScaler` and `MinMaxActionScaler` built from the project's "
+        "`Normalization`), no reward scaling (sparse 0/1 and 0-4 rewards), and are rolled out by "
+        "`trainer.evaluate.evaluate` on the same env seeds.",
+        "- **Evaluation noise**: kitchen episodes start from a seeded perturbation of FrankaKitchen-v1's fixed "
+        "reset (`irvs/FrankaKitchen-v1`, `reset_noise` robot 0.5 / object 1.0: robot joints up to ±0.05 rad, "
+        "kettle and slide cabinet ±5 mm, on top of the env's own observation noise), the data's too; PointMaze "
+        "draws the goal and start cell per seed and adds its ±0.25 position noise. So 50 test episodes are 50 "
+        "different episodes.",
         "",
     ]
-    if "controller" in results:
+    if cfg.get("reduced"):
+        lines += [f"**Reduced run.** {cfg['reduced']}", ""]
+    rows = claims(results)
+    if rows:
+        from trainer.experiments.report import claims_table
+
+        lines += ["## Which claims hold", "", *claims_table(rows), ""]
+        lines += [
+            "Slack: IRvS counts as ≥ a method when its mean is at most one standard error of the difference "
+            "(√(SE₁² + SE₂²), over training seeds) below it.",
+            "",
+        ]
+    lines += [
+        "## Results",
+        "",
+        "| dataset | method | normalised score (± SE) | mean return | success | eta_inv | steps | samples |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, methods in table.items():
+        for algo in cfg["algos"]:
+            if algo not in methods:
+                continue
+            cell = methods[algo]
+            eta = cell["rows"][0]["eta_inv"]
+            lines.append(
+                f"| {name} | {LABELS[algo]} | {cell['score']:.1f} ± {cell['se']:.1f} (n={len(cell['rows'])}) | "
+                f"{cell['return']:.2f} | {cell['success']:.0%} | {'-' if eta is None else f'{eta:g}'} | "
+                f"{cell['steps']:.0f} | {cell['samples']:.0f} |"
+            )
+    lines += [""]
+    for file in curves:
+        lines += [f"![{file.stem}](robotic/{file.name})", ""]
+    if results.get("selection"):
+        lines += ["### Selection (selection seed, selection episodes: mean return per eta_inv)", ""]
+        for name, per_algo in results["selection"].items():
+            for algo, sel in per_algo.items():
+                got = ", ".join(f"{k}: {v:.2f}" for k, v in sel["selection_returns"].items())
+                lines.append(f"- {name}, {LABELS[algo]}: {got} → **{sel['eta_inv']:g}**")
+        lines += [""]
+    best = best_kitchen_irvs(results)
+    if best is not None:
+        lines += [
+            "## kitchen.onnx",
+            "",
+            f"`models/kitchen.onnx` is the IRvS run with the best return on the selection episodes among the "
+            f"kitchen IRvS runs: {best['dataset']}, training seed {best['seed']}, {best['budget_cpu_seconds']:.0f} "
+            f"CPU s ({best['steps']} steps), eta_inv {best['eta_inv']:g}; selection return "
+            f"{best['selection_return']:.2f} tasks, **test score {best['normalized_score']:.1f}** "
+            f"({best['mean_return']:.2f} tasks over {len(best['returns'])} test episodes). Its card says the same.",
+            "",
+        ]
+    if results.get("controller"):
         c = results["controller"]
         per_task = ", ".join(f"{k} {v:.0%}" for k, v in c["per_task_rate"].items())
         lines += [
-            "## Scripted kitchen controller (noise-free)",
+            "## Scripted kitchen controller",
             "",
-            f"{c['episodes']} seeded episodes (seeds 0-{c['episodes'] - 1}, `FrankaKitchen-v1` with the four "
-            "target tasks, 280-step limit): ",
-            f"all four tasks completed in **{c['all_four_rate']:.0%}** of episodes; mean tasks "
-            f"{c['mean_tasks']:.2f}; per task: {per_task}; mean episode length {c['mean_steps']:.0f} steps "
-            f"(longest {c['max_steps']}); {c['cpu_seconds']:.0f} CPU s in all.",
+            f"{c['episodes']} seeded episodes (reset noise as above, no action noise, 280-step limit): all four "
+            f"tasks in **{c['all_four_rate']:.0%}**; per task: {per_task}; mean length {c['mean_steps']:.0f} steps "
+            f"(longest {c['max_steps']}).",
             "",
         ]
     lines += [
         "## Datasets",
         "",
-        "| dataset | episodes | transitions | obs / act dims | return mean [min, max] | reference min / max | "
-        "CPU s to make |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| dataset | episodes | transitions | mean length | terminated | return mean [min, max] | "
+        "episodes with 0/1/2/3/4 tasks | reference min / max | CPU s to make |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, d in results["datasets"].items():
+        by_tasks = (
+            "/".join(str(v) for v in d["episodes_by_tasks"].values()) if "episodes_by_tasks" in d else "-"
+        )
         lines.append(
-            f"| {name} | {d['episodes']} | {d['transitions']} | {d['obs_dim']} / {d['act_dim']} | "
-            f"{d['return_mean']:.2f} [{d['return_min']:.0f}, {d['return_max']:.0f}] | "
+            f"| {name} | {d['episodes']} | {d['transitions']} | {d['mean_length']:.0f} | {d['terminated']} | "
+            f"{d['return_mean']:.2f} [{d['return_min']:.0f}, {d['return_max']:.0f}] | {by_tasks} | "
             f"{d['ref_min_score']:.2f} / {d['ref_max_score']:.2f} | {d['cpu_seconds']:.0f} |"
         )
     lines += [
         "",
-        "## Policies",
+        "- PointMaze (`trainer datagen pointmaze`): a BFS waypoint planner and a PD controller; `mixed` is a third "
+        "expert (action noise σ 0.1), a third noisy (σ 0.5), a third wandering to random cells. Sparse reward "
+        "(steps at the goal). Reference scores are this project's own (uniform random policy, noise-free planner), "
+        "so these scores are not comparable with published maze2d numbers, and a good episode can score above 100.",
+        "- FrankaKitchen (`trainer datagen kitchen`): a scripted damped-least-squares IK controller, action noise σ "
+        "0.05. `partial`: half the episodes do all four target tasks in order, the rest one to three of them and "
+        "then goal-agnostic reaching until the 280-step limit; `mixed`: one to three in random orders, then "
+        "reaching, never all four. Only the four target tasks are scripted (D4RL's partial/mixed also touch other "
+        "objects). Every partial/mixed episode runs to the env's 280-step limit, as evaluation does.",
         "",
-        f"{len(results['config']['seeds'])} training seeds × {results['config']['eval_episodes']} evaluation "
-        "episodes per cell. Normalised score = 100·(R − min)/(max − min) with the dataset's reference scores "
-        "(kitchen: 0 / 4, so the kitchen score is 25 × tasks completed).",
+        "## Configuration",
         "",
-        *_table(results),
-        "",
-        *_best_lines(results),
-        "",
-        "Configuration of every run (the CPU size; `--preset paper` of `trainer fit` is the paper's):",
-        "",
-        f"- network {train['network']['width']}×{train['network']['depth']} (spectral norm "
-        f"{train['network']['spectral_norm']}), batch {train['optim']['batch_size']}, "
-        f"{train['optim']['steps']} steps, Adam lr {train['optim']['lr']}, one torch thread",
-        f"- energy models: {train['ebm']['num_counter_examples']} counter-examples from "
-        f"{train['ebm']['train_sampler']['steps']}-step Langevin; inference "
-        f"{train['inference']['num_samples']} chains × {train['inference']['steps']} steps, "
-        f"eta_inv {train['inference']['eta_inv']} (IRvS), RvS eta_inv = 10",
-        f"- RvS: {train['rvs']['num_atoms']}-atom p(G|s), {train['rvs']['width']}×{train['rvs']['depth']} MLPs; "
-        f"returns: {train['data']['return_definition']}",
-        "",
-    ]
-    best = best_kitchen_run(results)
-    if best is not None:
-        row = results["runs"][best]
-        lines += [
-            "## kitchen.onnx",
-            "",
-            f"The best kitchen run above is `{best}` (mean return {row['mean_return']:.2f} tasks over "
-            f"{results['config']['eval_episodes']} episodes; picked on those same episodes, so the figure is "
-            "optimistic). It is exported, served and driven with:",
-            "",
-            "```bash",
-            f"trainer export runs/robotic/runs/{best} -o models/kitchen.onnx --check",
-            "irvs-service --model models/kitchen.onnx --port 8000 &",
-            "irvs-sim --server http://127.0.0.1:8000 --episodes 5   # FrankaKitchen-v1, tasks from the card",
-            "```",
-            "",
-        ]
-    lines += [
-        "## What the datasets are",
-        "",
-        "- PointMaze (`trainer datagen pointmaze`): a BFS waypoint planner over the maze cells and a PD "
-        "controller a = 10·(waypoint − position) − velocity, Gaussian action noise, clipped to the box. "
-        "`mixed` is a third expert (σ 0.1), a third noisy (σ 0.5), a third goal-agnostic wandering to random "
-        "cells. Sparse reward, so the return counts steps at the goal; σ 0.5 barely slows the PD controller, so "
-        "the spread of returns comes from the wandering third. Reference scores: the mean return of a "
-        "uniform random policy (min) and of the noise-free planner (max) on 20 episodes each.",
-        "- FrankaKitchen (`trainer datagen kitchen`): the scripted damped-least-squares IK controller above "
-        "with action noise σ 0.05. `complete`: microwave, kettle, light switch, slide cabinet in order; "
-        "`partial`: half the episodes all four in order, the rest one to three of them then goal-agnostic "
-        "reaching; `mixed`: one to three in random orders, never all four. Only the four target tasks are "
-        "scripted (D4RL's partial/mixed also touch other objects; here that role is played by reaching "
-        "motions). At σ 0.1 the script mostly finishes three of the four in the 280-step limit, so the "
-        "default is 0.05.",
-        "",
-        "## Paper-size configuration (documented, not run here)",
-        "",
-        "`trainer fit --preset paper` gives the appendix's 512×8 energy net, 100-step Langevin, batch 512 and "
-        "100k steps. By FLOP count one such IRvS step is about 2,500× a step of the configuration above "
-        "(width² × depth 64×, counter-example Langevin steps 10×, batch 4×), and it runs 100× as many steps, "
-        "so the paper-size numbers are not reproduced here; the numbers above are for the CPU size only.",
+        f"- project methods: {train['network']['width']}×{train['network']['depth']} nets, batch "
+        f"{train['optim']['batch_size']}, Adam lr {train['optim']['lr']} (×{train['optim']['lr_decay']} every "
+        f"{train['optim']['lr_decay_steps']} steps), returns {train['data']['return_definition']}",
+        f"- IRvS and IBC: spectral norm off and gradient penalty off at this size; "
+        f"{train['ebm']['num_counter_examples']} counter-examples from {train['ebm']['train_sampler']['steps']}-step "
+        f"Langevin; inference {train['inference']['num_samples']} chains × {train['inference']['steps']} steps",
+        f"- RvS: {train['rvs']['num_atoms']}-atom p(G|s), {train['rvs']['width']}×{train['rvs']['depth']} MLPs",
+        f"- d3rlpy 2.7.0 IQL, TD3+BC, CQL: library defaults, batch {cfg['d3rlpy_batch_size']}",
         "",
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
