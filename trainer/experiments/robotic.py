@@ -269,7 +269,9 @@ def _train_d3rlpy(
     return {"steps": run.steps, "batch_size": batch, "samples": run.steps * batch, "points": points}
 
 
-def fit_cached(cfg: RoboticConfig, dataset: Path, algo: str, seed: int, work: Path) -> dict[str, Any]:
+def fit_cached(
+    cfg: RoboticConfig, name: str, dataset: Path, algo: str, seed: int, work: Path
+) -> dict[str, Any]:
     """Train (or find) one run; its folder is keyed by everything the fit depends on."""
     fractions = sorted(set(cfg.curve_fractions) | {1.0})
     if algo in PROJECT_ALGOS:
@@ -279,7 +281,7 @@ def fit_cached(cfg: RoboticConfig, dataset: Path, algo: str, seed: int, work: Pa
     else:
         raise ValueError(f"unknown method {algo!r}; choose from {', '.join(PROJECT_ALGOS + D3RLPY_ALGOS)}")
     payload.update({"cpu_seconds": cfg.cpu_seconds, "fractions": fractions})
-    run_dir = work / "runs" / dataset.parent.name / algo / f"seed{seed}-{_key(payload)}"
+    run_dir = work / "runs" / name / algo / f"seed{seed}-{_key(payload)}"
     done = run_dir / "fit.json"
     if done.is_file():
         return json.loads(done.read_text())
@@ -341,13 +343,13 @@ def evaluate_cached(
 
 
 def select_eta(
-    cfg: RoboticConfig, dataset: Path, algo: str, work: Path
+    cfg: RoboticConfig, name: str, dataset: Path, algo: str, work: Path
 ) -> tuple[float | None, dict[str, float]]:
     """eta_inv of `algo` picked on the selection seed's model and the selection episodes (None: no choice)."""
     grid = cfg.eta_grid.get(algo)
     if not grid:
         return None, {}
-    fit = fit_cached(cfg, dataset, algo, cfg.selection_seed, work)
+    fit = fit_cached(cfg, name, dataset, algo, cfg.selection_seed, work)
     scores = {
         str(eta): evaluate_cached(
             fit, 1.0, seed=SELECTION_SEED_BASE, episodes=cfg.selection_episodes, eta_inv=eta, work=work
@@ -362,11 +364,11 @@ def run_dataset(cfg: RoboticConfig, spec: DatasetSpec, path: Path, work: Path) -
     """Selection, test runs and curves of every method on one dataset; rows for the results JSON."""
     rows, selection = [], {}
     for algo in cfg.algos:
-        eta, scores = select_eta(cfg, path, algo, work)
+        eta, scores = select_eta(cfg, spec.name, path, algo, work)
         if scores:
             selection[algo] = {"eta_inv": eta, "selection_returns": scores}
         for seed in cfg.seeds:
-            fit = fit_cached(cfg, path, algo, seed, work)
+            fit = fit_cached(cfg, spec.name, path, algo, seed, work)
             base = TEST_SEED_BASE + 1000 * seed
             test = evaluate_cached(fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work)
             curve = []

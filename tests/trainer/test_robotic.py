@@ -1,0 +1,82 @@
+"""The robotic protocol on tiny data: equal CPU budget, selection on its own seed and episodes, one results row
+per (dataset, method, seed), curves, cached fits and evaluations, and a page rewritten from the JSON alone."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("d3rlpy")
+
+from trainer.experiments.robotic import (  # noqa: E402
+    SELECTION_SEED_BASE,
+    TEST_SEED_BASE,
+    DatasetSpec,
+    RoboticConfig,
+    claims,
+    run_robotic,
+    write_doc,
+    write_results_json,
+)
+
+
+def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
+    config = RoboticConfig(
+        datasets=[DatasetSpec("pm-tiny", "pointmaze", "mixed", 4)],
+        algos=("irvs", "bc", "iql"),
+        seeds=(0, 1),
+        cpu_seconds=0.4,
+        curve_fractions=(0.5,),
+        test_episodes=2,
+        curve_episodes=1,
+        selection_episodes=1,
+        eta_grid={"irvs": (0.0, 1.0)},
+    )
+    work = tmp_path / "work"
+    results = run_robotic(
+        work, config, progress=False, skip_controller=True, command="trainer reproduce robotic --x"
+    )
+    rows = results["rows"]
+    assert sorted((r["algo"], r["seed"]) for r in rows) == [
+        ("bc", 0), ("bc", 1), ("iql", 0), ("iql", 1), ("irvs", 0), ("irvs", 1)
+    ]  # fmt: skip
+    for row in rows:
+        assert row["budget_cpu_seconds"] == 0.4 and row["steps"] > 0
+        assert row["samples"] == row["steps"] * row["batch_size"]
+        assert row["test_env_seeds"] == [
+            TEST_SEED_BASE + 1000 * row["seed"],
+            TEST_SEED_BASE + 1000 * row["seed"] + 1,
+        ]
+        assert len(row["returns"]) == 2
+        assert [p["fraction"] for p in row["curve"]] == [0.5, 1.0]
+        assert row["curve"][0]["cpu_seconds"] <= row["curve"][1]["cpu_seconds"]
+    # eta_inv comes from the selection seed's model on the selection episodes, and only IRvS has a grid here.
+    selection = results["selection"]["pm-tiny"]
+    assert list(selection) == ["irvs"] and selection["irvs"]["eta_inv"] in (0.0, 1.0)
+    assert {r["eta_inv"] for r in rows if r["algo"] == "irvs"} == {selection["irvs"]["eta_inv"]}
+    assert TEST_SEED_BASE + 1000 * max(config.seeds) + config.test_episodes < SELECTION_SEED_BASE
+    assert any(
+        f"seed{config.selection_seed}-" in p.name for p in (work / "runs" / "pm-tiny" / "irvs").iterdir()
+    )
+    # Everything is cached: a second run trains and rolls out nothing and gives the same rows.
+    fits = sorted(work.glob("runs/**/fit.json"))
+    evals = sorted((work / "evals").iterdir())
+    stamps = [f.stat().st_mtime_ns for f in fits + evals]
+    again = run_robotic(
+        work, config, progress=False, skip_controller=True, command="trainer reproduce robotic --x"
+    )
+    assert again["rows"] == rows
+    assert [f.stat().st_mtime_ns for f in fits + evals] == stamps
+    assert sorted((work / "evals").iterdir()) == evals
+    # The page and the JSON: the page comes back from the JSON alone.
+    docs = tmp_path / "docs"
+    write_results_json(results, docs / "robotic")
+    page = write_doc(
+        json.loads((docs / "robotic" / "results.json").read_text()), docs / "robotic.md", command="c"
+    )
+    text = page.read_text()
+    assert "**0 CPU seconds**" in text  # the budget as the page rounds it
+    assert "## Which claims hold" in text and "pm-tiny: IRvS" in text
+    assert (docs / "robotic" / "pm-tiny-curve.png").stat().st_size > 0
+    assert len(claims(results)) == 1
