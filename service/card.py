@@ -32,6 +32,9 @@ class ReturnInfo(BaseModel):
     horizon: int = Field(ge=1)
     low: float
     high: float
+    # How the raw returns were mapped onto [-1, 1] in training: "minmax" (low, high = the data's min and max) or
+    # "percentile" (low, high = two percentiles of the data's returns; returns beyond them were clipped).
+    scaling: Literal["minmax", "percentile"] = "minmax"
 
 
 class TrainingInfo(BaseModel):

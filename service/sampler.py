@@ -322,6 +322,8 @@ class Sampler:
             )
         buf = self._buffers_for(batch, chains)
         low, high = spec.box
+        # The return coordinate starts and stays in the data's [-1, 1] (the spec's return box), not the buffered box.
+        ret_low, ret_high = spec.return_box
         bounds = [(0, 0)] * len(segments)
         start = 0
         for i, seg in enumerate(segments):
@@ -337,10 +339,9 @@ class Sampler:
         else:
             for (r0, r1), seg in zip(bounds, segments, strict=True):
                 draw = seg.rng.random((r1 - r0, chains, dim), dtype=np.float32)
-                draw = low + (high - low) * draw
-                buf.action[r0:r1] = draw[..., :act]
+                buf.action[r0:r1] = low + (high - low) * draw[..., :act]
                 if self.chain_has_return:
-                    buf.ret[r0:r1] = draw[..., act:]
+                    buf.ret[r0:r1] = ret_low + (ret_high - ret_low) * draw[..., act:]
         if self.chain_has_return:
             for (r0, r1), seg in zip(bounds, segments, strict=True):
                 # d/dG of -eta_inv * G: the tilt sits on the return coordinate only.
@@ -384,8 +385,8 @@ class Sampler:
                     sigma,
                     clip,
                     alpha32,
-                    low,
-                    high,
+                    ret_low,
+                    ret_high,
                 )
         self._evaluate(buf)
         return self._select(buf, segments, bounds, spec.select)

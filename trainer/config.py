@@ -18,9 +18,21 @@ from service.protocol.sampler import SamplerSpec
 ALGORITHMS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
 Algorithm = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]
 ReturnDefinition = Literal["average", "cumulative"]
-# Inference tilt per algorithm where it differs from the sampler default: RvS's tilt lives on a 101-atom
-# categorical, and the paper uses eta_inv = 10 for it.
-DEFAULT_ETA_INV = {"rvs": 10.0}
+ReturnScaling = Literal["minmax", "percentile"]
+PenaltyCoords = Literal["action", "all"]
+PenaltySamples = Literal["negatives", "all"]
+
+# The exponential tilt each algorithm samples with unless a config says otherwise. RvS's tilt sits on a 101-atom
+# categorical log p(G | s), whose log-probabilities span tens of nats, so it needs the paper's eta_inv = 10 to move
+# G^ at all; the energy models' tilt is added to an energy of order 1 and is chosen per dataset (experiments select
+# it on separate seeds and episodes). The one definition: `TrainConfig(algo=...)`, `merge` and every experiment
+# read it from here.
+DEFAULT_ETA_INV: dict[str, float] = {"rvs": 10.0}
+
+
+def default_eta_inv(algo: str) -> float:
+    """The tilt `algo` samples with by default (RvS: 10, the paper's; every other algorithm: 1)."""
+    return DEFAULT_ETA_INV.get(algo, 1.0)
 
 
 @dataclass
@@ -31,6 +43,13 @@ class DataConfig:
     max_episode_steps: int | None = None
     # Fraction of episodes held out for validation loss (0 disables it).
     validation_fraction: float = 0.0
+    # How returns map to the normalised [-1, 1] the models see (recorded in the model card):
+    #   "minmax":     the dataset's min and max map to -1 and 1 (an outlier squeezes the rest to one end);
+    #   "percentile": the `return_percentiles` (low, high) percentiles map to -1 and 1, returns beyond are clipped
+    #                 (robust to a few outlying returns; the model card records the resulting range).
+    return_scaling: ReturnScaling = "minmax"
+    # Percentiles of the "percentile" scaling.
+    return_percentiles: list[float] = field(default_factory=lambda: [2.0, 98.0])
 
     def __post_init__(self) -> None:
         if self.return_definition not in ("average", "cumulative"):
@@ -41,16 +60,30 @@ class DataConfig:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise ValueError(f"validation_fraction must be in [0, 1), got {self.validation_fraction}")
+        if self.return_scaling not in ("minmax", "percentile"):
+            raise ValueError(f"return_scaling must be 'minmax' or 'percentile', got {self.return_scaling!r}")
+        if len(self.return_percentiles) != 2:
+            raise ValueError(
+                f"return_percentiles must be two numbers (low, high), got {self.return_percentiles}"
+            )
+        # A list (JSON's type), so a config read back from a file or a model card compares equal.
+        self.return_percentiles = [float(v) for v in self.return_percentiles]
+        low, high = self.return_percentiles
+        if not 0.0 <= low < high <= 100.0:
+            raise ValueError(
+                f"return_percentiles must satisfy 0 <= low < high <= 100, got {self.return_percentiles}"
+            )
 
 
 @dataclass
 class NetworkConfig:
     # Hidden width of every dense layer.
-    width: int = 256
+    width: int = 128
     # Number of width x width dense layers after the input projection (even: they pair into residual blocks).
     depth: int = 2
-    # Spectral normalisation on every dense layer (the paper's layer type).
-    spectral_norm: bool = True
+    # Spectral normalisation on every dense layer (the paper's layer type, for its 512x8 net). Off by default: on a
+    # shallow net it caps ||dE/dy|| near 1 and flattens E over G (docs/results/navigation.md, ablation).
+    spectral_norm: bool = False
 
     def __post_init__(self) -> None:
         if self.width < 1:
@@ -70,7 +103,7 @@ class OptimConfig:
     # Steps between learning-rate decays.
     lr_decay_steps: int = 100
     # Transitions per gradient step.
-    batch_size: int = 256
+    batch_size: int = 128
     # Gradient steps in a run.
     steps: int = 3000
     # Clip the global gradient norm (None: no clipping).
@@ -93,17 +126,31 @@ class EBMConfig:
     # Counter-examples per positive in the InfoNCE loss.
     num_counter_examples: int = 8
     # Langevin schedule used to draw counter-examples during training (eta_inv is ignored there: always 0).
-    train_sampler: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=20))
-    # Weight of the gradient penalty mean(max(0, ||grad_y E||_inf - margin)^2) on the final chain step.
-    grad_penalty_weight: float = 1.0
+    train_sampler: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=10))
+    # Weight of the gradient penalty mean(max(0, ||dE/dy||_inf - margin)^2) (0: off, the default here: a sampler
+    # that clips its update direction is stable without it, and the penalty caps how sharp E can get).
+    grad_penalty_weight: float = 0.0
     # Margin of the gradient penalty.
     grad_margin: float = 1.0
+    # Which coordinates of y = (a, G) the penalty's norm covers: "action" (as IBC; dE/dG stays free, so the tilt
+    # does not override the likelihood of G) or "all" (the norm over a and G: pins dE/dG near the margin).
+    grad_penalty_coords: PenaltyCoords = "action"
+    # Where the penalty is taken: "all" (the positive and the counter-examples, as IBC) or "negatives" only.
+    grad_penalty_samples: PenaltySamples = "all"
 
     def __post_init__(self) -> None:
         if isinstance(self.train_sampler, dict):
             self.train_sampler = SamplerSpec(**self.train_sampler)
         if self.num_counter_examples < 1:
             raise ValueError(f"num_counter_examples must be >= 1, got {self.num_counter_examples}")
+        if self.grad_penalty_coords not in ("action", "all"):
+            raise ValueError(
+                f"grad_penalty_coords must be 'action' or 'all', got {self.grad_penalty_coords!r}"
+            )
+        if self.grad_penalty_samples not in ("negatives", "all"):
+            raise ValueError(
+                f"grad_penalty_samples must be 'negatives' or 'all', got {self.grad_penalty_samples!r}"
+            )
         if self.grad_penalty_weight < 0 or self.grad_margin < 0:
             raise ValueError(
                 f"grad_penalty_weight and grad_margin must be >= 0, got {self.grad_penalty_weight}, {self.grad_margin}"
@@ -146,13 +193,18 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     ebm: EBMConfig = field(default_factory=EBMConfig)
     rvs: RvSConfig = field(default_factory=RvSConfig)
-    # Sampler defaults recorded for inference (eval and the exported model card). The cpu preset halves the
-    # paper's 100 steps and uses 32 chains so that batched evaluation stays affordable on a small CPU.
-    inference: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=50, num_samples=32))
+    # Sampler defaults recorded for inference (eval and the exported model card); None: 50 steps x 32 chains with
+    # the algorithm's default tilt (`default_eta_inv`). 50 steps and 32 chains, not the paper's 100 x 64: on the
+    # navigation task 50x32 -> 100x256 chains changed success by < 0.03, and batched evaluation stays affordable.
+    inference: SamplerSpec | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}")
+        if isinstance(self.inference, dict):
+            self.inference = SamplerSpec(**self.inference)
+        if self.inference is None:
+            self.inference = SamplerSpec(steps=50, num_samples=32, eta_inv=default_eta_inv(self.algo))
         if self.log_every < 1 or self.checkpoint_every < 1:
             raise ValueError(
                 f"log_every and checkpoint_every must be >= 1, got {self.log_every}, {self.checkpoint_every}"
@@ -187,6 +239,10 @@ class TrainConfig:
         return cls.from_dict(raw)
 
 
+# Nested config fields whose default is None (filled in __post_init__): the type a dict value is built into.
+_OPTIONAL_NESTED: dict[str, type] = {"inference": SamplerSpec}
+
+
 def _build(cls: type, raw: dict[str, Any], where: str) -> Any:
     """Build a (nested) config dataclass from a dict, refusing unknown keys by name."""
     if not isinstance(raw, dict):
@@ -203,6 +259,8 @@ def _build(cls: type, raw: dict[str, Any], where: str) -> Any:
             known[name].default_factory if known[name].default_factory is not dataclasses.MISSING else None
         )
         template = default() if default is not None else None
+        if template is None and name in _OPTIONAL_NESTED:
+            template = _OPTIONAL_NESTED[name]()
         if dataclasses.is_dataclass(template) and isinstance(value, dict):
             kwargs[name] = _build(type(template), value, f"{where}.{name}")
         else:
@@ -211,8 +269,21 @@ def _build(cls: type, raw: dict[str, Any], where: str) -> Any:
 
 
 def merge(base: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """Overlay a (possibly partial, nested) dict on a config."""
+    """Overlay a (possibly partial, nested) dict on a config; a new copy (the base is not changed).
+
+    When the overrides change the algorithm and leave `inference.eta_inv` alone, a base still at the old
+    algorithm's default tilt moves to the new one's (`default_eta_inv`), so `merge(preset("cpu"), {"algo": "rvs"})`
+    samples RvS with eta_inv = 10 as `TrainConfig(algo="rvs")` does."""
     raw = base.to_dict()
+    new_algo = overrides.get("algo", base.algo)
+    inference = overrides.get("inference")
+    if (
+        new_algo != base.algo
+        and not (isinstance(inference, dict) and "eta_inv" in inference)
+        and base.inference is not None
+        and base.inference.eta_inv == default_eta_inv(base.algo)
+    ):
+        raw["inference"]["eta_inv"] = default_eta_inv(new_algo)
     _deep_update(raw, overrides)
     return TrainConfig.from_dict(raw)
 
@@ -228,13 +299,50 @@ def _deep_update(target: dict[str, Any], update: dict[str, Any]) -> None:
 def preset(name: str) -> TrainConfig:
     """A named preset: ``cpu`` (default here) or ``paper`` (the appendix tables)."""
     if name == "cpu":
-        return TrainConfig()
+        # The defaults of the dataclasses above, written out with the reason for each value.
+        return TrainConfig(
+            network=NetworkConfig(
+                # 128x2: the size at which every ablation of docs/results/navigation.md was measured; 2 CPU
+                # cores train it at ~15 steps/s with 10-step chains.
+                width=128,
+                depth=2,
+                # No spectral norm on a 2-layer net: it caps ||dE/dy|| near 1 and E moves < 1 over the whole G
+                # range, so the tilt has nothing to act on (navigation ablation: spectral norm loses).
+                spectral_norm=False,
+            ),
+            # Batch 128 and 3000 steps: the README's didactic fit finishes in a few minutes on one core, and the
+            # navigation runs (3200 steps) spread < 0.05 over seeds where 800 steps spread 0.4.
+            optim=OptimConfig(lr=1e-3, lr_decay=0.99, lr_decay_steps=100, batch_size=128, steps=3000),
+            ebm=EBMConfig(
+                # 8 counter-examples from 10-step chains: the chains are the cost of a step; the navigation
+                # ablation found no gain from longer ones at this size.
+                num_counter_examples=8,
+                train_sampler=SamplerSpec(steps=10),
+                # No gradient penalty: the sampler clips its update direction, so it is stable without one, and
+                # a penalty over G pins dE/dG near its margin (navigation ablation).
+                grad_penalty_weight=0.0,
+            ),
+        )
     if name == "paper":
         return TrainConfig(
+            # The paper's 512x8 residual energy net keeps spectral norm: at depth 8 the products of unnormalised
+            # layers grow steep enough without it to make 100-step chains unstable, and the paper trains with it.
             network=NetworkConfig(width=512, depth=8, spectral_norm=True),
+            # The appendix's optimiser: Adam 1e-3 decayed x0.99 every 100 steps, batch 512, 100k steps.
             optim=OptimConfig(lr=1e-3, lr_decay=0.99, lr_decay_steps=100, batch_size=512, steps=100_000),
-            ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=100)),
+            # 8 counter-examples from 100-step chains, and IBC's gradient penalty (action coordinates, positives
+            # and counter-examples, margin 1), which the paper inherits from IBC.
+            ebm=EBMConfig(
+                num_counter_examples=8,
+                train_sampler=SamplerSpec(steps=100),
+                grad_penalty_weight=1.0,
+                grad_margin=1.0,
+                grad_penalty_coords="action",
+                grad_penalty_samples="all",
+            ),
+            # The paper's RvS networks are 2048x2 over a 101-atom return distribution.
             rvs=RvSConfig(num_atoms=101, width=2048, depth=2),
+            # The paper's 100 Langevin steps, 64 chains.
             inference=SamplerSpec(steps=100, num_samples=64),
         )
     raise ValueError(f"unknown preset {name!r}; choose 'cpu' or 'paper'")

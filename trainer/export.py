@@ -87,6 +87,7 @@ def build_card(policy: TrainedPolicy) -> ModelCard:
             horizon=max(1, info.horizon),
             low=norm.return_low,
             high=norm.return_high,
+            scaling=config.data.return_scaling,
         )
     # rvs reads eta_inv from the sampler defaults too; bc and rvs-target have no sampler knob at all.
     sampler = config.inference if config.algo in ("irvs", "ibc", "rvs") else None

@@ -16,11 +16,26 @@ from service.protocol.sampler import SamplerSpec
 EnergyGrad = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
-def uniform_init(
-    batch: int, chains: int, dim: int, spec: SamplerSpec, generator: torch.Generator | None = None
-) -> torch.Tensor:
-    """Chains drawn uniformly in the box [-1 - b, 1 + b]^dim."""
+def box_bounds(dim: int, spec: SamplerSpec, has_return: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-coordinate (low [dim], high [dim]): the action box [-1 - b, 1 + b], and [-1, 1] for the return."""
     low, high = spec.box
+    lows, highs = torch.full((dim,), low), torch.full((dim,), high)
+    if has_return:
+        lows[-1], highs[-1] = spec.return_box
+    return lows, highs
+
+
+def uniform_init(
+    batch: int,
+    chains: int,
+    dim: int,
+    spec: SamplerSpec,
+    generator: torch.Generator | None = None,
+    *,
+    has_return: bool = False,
+) -> torch.Tensor:
+    """Chains drawn uniformly in the box: low + (high - low) * U per coordinate (see `box_bounds`)."""
+    low, high = box_bounds(dim, spec, has_return)
     u = torch.rand(batch, chains, dim, generator=generator)
     return low + (high - low) * u
 
@@ -56,7 +71,7 @@ def langevin(
     `generator`.
     """
     eta = spec.eta_inv if eta_inv is None else eta_inv
-    low, high = spec.box
+    low, high = (b.to(y.dtype) for b in box_bounds(y.shape[-1], spec, has_return))
     tilt = tilt_vector(y.shape[-1], eta, has_return).to(y.dtype)
     sizes = spec.step_sizes()
     if noise is not None and noise.shape != (len(sizes), *y.shape):
@@ -65,7 +80,7 @@ def langevin(
         _, grad = energy_grad(y)
         eps = noise[k] if noise is not None else torch.randn(y.shape, generator=generator, dtype=y.dtype)
         u = torch.clamp(0.5 * (grad + tilt) + spec.noise_scale * eps, -spec.delta_clip, spec.delta_clip)
-        y = torch.clamp(y - float(alpha) * u, low, high)
+        y = torch.minimum(torch.maximum(y - float(alpha) * u, low), high)
     energy, _ = energy_grad(y)
     return y, energy
 

@@ -2,8 +2,10 @@
 (training), the numpy/ONNX Runtime sampler (serving) and the model card's defaults; and `SamplerSettings`, the
 part of it one request may change (plus a seed), derived from the spec's own fields.
 
-Chains live in the normalised box [-1 - b, 1 + b]^D (b = boundary buffer). For each state, N chains start
-uniform in the box, then K steps (IRvS paper, Algorithm 1, with the exponential tilt):
+Chains live in the normalised box: the action coordinates in [-1 - b, 1 + b] (b = boundary buffer, so a chain can
+reach the action bounds without sticking to them), the return coordinate G in the data's [-1, 1] (a G above the
+data's best return is no return the model has seen; with the buffer the tilt parked every chain at 1 + b). For each
+state, N chains start uniform in the box, then K steps (IRvS paper, Algorithm 1, with the exponential tilt):
 
     g  = grad_y [ E(s, y) - eta_inv * G ]
     u  = clip(0.5 * g + sigma * eps, -c, c)        eps ~ N(0, I)
@@ -24,6 +26,8 @@ from pydantic.dataclasses import dataclass
 from pydantic.fields import FieldInfo
 
 SelectRule = Literal["argmin", "softmax"]
+# Where the return coordinate's chains start and stay (normalised units).
+RETURN_BOX = (-1.0, 1.0)
 
 
 @dataclass(frozen=True, config=ConfigDict(extra="forbid"))
@@ -59,8 +63,13 @@ class SamplerSpec:
 
     @property
     def box(self) -> tuple[float, float]:
-        """The normalised box the chains live in."""
+        """The normalised box the action coordinates of the chains live in."""
         return -1.0 - self.boundary_buffer, 1.0 + self.boundary_buffer
+
+    @property
+    def return_box(self) -> tuple[float, float]:
+        """The normalised box of the return coordinate G: the data's [-1, 1], no buffer."""
+        return RETURN_BOX
 
     def step_sizes(self) -> np.ndarray:
         """alpha_k for k = 0..K-1: (alpha_0 - alpha_K) * (1 - k / (K - 1))^p + alpha_K, as float64."""

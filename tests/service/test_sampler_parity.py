@@ -48,6 +48,10 @@ def test_service_and_torch_samplers_pick_the_same_actions(tiny_runs, tiny_models
     obs = rng.normal(size=(BATCH, card.obs_dim)).astype(np.float32) * np.asarray(card.obs_std, np.float32)
     low, high = spec.box
     init = rng.uniform(low, high, size=(BATCH, CHAINS, dim)).astype(np.float32)
+    if algo == "irvs":
+        # The return coordinate lives in its own box; start some chains on its edges so the clip is exercised.
+        init[..., -1] = rng.uniform(*spec.return_box, size=(BATCH, CHAINS)).astype(np.float32)
+        init[:, :2, -1] = np.float32(spec.return_box[1])
     noise = rng.standard_normal(size=(STEPS, BATCH, CHAINS, dim)).astype(np.float32)
 
     served = Sampler(model).sample(obs, spec, init=init.copy(), noise=noise)

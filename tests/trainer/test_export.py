@@ -118,7 +118,7 @@ def test_paper_size_export_is_under_10_mb(energy_exports):
 
 
 def test_export_leaves_the_training_module_intact(tmp_path):
-    policy = _untrained_policy("irvs", NetworkConfig(width=16, depth=2), tmp_path)
+    policy = _untrained_policy("irvs", NetworkConfig(width=16, depth=2, spectral_norm=True), tmp_path)
     net = policy.algorithm.net
     obs, y = torch.randn(2, OBS_DIM), torch.rand(2, 3, ACT_DIM + 1)
     before = net(obs, y)

@@ -66,6 +66,16 @@ def test_chains_stay_in_the_box():
         constant_grad(-50.0), y0, spec, has_return=True, generator=torch.Generator().manual_seed(1)
     )
     assert float(y.max()) == pytest.approx(1.05) and float(y.min()) >= -1.05
+    # The return coordinate (last) lives in the data's [-1, 1], the actions in the buffered box.
+    assert float(y[..., :-1].max()) == pytest.approx(1.05)
+    assert float(y[..., -1].max()) == pytest.approx(1.0)
+
+
+def test_return_coordinate_starts_in_its_own_box():
+    spec = SamplerSpec(boundary_buffer=0.05)
+    y0 = uniform_init(64, 64, 3, spec, torch.Generator().manual_seed(0), has_return=True)
+    assert float(y0[..., -1].max()) <= 1.0 and float(y0[..., -1].min()) >= -1.0
+    assert float(y0[..., :-1].max()) > 1.0 and float(y0[..., :-1].min()) < -1.0
 
 
 def test_tilt_pushes_only_the_return_coordinate_up():

@@ -145,8 +145,8 @@ def test_experiment_pipeline_writes_tables_plots_and_doc(tmp_path) -> None:
         deltas=(1e-4,),
         dims=(2,),
         radii=(0.4,),
-        irvs_steps=10,
-        explicit_steps=10,
+        steps=10,
+        jobs=1,
         trajectory_starts=3,
     )
     docs = tmp_path / "docs" / "navigation"
@@ -155,7 +155,11 @@ def test_experiment_pipeline_writes_tables_plots_and_doc(tmp_path) -> None:
         row = results[exp]["rows"][0]
         assert set(row["algos"]) == {"irvs", "rvs", "bc"}
         assert 0.0 <= row["algos"]["irvs"]["mean"] <= 1.0
-        assert row["irvs_selection"]["eta_inv"] in (1.0, 10.0)
+        selection = row["irvs_selection"]
+        # The chosen eta_inv is the best-scoring candidate on the selection episodes (ties: the smaller one).
+        best = max(selection["scores"].values())
+        assert selection["scores"][f"{selection['eta_inv']:g}"] == best
+        assert all(float(k) >= selection["eta_inv"] for k, v in selection["scores"].items() if v == best)
     (docs / "notes.md").write_text("A written note.")
     text = write_doc(docs, tmp_path / "docs" / "navigation.md").read_text()
     assert "### Discontinuity" in text and "| 0.0001 |" in text and "A written note." in text
@@ -164,6 +168,8 @@ def test_experiment_pipeline_writes_tables_plots_and_doc(tmp_path) -> None:
         assert (docs / png).stat().st_size > 10_000
     assert json.loads((docs / "dim.json").read_text())["config"]["test_episodes"] == 20
     # Running one experiment again with the same settings reuses the trained runs and keeps the other files.
+    checkpoints = {p: p.stat().st_mtime_ns for p in (tmp_path / "work" / "runs").glob("*/*/checkpoint.pt")}
     again = run_navigation(tmp_path / "work", docs, replace(config, experiments=("dim",)))
-    assert set(again) == {"dim"} and again["dim"]["timings"]["train"] == 0.0
+    assert set(again) == {"dim"}
+    assert {p: p.stat().st_mtime_ns for p in checkpoints} == checkpoints
     assert (docs / "delta.json").is_file()

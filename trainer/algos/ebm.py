@@ -1,10 +1,13 @@
 """IRvS and IBC: an energy model over (a, G) given s (IRvS) or over a given s (IBC), trained with InfoNCE
-against Langevin counter-examples and a gradient penalty on the final chain step.
+against Langevin counter-examples, optionally with a gradient penalty.
 
-    L = -log exp(-E(s, y+)) / (exp(-E(s, y+)) + sum_j exp(-E(s, y~_j)))  +  w * mean(max(0, ||dE/dy(y~)||_inf - m)^2)
+    L = -log exp(-E(s, y+)) / (exp(-E(s, y+)) + sum_j exp(-E(s, y~_j)))  +  w * mean(max(0, ||dE/dy||_inf - m)^2)
 
-Counter-examples y~ come from the current model by the Langevin sampler with eta_inv = 0 (no gradient through
-the chain). At inference the chains descend the tilted energy E - eta_inv * G (IRvS; eta_inv = 0 is IBC-style).
+The penalty's norm covers the action coordinates (`grad_penalty_coords="action"`, as IBC: dE/dG stays free) or
+all of y, and is taken at the positive and the counter-examples (`grad_penalty_samples="all"`, as IBC) or at the
+counter-examples only. Counter-examples y~ come from the current model by the Langevin sampler with eta_inv = 0
+(no gradient through the chain). At inference the chains descend the tilted energy E - eta_inv * G (IRvS;
+eta_inv = 0 is IBC-style).
 """
 
 from __future__ import annotations
@@ -55,7 +58,14 @@ class EnergyPolicy(Algorithm):
             feat = self.net.encode_obs(obs)
             with torch.no_grad():
                 spec = cfg.train_sampler
-                y0 = uniform_init(len(obs), cfg.num_counter_examples, self.y_dim, spec, generator)
+                y0 = uniform_init(
+                    len(obs),
+                    cfg.num_counter_examples,
+                    self.y_dim,
+                    spec,
+                    generator,
+                    has_return=self.uses_return,
+                )
                 feat_const = feat.detach()
                 y_neg, _ = langevin(
                     lambda y: self.net.energy_and_grad(feat_const, y),
@@ -69,20 +79,34 @@ class EnergyPolicy(Algorithm):
             energy, grad = self.net.energy_and_grad(feat, y_all)
         labels = torch.zeros(len(obs), dtype=torch.long)
         infonce = F.cross_entropy(-energy, labels)
-        grad_norm = grad[:, 1:].abs().amax(dim=-1)
-        penalty = torch.relu(grad_norm - cfg.grad_margin).pow(2).mean()
-        loss = infonce + cfg.grad_penalty_weight * penalty
+        loss = infonce
+        penalised = grad if cfg.grad_penalty_samples == "all" else grad[:, 1:]
+        if cfg.grad_penalty_coords == "action":
+            penalised = penalised[..., : self.act_dim]
+        penalty_norm = penalised.abs().amax(dim=-1)
+        penalty = torch.relu(penalty_norm - cfg.grad_margin).pow(2).mean()
+        if cfg.grad_penalty_weight:
+            loss = loss + cfg.grad_penalty_weight * penalty
         with torch.no_grad():
             accuracy = (energy.argmin(dim=1) == 0).float().mean()
-        return loss, {
-            "loss": float(loss.detach()),
-            "infonce": float(infonce.detach()),
-            "grad_penalty": float(penalty.detach()),
-            "grad_norm_max": float(grad_norm.detach().max()),
-            "energy_pos": float(energy[:, 0].detach().mean()),
-            "energy_neg": float(energy[:, 1:].detach().mean()),
-            "pos_is_lowest": float(accuracy),
-        }
+            grad_l2 = grad.norm(dim=-1)
+            metrics = {
+                "loss": float(loss),
+                "infonce": float(infonce),
+                "grad_penalty": float(penalty),
+                "grad_norm_max": float(penalty_norm.max()),
+                # ||dE/dy|| (L2) at the positives and the counter-examples: a net that cannot get steep shows here.
+                "grad_norm_pos": float(grad_l2[:, 0].mean()),
+                "grad_norm_neg": float(grad_l2[:, 1:].mean()),
+                "energy_pos": float(energy[:, 0].mean()),
+                "energy_neg": float(energy[:, 1:].mean()),
+                # max - min energy over each state's positive and counter-examples, averaged over states.
+                "energy_range": float((energy.amax(dim=1) - energy.amin(dim=1)).mean()),
+                "pos_is_lowest": float(accuracy),
+            }
+            if self.uses_return:
+                metrics["grad_return_abs"] = float(grad[..., -1].abs().mean())
+        return loss, metrics
 
     @torch.no_grad()
     def sample_chains(
@@ -90,7 +114,9 @@ class EnergyPolicy(Algorithm):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """All N final chains per state: (y [B, N, y_dim], energy [B, N]); used for plots of p(a, G | s)."""
         feat = self.net.encode_obs(obs)
-        y0 = uniform_init(len(obs), spec.num_samples, self.y_dim, spec, generator)
+        y0 = uniform_init(
+            len(obs), spec.num_samples, self.y_dim, spec, generator, has_return=self.uses_return
+        )
         return langevin(
             lambda y: self.net.energy_and_grad(feat, y),
             y0,

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from trainer.config import ALGORITHMS, DEFAULT_ETA_INV, TrainConfig, merge, preset
+from trainer.config import ALGORITHMS, TrainConfig, merge, preset
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -44,10 +44,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
     config = preset(args.preset)
-    overrides: dict = {"algo": args.algo, "dataset": args.dataset}
-    if args.algo in DEFAULT_ETA_INV:
-        overrides["inference"] = {"eta_inv": DEFAULT_ETA_INV[args.algo]}
-    config = merge(config, overrides)
+    # `merge` moves the tilt to the algorithm's default (RvS: 10; trainer.config.default_eta_inv).
+    config = merge(config, {"algo": args.algo, "dataset": args.dataset})
     if args.config is not None:
         try:
             raw = json.loads(args.config.read_text())

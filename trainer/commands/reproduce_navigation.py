@@ -26,8 +26,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--experiments",
         nargs="+",
-        choices=("delta", "dim", "radius"),
-        help="experiments to run (default all); the doc keeps the others' latest results",
+        choices=("delta", "dim", "radius", "ablation"),
+        help="experiments to run (default delta dim radius; 'ablation' measures each IRvS default on held-out "
+        "seeds and selection episodes); the doc keeps the others' latest results",
     )
     parser.add_argument("--deltas", type=float, nargs="+", help="delta values (default 1e-1 1e-2 1e-3 1e-4)")
     parser.add_argument("--dims", type=int, nargs="+", help="dimensions (default 1 2 4 8 16)")
@@ -36,8 +37,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--seeds", type=int, nargs="+", help="training seeds (default 0 1 2; --quick: 0)")
     parser.add_argument("--episodes", type=int, help="test episodes per run (default 1000; --quick: 300)")
-    parser.add_argument("--irvs-steps", type=int, help="IRvS gradient steps")
-    parser.add_argument("--explicit-steps", type=int, help="RvS and BC gradient steps")
+    parser.add_argument("--steps", type=int, help="gradient steps of every method (default 3200)")
+    parser.add_argument(
+        "--jobs", type=int, default=2, help="training processes at a time, one torch thread each (default 2)"
+    )
     parser.add_argument(
         "--doc-only",
         action="store_true",
@@ -61,10 +64,9 @@ def run(args: argparse.Namespace) -> int:
             changes[name] = tuple(getattr(args, name))
     if args.episodes is not None:
         changes["test_episodes"] = args.episodes
-    if args.irvs_steps is not None:
-        changes["irvs_steps"] = args.irvs_steps
-    if args.explicit_steps is not None:
-        changes["explicit_steps"] = args.explicit_steps
+    if args.steps is not None:
+        changes["steps"] = args.steps
+    changes["jobs"] = args.jobs
     config = dataclasses.replace(config, **changes)
     docs_dir = args.docs / "navigation"
     if args.doc_only:
@@ -91,8 +93,7 @@ def _command(args: argparse.Namespace) -> str:
             parts.append(f"--{name} " + " ".join(f"{v:g}" for v in getattr(args, name)))
     for flag, value in (
         ("--episodes", args.episodes),
-        ("--irvs-steps", args.irvs_steps),
-        ("--explicit-steps", args.explicit_steps),
+        ("--steps", args.steps),
     ):
         if value is not None:
             parts.append(f"{flag} {value}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,7 @@ from trainer.data.loaders import DatasetError, OfflineDataset
 @dataclass
 class Transitions:
     """Training tensors: raw observations (the networks standardise them inside, as the exported graph does),
-    actions and returns min-max scaled to [-1, 1]."""
+    actions min-max scaled to [-1, 1] and returns scaled to [-1, 1] by `DataConfig.return_scaling`."""
 
     obs: torch.Tensor  # [M, obs_dim]
     actions: torch.Tensor  # [M, act_dim]
@@ -50,10 +51,17 @@ def build_transitions(dataset: OfflineDataset, config: DataConfig) -> Transition
         [returns_to_go(e.rewards, config.return_definition, horizon) for e in dataset.episodes]
     )
     norm = Normalization.fit(obs, act, ret)
+    normalized_returns = norm.normalize_return(ret)
+    if config.return_scaling == "percentile":
+        # The chosen percentiles map to -1 and 1; the returns beyond them are clipped onto the ends.
+        low, high = np.percentile(ret, config.return_percentiles)
+        if high - low > 0:
+            norm = dataclasses.replace(norm, return_low=float(low), return_high=float(high))
+        normalized_returns = np.clip(norm.normalize_return(ret), -1.0, 1.0).astype(np.float32)
     return Transitions(
         obs=torch.from_numpy(obs.astype(np.float32)),
         actions=torch.from_numpy(norm.normalize_action(act)),
-        returns=torch.from_numpy(norm.normalize_return(ret)).unsqueeze(1),
+        returns=torch.from_numpy(normalized_returns).unsqueeze(1),
         normalization=norm,
         horizon=int(horizon),
     )

@@ -10,10 +10,11 @@ settings re-evaluates without retraining, so an interrupted run resumes where it
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,19 +22,20 @@ import numpy as np
 import torch
 
 from clients.envs import LEFTMOST_GOAL, make_env
-from service.protocol.sampler import SamplerSpec
-from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
+from trainer.config import TrainConfig, default_eta_inv, merge, preset
 from trainer.datagen.leftmost import DEFAULT_NOISE, LeftmostSpec, generate_leftmost
 from trainer.evaluate import act_raw, evaluate, policy_spec
+from trainer.experiments.core import Clock, Sweep, cached_fit, fit_seconds, is_finished, machine, save_results
 from trainer.experiments.report import claims_table
-from trainer.fit import fit
-from trainer.run import CHECKPOINT_FILE, CONFIG_FILE, TrainedPolicy, load_policy
+from trainer.run import TrainedPolicy, load_policy
 
 log = logging.getLogger(__name__)
 
 ALGOS = ("irvs", "rvs", "bc")
 EXPERIMENTS = ("delta", "dim", "radius")
-LABELS = {"irvs": "IRvS", "rvs": "RvS (eta_inv=10)", "bc": "BC"}
+# `--experiments ablation` runs the defaults' ablation (its own results file, ablation.json).
+ABLATION = "ablation"
+LABELS = {"irvs": "IRvS", "rvs": f"RvS (eta_inv={default_eta_inv('rvs'):g})", "bc": "BC"}
 # Episode seeds: test episodes and selection episodes never overlap (and neither overlaps the data's rng).
 TEST_EPISODE_SEED = 1_000_000
 SELECTION_EPISODE_SEED = 2_000_000
@@ -54,26 +56,31 @@ class NavigationConfig:
     test_episodes: int = 1000
     # Episodes per eta_inv candidate when choosing it.
     selection_episodes: int = 300
-    # IRvS eta_inv candidates, and the explicit RvS tilt (the paper's 10).
-    eta_grid: tuple[float, ...] = (1.0, 3.0, 5.0, 10.0)
-    rvs_eta_inv: float = 10.0
+    # IRvS eta_inv candidates (0 and values below 1 included: the tilt must earn its place); the explicit RvS
+    # tilt is the paper's 10 (`trainer.config.default_eta_inv`).
+    eta_grid: tuple[float, ...] = (0.0, 0.3, 1.0, 3.0, 10.0)
     # Which experiments to run; each writes its own results file, and the doc shows every file present.
     experiments: tuple[str, ...] = ("delta", "dim", "radius")
     # The three experiments: delta at D=2, D with independent goals, test radius at D=2 (models of D=2).
     deltas: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4)
     dims: tuple[int, ...] = (1, 2, 4, 8, 16)
     radii: tuple[float, ...] = (0.1, 0.2, 0.4, 0.7, 1.0)
-    # Gradient steps for the energy model and for the explicit models (the explicit ones are ~10x cheaper per step
-    # and get more, so the baselines are not short-changed).
-    irvs_steps: int = 800
-    explicit_steps: int = 2000
+    # Gradient steps and batch of every method (the same training samples for all; 3200 steps: at 800 IRvS's
+    # success spread 0.1-0.53 over seeds, at 3200 0.83-0.84).
+    steps: int = 3200
+    batch_size: int = 128
+    # Energy-model settings changed from the cpu preset (the ablation's rows; empty for the reported runs).
+    ebm_overrides: dict[str, Any] = field(default_factory=dict)
+    network_overrides: dict[str, Any] = field(default_factory=dict)
+    # Training processes at a time (each with one torch thread).
+    jobs: int = 2
     # Trajectory figure (paper Figure 4b): delta and number of start states.
     trajectory_delta: float = 1e-4
     trajectory_starts: int = 12
     algos: tuple[str, ...] = ALGOS
 
     def __post_init__(self) -> None:
-        unknown = sorted(set(self.experiments) - set(EXPERIMENTS))
+        unknown = sorted(set(self.experiments) - set(EXPERIMENTS) - {ABLATION})
         if unknown:
             raise ValueError(f"unknown experiment(s) {unknown}; choose from {list(EXPERIMENTS)}")
         unknown = sorted(set(self.algos) - set(ALGOS))
@@ -95,38 +102,35 @@ def quick_config() -> NavigationConfig:
 
 
 def train_config(algo: str, dataset: str, seed: int, config: NavigationConfig) -> TrainConfig:
-    """One run's config. Sized for a 2-core CPU: the counter-example chain (steps x counter-examples x batch) is
-    the cost of IRvS training, so the energy net is 128x2 with 10-step chains and batch 128; RvS/BC use 256x2
-    MLPs and batch 256. The energy net uses plain dense layers (the paper sweeps plain and spectral norm): with
-    spectral norm the energy cannot get sharp enough for the 0.01 reach tolerance at this budget (pilot on
-    separate seeds, D=2: 18% success with spectral norm after 2000 steps, 58% without after 1000)."""
-    energy = algo in ("irvs", "ibc")
-    return TrainConfig(
-        algo=algo,  # type: ignore[arg-type]
-        dataset=dataset,
-        seed=seed,
-        threads=1,
-        log_every=50,
-        checkpoint_every=10**9,
-        # G in {0, 1}: whether the episode reached the left-most goal.
-        data=DataConfig(return_definition="cumulative"),
-        network=NetworkConfig(width=128, depth=2, spectral_norm=False)
-        if energy
-        else NetworkConfig(width=256, depth=2),
-        optim=OptimConfig(
-            batch_size=128 if energy else 256,
-            steps=config.irvs_steps if energy else config.explicit_steps,
-            lr=1e-3,
-        ),
-        ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=10)),
-        rvs=RvSConfig(num_atoms=101, width=256, depth=2),
-        inference=SamplerSpec(steps=50, num_samples=32, eta_inv=config.rvs_eta_inv if algo == "rvs" else 1.0),
+    """One run's config: the `cpu` preset's values (trainer/config.py says why each is what it is) with the
+    task's return definition and a budget equal for every method: the same steps x batch, i.e. the same number of
+    training samples (the CPU seconds each method spent are reported beside the results). The explicit models
+    keep their own 256x2 MLPs; `ablation` overrides one energy-model setting at a time."""
+    base = preset("cpu")
+    return merge(
+        base,
+        {
+            "algo": algo,
+            "dataset": dataset,
+            "seed": seed,
+            "threads": 1,
+            "log_every": 50,
+            "checkpoint_every": 500,
+            # G in {0, 1}: whether the episode reached the left-most goal.
+            "data": {"return_definition": "cumulative"},
+            "optim": {"batch_size": config.batch_size, "steps": config.steps},
+            "rvs": {"num_atoms": 101, "width": 256, "depth": 2},
+            "network": {"width": 256, "depth": 2}
+            if algo == "bc"
+            else dict(config.network_overrides if algo == "irvs" else {}),
+            "ebm": dict(config.ebm_overrides if algo == "irvs" else {}),
+        },
     )
 
 
 # ------------------------------------------------------------------------------------------------ pipeline
 class Navigation:
-    """Datasets, runs and evaluations of one reproduction, cached under `work`."""
+    """Datasets, runs and evaluations of one reproduction, cached under `work` (`trainer.experiments.core`)."""
 
     def __init__(self, work: Path, config: NavigationConfig, *, progress: bool = False) -> None:
         self.work = Path(work)
@@ -135,52 +139,59 @@ class Navigation:
         # One thread: the roll-outs run outside any Trainer (which sets its own), and on a shared small CPU a
         # second spinning thread costs more than it gains for these matrix sizes.
         torch.set_num_threads(1)
-        self.timings: dict[str, float] = {"datagen": 0.0, "train": 0.0, "select": 0.0, "test": 0.0}
+        self.clock = Clock()
+        self.sweep = Sweep(self.work, jobs=config.jobs, progress=progress)
         self._policies: dict[tuple[str, str, int], TrainedPolicy] = {}
         self._etas: dict[str, dict[str, Any]] = {}
+
+    @property
+    def timings(self) -> dict[str, float]:
+        return dict(self.clock.wall)
 
     def dataset(self, spec: LeftmostSpec) -> str:
         """The setting's dataset as a D4RL-style HDF5 file (generated once; same seed for every setting)."""
         path = self.work / "data" / (spec.dataset_id().split("/")[-1] + f"-n{self.config.size}.hdf5")
         if not path.is_file():
-            start = time.perf_counter()
-            generate_leftmost(str(path), spec=spec, size=self.config.size, noise=self.config.noise, seed=0)
-            self.timings["datagen"] += time.perf_counter() - start
+            with self.clock.phase("datagen"):
+                generate_leftmost(
+                    str(path), spec=spec, size=self.config.size, noise=self.config.noise, seed=0
+                )
         return str(path)
+
+    def run_config(self, spec: LeftmostSpec, algo: str, seed: int) -> tuple[TrainConfig, str]:
+        return train_config(algo, self.dataset(spec), seed, self.config), spec.dataset_id().split("/")[-1]
+
+    def train(self, runs: list[tuple[LeftmostSpec, str, int]]) -> None:
+        """Fit every run not in the cache yet, `config.jobs` processes at a time."""
+        with self.clock.phase("train"):
+            self.sweep.train([self.run_config(spec, algo, seed) for spec, algo, seed in runs])
 
     def policy(self, spec: LeftmostSpec, algo: str, seed: int) -> TrainedPolicy:
         """Train (or reuse a finished run with the same config) and load."""
         key = (spec.dataset_id(), algo, seed)
         if key in self._policies:
             return self._policies[key]
-        config = train_config(algo, self.dataset(spec), seed, self.config)
-        run_dir = self.work / "runs" / spec.dataset_id().split("/")[-1] / f"{algo}-s{seed}"
-        if not self._finished(run_dir, config):
-            start = time.perf_counter()
-            fit(config, run_dir, progress=self.progress)
-            seconds = time.perf_counter() - start
-            self.timings["train"] += seconds
-            (run_dir / "fit_seconds.json").write_text(json.dumps({"seconds": seconds}) + "\n")
-            log.info("trained %s seed %d on %s in %.0f s", algo, seed, spec.dataset_id(), seconds)
+        config, label = self.run_config(spec, algo, seed)
+        run_dir = self.sweep.run_dir(config, label)
+        if not is_finished(run_dir, config):
+            with self.clock.phase("train"):
+                cached_fit(config, run_dir, progress=self.progress)
         policy = load_policy(run_dir)
         # The flat HDF5 file records the env id but not its kwargs: restore them for the roll-outs.
         policy.dataset.env_kwargs = spec.env_kwargs()
         self._policies[key] = policy
         return policy
 
-    @staticmethod
-    def _finished(run_dir: Path, config: TrainConfig) -> bool:
-        if not (run_dir / CHECKPOINT_FILE).is_file() or not (run_dir / CONFIG_FILE).is_file():
-            return False
-        saved = TrainConfig.load(run_dir / CONFIG_FILE).to_dict()
-        if saved != config.to_dict():
-            return False
-        step = torch.load(run_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=True)["step"]
-        return int(step) == config.optim.steps
-
     def success(
         self, policy: TrainedPolicy, *, episodes: int, seed: int, radius: float, eta_inv: float | None
     ) -> dict[str, Any]:
+        """Success of `policy` on `episodes` episodes from episode seed `seed`; cached in the run folder, so a
+        rerun (or the other protocol) with the same episodes re-reads instead of rolling out again."""
+        cache = policy.run_dir / "evaluations.json"
+        stored = json.loads(cache.read_text()) if cache.is_file() else {}
+        key = f"episodes={episodes} seed={seed} radius={radius:g} eta_inv={eta_inv}"
+        if key in stored:
+            return stored[key]
         report = evaluate(
             policy,
             env_id=LEFTMOST_GOAL,
@@ -192,11 +203,14 @@ class Navigation:
             eta_inv=eta_inv,
         )
         outcomes = np.array([r.outcome if r.outcome is not None else -1 for r in report.results])
-        return {
+        out = {
             "success": report.success_rate,
             "no_goal": float(np.mean(outcomes < 0)),
             "mean_steps": report.mean_steps,
         }
+        stored[key] = out
+        save_results(cache, stored)
+        return out
 
     def choose_eta(self, spec: LeftmostSpec) -> dict[str, Any]:
         """IRvS eta_inv for a dataset: best success on the selection run and selection episodes with training goals
@@ -205,19 +219,18 @@ class Navigation:
             return self._etas[spec.dataset_id()]
         seed = self.config.selection_seed if self.config.selection_seed is not None else self.config.seeds[0]
         policy = self.policy(spec, "irvs", seed)
-        start = time.perf_counter()
-        scores = {
-            eta: self.success(
-                policy,
-                episodes=self.config.selection_episodes,
-                seed=SELECTION_EPISODE_SEED,
-                radius=spec.goal_radius,
-                eta_inv=eta,
-            )["success"]
-            for eta in self.config.eta_grid
-        }
+        with self.clock.phase("select"):
+            scores = {
+                eta: self.success(
+                    policy,
+                    episodes=self.config.selection_episodes,
+                    seed=SELECTION_EPISODE_SEED,
+                    radius=spec.goal_radius,
+                    eta_inv=eta,
+                )["success"]
+                for eta in self.config.eta_grid
+            }
         best = max(self.config.eta_grid, key=lambda eta: (scores[eta], -eta))
-        self.timings["select"] += time.perf_counter() - start
         chosen = {"eta_inv": best, "selection_seed": seed, "scores": {f"{k:g}": v for k, v in scores.items()}}
         self._etas[spec.dataset_id()] = chosen
         return chosen
@@ -232,17 +245,16 @@ class Navigation:
             per_seed = []
             for seed in self.config.seeds:
                 policy = self.policy(spec, algo, seed)
-                start = time.perf_counter()
-                per_seed.append(
-                    self.success(
-                        policy,
-                        episodes=self.config.test_episodes,
-                        seed=TEST_EPISODE_SEED,
-                        radius=radius,
-                        eta_inv=eta,
+                with self.clock.phase("test"):
+                    per_seed.append(
+                        self.success(
+                            policy,
+                            episodes=self.config.test_episodes,
+                            seed=TEST_EPISODE_SEED,
+                            radius=radius,
+                            eta_inv=eta,
+                        )
                     )
-                )
-                self.timings["test"] += time.perf_counter() - start
             rates = np.array([r["success"] for r in per_seed])
             out["algos"][algo] = {
                 "per_seed": per_seed,
@@ -271,10 +283,22 @@ def run_navigation(
         "dim": [(d, LeftmostSpec(dim=d), 0.1) for d in config.dims],
         "radius": [(r, LeftmostSpec(dim=2), r) for r in config.radii],
     }
+    # Every run the experiments need, trained first, `config.jobs` at a time (the quick protocol's seed first).
+    needed = []
+    seeds = list(config.seeds)
+    if config.selection_seed is not None and config.selection_seed not in seeds:
+        seeds.append(config.selection_seed)
+    for seed in seeds:
+        for exp in [e for e in config.experiments if e in EXPERIMENTS]:
+            for _, spec, _ in settings[exp]:
+                for algo in config.algos:
+                    if algo == "irvs" or seed in config.seeds:
+                        needed.append((spec, algo, seed))
+    nav.train(list(dict.fromkeys(needed)))
     results: dict[str, Any] = {}
-    for exp in config.experiments:
+    for exp in [e for e in config.experiments if e in EXPERIMENTS]:
         started = time.perf_counter()
-        before = dict(nav.timings)
+        before = nav.clock.snapshot()
         rows = [{"value": value, **nav.setting(spec, radius)} for value, spec, radius in settings[exp]]
         out: dict[str, Any] = {
             "experiment": exp,
@@ -285,12 +309,20 @@ def run_navigation(
         }
         if exp == "delta" and {"irvs", "rvs"} <= set(config.algos):
             out["trajectories"] = plot_trajectories(nav, docs_dir / "trajectories.png")
-        out["timings"] = {k: v - before[k] for k, v in nav.timings.items()}
+        now = nav.clock.snapshot()
+        out["timings"] = {k: v - before["wall"].get(k, 0.0) for k, v in now["wall"].items()}
         out["timings"]["total"] = time.perf_counter() - started
-        out["fit_seconds"] = _fit_seconds(work)
-        (docs_dir / f"{exp}.json").write_text(json.dumps(out, indent=2) + "\n")
+        out["cpu_timings"] = {k: v - before["cpu"].get(k, 0.0) for k, v in now["cpu"].items()}
+        out["fit_seconds"] = _fit_seconds(
+            nav, [(spec, a) for _, spec, _ in settings[exp] for a in config.algos]
+        )
+        out["machine"] = machine()
+        save_results(docs_dir / f"{exp}.json", out)
         results[exp] = out
-    plot_success(load_results(docs_dir), docs_dir / "success.png")
+    if ABLATION in config.experiments:
+        results[ABLATION] = run_ablation(work, docs_dir, config, command=command, progress=progress)
+    if any(e in EXPERIMENTS for e in config.experiments):
+        plot_success(load_results(docs_dir), docs_dir / "success.png")
     return results
 
 
@@ -304,13 +336,20 @@ def load_results(docs_dir: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _fit_seconds(work: Path) -> dict[str, float]:
-    """Mean training time per algorithm over the runs in the work folder."""
-    times: dict[str, list[float]] = {}
-    for path in (Path(work) / "runs").glob("*/*/fit_seconds.json"):
-        algo = path.parent.name.split("-s")[0]
-        times.setdefault(algo, []).append(json.loads(path.read_text())["seconds"])
-    return {algo: float(np.mean(v)) for algo, v in sorted(times.items())}
+def _fit_seconds(nav: Navigation, runs: list[tuple[LeftmostSpec, str]]) -> dict[str, dict[str, float]]:
+    """Mean training wall and CPU seconds per algorithm over the experiment's runs (every seed)."""
+    times: dict[str, list[dict[str, float]]] = {}
+    seeds = set(nav.config.seeds) | ({nav.config.selection_seed} - {None})
+    for spec, algo in dict.fromkeys(runs):
+        for seed in sorted(seeds):  # type: ignore[type-var]
+            config, label = nav.run_config(spec, algo, seed)
+            recorded = fit_seconds(nav.sweep.run_dir(config, label))
+            if recorded:
+                times.setdefault(algo, []).append(recorded)
+    return {
+        algo: {k: float(np.mean([v[k] for v in vs])) for k in ("wall_seconds", "cpu_seconds")}
+        for algo, vs in sorted(times.items())
+    }
 
 
 # ------------------------------------------------------------------------------------------------ plots
@@ -371,7 +410,7 @@ def plot_trajectories(nav: Navigation, path: Path) -> dict[str, Any]:
         reach = spec.tolerance * np.sqrt(2)
         reached = np.where(dist.min(axis=1) <= reach, dist.argmin(axis=1), -1)
         summary[algo] = {
-            "eta_inv": eta if eta is not None else config.rvs_eta_inv,
+            "eta_inv": eta if eta is not None else policy.config.inference.eta_inv,
             "reached_goal": reached.tolist(),
             "end_positions": end.tolist(),
         }
@@ -629,7 +668,7 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
         lines.append(
             f"* **RvS** (explicit): categorical p(G|s) over {c['rvs']['num_atoms']} atoms and a return-conditioned "
             f"policy, both {c['rvs']['width']}x{c['rvs']['depth']} MLPs, {c['optim']['steps']} steps, batch "
-            f"{c['optim']['batch_size']}; G^ = argmax log p(G|s) + {cfg['rvs_eta_inv']:g}·G (the paper's "
+            f"{c['optim']['batch_size']}; G^ = argmax log p(G|s) + {c['inference']['eta_inv']:g}·G (the paper's "
             "eta_inv = 10)."
         )
     if "bc" in tc:
@@ -677,3 +716,194 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
     ]
     path.write_text("\n".join(lines))
     return path
+
+
+# ------------------------------------------------------------------------------------------------ ablation
+# Each row changes one energy-model setting of the cpu preset (trainer/config.py). Rows are judged on the selection
+# episodes only (episode seeds from 2,000,000; never the test episodes), on training seed ABLATION_SEEDS: the
+# reported seed-0 run is the "default" row, so the ablation costs one run per other row. A row is (name, what it
+# changes, ebm overrides, network overrides, steps or None for the protocol's, inference overrides).
+ABLATION_SEEDS = (0,)
+ABLATION_ROWS: tuple[tuple[str, str, dict[str, Any], dict[str, Any], int | None, dict[str, Any]], ...] = (
+    ("default", "the cpu preset: no spectral norm, no gradient penalty", {}, {}, None, {}),
+    ("spectral norm", "spectral norm on every dense layer", {}, {"spectral_norm": True}, None, {}),
+    (
+        "penalty over a and G, negatives",
+        "the old default: penalty weight 1, margin 1, norm over a and G, counter-examples only",
+        {"grad_penalty_weight": 1.0, "grad_penalty_coords": "all", "grad_penalty_samples": "negatives"},
+        {},
+        None,
+        {},
+    ),
+    (
+        "penalty over a (IBC)",
+        "IBC's penalty: weight 1, margin 1, norm over the action only, positives and counter-examples",
+        {"grad_penalty_weight": 1.0, "grad_penalty_coords": "action", "grad_penalty_samples": "all"},
+        {},
+        None,
+        {},
+    ),
+    ("800 steps", "a quarter of the training steps (the old IRvS budget)", {}, {}, 800, {}),
+    (
+        "20-step chains",
+        "counter-examples from 20-step Langevin chains instead of 10",
+        {"train_sampler": {"steps": 20}},
+        {},
+        None,
+        {},
+    ),
+    (
+        "inference 20x16",
+        "inference: 20 Langevin steps x 16 chains (same runs as default)",
+        {},
+        {},
+        None,
+        {"steps": 20, "num_samples": 16},
+    ),
+    (
+        "inference 100x64",
+        "inference: 100 Langevin steps x 64 chains (same runs as default)",
+        {},
+        {},
+        None,
+        {"steps": 100, "num_samples": 64},
+    ),
+)
+
+
+def ablation_config(config: NavigationConfig, row: tuple[Any, ...]) -> NavigationConfig:
+    _, _, ebm, network, steps, _ = row
+    return dataclasses.replace(
+        config,
+        ebm_overrides=dict(ebm),
+        network_overrides=dict(network),
+        steps=steps or config.steps,
+        seeds=ABLATION_SEEDS,
+        selection_seed=None,
+        experiments=(ABLATION,),
+    )
+
+
+def run_ablation(
+    work: Path, docs_dir: Path, config: NavigationConfig, *, command: str = "", progress: bool = False
+) -> dict[str, Any]:
+    """Every ablation row on the D=2 dataset (independent goals, the dimension experiment's D=2): success per
+    eta_inv of the grid on the selection episodes, the best of them, the model's G against the data's G, and the
+    last logged training diagnostics. Writes `docs_dir/ablation.json` and the energy-over-G figure."""
+    spec = LeftmostSpec(dim=2)
+    started = time.perf_counter()
+    navs = [Navigation(work, ablation_config(config, row), progress=progress) for row in ABLATION_ROWS]
+    needed = [nav.run_config(spec, "irvs", seed) for nav in navs for seed in ABLATION_SEEDS]
+    with navs[0].clock.phase("train"):
+        navs[0].sweep.train(needed)
+    rows, curves = [], {}
+    from trainer.diagnostics import dataset_sample, energy_over_return, return_agreement
+
+    sample = None
+    for nav, row in zip(navs, ABLATION_ROWS, strict=True):
+        name, what, _, _, _, inference = row
+        per_seed = []
+        for seed in ABLATION_SEEDS:
+            policy = nav.policy(spec, "irvs", seed)
+            if sample is None:
+                sample = dataset_sample(policy, 1000, seed=0)
+            with nav.clock.phase("select"):
+                scores = {
+                    f"{eta:g}": nav.success(
+                        policy,
+                        episodes=config.selection_episodes,
+                        seed=SELECTION_EPISODE_SEED,
+                        radius=spec.goal_radius,
+                        eta_inv=eta,
+                    )["success"]
+                    if not inference
+                    else _success_with(nav, policy, config, spec, eta, inference)
+                    for eta in config.eta_grid
+                }
+            metrics = _last_metrics(policy.run_dir)
+            per_seed.append(
+                {
+                    "seed": seed,
+                    "scores": scores,
+                    "return_agreement": return_agreement(policy, sample, seed=0),
+                    "metrics": metrics,
+                    "fit_seconds": fit_seconds(policy.run_dir),
+                }
+            )
+            if seed == ABLATION_SEEDS[0] and not inference:
+                curves[name] = energy_over_return(policy, sample)
+        mean_scores = {k: float(np.mean([s["scores"][k] for s in per_seed])) for k in per_seed[0]["scores"]}
+        best = max(mean_scores, key=lambda k: (mean_scores[k], -float(k)))
+        rows.append(
+            {
+                "name": name,
+                "what": what,
+                "per_seed": per_seed,
+                "mean_scores": mean_scores,
+                "best_eta_inv": float(best),
+                "best": mean_scores[best],
+                "best_std": float(np.std([s["scores"][best] for s in per_seed])),
+                "correlation": float(np.mean([s["return_agreement"]["correlation"] for s in per_seed])),
+            }
+        )
+        log.info("ablation %s: best %.3f at eta_inv %s", name, mean_scores[best], best)
+    from trainer.diagnostics import plot_energy_over_return
+
+    plot_energy_over_return(
+        curves,
+        docs_dir / "energy_over_G.png",
+        title=f"E over G at the data action, D=2, seed {ABLATION_SEEDS[0]}, 4 dataset states (dotted: their data G)",
+    )
+    out = {
+        "experiment": "ablation",
+        "command": command,
+        "config": asdict(config),
+        "seeds": list(ABLATION_SEEDS),
+        "dataset": spec.dataset_id(),
+        "rows": rows,
+        "energy_over_G": curves,
+        "timings": {"total": time.perf_counter() - started},
+        "cpu_timings": {k: sum(n.clock.cpu.get(k, 0.0) for n in navs) for k in ("train", "select")},
+        "machine": machine(),
+    }
+    save_results(docs_dir / "ablation.json", out)
+    return out
+
+
+def _success_with(
+    nav: Navigation,
+    policy: TrainedPolicy,
+    config: NavigationConfig,
+    spec: LeftmostSpec,
+    eta: float,
+    inference: dict,
+) -> float:
+    """Selection success with other inference settings (the evaluation cache is keyed by them too)."""
+    cache = policy.run_dir / "evaluations.json"
+    stored = json.loads(cache.read_text()) if cache.is_file() else {}
+    key = f"episodes={config.selection_episodes} seed={SELECTION_EPISODE_SEED} radius={spec.goal_radius:g} eta_inv={eta} inference={sorted(inference.items())}"
+    if key not in stored:
+        report = evaluate(
+            policy,
+            env_id=LEFTMOST_GOAL,
+            episodes=config.selection_episodes,
+            seed=SELECTION_EPISODE_SEED,
+            parallel=config.selection_episodes,
+            progress=False,
+            reset_options={"goal_radius": spec.goal_radius},
+            eta_inv=eta,
+            **inference,
+        )
+        stored[key] = report.success_rate
+        save_results(cache, stored)
+    return float(stored[key])
+
+
+def _last_metrics(run_dir: Path) -> dict[str, float]:
+    """The mean of the last 5 logged training metric lines (loss, ||dE/dy||, energy range, ...)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return {}
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()][-5:]
+    keys = [k for k in lines[-1] if isinstance(lines[-1][k], (int, float)) and k != "step"]
+    return {k: float(np.mean([line.get(k, np.nan) for line in lines])) for k in keys}

@@ -1,0 +1,70 @@
+"""The experiments core: a fit cached by its config (reused, resumed, never confused with another config), the
+sweep, results beside (never over) the full protocol's for --quick.."""
+
+from __future__ import annotations
+
+import json
+
+from trainer.config import merge, preset
+from trainer.experiments.core import (
+    Sweep,
+    cached_fit,
+    config_key,
+    is_finished,
+    load_results,
+    results_dir,
+    run_dir_for,
+    save_results,
+)
+
+
+def _config(dataset, **changes):
+    base = {
+        "algo": "bc",
+        "dataset": str(dataset),
+        "threads": 1,
+        "log_every": 5,
+        "network": {"width": 8, "depth": 2},
+        "optim": {"batch_size": 16, "steps": 6},
+    }
+    base.update(changes)
+    return merge(preset("cpu"), base)
+
+
+def test_a_fit_is_cached_by_its_config_and_resumed(tiny_dataset, tmp_path):
+    config = _config(tiny_dataset)
+    run_dir = run_dir_for(config, tmp_path, "tiny")
+    assert run_dir == run_dir_for(_config(tiny_dataset), tmp_path, "tiny")
+    assert config_key(config, tmp_path) != config_key(_config(tiny_dataset, seed=1), tmp_path)
+    first = cached_fit(config, run_dir)
+    assert is_finished(run_dir, config) and first["cpu_seconds"] > 0
+    mtime = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+    assert cached_fit(config, run_dir) == first
+    assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == mtime
+    # More steps of the same config continue the run from its checkpoint.
+    longer = _config(tiny_dataset, optim={"batch_size": 16, "steps": 9})
+    assert not is_finished(run_dir, longer)
+    cached_fit(longer, run_dir)
+    assert is_finished(run_dir, longer)
+    steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [5, 6, 9]
+
+
+def test_sweep_trains_only_what_is_missing(tiny_dataset, tmp_path):
+    sweep = Sweep(tmp_path, jobs=1)
+    configs = [(_config(tiny_dataset, seed=s), "tiny") for s in (0, 1)]
+    sweep.train(configs[:1])
+    done = sweep.run_dir(*configs[0])
+    mtime = (done / "checkpoint.pt").stat().st_mtime_ns
+    sweep.train(configs)
+    assert (done / "checkpoint.pt").stat().st_mtime_ns == mtime
+    assert is_finished(sweep.run_dir(*configs[1]), configs[1][0])
+
+
+def test_quick_results_go_beside_the_full_ones(tmp_path):
+    full, quick = results_dir(tmp_path, quick=False), results_dir(tmp_path, quick=True)
+    assert quick.parent == full and quick != full
+    save_results(full / "x.json", {"protocol": "full"})
+    save_results(quick / "x.json", {"protocol": "quick"})
+    assert load_results(full, ["x", "y"]) == {"x": {"protocol": "full"}}
+    assert load_results(quick, ["x"]) == {"x": {"protocol": "quick"}}

@@ -1,0 +1,116 @@
+"""Diagnostics of a return-aware model a user can read without the code: does the model's G follow the data's G
+at the same states, and how does E change over G at the data's action?
+
+* `return_agreement`: at dataset states, the G the policy picks (IRvS: the chosen chain's G at eta_inv = 0, the
+  mode of p(a, G | s); RvS: argmax p(G | s)) against the G recorded in the data at those states (Pearson
+  correlation, both normalised). A correlation near 0 means the model's G ignores the state: the tilt then moves
+  every state the same way.
+* `energy_over_return`: E(s, a_data, G) over a grid of G in [-1, 1] for a few dataset states; `plot_energy_over_return`
+  draws it. A flat curve is a landscape the tilt cannot use.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from trainer.algos.ebm import EnergyPolicy
+from trainer.data.loaders import load_offline_dataset
+from trainer.data.transitions import Transitions, build_transitions
+from trainer.run import TrainedPolicy
+
+
+def dataset_sample(policy: TrainedPolicy, states: int, seed: int = 0) -> Transitions:
+    """`states` transitions drawn (seeded) from the run's dataset, actions and returns normalised as in training."""
+    data = build_transitions(load_offline_dataset(policy.config.dataset), policy.config.data)
+    index = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))[:states]
+    return Transitions(
+        obs=data.obs[index],
+        actions=data.actions[index],
+        returns=data.returns[index],
+        normalization=data.normalization,
+        horizon=data.horizon,
+    )
+
+
+@torch.no_grad()
+def return_agreement(policy: TrainedPolicy, sample: Transitions, seed: int = 0) -> dict[str, Any]:
+    """Correlation of the model's G (eta_inv = 0) with the data's G at the same states; None for models
+    without a return."""
+    if not policy.algorithm.uses_return or policy.config.algo == "rvs-target":
+        return {"correlation": None}
+    spec = policy.config.inference.replace(eta_inv=0.0, select="argmin")
+    out = policy.algorithm.act(sample.obs, spec, torch.Generator().manual_seed(seed))
+    chosen = out.ret.numpy().astype(np.float64)
+    data = sample.returns[:, 0].numpy().astype(np.float64)
+    corr = float(np.corrcoef(chosen, data)[0, 1]) if chosen.std() > 0 and data.std() > 0 else 0.0
+    return {
+        "correlation": corr,
+        "states": len(chosen),
+        "model_mean": float(chosen.mean()),
+        "model_std": float(chosen.std()),
+        "data_mean": float(data.mean()),
+        "data_std": float(data.std()),
+    }
+
+
+@torch.no_grad()
+def energy_over_return(
+    policy: TrainedPolicy, sample: Transitions, states: int = 4, points: int = 101
+) -> dict[str, Any]:
+    """E(s, a_data, G) for G on `points` values in [-1, 1], at the first `states` states of `sample`."""
+    if not isinstance(policy.algorithm, EnergyPolicy) or not policy.algorithm.uses_return:
+        return {}
+    net = policy.algorithm.net
+    grid = torch.linspace(-1.0, 1.0, points)
+    obs, action = sample.obs[:states], sample.actions[:states]
+    y = torch.cat(
+        [action.unsqueeze(1).expand(-1, points, -1), grid.view(1, points, 1).expand(len(obs), -1, -1)], dim=2
+    )
+    energy, _ = net.energy_and_grad(net.encode_obs(obs), y)
+    energy = energy.numpy()
+    return {
+        "G": grid.tolist(),
+        "energy": energy.tolist(),
+        "data_G": sample.returns[:states, 0].tolist(),
+        # How much E moves over the whole G range at the data action (0: the tilt has nothing to act on).
+        "range": [float(e.max() - e.min()) for e in energy],
+    }
+
+
+def plot_energy_over_return(curves: dict[str, dict[str, Any]], path: Path, title: str = "") -> Path:
+    """One panel per model: E(s, a_data, G) - min over G, a line per state, the data's G marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = {name: c for name, c in curves.items() if c}
+    fig, axes = plt.subplots(1, max(1, len(shown)), figsize=(4.2 * max(1, len(shown)), 3.4), squeeze=False)
+    for ax, (name, c) in zip(axes[0], shown.items(), strict=False):
+        grid = np.array(c["G"])
+        for k, (energy, g) in enumerate(zip(c["energy"], c["data_G"], strict=True)):
+            e = np.array(energy)
+            (line,) = ax.plot(grid, e - e.min(), lw=1.2, label=f"state {k + 1}")
+            ax.axvline(g, color=line.get_color(), ls=":", lw=0.8)
+        ax.set(title=name, xlabel="normalised G", ylabel="E(s, a_data, G) - min")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+def diagnose(policy: TrainedPolicy, states: int = 1000, seed: int = 0) -> dict[str, Any]:
+    """Both diagnostics on `states` dataset states (the energy curves on the first 4)."""
+    sample = dataset_sample(policy, states, seed)
+    return {
+        "return_agreement": return_agreement(policy, sample, seed),
+        "energy_over_return": energy_over_return(policy, sample),
+    }
