@@ -22,7 +22,7 @@ from service.model import ServedModel
 from service.protocol.errors import validation_message
 from service.protocol.sampler import SamplerSettings, SamplerSpec
 from service.protocol.schemas import ActRequest, ActResponse, Timing
-from service.sampler import Sampler
+from service.sampler import Sampler, SampleResult
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
@@ -190,8 +190,23 @@ class Runtime:
         answer.cancel()
         raise ClientGone("the client closed the connection before its answer")
 
+    def checked(self, result: SampleResult) -> SampleResult:
+        """The result, if every number in it is finite: an energy that overflows float32 (observations far
+        outside the training data) is an error, never a JSON null."""
+        for name, values in (
+            ("actions", result.actions),
+            ("returns", result.returns),
+            ("energies", result.energies),
+        ):
+            if values is not None and not np.isfinite(values).all():
+                raise BadRequest(
+                    f"the model's {name} overflowed float32 for these observations (are they in the units and "
+                    f"range of the training data, {self.model.card.dataset_id}?); send observations in range"
+                )
+        return result
+
     def act_response(self, out: BatchOutput, request_id: str | None = None) -> ActResponse:
-        result = out.result
+        result = self.checked(out.result)
         return ActResponse(
             actions=result.actions.tolist(),
             returns=None if result.returns is None else result.returns.tolist(),

@@ -76,8 +76,9 @@ class InferTensor(BaseModel):
     name: str
     shape: list[int]
     datatype: str
-    # Row-major data, flat or nested.
-    data: list[Any]
+    # Row-major data, flat or nested; absent when the tensor travels as binary data after the JSON header
+    # (KServe's binary tensor extension: parameters.binary_data_size bytes).
+    data: list[Any] | None = None
     parameters: dict[str, Any] | None = None
 
 

@@ -1,26 +1,35 @@
-"""KServe v2 (Open Inference Protocol) routes, so standard inference clients can call the service.
+"""KServe v2 (Open Inference Protocol) routes, as stock clients (tritonclient HTTP, sync and aio) speak it.
 
-One input tensor `obs` (FP32, [B, obs_dim]); outputs `action` (FP32, [B, act_dim]) and, when the model has them,
-`return` and `energy` (FP32, [B]). Sampler settings (eta_inv, num_samples, steps, seed, select) go in the
-request's `parameters`.
+One input tensor `obs` ([B, obs_dim]; FP32, or FP16/FP64/INT32/INT64 converted); outputs `action` (FP32,
+[B, act_dim]) and, when the model has them, `return` and `energy` (FP32, [B]). Sampler settings (eta_inv,
+num_samples, steps, seed, select) go in the request's `parameters`, next to the protocol's standard ones:
+`binary_data_output` (every output as binary data), `timeout` (microseconds: the request's deadline, as
+`deadline_ms` is on /act), `priority` (accepted; one queue serves every request) and `sequence_id` (0 only: the
+model is stateless). The body needs no Content-Type. The binary tensor extension works both ways: an
+`Inference-Header-Content-Length` header says how long the JSON header is, and binary tensors follow it in input
+order (`parameters.binary_data_size` each); outputs asked for with `parameters.binary_data` (or all of them with
+`binary_data_output`) come back the same way. Also server and model metadata, model readiness (503 when not
+ready), a Triton-style model config and the repository index.
 """
 
 from __future__ import annotations
 
-import asyncio
+import json
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 import numpy as np
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from service.errors import BadRequest, NotFound
 from service.protocol.errors import validation_message
 from service.protocol.sampler import SamplerSettings
 from service.protocol.schemas import (
+    ErrorResponse,
     InferRequest,
     InferResponse,
-    InferTensor,
     ModelMetadata,
     TensorMetadata,
 )
@@ -30,6 +39,33 @@ from service.runtime import Runtime
 router = APIRouter(prefix="/v2", tags=["kserve-v2"])
 
 MODEL_VERSION = "1"
+HEADER_LENGTH = "Inference-Header-Content-Length"
+EXTENSIONS = ["binary_tensor_data", "model_repository", "model_configuration"]
+# Datatypes accepted for `obs` (converted to float32) and their numpy types for binary data (little-endian).
+DTYPES = {"FP32": "<f4", "FP16": "<f2", "FP64": "<f8", "INT32": "<i4", "INT64": "<i8"}
+# The protocol's own request parameters; everything else in `parameters` is a sampler setting.
+STANDARD_PARAMETERS = {
+    "binary_data_output",
+    "timeout",
+    "priority",
+    "sequence_id",
+    "sequence_start",
+    "sequence_end",
+}
+
+
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    text = {
+        401: "missing or wrong API key",
+        404: "another model name",
+        408: "the request did not arrive in time",
+        413: "request body too large",
+        422: "tensors, parameters or settings cannot be served as sent (also a body that does not split into "
+        "the JSON header and binary tensors its Inference-Header-Content-Length promises)",
+        503: "not ready, queue full or shutting down; retry after Retry-After seconds",
+        504: "the request's timeout passed before it was served",
+    }
+    return {code: {"model": ErrorResponse, "description": text[code]} for code in codes}
 
 
 def _package_version() -> str:
@@ -39,9 +75,11 @@ def _package_version() -> str:
         return "unknown"
 
 
-def _check_name(runtime: Runtime, name: str) -> None:
+def _check_name(runtime: Runtime, name: str, model_version: str | None = None) -> None:
     if name != runtime.name:
         raise NotFound(f"model {name!r} is not served here; this service serves {runtime.name!r}")
+    if model_version not in (None, "", MODEL_VERSION):
+        raise NotFound(f"model {name!r} has version {MODEL_VERSION!r} only, not {model_version!r}")
 
 
 def _output_names(runtime: Runtime) -> list[str]:
@@ -53,16 +91,18 @@ def _output_names(runtime: Runtime) -> list[str]:
     return names
 
 
-@router.get("", summary="Server metadata")
+def _output_shapes(runtime: Runtime) -> dict[str, list[int]]:
+    return {"action": [-1, runtime.model.card.act_dim], "return": [-1], "energy": [-1]}
+
+
+@router.get("", summary="Server metadata", responses=_errors(401))
 async def server_metadata() -> dict:
-    return {"name": "irvs-service", "version": _package_version(), "extensions": []}
+    return {"name": "irvs-service", "version": _package_version(), "extensions": EXTENSIONS}
 
 
-@router.get("/models/{name}", response_model=ModelMetadata, summary="Model metadata")
-async def model_metadata(name: str, runtime: RuntimeDep) -> ModelMetadata:
-    _check_name(runtime, name)
+def _metadata(runtime: Runtime) -> ModelMetadata:
     card = runtime.model.card
-    shapes = {"action": [-1, card.act_dim], "return": [-1], "energy": [-1]}
+    shapes = _output_shapes(runtime)
     return ModelMetadata(
         name=runtime.name,
         versions=[MODEL_VERSION],
@@ -72,54 +112,276 @@ async def model_metadata(name: str, runtime: RuntimeDep) -> ModelMetadata:
     )
 
 
-@router.get("/models/{name}/ready", summary="Model readiness")
-async def model_ready(name: str, runtime: RuntimeDep) -> dict:
+@router.get(
+    "/models/{name}", response_model=ModelMetadata, summary="Model metadata", responses=_errors(401, 404)
+)
+async def model_metadata(name: str, runtime: RuntimeDep) -> ModelMetadata:
     _check_name(runtime, name)
-    return {"name": runtime.name, "ready": runtime.ready and runtime.batcher.accepting}
+    return _metadata(runtime)
 
 
-def _observations(runtime: Runtime, request: InferRequest) -> np.ndarray:
-    tensors = {t.name: t for t in request.inputs}
-    if "obs" not in tensors:
-        raise BadRequest(f"the request needs an input tensor named 'obs', got {sorted(tensors) or 'none'}")
-    tensor = tensors["obs"]
-    if tensor.datatype.upper() != "FP32":
-        raise BadRequest(f"input 'obs' must have datatype FP32, got {tensor.datatype}")
-    try:
-        flat = np.asarray(tensor.data, dtype=np.float32).reshape(-1)
-    except (ValueError, TypeError):
-        raise BadRequest("input 'obs' data must be a (flat or nested) list of numbers") from None
-    if int(np.prod(tensor.shape)) != flat.size or len(tensor.shape) != 2:
+@router.get(
+    "/models/{name}/versions/{model_version}",
+    response_model=ModelMetadata,
+    summary="Model metadata (one version)",
+    responses=_errors(401, 404),
+)
+async def model_version_metadata(name: str, model_version: str, runtime: RuntimeDep) -> ModelMetadata:
+    _check_name(runtime, name, model_version)
+    return _metadata(runtime)
+
+
+async def _ready(runtime: Runtime) -> JSONResponse:
+    ok, _ = runtime.readiness()
+    return JSONResponse({"name": runtime.name, "ready": ok}, status_code=200 if ok else 503)
+
+
+@router.get(
+    "/models/{name}/ready", summary="Model readiness (503 while not ready)", responses=_errors(401, 404, 503)
+)
+async def model_ready(name: str, runtime: RuntimeDep) -> JSONResponse:
+    _check_name(runtime, name)
+    return await _ready(runtime)
+
+
+@router.get(
+    "/models/{name}/versions/{model_version}/ready",
+    summary="Model readiness, one version (503 while not ready)",
+    responses=_errors(401, 404, 503),
+)
+async def model_version_ready(name: str, model_version: str, runtime: RuntimeDep) -> JSONResponse:
+    _check_name(runtime, name, model_version)
+    return await _ready(runtime)
+
+
+def _config(runtime: Runtime) -> dict[str, Any]:
+    shapes = _output_shapes(runtime)
+    return {
+        "name": runtime.name,
+        "platform": _metadata(runtime).platform,
+        "backend": "irvs",
+        "version_policy": {"latest": {"num_versions": 1}},
+        # Shapes carry the batch axis themselves (no implicit batch dimension).
+        "max_batch_size": 0,
+        "input": [{"name": "obs", "data_type": "TYPE_FP32", "dims": [-1, runtime.model.card.obs_dim]}],
+        "output": [{"name": n, "data_type": "TYPE_FP32", "dims": shapes[n]} for n in _output_names(runtime)],
+        "parameters": {
+            "max_batch_rows": {"string_value": str(runtime.settings.max_batch)},
+            "sampler_settings": {"string_value": ", ".join(SamplerSettings.model_fields)},
+        },
+    }
+
+
+@router.get(
+    "/models/{name}/config", summary="Model configuration (Triton style)", responses=_errors(401, 404)
+)
+async def model_config(name: str, runtime: RuntimeDep) -> dict[str, Any]:
+    _check_name(runtime, name)
+    return _config(runtime)
+
+
+@router.get(
+    "/models/{name}/versions/{model_version}/config",
+    summary="Model configuration, one version",
+    responses=_errors(401, 404),
+)
+async def model_version_config(name: str, model_version: str, runtime: RuntimeDep) -> dict[str, Any]:
+    _check_name(runtime, name, model_version)
+    return _config(runtime)
+
+
+@router.post("/repository/index", summary="Model repository index", responses=_errors(401, 422))
+async def repository_index(runtime: RuntimeDep) -> list[dict[str, str]]:
+    ok, why = runtime.readiness()
+    entry = {"name": runtime.name, "version": MODEL_VERSION, "state": "READY" if ok else "UNAVAILABLE"}
+    if not ok:
+        entry["reason"] = why
+    return [entry]
+
+
+# ------------------------------------------------------------------------------------------------ infer
+
+
+def _split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
+    if header_length is None:
+        return body, b""
+    if not header_length.isdigit() or int(header_length) > len(body):
         raise BadRequest(
-            f"input 'obs' must have shape [B, {runtime.model.card.obs_dim}] with B*obs_dim data values, got shape "
-            f"{tensor.shape} and {flat.size} values"
+            f"{HEADER_LENGTH} must be the byte length of the JSON header, at most the body's {len(body)} bytes; "
+            f"got {header_length!r}"
+        )
+    cut = int(header_length)
+    return body[:cut], body[cut:]
+
+
+def _parse_header(header: bytes) -> InferRequest:
+    try:
+        raw = json.loads(header)
+    except (ValueError, RecursionError):
+        raise BadRequest("the inference request is not valid JSON (UTF-8); send a JSON object") from None
+    if not isinstance(raw, dict):
+        raise BadRequest("the inference request must be a JSON object with an 'inputs' list")
+    try:
+        return InferRequest.model_validate(raw)
+    except ValidationError as exc:
+        raise BadRequest(validation_message(list(exc.errors()), InferRequest)) from None
+
+
+def _settings(parameters: dict[str, Any]) -> tuple[SamplerSettings, float | None]:
+    sequence = parameters.get("sequence_id", 0)
+    if sequence not in (0, "", None):
+        raise BadRequest("parameters.sequence_id: this model is stateless; send no sequence_id (or 0)")
+    deadline_ms = None
+    timeout_us = parameters.get("timeout")
+    if timeout_us is not None:
+        if isinstance(timeout_us, bool) or not isinstance(timeout_us, int | float) or timeout_us <= 0:
+            raise BadRequest(
+                f"parameters.timeout must be a positive number of microseconds, got {timeout_us!r}"
+            )
+        deadline_ms = timeout_us / 1000.0
+    sampler = {k: v for k, v in parameters.items() if k not in STANDARD_PARAMETERS}
+    try:
+        return SamplerSettings.model_validate(sampler), deadline_ms
+    except ValidationError as exc:
+        raise BadRequest(validation_message(list(exc.errors()), SamplerSettings, ("parameters",))) from None
+
+
+def _observations(runtime: Runtime, request: InferRequest, binary: bytes) -> np.ndarray:
+    tensors = {t.name: t for t in request.inputs}
+    if "obs" not in tensors or len(tensors) != len(request.inputs) or len(tensors) > 1:
+        raise BadRequest(
+            f"the request needs one input tensor named 'obs', got {[t.name for t in request.inputs]}"
+        )
+    tensor = tensors["obs"]
+    datatype = tensor.datatype.upper()
+    if datatype not in DTYPES:
+        raise BadRequest(
+            f"input 'obs' must have a numeric datatype ({', '.join(DTYPES)}), got {tensor.datatype}"
+        )
+    if len(tensor.shape) != 2 or any(d < 0 for d in tensor.shape):
+        raise BadRequest(f"input 'obs' must have shape [B, {runtime.model.card.obs_dim}], got {tensor.shape}")
+    count = int(np.prod(tensor.shape))
+    size = (tensor.parameters or {}).get("binary_data_size")
+    if size is not None:
+        itemsize = np.dtype(DTYPES[datatype]).itemsize
+        if not isinstance(size, int) or size != len(binary) or size != count * itemsize:
+            raise BadRequest(
+                f"input 'obs' has binary_data_size {size!r} but the body carries {len(binary)} bytes after the "
+                f"header and shape {tensor.shape} of {datatype} needs {count * itemsize}"
+            )
+        flat = np.frombuffer(binary, dtype=DTYPES[datatype]).astype(np.float32)
+    else:
+        if binary:
+            raise BadRequest(f"{len(binary)} bytes follow the JSON header but no input has binary_data_size")
+        if tensor.data is None:
+            raise BadRequest("input 'obs' has neither data nor parameters.binary_data_size")
+        try:
+            flat = np.asarray(tensor.data, dtype=np.float32).reshape(-1)
+        except (ValueError, TypeError, OverflowError):
+            raise BadRequest("input 'obs' data must be a (flat or nested) list of numbers") from None
+    if flat.size != count:
+        raise BadRequest(
+            f"input 'obs' has shape {tensor.shape} ({count} values) but carries {flat.size} values"
         )
     return runtime.observations(flat.reshape(tensor.shape))
 
 
-@router.post("/models/{name}/infer", response_model=InferResponse, summary="Inference (KServe v2)")
-async def infer(name: str, request: InferRequest, runtime: RuntimeDep) -> InferResponse:
+def _wanted(runtime: Runtime, request: InferRequest, binary_default: bool) -> list[tuple[str, bool]]:
+    names = _output_names(runtime)
+    if not request.outputs:
+        return [(n, binary_default) for n in names]
+    wanted = []
+    for spec in request.outputs:
+        name = spec.get("name")
+        if name not in names:
+            raise BadRequest(f"unknown output {name!r}; this model has {names}")
+        flag = (spec.get("parameters") or {}).get("binary_data", binary_default)
+        wanted.append((name, bool(flag)))
+    return wanted
+
+
+@router.post(
+    "/models/{name}/infer",
+    response_model=InferResponse,
+    summary="Inference (KServe v2, JSON or binary tensors)",
+    responses={
+        **_errors(401, 404, 408, 413, 422, 503, 504),
+        200: {
+            "description": "the outputs (JSON, or a JSON header followed by binary tensors)",
+            "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        },
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}},
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            },
+        }
+    },
+)
+async def infer(name: str, request: Request, runtime: RuntimeDep) -> Response:
     _check_name(runtime, name)
-    try:
-        overrides = SamplerSettings.model_validate(request.parameters or {})
-    except ValidationError as exc:
-        raise BadRequest(validation_message(list(exc.errors()), SamplerSettings, ("parameters",))) from None
-    wanted = [o.get("name") for o in request.outputs] if request.outputs else _output_names(runtime)
-    unknown = [n for n in wanted if n not in _output_names(runtime)]
-    if unknown:
-        raise BadRequest(f"unknown outputs {unknown}; this model has {_output_names(runtime)}")
-    obs = _observations(runtime, request)
-    out = await asyncio.wrap_future(runtime.submit(obs, overrides))
-    result = out.result
+    return await _infer(request, runtime)
+
+
+@router.post(
+    "/models/{name}/versions/{model_version}/infer",
+    response_model=InferResponse,
+    summary="Inference, one version",
+    responses=_errors(401, 404, 408, 413, 422, 503, 504),
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}},
+        }
+    },
+)
+async def infer_version(name: str, model_version: str, request: Request, runtime: RuntimeDep) -> Response:
+    _check_name(runtime, name, model_version)
+    return await _infer(request, runtime)
+
+
+async def _infer(request: Request, runtime: Runtime) -> Response:
+    header, binary = _split_body(await request.body(), request.headers.get(HEADER_LENGTH))
+    infer_request = _parse_header(header)
+    parameters = infer_request.parameters or {}
+    settings, deadline_ms = _settings(parameters)
+    wanted = _wanted(runtime, infer_request, bool(parameters.get("binary_data_output", False)))
+    obs = _observations(runtime, infer_request, binary)
+    job = runtime.submit_job(obs, settings, deadline_ms=deadline_ms)
+    out = await runtime.wait(job, request.receive)
+    result = runtime.checked(out.result)
     values = {"action": result.actions, "return": result.returns, "energy": result.energies}
-    outputs = [
-        InferTensor(name=n, shape=list(values[n].shape), datatype="FP32", data=values[n].reshape(-1).tolist())
-        for n in wanted
-    ]
-    return InferResponse(
-        model_name=runtime.name,
-        model_version=MODEL_VERSION,
-        id=request.id,
-        parameters={"queue_ms": round(1000 * out.queue_s, 3), "sampler_ms": round(1000 * out.sampler_s, 3)},
-        outputs=outputs,
+    outputs: list[dict[str, Any]] = []
+    blobs: list[bytes] = []
+    for output, as_binary in wanted:
+        array = np.ascontiguousarray(values[output], dtype="<f4")
+        tensor = {"name": output, "shape": list(array.shape), "datatype": "FP32"}
+        if as_binary:
+            blob = array.tobytes()
+            tensor["parameters"] = {"binary_data_size": len(blob)}
+            blobs.append(blob)
+        else:
+            tensor["data"] = array.reshape(-1).tolist()
+        outputs.append(tensor)
+    answer = {
+        "model_name": runtime.name,
+        "model_version": MODEL_VERSION,
+        "parameters": {
+            "queue_ms": round(1000 * out.queue_s, 3),
+            "sampler_ms": round(1000 * out.sampler_s, 3),
+        },
+        "outputs": outputs,
+    }
+    if infer_request.id is not None:
+        answer["id"] = infer_request.id
+    head = json.dumps(answer, allow_nan=False).encode()
+    if not blobs:
+        return Response(head, media_type="application/json")
+    return Response(
+        b"".join([head, *blobs]),
+        media_type="application/octet-stream",
+        headers={HEADER_LENGTH: str(len(head))},
     )

@@ -221,3 +221,13 @@ def test_a_directory_or_a_missing_file_as_model_says_which(tmp_path, kind):
     path = tmp_path if kind == "dir" else tmp_path / "missing.onnx"
     with pytest.raises(ModelContractError, match="is a directory" if kind == "dir" else "does not exist"):
         load_model(path)
+
+
+def test_observations_that_overflow_the_energy_get_an_error_or_finite_numbers_never_null(irvs_server):
+    with irvs_server.client() as client:
+        resp = client.post("/act", json={"observations": [[3.4e38, -3.4e38]], "seed": 0})
+    if resp.status_code == 200:
+        body = resp.json()
+        assert None not in body["energies"] and None not in body["returns"]
+    else:
+        assert resp.status_code == 422 and "overflowed float32" in resp.json()["error"]
