@@ -37,7 +37,11 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        served = model if model is not None else load_model(settings.model, threads=settings.threads)
+        served = (
+            model
+            if model is not None
+            else load_model(settings.model, threads=settings.threads, precision=settings.precision)
+        )
         runtime = Runtime(served, settings)
         app.state.runtime = runtime
         runtime.start()

@@ -46,6 +46,33 @@ class TrainingInfo(BaseModel):
     config: dict[str, Any] = Field(default_factory=dict)
 
 
+class PrecisionCheck(BaseModel):
+    """The export-time check of a reduced precision against fp32 on the dataset's states (`trainer export
+    --precision`): served through the service's own engine, same chains and noise for both."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    precision: Literal["bf16", "int8"]
+    passed: bool
+    # Dataset states the check ran on, chains per state and Langevin steps.
+    states: int = Field(ge=1)
+    chains: int = Field(ge=1)
+    steps: int = Field(ge=0)
+    # Fraction of (state, chain pair) orderings by energy that agree with fp32 on the same chains.
+    ranking_agreement: float
+    # Median and 90th percentile over states of the chosen action's distance to fp32's, in the normalised
+    # [-1, 1] units, as a fraction of the box width 2 (max norm over action dims).
+    action_error_median: float
+    action_error_p90: float
+    # The bars it was held to.
+    min_ranking_agreement: float
+    max_action_error_p90: float
+    # Where it ran: runtime and version, CPU features (amx, avx512_bf16, none).
+    runtime: str
+    cpu: str
+    checked_at: str = Field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
+
+
 class ModelCard(BaseModel):
     """Everything the service needs to serve the graph, and what a user needs to know where it came from."""
 
@@ -74,6 +101,8 @@ class ModelCard(BaseModel):
     ref_min_score: float | None = None
     ref_max_score: float | None = None
     training: TrainingInfo
+    # Reduced precisions checked at export (`trainer export --precision`), by name; fp32 is the reference.
+    precisions: dict[str, PrecisionCheck] = Field(default_factory=dict)
     created_at: str = Field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
 
     @field_validator("schema_version")
@@ -111,6 +140,10 @@ class ModelCard(BaseModel):
     @property
     def uses_return(self) -> bool:
         return self.algorithm in RETURN_ALGORITHMS
+
+    def validated_precisions(self) -> dict[str, bool]:
+        """Precision -> whether it passed its export check (fp32 always counts as validated)."""
+        return {"fp32": True, **{name: check.passed for name, check in self.precisions.items()}}
 
     @property
     def normalization(self) -> Normalization:

@@ -76,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="cores the sampler may use: ONNX Runtime intra-op threads for small blocks, concurrent row tiles "
         "for large ones (default: the CPUs this process may run on, capped by a cgroup CPU quota such as docker --cpus)",
     )
+    add(
+        "--precision",
+        choices=["fp32", "bf16", "int8", "auto"],
+        help="arithmetic of the energy graph: fp32 (ONNX Runtime), bf16 (OpenVINO on a CPU with AMX or "
+        "AVX512_BF16), int8 (quantised), or auto: the fastest precision the model card validated that this "
+        "machine runs (default auto; fp32 when the card validates none). The log says what was chosen and why",
+    )
     add("--max-body-bytes", type=int, metavar="BYTES", help="largest request body (default 4 MiB)")
     add(
         "--max-work-gflop",
@@ -179,7 +186,7 @@ def serve(argv: list[str]) -> int:
 
     # Check the model before any port opens: a bad file exits 2 with one sentence.
     try:
-        model = load_model(settings.model, threads=settings.threads)
+        model = load_model(settings.model, threads=settings.threads, precision=settings.precision)
     except ModelContractError as exc:
         return _error(str(exc), EXIT_USAGE)
     try:

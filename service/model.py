@@ -26,6 +26,7 @@ import onnxruntime as ort
 from google.protobuf.message import DecodeError
 from pydantic import ValidationError
 
+from service.backends import Engine, OrtEngine, Precision, choose_precision, open_engine
 from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
 
 log = logging.getLogger(__name__)
@@ -52,10 +53,15 @@ class ServedModel:
     outputs: dict[str, tuple]
     # Threads the model may use: ORT's intra-op threads, or the sampler's tile workers.
     threads: int = 1
-    # A one-thread session of the graph for energy models (`session` itself when threads == 1): the sampler
-    # splits a large [B, N] block into row tiles and runs them on it, concurrently when threads > 1, one tile per
-    # core (see service.sampler).
-    tile_session: ort.InferenceSession | None = None
+    # Energy models: the graph at the served precision (service.backends), on `threads` threads.
+    engine: Engine | None = None
+    # A one-thread engine of the same graph (`engine` itself when threads == 1) for ONNX Runtime engines: the
+    # sampler splits a large [B, N] block into row tiles and runs them on it, concurrently when threads > 1, one
+    # tile per core (see service.sampler). None for OpenVINO, which runs a block on its own threads.
+    tile_engine: Engine | None = None
+    # The precision the energy graph is served at and why (explicit models are always fp32).
+    precision: Precision = "fp32"
+    precision_reason: str = "fp32"
 
 
 def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
@@ -81,8 +87,11 @@ def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
     raise ModelContractError(f"the card names an unknown algorithm {card.algorithm!r}")
 
 
-def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
-    """Read, check and open a model file; raise ModelContractError saying what is wrong with it."""
+def load_model(path: str | Path, *, threads: int | None = None, precision: str = "fp32") -> ServedModel:
+    """Read, check and open a model file; raise ModelContractError saying what is wrong with it.
+
+    `precision` (fp32, bf16, int8 or auto) picks the energy graph's engine through
+    `service.backends.choose_precision`, which falls back to fp32 where the machine cannot run the request."""
     path = Path(path)
     if path.is_dir():
         raise ModelContractError(
@@ -110,12 +119,30 @@ def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
     want_in, want_out = expected_signature(card)
     _check_signature(path, "input", inputs, want_in, card)
     _check_signature(path, "output", outputs, want_out, card)
-    tile_session = None
-    if card.is_energy_model:
-        tile_session = session if threads == 1 else _open_session(path, data, 1)
+    engine = tile_engine = None
+    choice = choose_precision(precision, validated=card.validated_precisions(), openvino=True)
+    served, reason = choice.precision, choice.reason
+    if not card.is_energy_model:
+        served, reason = (
+            "fp32",
+            f"fp32: {card.algorithm} is an explicit model (no Langevin steps to speed up)",
+        )
+    elif served == "fp32":
+        engine = OrtEngine(session, threads)
+        tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
+    else:
+        try:
+            engine = open_engine(data, served, threads, card=card)
+            if isinstance(engine, OrtEngine):
+                tile_engine = engine if threads == 1 else open_engine(data, served, 1, card=card)
+        except Exception as exc:  # a runtime that cannot compile the graph: say so and serve fp32
+            reason = f"{served} failed to open ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}): serving fp32"
+            served = "fp32"
+            engine = OrtEngine(session, threads)
+            tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
     log.info(
-        "loaded %s model %s (obs_dim %d, act_dim %d, %d threads)",
-        card.algorithm, path, card.obs_dim, card.act_dim, threads,
+        "loaded %s model %s (obs_dim %d, act_dim %d, %d threads); precision %s",
+        card.algorithm, path, card.obs_dim, card.act_dim, threads, reason,
     )  # fmt: skip
     return ServedModel(
         path=path,
@@ -124,7 +151,10 @@ def load_model(path: str | Path, *, threads: int | None = None) -> ServedModel:
         inputs=inputs,
         outputs=outputs,
         threads=threads,
-        tile_session=tile_session,
+        engine=engine,
+        tile_engine=tile_engine,
+        precision=served,
+        precision_reason=reason,
     )
 
 

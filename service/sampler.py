@@ -32,8 +32,8 @@ from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
-import onnxruntime as ort
 
+from service.backends import Engine, Runner
 from service.card import ModelCard
 from service.model import ServedModel
 from service.protocol.sampler import SamplerSpec
@@ -103,23 +103,23 @@ def segment_for(rows: int, eta_inv: float, seed: int | None) -> Segment:
     return Segment(rows=rows, eta_inv=float(eta_inv), rng=np.random.default_rng(seed))
 
 
-def _run_all(run, bindings: list[ort.IOBinding]) -> None:
-    for binding in bindings:
-        run(binding)
+def _run_all(runners: list[Runner]) -> None:
+    for runner in runners:
+        runner()
 
 
 class _Buffers:
-    """Preallocated arrays for one (B, N) shape, bound once to the session's inputs and outputs."""
+    """Preallocated arrays for one (B, N) shape, bound once to the engine's inputs and outputs."""
 
     def __init__(
         self,
-        session: ort.InferenceSession,
+        engine: Engine,
         batch: int,
         chains: int,
         obs_dim: int,
         act_dim: int,
         has_return: bool,
-        tiles: tuple[ort.InferenceSession, list[Tile]] | None = None,
+        tiles: tuple[Engine, list[Tile]] | None = None,
     ) -> None:
         shape = (batch, chains)
         dim = act_dim + int(has_return)
@@ -140,31 +140,17 @@ class _Buffers:
             self.tilt = np.zeros((batch, 1, 1), dtype=np.float32)
             inputs["ret"] = self.ret
             outputs["grad_ret"] = self.grad_ret
-        # OrtValues over the numpy memory: ORT reads and writes these arrays in place (no copies per step).
-        self._values: list[ort.OrtValue] = []
-        self.binding = self._bind(session, inputs, outputs)
-        # One binding per tile, over views of the same arrays (obs rows of the tile's states).
-        self.tile_bindings: list[ort.IOBinding] = []
+        # The engine reads and writes these arrays in place (no copies per step).
+        self.run: Runner = engine.bind(inputs, outputs)
+        # One runner per tile, over views of the same arrays (obs rows of the tile's states).
+        self.tile_runners: list[Runner] = []
         if tiles is not None:
-            tile_session, plan = tiles
+            tile_engine, plan = tiles
             for states, chain_range in plan:
                 view = {name: arr[states, chain_range] for name, arr in inputs.items() if name != "obs"}
                 view["obs"] = self.obs[states]
                 out = {name: arr[states, chain_range] for name, arr in outputs.items()}
-                self.tile_bindings.append(self._bind(tile_session, view, out))
-
-    def _bind(
-        self, session: ort.InferenceSession, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]
-    ) -> ort.IOBinding:
-        binding = session.io_binding()
-        for bind, arrays in ((binding.bind_ortvalue_input, inputs), (binding.bind_ortvalue_output, outputs)):
-            for name, arr in arrays.items():
-                # A view must be contiguous for ORT to address it in place.
-                assert arr.flags.c_contiguous, name
-                value = ort.OrtValue.ortvalue_from_numpy(arr)
-                self._values.append(value)
-                bind(name, value)
-        return binding
+                self.tile_runners.append(tile_engine.bind(view, out))
 
 
 class Sampler:
@@ -266,10 +252,11 @@ class Sampler:
         if buf is None:
             tiles = None
             limit = self.min_tiled_rows
-            if limit is not None and self.model.tile_session is not None and batch * chains >= limit:
-                tiles = (self.model.tile_session, plan_tiles(batch, chains, self.model.threads))
+            if limit is not None and self.model.tile_engine is not None and batch * chains >= limit:
+                tiles = (self.model.tile_engine, plan_tiles(batch, chains, self.model.threads))
+            assert self.model.engine is not None  # every energy model is loaded with one
             buf = _Buffers(
-                self.model.session, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles
+                self.model.engine, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles
             )
             self._buffers[key] = buf
             if len(self._buffers) > _MAX_CACHED_SHAPES:
@@ -393,19 +380,18 @@ class Sampler:
 
     def _evaluate(self, buf: _Buffers) -> None:
         """Energy and gradients of every chain, into the buffers: one call, or the tiles concurrently."""
-        if not buf.tile_bindings:
-            self.model.session.run_with_iobinding(buf.binding)
+        if not buf.tile_runners:
+            buf.run()
             return
         workers = self.model.threads
         if self._pool is None and workers > 1:
             self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="irvs-tile")
-        run = self.model.tile_session.run_with_iobinding  # type: ignore[union-attr]
         # Tiles dealt round-robin to the workers; the calling thread takes the first share itself (one hand-off
-        # fewer per step, which matters at small blocks). ORT releases the GIL while it runs.
-        shares = [buf.tile_bindings[i::workers] for i in range(workers)]
-        pending = [self._pool.submit(_run_all, run, share) for share in shares[1:] if share]  # type: ignore[union-attr]
+        # fewer per step, which matters at small blocks). The runtimes release the GIL while they run.
+        shares = [buf.tile_runners[i::workers] for i in range(workers)]
+        pending = [self._pool.submit(_run_all, share) for share in shares[1:] if share]  # type: ignore[union-attr]
         try:
-            _run_all(run, shares[0])
+            _run_all(shares[0])
         finally:
             # No tile may outlive the call, also when one fails: the next call reuses these buffers.
             wait(pending)

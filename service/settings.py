@@ -4,7 +4,7 @@ IRVS_PORT, IRVS_MAX_BATCH, ...); command-line flags override the environment."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -37,6 +37,9 @@ class ServiceSettings(BaseSettings):
     api_key: SecretStr | None = None
     # Cores the sampler may use (None: service.model.available_cores, affinity mask capped by the cgroup quota).
     threads: int | None = Field(default=None, ge=1)
+    # Precision of the energy graph: fp32, bf16 (OpenVINO on AMX/AVX512_BF16), int8, or auto (the fastest one the
+    # model card validated that this machine runs; fp32 when none). See service.backends.
+    precision: Literal["fp32", "bf16", "int8", "auto"] = "auto"
     # Largest accepted request body (413 past it).
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)
     # Seconds a client is told to wait after a 503.

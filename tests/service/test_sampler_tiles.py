@@ -52,10 +52,10 @@ def test_a_tiled_block_gives_the_same_answer_as_one_call(tiny_models, algo, thre
 
     one_call = Sampler(model, min_tiled_rows=None)
     want = one_call.sample_segments(obs, spec, segments())
-    assert not one_call._buffers_for(batch, 64).tile_bindings
+    assert not one_call._buffers_for(batch, 64).tile_runners
     tiled = Sampler(model)
     got = tiled.sample_segments(obs, spec, segments())
-    assert len(tiled._buffers_for(batch, 64).tile_bindings) >= 2
+    assert len(tiled._buffers_for(batch, 64).tile_runners) >= 2
     np.testing.assert_array_equal(got.actions, want.actions)
     np.testing.assert_array_equal(got.energies, want.energies)
     if algo == "irvs":

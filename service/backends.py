@@ -1,0 +1,394 @@
+"""Engines that evaluate an energy graph at one precision: the sampler's one small interface to a runtime.
+
+An `Engine` opens the model's ONNX bytes at a precision and binds preallocated numpy arrays to the graph's inputs
+and outputs; the runner it returns evaluates the graph in place (no copies, no allocation per step):
+
+    fp32   ONNX Runtime, the graph as exported.
+    bf16   OpenVINO (optional extra `openvino`) with INFERENCE_PRECISION_HINT bf16: on a CPU with AMX the dense
+           layers run as bf16 tile GEMMs (~8x fp32's arithmetic rate), on AVX512_BF16 with bf16 dot products.
+    int8   the graph quantised with ONNX Runtime's tools (static, QDQ, symmetric int8 on every MatMul/Gemm;
+           calibration on states drawn from the card's observation statistics and chains uniform in the box,
+           seeded, so the same file always gives the same int8 graph), run by OpenVINO where installed (AMX int8,
+           VNNI) and by ONNX Runtime otherwise.
+
+`choose_precision` turns a request (`fp32`, `bf16`, `int8`, `auto`) into the precision served, from what the CPU
+offers (`cpu_features`: amx, avx512_bf16 or none), whether OpenVINO is installed and what the model card says was
+validated; it always says why in a sentence the service logs.
+
+Every weight the exporter shares between the forward pass (W^T) and the hand-written backward (W) is given its
+own copy before OpenVINO reads the graph: OpenVINO 2026.5 repacks a constant for the first MatMul that reads it
+and hands the repacked layout to the second, which then multiplies by the transpose (input gradients off by
+20-60%, energies exact; measured on 32x2 to 512x8 nets). With untied weights its fp32 gradients equal ONNX
+Runtime's (tests/service/test_backends.py holds them to it). And an OpenVINO infer request goes on addressing the
+memory it was last given after its tensors are replaced or dropped: freeing that memory while the compiled model
+lives corrupted the heap (seen as `corrupted double-linked list` aborts). So each OpenVINO engine has one request,
+every call sets its tensors first, and the engine keeps the arrays of the last call alive until the next.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+
+log = logging.getLogger(__name__)
+
+Precision = Literal["fp32", "bf16", "int8"]
+PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "int8")
+REQUESTS: tuple[str, ...] = (*PRECISIONS, "auto")
+CpuFeatures = Literal["amx", "avx512_bf16", "none"]
+
+# Calibration for int8: this many batches of CALIBRATION_SHAPE (states, chains), seeded.
+CALIBRATION_BATCHES = 8
+CALIBRATION_SHAPE = (8, 64)
+CALIBRATION_SEED = 0
+
+
+class Runner(Protocol):
+    def __call__(self) -> None: ...
+
+
+class Engine(Protocol):
+    """One compiled graph at one precision."""
+
+    # "onnxruntime" or "openvino".
+    runtime: str
+    precision: Precision
+    threads: int
+
+    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> Runner:
+        """A runner that reads `inputs` and writes `outputs` in place (C-contiguous float32 arrays, kept
+        alive by the caller as long as the runner is used)."""
+        ...
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """One call with fresh outputs (checks and one-off calls; not the hot path)."""
+        ...
+
+
+# ------------------------------------------------------------------------------------------------- the CPU
+
+
+def cpu_features(cpuinfo: Path = Path("/proc/cpuinfo")) -> CpuFeatures:
+    """What the CPU offers for bf16: AMX tiles (amx_bf16), AVX512 bf16 dot products, or neither."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return "none"
+    flags: set[str] = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+            break
+    if "amx_bf16" in flags and "amx_tile" in flags:
+        return "amx"
+    if "avx512_bf16" in flags:
+        return "avx512_bf16"
+    return "none"
+
+
+def openvino_version() -> str | None:
+    """The installed OpenVINO version, or None where the `openvino` extra is not installed."""
+    try:
+        import openvino
+    except ImportError:
+        return None
+    return str(openvino.__version__).split("-")[0]
+
+
+@dataclass(frozen=True)
+class Choice:
+    precision: Precision
+    # One sentence: what was asked, what the machine offers, what is served.
+    reason: str
+
+
+def choose_precision(
+    requested: str,
+    *,
+    validated: dict[str, bool],
+    features: CpuFeatures | None = None,
+    openvino: str | None | bool = True,
+) -> Choice:
+    """The precision to serve. `validated` maps precisions to whether the card records them as passing the
+    export check; `openvino` is its version (True: look it up), None when it is not installed.
+
+    An explicit fp32/bf16/int8 is served as asked when the machine can run it (bf16 needs OpenVINO and a CPU
+    with AMX or AVX512_BF16), else fp32; `auto` picks the fastest precision the card validated that the
+    machine runs well: bf16 on AMX/AVX512_BF16, then int8, then fp32.
+    """
+    if requested not in REQUESTS:
+        raise ValueError(f"precision must be one of {', '.join(REQUESTS)}, got {requested!r}")
+    features = cpu_features() if features is None else features
+    ov = openvino_version() if openvino is True else (openvino or None)
+    bf16_ok = features != "none" and ov is not None
+    machine = f"CPU {features}, OpenVINO {ov or 'not installed'}"
+    if requested == "fp32":
+        return Choice("fp32", f"fp32 as asked ({machine})")
+    if requested == "bf16":
+        if bf16_ok:
+            note = "" if validated.get("bf16") else "; the card does not record a passing bf16 check"
+            return Choice("bf16", f"bf16 as asked ({machine}){note}")
+        why = (
+            "OpenVINO is not installed (pip install 'irvs[openvino]')"
+            if ov is None
+            else "no AMX or AVX512_BF16"
+        )
+        return Choice("fp32", f"bf16 asked but {why}: serving fp32 ({machine})")
+    if requested == "int8":
+        note = "" if validated.get("int8") else "; the card does not record a passing int8 check"
+        return Choice("int8", f"int8 as asked ({machine}){note}")
+    # auto
+    order = ["bf16", "int8"] if bf16_ok else ["int8"]
+    for precision in order:
+        if validated.get(precision):
+            return Choice(
+                precision, f"auto: {precision}, the fastest precision the card validated ({machine})"
+            )  # type: ignore[arg-type]
+    passed = sorted(p for p, ok in validated.items() if ok and p != "fp32")
+    if passed:
+        return Choice(
+            "fp32",
+            f"auto: fp32; the card validated {', '.join(passed)} but this machine lacks it ({machine})",
+        )
+    return Choice("fp32", f"auto: fp32, the card validates no reduced precision ({machine})")
+
+
+# ---------------------------------------------------------------------------------------------- engines
+
+
+class OrtEngine:
+    runtime = "onnxruntime"
+
+    def __init__(self, session: ort.InferenceSession, threads: int, precision: Precision = "fp32") -> None:
+        self.session = session
+        self.threads, self.precision = threads, precision
+        self._names = [o.name for o in self.session.get_outputs()]
+
+    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> Runner:
+        binding = self.session.io_binding()
+        values: list[ort.OrtValue] = []
+        for bind, arrays in ((binding.bind_ortvalue_input, inputs), (binding.bind_ortvalue_output, outputs)):
+            for name, arr in arrays.items():
+                _check_bindable(name, arr)
+                value = ort.OrtValue.ortvalue_from_numpy(arr)
+                values.append(value)
+                bind(name, value)
+        run = self.session.run_with_iobinding
+
+        def runner() -> None:
+            _ = values  # the OrtValues live as long as the runner
+            run(binding)
+
+        return runner
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return dict(zip(self._names, self.session.run(None, feeds), strict=True))
+
+
+class OpenVinoEngine:
+    runtime = "openvino"
+
+    def __init__(self, data: bytes, threads: int, precision: Precision) -> None:
+        import openvino as ov
+
+        core = ov.Core()
+        config: dict[str, Any] = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
+        # int8 graphs carry their own QuantizeLinear/DequantizeLinear pairs; the rest of them stays fp32.
+        config["INFERENCE_PRECISION_HINT"] = "bf16" if precision == "bf16" else "f32"
+        # OpenVINO may keep pointing into the bytes it read the graph from: they live as long as the engine.
+        self._graph = untie_weights(data)
+        model = core.read_model(self._graph, b"")
+        self.compiled = core.compile_model(model, "CPU", config)
+        self.threads, self.precision = threads, precision
+        self._ov = ov
+        # One request for every binding (each call sets its tensors first; a set is a pointer swap).
+        self._request = self.compiled.create_infer_request()
+        self._lock = threading.Lock()
+        self._current: list[tuple[str, Any, np.ndarray | None]] = []
+        self._outputs = {out.any_name for out in self.compiled.outputs}
+
+    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> Runner:
+        if set(outputs) != self._outputs:
+            raise ValueError(
+                f"bind every output of the graph ({sorted(self._outputs)}), got {sorted(outputs)}"
+            )
+        bound: list[tuple[str, Any, np.ndarray]] = []
+        for arrays in (inputs, outputs):
+            for name, arr in arrays.items():
+                _check_bindable(name, arr)
+                bound.append((name, self._ov.Tensor(arr, shared_memory=True), arr))
+        request = self._request
+
+        def runner() -> None:
+            with self._lock:
+                for name, tensor, _ in bound:
+                    request.set_tensor(name, tensor)
+                # The request goes on pointing at the last memory it was given (freeing it while the request
+                # lives corrupts the heap): the engine holds the arrays until the next call replaces them.
+                self._current = bound
+                request.infer()
+
+        return runner
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        arrays = {name: np.ascontiguousarray(arr, dtype=np.float32) for name, arr in feeds.items()}
+        request = self._request
+        with self._lock:
+            # Outputs into tensors OpenVINO owns and sizes (not the memory of an earlier binding).
+            fresh = [
+                (
+                    out.any_name,
+                    self._ov.Tensor(
+                        out.element_type, self._ov.Shape([0] * out.partial_shape.rank.get_length())
+                    ),
+                    None,
+                )
+                for out in self.compiled.outputs
+            ]
+            self._current = [
+                (n, self._ov.Tensor(a, shared_memory=True), a) for n, a in arrays.items()
+            ] + fresh
+            for name, tensor, _ in self._current:
+                request.set_tensor(name, tensor)
+            request.infer()
+            return {
+                out.any_name: np.array(request.get_tensor(out).data, copy=True)
+                for out in self.compiled.outputs
+            }
+
+
+def _check_bindable(name: str, arr: np.ndarray) -> None:
+    # A view must be contiguous for a runtime to address it in place.
+    if not arr.flags.c_contiguous or arr.dtype != np.float32:
+        raise ValueError(f"array {name!r} must be C-contiguous float32 to be bound in place")
+
+
+def ort_session(data: bytes, threads: int) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def open_engine(data: bytes, precision: Precision, threads: int, *, card=None) -> Engine:
+    """The engine for `precision` on `threads` threads (int8 needs the card for its calibration states)."""
+    if precision == "fp32":
+        return OrtEngine(ort_session(data, threads), threads)
+    if precision == "bf16":
+        return OpenVinoEngine(data, threads, "bf16")
+    if precision == "int8":
+        if card is None:
+            raise ValueError("int8 needs the model card to calibrate the quantised graph")
+        quantised = quantize_int8(data, card)
+        if openvino_version() is not None:
+            return OpenVinoEngine(quantised, threads, "int8")
+        return OrtEngine(ort_session(quantised, threads), threads, "int8")
+    raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+
+
+# ----------------------------------------------------------------------------------------- graph rewrites
+
+
+def untie_weights(data: bytes) -> bytes:
+    """The graph with a separate copy of each initializer for every node that reads it (see the module doc)."""
+    proto = onnx.ModelProto()
+    proto.ParseFromString(data)
+    graph = proto.graph
+    inits = {init.name: init for init in graph.initializer}
+    uses: dict[str, int] = {}
+    for node in graph.node:
+        for j, name in enumerate(node.input):
+            if name not in inits:
+                continue
+            uses[name] = uses.get(name, 0) + 1
+            if uses[name] > 1:
+                copy = onnx.TensorProto()
+                copy.CopyFrom(inits[name])
+                copy.name = f"{name}__use{uses[name]}"
+                graph.initializer.append(copy)
+                node.input[j] = copy.name
+    return proto.SerializeToString()
+
+
+def calibration_feeds(card, *, batches: int = CALIBRATION_BATCHES, seed: int = CALIBRATION_SEED):
+    """Seeded inputs that cover what the sampler feeds the graph: raw observations around the card's
+    statistics, chains uniform in the box."""
+    rng = np.random.default_rng(seed)
+    batch, chains = CALIBRATION_SHAPE
+    mean = np.asarray(card.obs_mean, dtype=np.float32)
+    std = np.asarray(card.obs_std, dtype=np.float32)
+    box = 1.0 + (card.sampler.boundary_buffer if card.sampler is not None else 0.05)
+    feeds = []
+    for _ in range(batches):
+        feed = {
+            "obs": (mean + std * rng.standard_normal((batch, card.obs_dim))).astype(np.float32),
+            "action": rng.uniform(-box, box, (batch, chains, card.act_dim)).astype(np.float32),
+        }
+        if card.algorithm == "irvs":
+            feed["ret"] = rng.uniform(-box, box, (batch, chains, 1)).astype(np.float32)
+        feeds.append(feed)
+    return feeds
+
+
+def quantize_int8(data: bytes, card) -> bytes:
+    """Static int8 quantisation (QDQ, symmetric) of every MatMul and Gemm, calibrated on `calibration_feeds`."""
+    import tempfile
+
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    feeds = calibration_feeds(card)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._it = iter(feeds)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self._it, None)
+
+    with tempfile.TemporaryDirectory(prefix="irvs-int8-") as tmp:
+        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        src.write_bytes(untie_weights(data))
+        # The quantiser logs advice on pre-processing at WARNING through the root logger; keep it quiet.
+        root = logging.getLogger()
+        level = root.level
+        root.setLevel(logging.ERROR)
+        try:
+            quantize_static(
+                str(src),
+                str(dst),
+                Reader(),
+                quant_format=QuantFormat.QDQ,
+                op_types_to_quantize=["MatMul", "Gemm"],
+                activation_type=QuantType.QInt8,
+                weight_type=QuantType.QInt8,
+                extra_options={"ActivationSymmetric": True, "WeightSymmetric": True},
+            )
+        finally:
+            root.setLevel(level)
+        return dst.read_bytes()
+
+
+__all__ = [
+    "PRECISIONS",
+    "REQUESTS",
+    "Choice",
+    "Engine",
+    "OpenVinoEngine",
+    "OrtEngine",
+    "Runner",
+    "calibration_feeds",
+    "choose_precision",
+    "cpu_features",
+    "open_engine",
+    "ort_session",
+    "openvino_version",
+    "quantize_int8",
+    "untie_weights",
+]
