@@ -17,8 +17,8 @@ from service.backends import (
     ort_session,
 )
 from service.model import load_model
+from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
-from service.sampler_spec import SamplerSpec
 
 HAVE_BF16 = cpu_features() != "none" and openvino_version() is not None
 needs_openvino = pytest.mark.skipif(openvino_version() is None, reason="the openvino extra is not installed")
