@@ -103,6 +103,9 @@ class ModelCard(BaseModel):
     training: TrainingInfo
     # Reduced precisions checked at export (`trainer export --precision`), by name; fp32 is the reference.
     precisions: dict[str, PrecisionCheck] = Field(default_factory=dict)
+    # How the model was chosen and what it scored, where that was measured (e.g. `trainer reproduce robotic`:
+    # dataset, budget, selected eta_inv, selection and test scores); None when the file records no evaluation.
+    evaluation: dict[str, Any] | None = None
     created_at: str = Field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
 
     @field_validator("schema_version")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import warnings
 from pathlib import Path
+from typing import Any
 
 import onnx
 import torch
@@ -77,8 +78,9 @@ class RvSGraph(nn.Module):
         return self.policy.policy_action(obs, ret), ret
 
 
-def build_card(policy: TrainedPolicy) -> ModelCard:
-    """The model card of a trained policy: shapes, units, sampler defaults and provenance."""
+def build_card(policy: TrainedPolicy, evaluation: dict[str, Any] | None = None) -> ModelCard:
+    """The model card of a trained policy: shapes, units, sampler defaults and provenance (and, when given, how
+    it was chosen and what it scored)."""
     config, norm, info = policy.config, policy.normalization, policy.dataset
     returns = None
     if config.uses_return:
@@ -111,6 +113,7 @@ def build_card(policy: TrainedPolicy) -> ModelCard:
         ref_min_score=info.ref_min_score,
         ref_max_score=info.ref_max_score,
         training=TrainingInfo(steps=policy.step, seed=config.seed, config=config.to_dict()),
+        evaluation=evaluation,
     )
 
 
@@ -169,8 +172,15 @@ def export_graph(
     return module.eval(), inputs, names_in, names_out, axes
 
 
-def export_policy(policy: TrainedPolicy, out: Path | str, *, opset: int = DEFAULT_OPSET) -> Path:
-    """Write `policy` to `out` as an ONNX file with its card; return the path."""
+def export_policy(
+    policy: TrainedPolicy,
+    out: Path | str,
+    *,
+    opset: int = DEFAULT_OPSET,
+    evaluation: dict[str, Any] | None = None,
+) -> Path:
+    """Write `policy` to `out` as an ONNX file with its card (`evaluation`: the card's record of how the model was
+    chosen and scored); return the path."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     module, inputs, names_in, names_out, axes = export_graph(policy)
@@ -194,7 +204,7 @@ def export_policy(policy: TrainedPolicy, out: Path | str, *, opset: int = DEFAUL
     proto = onnx.load(str(tmp))
     proto.producer_name = PRODUCER
     proto.doc_string = f"irvs {policy.config.algo} policy exported from {policy.run_dir}"
-    card = build_card(policy)
+    card = build_card(policy, evaluation)
     del proto.metadata_props[:]
     entry = proto.metadata_props.add()
     entry.key, entry.value = CARD_KEY, card.to_json()

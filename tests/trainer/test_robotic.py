@@ -80,3 +80,30 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     assert "## Which claims hold" in text and "pm-tiny: IRvS" in text
     assert (docs / "robotic" / "pm-tiny-curve.png").stat().st_size > 0
     assert len(claims(results)) == 1
+
+
+def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) -> None:
+    from service.model import load_model
+    from trainer.experiments.robotic import best_kitchen_irvs, export_kitchen
+
+    config = RoboticConfig(
+        datasets=[DatasetSpec("kitchen-tiny", "kitchen", "mixed", 2)],
+        algos=("irvs",),
+        seeds=(0, 1),
+        cpu_seconds=0.3,
+        curve_fractions=(),
+        test_episodes=1,
+        selection_episodes=1,
+        eta_grid={"irvs": (2.0,)},
+    )
+    results = run_robotic(tmp_path / "work", config, progress=False, skip_controller=True, command="c")
+    rows = results["rows"]
+    assert all("selection_return" in r for r in rows)
+    best = best_kitchen_irvs(results)
+    assert best["selection_return"] == max(r["selection_return"] for r in rows)
+    card = load_model(export_kitchen(results, tmp_path / "kitchen.onnx")).card
+    assert card.algorithm == "irvs" and card.env_id == "irvs/FrankaKitchen-v1"
+    assert card.sampler.eta_inv == 2.0 == card.evaluation["eta_inv"]
+    assert card.evaluation["dataset"] == "kitchen-tiny" and card.evaluation["budget_cpu_seconds"] == 0.3
+    assert card.evaluation["test_normalized_score"] == best["normalized_score"]
+    assert card.training.seed == best["seed"]

@@ -41,6 +41,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--reduced",
         help="a sentence the page prints to say how this run is smaller than the full protocol",
     )
+    parser.add_argument(
+        "--export-kitchen",
+        type=Path,
+        metavar="ONNX",
+        help="also export the kitchen IRvS run chosen on selection episodes (e.g. models/kitchen.onnx)",
+    )
     parser.add_argument("--controller-only", action="store_true", help="only the kitchen controller check")
     parser.add_argument("--skip-controller", action="store_true", help="skip the controller check")
     parser.add_argument(
@@ -69,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"{results_file} does not exist; run `trainer reproduce robotic` first")
         results = json.loads(results_file.read_text())
         print(f"wrote {write_doc(results, page, command=results['command'])}")
+        _export(results, args.export_kitchen)
         return 0
     config = RoboticConfig(seeds=tuple(range(args.seeds)), test_episodes=args.episodes)
     if args.controller_only:
@@ -122,7 +129,17 @@ def run(args: argparse.Namespace) -> int:
     )
     write(results)
     print(f"wrote {page} and {folder / 'results.json'}")
+    _export(results, args.export_kitchen)
     return 0
+
+
+def _export(results: dict, out: Path | None) -> None:
+    from trainer.experiments.robotic import export_kitchen
+
+    if out is None:
+        return
+    written = export_kitchen(results, out)
+    print(f"wrote {written}" if written else "no kitchen IRvS run to export")
 
 
 def _command(args: argparse.Namespace) -> str:

@@ -592,6 +592,35 @@ def best_kitchen_irvs(results: dict[str, Any]) -> dict[str, Any] | None:
     return max(rows, key=lambda r: r["selection_return"])
 
 
+def export_kitchen(results: dict[str, Any], out: Path) -> Path | None:
+    """Export the kitchen IRvS run chosen on selection episodes (`best_kitchen_irvs`) to `out`, with its selected
+    eta_inv as the card's sampler default and the card's `evaluation` saying how it was chosen and scored."""
+    from trainer.export import export_policy
+    from trainer.run import load_policy
+
+    best = best_kitchen_irvs(results)
+    if best is None:
+        return None
+    policy = load_policy(Path(best["run_dir"]) / _point_name(1.0))
+    policy.config.inference = policy.config.inference.replace(eta_inv=best["eta_inv"])
+    evaluation = {
+        "protocol": results["command"],
+        "dataset": best["dataset"],
+        "budget_cpu_seconds": best["budget_cpu_seconds"],
+        "steps": best["steps"],
+        "samples": best["samples"],
+        "seed": best["seed"],
+        "eta_inv": best["eta_inv"],
+        "chosen_by": "mean return on the selection episodes among the kitchen IRvS runs",
+        "selection_return": best["selection_return"],
+        "test_episodes": len(best["returns"]),
+        "test_env_seeds": best["test_env_seeds"],
+        "test_return": best["mean_return"],
+        "test_normalized_score": best["normalized_score"],
+    }
+    return export_policy(policy, out, evaluation=evaluation)
+
+
 def write_results_json(results: dict[str, Any], folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     file = folder / "results.json"
