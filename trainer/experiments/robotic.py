@@ -63,12 +63,6 @@ class DatasetSpec:
     maze: str = "umaze"
 
 
-def _energy_overrides() -> dict[str, Any]:
-    # At 128x2 spectral norm caps the energy's slope and the margin-1 gradient penalty caps dE/dG near 1, so the
-    # tilt overrides the likelihood of G (docs/results/navigation.md); both off at this size.
-    return {"network": {"spectral_norm": False}, "ebm": {"grad_penalty_weight": 0.0}}
-
-
 @dataclass
 class RoboticConfig:
     datasets: list[DatasetSpec] = field(
@@ -121,10 +115,7 @@ class RoboticConfig:
     def train_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
         from trainer.config import merge
 
-        overrides: dict[str, Any] = {"algo": algo, "dataset": str(dataset), "seed": seed}
-        if algo in ("irvs", "ibc"):
-            overrides.update(_energy_overrides())
-        return merge(self.train, overrides)
+        return merge(self.train, {"algo": algo, "dataset": str(dataset), "seed": seed})
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -765,7 +756,8 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         f"- project methods: {train['network']['width']}×{train['network']['depth']} nets, batch "
         f"{train['optim']['batch_size']}, Adam lr {train['optim']['lr']} (×{train['optim']['lr_decay']} every "
         f"{train['optim']['lr_decay_steps']} steps), returns {train['data']['return_definition']}",
-        f"- IRvS and IBC: spectral norm off and gradient penalty off at this size; "
+        f"- IRvS and IBC (the cpu preset's energy settings): spectral norm {train['network']['spectral_norm']}, "
+        f"gradient penalty weight {train['ebm']['grad_penalty_weight']}; "
         f"{train['ebm']['num_counter_examples']} counter-examples from {train['ebm']['train_sampler']['steps']}-step "
         f"Langevin; inference {train['inference']['num_samples']} chains × {train['inference']['steps']} steps",
         f"- RvS: {train['rvs']['num_atoms']}-atom p(G|s), {train['rvs']['width']}×{train['rvs']['depth']} MLPs",
