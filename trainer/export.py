@@ -14,12 +14,14 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import onnx
 import torch
 from torch import nn
 
-from service.card import CARD_KEY, ModelCard, ReturnInfo, TrainingInfo
-from service.model import load_model
+from service.card import CARD_KEY, ModelCard, PrecisionCheck, ReturnInfo, TrainingInfo
+from service.model import load_model, read_card
+from service.sampler import Sampler
 from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy
 from trainer.algos.explicit import BCPolicy, RvSPolicy
@@ -278,3 +280,147 @@ def parity_error(policy: TrainedPolicy, path: Path | str, *, seed: int = 0) -> f
         for have, ref in pairs:
             worst = max(worst, float(np.abs(have - ref).max() / max(float(np.abs(ref).max()), 1e-12)))
     return worst
+
+
+# ------------------------------------------------------------------------------------- reduced precisions
+
+# Bars a reduced precision must meet on the dataset's states to be recorded in the card.
+MIN_RANKING_AGREEMENT = 0.95
+MAX_ACTION_ERROR_P90 = 0.05
+
+
+class PrecisionCheckFailed(ValueError):
+    """A reduced precision missed its bars; the file was written without recording it."""
+
+
+def dataset_states(policy: TrainedPolicy, count: int = 256, *, seed: int = 0) -> np.ndarray:
+    """`count` observations of the policy's own dataset, drawn without replacement (seeded)."""
+    from trainer.data.loaders import load_offline_dataset
+
+    dataset = load_offline_dataset(policy.config.dataset)
+    obs = np.concatenate([e.observations for e in dataset.episodes]).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    return obs[rng.choice(len(obs), size=min(count, len(obs)), replace=False)]
+
+
+def check_precision(
+    path: Path | str,
+    states: np.ndarray,
+    precision: str,
+    *,
+    chains: int = 64,
+    steps: int | None = None,
+    seed: int = 0,
+    min_ranking_agreement: float = MIN_RANKING_AGREEMENT,
+    max_action_error_p90: float = MAX_ACTION_ERROR_P90,
+) -> PrecisionCheck:
+    """Hold `precision` (served by the service's own engine) to fp32 on `states`:
+
+    - ranking agreement: for each state, the energies of `chains` chains uniform in the box, ordered by both
+      precisions; the fraction of chain pairs in the same order (1: the same ranking);
+    - action error: the full sampler run at both precisions from the same initial chains and noise; per state the
+      chosen action's largest coordinate difference in the normalised box, as a fraction of its width 2.
+    """
+    from service.backends import cpu_features
+
+    fp32 = load_model(path, threads=1, precision="fp32")
+    reduced = load_model(path, threads=1, precision=precision)
+    if reduced.precision != precision:
+        raise PrecisionCheckFailed(f"cannot check {precision} on this machine: {reduced.precision_reason}")
+    card = fp32.card
+    spec = card.sampler.replace(num_samples=chains, steps=steps if steps is not None else card.sampler.steps)
+    rng = np.random.default_rng(seed)
+    low, high = spec.box
+    dim = card.act_dim + (1 if card.algorithm == "irvs" else 0)
+    agree, errors = [], []
+    for start in range(0, len(states), 32):
+        obs = np.ascontiguousarray(states[start : start + 32], dtype=np.float32)
+        y = rng.uniform(low, high, (len(obs), chains, dim)).astype(np.float32)
+        feeds = {"obs": obs, "action": np.ascontiguousarray(y[..., : card.act_dim])}
+        if dim > card.act_dim:
+            feeds["ret"] = np.ascontiguousarray(y[..., card.act_dim :])
+        e32 = fp32.engine.run(feeds)["energy"]
+        elow = reduced.engine.run(feeds)["energy"]
+        same = np.sign(e32[:, :, None] - e32[:, None, :]) == np.sign(elow[:, :, None] - elow[:, None, :])
+        pairs = np.triu(np.ones((chains, chains), dtype=bool), 1)
+        agree.extend(same[:, pairs].mean(axis=1).tolist())
+        init = rng.uniform(low, high, (len(obs), chains, dim)).astype(np.float32)
+        noise = rng.standard_normal((spec.steps, len(obs), chains, dim)).astype(np.float32)
+        a32 = Sampler(fp32).sample(obs, spec, init=init.copy(), noise=noise).actions
+        alow = Sampler(reduced).sample(obs, spec, init=init.copy(), noise=noise).actions
+        span = np.asarray(card.action_high) - np.asarray(card.action_low)
+        errors.extend((np.abs(alow - a32) / np.where(span > 0, span, 1.0)).max(axis=1).tolist())
+    ranking = float(np.mean(agree))
+    p90 = float(np.percentile(errors, 90))
+    assert reduced.engine is not None
+    return PrecisionCheck(
+        precision=precision,
+        passed=ranking >= min_ranking_agreement and p90 <= max_action_error_p90,
+        states=len(states),
+        chains=chains,
+        steps=spec.steps,
+        ranking_agreement=ranking,
+        action_error_median=float(np.median(errors)),
+        action_error_p90=p90,
+        min_ranking_agreement=min_ranking_agreement,
+        max_action_error_p90=max_action_error_p90,
+        runtime=f"{reduced.engine.runtime} {_runtime_version(reduced.engine.runtime)}",
+        cpu=cpu_features(),
+    )
+
+
+def _runtime_version(runtime: str) -> str:
+    from service.backends import openvino_version
+
+    if runtime == "openvino":
+        return openvino_version() or "?"
+    import onnxruntime
+
+    return onnxruntime.__version__
+
+
+def record_precisions(path: Path | str, checks: list[PrecisionCheck]) -> ModelCard:
+    """Write the passing checks into the file's card (failing ones are not recorded); return the new card."""
+    path = Path(path)
+    proto = onnx.load(str(path))
+    card = read_card(proto, path)
+    card = card.model_copy(
+        update={"precisions": {**card.precisions, **{c.precision: c for c in checks if c.passed}}}
+    )
+    for entry in proto.metadata_props:
+        if entry.key == CARD_KEY:
+            entry.value = card.to_json()
+    tmp = path.with_name(path.name + ".tmp")
+    onnx.save(proto, str(tmp))
+    load_model(tmp)
+    tmp.replace(path)
+    return card
+
+
+def validate_precisions(
+    policy: TrainedPolicy, path: Path | str, precisions: list[str], **kwargs
+) -> tuple[list[PrecisionCheck], list[str]]:
+    """Check each reduced precision on the dataset's states and record the ones that pass in the card; return
+    the recorded checks and one sentence per precision that failed (not recorded)."""
+    precisions = [p for p in precisions if p != "fp32"]
+    if not precisions:
+        return [], []
+    if not policy.config.is_energy_model:
+        return [], [f"{policy.config.algo} is an explicit model: it is served in fp32 only"]
+    states = dataset_states(policy)
+    checks, failed = [], []
+    for precision in precisions:
+        try:
+            check = check_precision(path, states, precision, **kwargs)
+        except PrecisionCheckFailed as exc:
+            failed.append(str(exc))
+            continue
+        checks.append(check)
+        if not check.passed:
+            failed.append(
+                f"{precision} missed its bars (ranking agreement {check.ranking_agreement:.3f}, needs >= "
+                f"{check.min_ranking_agreement}; action error p90 {check.action_error_p90:.3f} of the box, needs "
+                f"<= {check.max_action_error_p90}): not recorded"
+            )
+    record_precisions(path, checks)
+    return [c for c in checks if c.passed], failed

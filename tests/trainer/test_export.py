@@ -201,3 +201,47 @@ def test_trainer_export_refuses_a_folder_without_a_run(tmp_path, capsys):
     assert trainer_main(["export", str(tmp_path), "-o", str(tmp_path / "m.onnx")]) == 2
     assert "checkpoint.pt" in capsys.readouterr().err
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_export_records_a_reduced_precision_only_when_it_passes(tiny_runs, tmp_path):
+    """`trainer export --precision`: the check runs the service's own engine on the dataset's states; a
+    precision that meets its bars is recorded in the card (and `auto` may serve it), one that misses is not."""
+    from service.backends import openvino_version
+    from trainer.export import check_precision, dataset_states, export_policy, record_precisions
+    from trainer.run import load_policy
+
+    policy = load_policy(tiny_runs["irvs"])
+    out = export_policy(policy, tmp_path / "irvs.onnx")
+    states = dataset_states(policy, count=40)
+    assert states.shape == (40, policy.dataset.obs_dim)
+    loose = check_precision(
+        out, states, "int8", chains=16, steps=5, min_ranking_agreement=0.0, max_action_error_p90=1.0
+    )
+    strict = check_precision(out, states, "int8", chains=16, steps=5, min_ranking_agreement=1.01)
+    assert loose.passed and not strict.passed
+    assert 0.5 < loose.ranking_agreement <= 1.0 and loose.action_error_median >= 0.0
+    # The failing check is not recorded; the passing one is, and auto serves it.
+    card = record_precisions(out, [strict])
+    assert card.precisions == {} and load_model(out).card.precisions == {}
+    card = record_precisions(out, [loose])
+    assert card.precisions["int8"].passed and load_model(out).card.validated_precisions()["int8"]
+    served = load_model(out, threads=1, precision="auto")
+    want = "bf16" if "bf16" in card.precisions and openvino_version() else "int8"
+    assert served.precision == want, served.precision_reason
+
+
+def test_export_cli_refuses_to_record_a_failing_precision(tiny_runs, tmp_path, monkeypatch, capsys):
+    import trainer.export as export
+    from trainer.cli import main
+
+    out = tmp_path / "irvs.onnx"
+    # Bars no graph meets: the command writes the fp32 file, records nothing and exits 1 saying why.
+    monkeypatch.setattr(
+        export.check_precision,
+        "__kwdefaults__",
+        {**export.check_precision.__kwdefaults__, "min_ranking_agreement": 1.01, "steps": 3, "chains": 8},
+    )
+    code = main(["export", str(tiny_runs["irvs"]), "-o", str(out), "--precision", "int8"])
+    assert code == 1
+    assert "int8 missed its bars" in capsys.readouterr().err
+    assert load_model(out).card.precisions == {}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -25,6 +26,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="also run the exported graph in ONNX Runtime against the training module (energy models: torch "
         "autograd of the energy) and print the largest relative error",
     )
+    parser.add_argument(
+        "--precision",
+        action="append",
+        choices=["bf16", "int8"],
+        default=[],
+        help="check a reduced precision against fp32 on 256 of the dataset's states (energy ranking agreement "
+        ">= 0.95, chosen-action error p90 <= 0.05 of the box, through the service's own engine) and record it in "
+        "the card if it passes, so `irvs-service --precision auto` may serve it (repeatable). A failing "
+        "precision is not recorded and the command exits 1",
+    )
     parser.set_defaults(func=run)
 
 
@@ -40,4 +51,18 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         error = parity_error(policy, path)
         print(f"max relative error against the training module (B in 1, 7; N in 1, 16): {error:.2e}")
+    if args.precision:
+        from trainer.export import validate_precisions
+
+        checks, failed = validate_precisions(policy, path, args.precision)
+        for check in checks:
+            print(
+                f"{check.precision} recorded ({check.runtime}, CPU {check.cpu}): ranking agreement "
+                f"{check.ranking_agreement:.3f}, action error median {check.action_error_median:.4f} / p90 "
+                f"{check.action_error_p90:.4f} of the box on {check.states} dataset states"
+            )
+        for sentence in failed:
+            print(f"trainer export: error: {sentence}", file=sys.stderr)
+        if failed:
+            return 1
     return 0
