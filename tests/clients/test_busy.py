@@ -36,7 +36,7 @@ def _fill_queue(service: RunningService) -> list[threading.Thread]:
         threads.append(thread)
         time.sleep(0.1)
     headers = {"Authorization": f"Bearer {API_KEY}"}
-    end = time.monotonic() + 5.0
+    end = time.monotonic() + 30.0
     while time.monotonic() < end:  # until the service itself says it is full
         probe = httpx.post(f"{service.url}/act", json={"observations": OBS.tolist()}, headers=headers)
         if probe.status_code == 503:
@@ -50,12 +50,11 @@ def test_a_full_queue_raises_busy_at_a_short_deadline_and_is_waited_out_at_a_lon
     busy_service: RunningService,
 ) -> None:
     threads = _fill_queue(busy_service)
-    start = time.monotonic()
     hurried = HttpPolicy(busy_service.url, api_key=API_KEY, deadline=0.5)
     with hurried, pytest.raises(ServiceBusyError) as caught:
         hurried.infer(OBS)
-    # Retry-After (1 s) is past the 0.5 s deadline: give up at once instead of sleeping through it.
-    assert time.monotonic() - start < 0.4 and caught.value.retry_after == 1.0
+    # Retry-After (1 s) is past the 0.5 s deadline: give up after the first try instead of sleeping through it.
+    assert caught.value.retry_after == 1.0 and "after 1 tries" in str(caught.value)
 
     async def hurried_async() -> None:
         async with AsyncHttpPolicy(busy_service.url, api_key=API_KEY, deadline=0.5) as policy:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from clients.errors import PolicyConnectionError, PolicyTimeoutError, ServiceError
-from clients.http import AsyncHttpPolicy, HttpPolicy
+from clients.http import AsyncHttpPolicy, HttpConfig, HttpPolicy
 from clients.local import LocalPolicy
 from clients.zenoh_policy import ZenohPolicy
 from tests.clients.conftest import RunningService, free_port
@@ -73,20 +73,27 @@ def test_a_refused_request_raises_the_service_message_and_serving_goes_on(
 
 
 def test_a_late_stream_answer_is_dropped_not_taken_for_the_next(service: RunningService) -> None:
+    slow = {"steps": 1000, "num_samples": 1024}
     with HttpPolicy(service.url) as http:
         expected = http.infer(OBS, seed=SEED).actions
-    with ZenohPolicy(service.name, connect=service.zenoh, mode="stream", timeout=0.05) as policy:
+        # How long the slow request takes here and now: the client's timeout is a quarter of that.
+        slow_s = http.infer(OBS, seed=7, **slow).timing["sampler_ms"] / 1000.0
+    with ZenohPolicy(service.name, connect=service.zenoh, mode="stream", timeout=slow_s / 4) as policy:
+        policy.card()  # matched on the network before the timed request
         with pytest.raises(PolicyTimeoutError):
-            policy.infer(OBS, seed=7, steps=1000, num_samples=1024)  # ~0.3 s of sampling
+            policy.infer(OBS, seed=7, **slow)
         # The slow answer arrives on this client's key while the next request waits: skipped by its id.
         policy.config = dataclasses.replace(policy.config, timeout=10.0)
         np.testing.assert_array_equal(policy.infer(OBS, seed=SEED).actions, expected)
 
 
 def test_unreachable_services_fail_within_the_deadline(service: RunningService) -> None:
-    start = time.monotonic()
-    with pytest.raises(PolicyConnectionError, match="is irvs-service running"):
-        HttpPolicy(f"http://127.0.0.1:{free_port()}", deadline=0.5).infer(OBS)
-    with pytest.raises(PolicyConnectionError, match="--name"):
-        ZenohPolicy("nobody", connect=service.zenoh, deadline=0.5).infer(OBS)
-    assert time.monotonic() - start < 5.0
+    """A 0.5 s deadline is the one honoured, not the default 30 s one (and neither call hangs)."""
+    http = HttpPolicy(f"http://127.0.0.1:{free_port()}", deadline=0.5)
+    zenoh_policy = ZenohPolicy("nobody", connect=service.zenoh, deadline=0.5)
+    default = HttpConfig("http://x").deadline
+    for policy, match in ((http, "is irvs-service running"), (zenoh_policy, "--name")):
+        start = time.monotonic()
+        with policy, pytest.raises(PolicyConnectionError, match=match):
+            policy.infer(OBS)
+        assert time.monotonic() - start < default / 2

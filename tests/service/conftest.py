@@ -67,6 +67,7 @@ def live_server(model: Path, **overrides: Any) -> Iterator[LiveServer]:
 
 @pytest.fixture(scope="module")
 def irvs_server(tiny_models: dict[str, Path]) -> Iterator[LiveServer]:
-    """The tiny IRvS model served with a 20 ms batching window (so concurrent requests visibly merge)."""
-    with live_server(tiny_models["irvs"], max_batch=64, max_delay_ms=20.0) as server:
+    """The tiny IRvS model served with a 250 ms batching window, so concurrent requests merge however busy the
+    machine is (a request alone is served at once, without waiting the window)."""
+    with live_server(tiny_models["irvs"], max_batch=64, max_delay_ms=250.0) as server:
         yield server

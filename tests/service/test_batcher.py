@@ -88,12 +88,14 @@ def test_a_failing_sampler_call_answers_every_job_with_the_error(sampler):
 
 
 def test_a_lone_client_is_not_made_to_wait_the_batching_window(sampler):
-    batcher = Batcher(sampler, max_batch=64, max_delay_s=0.5, queue_limit=10)
+    # A window far longer than any sampler call: a request made to wait it would time out below.
+    window = 120.0
+    batcher = Batcher(sampler, max_batch=64, max_delay_s=window, queue_limit=10)
     batcher.start()
     try:
         for _ in range(3):  # one request at a time, as a single closed-loop client sends them
-            out = batcher.submit(_obs(1), SPEC).result(timeout=10)
-            assert out.queue_s < 0.25, f"a lone request waited {out.queue_s:.3f} s"
+            out = batcher.submit(_obs(1), SPEC).result(timeout=window / 2)
+            assert out.queue_s < window, f"a lone request waited {out.queue_s:.3f} s"
     finally:
         batcher.stop()
 

@@ -206,21 +206,24 @@ def test_queue_limit_answers_503_with_retry_after_at_once(tiny_models):
         threads = [threading.Thread(target=call) for _ in range(8)]
         for t in threads:
             t.start()
-        # /healthz answers while the sampler works (it runs off the event loop).
-        time.sleep(0.2)
+        # /healthz answers while the sampler works (it runs off the event loop): asked once the queue is full,
+        # two sampler calls of work behind the one in progress, it is answered before they all finish.
+        end = time.monotonic() + 60
+        while server.runtime.batcher.depth < 2 and time.monotonic() < end:
+            time.sleep(0.005)
         with server.client() as client:
-            start = time.perf_counter()
             assert client.get("/healthz").status_code == 200
-            assert time.perf_counter() - start < 1.0
+            assert len(results) < 8
         for t in threads:
             t.join(60)
         codes = sorted(r.status_code for r in results)
         assert len(codes) == 8 and 503 in codes and 200 in codes and set(codes) <= {200, 503}, codes
         refused = next(r for r in results if r.status_code == 503)
         assert refused.headers["retry-after"] == "1" and "queue is full" in refused.json()["error"]
-        # Refused at once: faster than any request that was served (each of those is a full sampler call).
-        served = [r.elapsed.total_seconds() for r in results if r.status_code == 200]
-        assert refused.elapsed.total_seconds() < min(served)
+        # Refused at once, not after waiting in the queue: a refusal arrived before the last served answer (a
+        # refusal that waited its turn would come after everything queued before it was served).
+        order = [r.status_code for r in results]
+        assert order.index(503) < len(order) - 1 - order[::-1].index(200), order
         with server.client() as client:
             assert client.post("/act", json={"observations": _obs(card, 1)}).status_code == 200
             assert 'irvs_rejected_total{reason="queue_full"}' in client.get("/metrics").text

@@ -19,16 +19,11 @@ from service.protocol.sampler import SamplerSpec
 from trainer.algos import build_algorithm
 from trainer.cli import main as trainer_main
 from trainer.config import NetworkConfig, merge, preset
-from trainer.export import export_policy
+from trainer.export import export_policy, parity_error
 from trainer.run import DatasetInfo, TrainedPolicy, load_policy
 
 ALGOS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
 OBS_DIM, ACT_DIM = 5, 3
-
-
-def _max_rel(got: np.ndarray, want: np.ndarray) -> float:
-    """Largest error relative to the largest reference magnitude (entries near zero make elementwise ratios moot)."""
-    return float(np.abs(got - want).max() / max(np.abs(want).max(), 1e-12))
 
 
 def _untrained_policy(algo: str, network: NetworkConfig, tmp_path: Path) -> TrainedPolicy:
@@ -79,33 +74,23 @@ def test_every_algorithm_passes_the_full_onnx_check(tiny_models):
 @pytest.mark.parametrize("size", sorted(SIZES))
 @pytest.mark.parametrize("algo", ["irvs", "ibc"])
 def test_energy_and_gradients_equal_torch_autograd(energy_exports, algo, size):
+    """The project's own check (`trainer export --check`): energy and both input gradients against torch
+    autograd of the training module, B in {1, 7}, N in {1, 16}."""
     policy, path = energy_exports[algo, size]
-    net = policy.algorithm.net  # the training module, spectral norm still parametrised
-    session = load_model(path).session
-    rng = np.random.default_rng(2)
-    for batch in (1, 7):
-        for chains in (1, 16):
-            obs = (rng.normal(size=(batch, OBS_DIM)) * 2).astype(np.float32)
-            y = rng.uniform(-1.05, 1.05, size=(batch, chains, net.y_dim)).astype(np.float32)
-            feeds = {"obs": obs, "action": y[..., :ACT_DIM]}
-            if algo == "irvs":
-                feeds["ret"] = y[..., ACT_DIM:]
-            outputs = dict(
-                zip([o.name for o in session.get_outputs()], session.run(None, feeds), strict=True)
-            )
+    assert parity_error(policy, path) < 1e-4
+    outputs = {o.name: o.shape for o in load_model(path).session.get_outputs()}
+    assert set(outputs) == (
+        {"energy", "grad_action", "grad_ret"} if algo == "irvs" else {"energy", "grad_action"}
+    )
 
-            y_t = torch.tensor(y, requires_grad=True)
-            energy = net.energy(net.encode_obs(torch.tensor(obs)), y_t)
-            (grad,) = torch.autograd.grad(energy.sum(), y_t)
-            energy, grad = energy.detach().numpy(), grad.numpy()
 
-            assert outputs["energy"].shape == (batch, chains)
-            assert _max_rel(outputs["energy"], energy) < 1e-4, (batch, chains)
-            assert _max_rel(outputs["grad_action"], grad[..., :ACT_DIM]) < 1e-4, (batch, chains)
-            if algo == "irvs":
-                assert _max_rel(outputs["grad_ret"], grad[..., ACT_DIM:]) < 1e-4, (batch, chains)
-            else:
-                assert "grad_ret" not in outputs
+def test_the_parity_check_catches_a_graph_that_differs(tmp_path):
+    policy = _untrained_policy("irvs", NetworkConfig(width=16, depth=2), tmp_path)
+    path = export_policy(policy, tmp_path / "m.onnx")
+    assert parity_error(policy, path) < 1e-4
+    with torch.no_grad():  # the module moves on; the file does not
+        policy.algorithm.net.proj_obs.bias.add_(0.5)
+    assert parity_error(policy, path) > 1e-2
 
 
 def test_paper_size_export_is_under_10_mb(energy_exports):
