@@ -32,6 +32,7 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
         curve_episodes=1,
         selection_episodes=1,
         eta_grid={"irvs": (0.0, 1.0)},
+        jobs=2,
     )
     work = tmp_path / "work"
     results = run_robotic(
@@ -59,7 +60,8 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     assert any(
         f"seed{config.selection_seed}-" in p.name for p in (work / "runs" / "pm-tiny" / "irvs").iterdir()
     )
-    # Everything is cached: a second run trains and rolls out nothing and gives the same rows.
+    # Everything is cached: a second run (in this process) trains and rolls out nothing and gives the same rows.
+    config.jobs = 1
     fits = sorted(work.glob("runs/**/fit.json"))
     evals = sorted((work / "evals").iterdir())
     stamps = [f.stat().st_mtime_ns for f in fits + evals]

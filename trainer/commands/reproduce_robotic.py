@@ -37,6 +37,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--algos", help="comma-separated subset of irvs,ibc,bc,rvs,iql,td3bc,cql (default: all)"
     )
+    parser.add_argument("--jobs", type=int, default=1, help="runs at once, one process each (default 1)")
     parser.add_argument(
         "--reduced",
         help="a sentence the page prints to say how this run is smaller than the full protocol",
@@ -89,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
         if args.cpu_seconds <= 0:
             raise ValueError(f"--cpu-seconds must be > 0, got {args.cpu_seconds}")
         config.cpu_seconds = args.cpu_seconds
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    config.jobs = args.jobs
     if args.selection_episodes is not None:
         config.selection_episodes = args.selection_episodes
     if args.curve_fractions:

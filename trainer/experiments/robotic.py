@@ -96,6 +96,9 @@ class RoboticConfig:
     controller_episodes: int = 50
     # d3rlpy batch size (its default).
     d3rlpy_batch_size: int = 256
+    # Runs trained and scored at once, one process each (every run has its own CPU-second budget on one thread,
+    # so this changes the wall time only).
+    jobs: int = 1
     # Shared settings of the project's methods (algo, dataset and seed are filled in per run; optim.steps is
     # only a cap: the CPU budget ends a run).
     train: TrainConfig = field(
@@ -125,8 +128,8 @@ class RoboticConfig:
 
 # ------------------------------------------------------------------------------------------- controller
 def check_kitchen_controller(episodes: int = 50, *, progress: bool = True) -> dict[str, Any]:
-    """Run the scripted controller noise-free on `episodes` seeded resets; report how often it completes all
-    four tasks within the env's 280-step limit, per-task rates and steps."""
+    """Run the scripted controller without action noise from `episodes` seeded (reset-noise) starts; report how
+    often it completes all four tasks within the env's 280-step limit, per-task rates and steps."""
     from tqdm import tqdm
 
     from trainer.datagen.kitchen import COMPLETE_ORDER, make_kitchen_env, run_episode
@@ -351,65 +354,81 @@ def select_eta(
     return float(best), scores
 
 
-def run_dataset(cfg: RoboticConfig, spec: DatasetSpec, path: Path, work: Path) -> dict[str, Any]:
-    """Selection, test runs and curves of every method on one dataset; rows for the results JSON."""
-    rows, selection = [], {}
-    for algo in cfg.algos:
-        eta, scores = select_eta(cfg, spec.name, path, algo, work)
-        if scores:
-            selection[algo] = {"eta_inv": eta, "selection_returns": scores}
-        for seed in cfg.seeds:
-            fit = fit_cached(cfg, spec.name, path, algo, seed, work)
-            base = TEST_SEED_BASE + 1000 * seed
-            test = evaluate_cached(fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work)
-            curve = []
-            for point in fit["points"]:
-                if point["fraction"] == 1.0:
-                    score = test
-                else:
-                    score = evaluate_cached(
-                        fit, point["fraction"], seed=base, episodes=cfg.curve_episodes, eta_inv=eta, work=work
-                    )
-                curve.append(
-                    {
-                        "fraction": point["fraction"],
-                        "cpu_seconds": point["cpu_seconds"],
-                        "steps": point["steps"],
-                        "mean_return": score["mean_return"],
-                        "normalized_score": score["normalized_score"],
-                        "episodes": len(score["returns"]),
-                    }
-                )
-            row = {
-                "dataset": spec.name,
-                "algo": algo,
-                "seed": seed,
-                "eta_inv": eta,
-                "budget_cpu_seconds": cfg.cpu_seconds,
-                "steps": fit["steps"],
-                "batch_size": fit["batch_size"],
-                "samples": fit["samples"],
-                "test_env_seeds": [base, base + cfg.test_episodes - 1],
-                "mean_return": test["mean_return"],
-                "normalized_score": test["normalized_score"],
-                "success_rate": test["success_rate"],
-                "returns": test["returns"],
-                "eval_cpu_seconds": test["eval_cpu_seconds"],
-                "curve": curve,
-                "run_dir": fit["run_dir"],
+def test_row(
+    cfg: RoboticConfig, spec: DatasetSpec, path: Path, algo: str, seed: int, eta: float | None, work: Path
+) -> dict[str, Any]:
+    """Fit (or find) one test run, score it on its test episodes and its curve points: one results row."""
+    fit = fit_cached(cfg, spec.name, path, algo, seed, work)
+    base = TEST_SEED_BASE + 1000 * seed
+    test = evaluate_cached(fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work)
+    curve = []
+    for point in fit["points"]:
+        if point["fraction"] == 1.0:
+            score = test
+        else:
+            score = evaluate_cached(
+                fit, point["fraction"], seed=base, episodes=cfg.curve_episodes, eta_inv=eta, work=work
+            )
+        curve.append(
+            {
+                "fraction": point["fraction"],
+                "cpu_seconds": point["cpu_seconds"],
+                "steps": point["steps"],
+                "mean_return": score["mean_return"],
+                "normalized_score": score["normalized_score"],
+                "episodes": len(score["returns"]),
             }
-            if algo == "irvs" and spec.kind == "kitchen":
-                row["selection_return"] = evaluate_cached(
-                    fit,
-                    1.0,
-                    seed=SELECTION_SEED_BASE,
-                    episodes=cfg.selection_episodes,
-                    eta_inv=eta,
-                    work=work,
-                )["mean_return"]
-            rows.append(row)
-            log.info("%s %s seed %d: return %.3f", spec.name, algo, seed, row["mean_return"])
-    return {"rows": rows, "selection": selection}
+        )
+    row = {
+        "dataset": spec.name,
+        "algo": algo,
+        "seed": seed,
+        "eta_inv": eta,
+        "budget_cpu_seconds": cfg.cpu_seconds,
+        "steps": fit["steps"],
+        "batch_size": fit["batch_size"],
+        "samples": fit["samples"],
+        "test_env_seeds": [base, base + cfg.test_episodes - 1],
+        "mean_return": test["mean_return"],
+        "normalized_score": test["normalized_score"],
+        "success_rate": test["success_rate"],
+        "returns": test["returns"],
+        "eval_cpu_seconds": test["eval_cpu_seconds"],
+        "curve": curve,
+        "run_dir": fit["run_dir"],
+    }
+    if algo == "irvs" and spec.kind == "kitchen":
+        # kitchen.onnx is chosen among these on the selection episodes, never on the test ones.
+        row["selection_return"] = evaluate_cached(
+            fit, 1.0, seed=SELECTION_SEED_BASE, episodes=cfg.selection_episodes, eta_inv=eta, work=work
+        )["mean_return"]
+    log.info("%s %s seed %d: return %.3f", spec.name, algo, seed, row["mean_return"])
+    return row
+
+
+def _pool_map(jobs: int, fn: Any, calls: list[tuple]) -> list[Any]:
+    """fn(*call) for every call, in `jobs` spawned processes (in this one when jobs is 1), results in order."""
+    if jobs <= 1 or len(calls) <= 1:
+        return [fn(*call) for call in calls]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(fn, *zip(*calls, strict=True)))
+
+
+def run_dataset(cfg: RoboticConfig, spec: DatasetSpec, path: Path, work: Path) -> dict[str, Any]:
+    """Selection, then the test runs and curves of every method on one dataset (`cfg.jobs` processes at a time);
+    rows for the results JSON."""
+    tuned = [algo for algo in cfg.algos if cfg.eta_grid.get(algo)]
+    picked = _pool_map(cfg.jobs, select_eta, [(cfg, spec.name, path, algo, work) for algo in tuned])
+    etas = {algo: eta for algo, (eta, _) in zip(tuned, picked, strict=True)}
+    selection = {
+        algo: {"eta_inv": eta, "selection_returns": scores}
+        for algo, (eta, scores) in zip(tuned, picked, strict=True)
+    }
+    calls = [(cfg, spec, path, algo, seed, etas.get(algo), work) for algo in cfg.algos for seed in cfg.seeds]
+    return {"rows": _pool_map(cfg.jobs, test_row, calls), "selection": selection}
 
 
 def run_robotic(
