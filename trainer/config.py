@@ -16,6 +16,7 @@ from typing import Any, Literal
 from service.protocol.sampler import SamplerSpec
 
 ALGORITHMS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
+PRESETS = ("cpu", "paper")
 Algorithm = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]
 ReturnDefinition = Literal["average", "cumulative"]
 ReturnScaling = Literal["minmax", "percentile"]
@@ -186,7 +187,7 @@ class TrainConfig:
     log_every: int = 50
     # Steps between checkpoints (the final step is always saved).
     checkpoint_every: int = 500
-    # Torch intra-op threads (0: torch's default).
+    # Torch intra-op threads (0: trainer.threads.default_threads, chosen for network.width and the usable CPUs).
     threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)

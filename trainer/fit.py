@@ -12,6 +12,7 @@ process (no torchrun) runs exactly as before.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -28,7 +29,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig
-from trainer.data.loaders import load_offline_dataset
+from trainer.data.loaders import OfflineDataset, load_offline_dataset
 from trainer.data.transitions import Transitions, build_transitions
 from trainer.run import (
     CHECKPOINT_FILE,
@@ -38,6 +39,7 @@ from trainer.run import (
     DatasetInfo,
     save_json,
 )
+from trainer.threads import threads_for
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +69,25 @@ class DistributedContext:
         return self.rank == 0
 
 
+def split_episodes(
+    dataset: OfflineDataset, fraction: float, seed: int
+) -> tuple[OfflineDataset, OfflineDataset | None]:
+    """(training, held-out) by whole episodes: `fraction` of them, drawn by `seed`, held out (None when 0)."""
+    count = int(round(fraction * len(dataset.episodes)))
+    if count == 0:
+        return dataset, None
+    if count >= len(dataset.episodes):
+        raise ValueError(
+            f"data.validation_fraction {fraction} holds out all {len(dataset.episodes)} episodes; lower it"
+        )
+    order = torch.randperm(len(dataset.episodes), generator=torch.Generator().manual_seed(seed)).tolist()
+    held = set(order[:count])
+    pick = lambda keep: [e for i, e in enumerate(dataset.episodes) if (i in held) != keep]  # noqa: E731
+    return dataclasses.replace(dataset, episodes=pick(True)), dataclasses.replace(
+        dataset, episodes=pick(False)
+    )
+
+
 class _LossModule(nn.Module):
     """DistributedDataParallel hooks gradient averaging into forward(); this routes Algorithm.loss through it."""
 
@@ -86,11 +107,24 @@ class Trainer:
     def __init__(self, config: TrainConfig, run_dir: Path) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
-        if config.threads:
-            torch.set_num_threads(config.threads)
+        self.dist = DistributedContext.from_env()
+        width = config.rvs.width if config.algo in ("rvs", "rvs-target") else config.network.width
+        self.threads, why = threads_for(config.threads, width, processes=self.dist.world_size)
+        torch.set_num_threads(self.threads)
         torch.manual_seed(config.seed)
         dataset = load_offline_dataset(config.dataset)
-        self.data: Transitions = build_transitions(dataset, config.data)
+        train_set, heldout_set = split_episodes(dataset, config.data.validation_fraction, config.seed)
+        self.data: Transitions = build_transitions(train_set, config.data)
+        # Held-out episodes (data.validation_fraction), in the training set's units; None without a split.
+        self.heldout: Transitions | None = (
+            build_transitions(
+                heldout_set, config.data, normalization=self.data.normalization, horizon=self.data.horizon
+            )
+            if heldout_set is not None
+            else None
+        )
+        if self.dist.is_main:
+            log.info("%d torch thread%s (%s)", self.threads, "s" if self.threads != 1 else "", why)
         self.dataset_info = DatasetInfo.from_dataset(
             dataset, config.data.return_definition, self.data.horizon
         )
@@ -101,10 +135,10 @@ class Trainer:
         self.schedule = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=config.optim.lr_decay_steps, gamma=config.optim.lr_decay
         )
-        self.dist = DistributedContext.from_env()
         # Each rank draws its own shard of every batch from its own stream; rank 0's is the single-process one.
         self.generator = torch.Generator().manual_seed(config.seed + self.dist.rank)
         self.step = 0
+        self.summary: Any = None  # trainer.summary.Summary once fit() has finished
         self.batch_size = config.optim.batch_size
         self._loss = self.algorithm.loss
         self._owns_process_group = False
@@ -229,13 +263,21 @@ class Trainer:
 
 
 def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: bool = True) -> Trainer:
-    """Train `config` into `run_dir` (created), with a progress bar, metric lines and checkpoints."""
-    from tqdm import tqdm
+    """Train `config` into `run_dir` (created), with a progress bar, metric lines, checkpoints and, at the end,
+    the learning check's summary (RUN/summary.json, RUN/learning-curve.png; see trainer/summary.py)."""
+    from clients.console import progress as progress_bar
+    from trainer.summary import Check, read_metrics, summarize
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config, run_dir)
     main = trainer.dist.is_main
+    check = Check(
+        trainer.heldout if trainer.heldout is not None else trainer.data,
+        trainer.algorithm,
+        config,
+        heldout=trainer.heldout is not None,
+    )
     try:
         if resume:
             trainer.resume()
@@ -246,7 +288,9 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
             config.save(run_dir / CONFIG_FILE)
             save_json(run_dir / DATASET_FILE, trainer.dataset_info.__dict__)
 
-        bar = tqdm(
+        started = time.perf_counter()
+        first_step = trainer.step
+        bar = progress_bar(
             total=config.optim.steps,
             initial=trainer.step,
             desc=f"fit {config.algo}",
@@ -254,9 +298,12 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
             unit="step",
         )
         with open(run_dir / METRICS_FILE if main else os.devnull, "a") as metrics_file:
+            if trainer.step == 0:  # the untrained net, the first point of the learning curve
+                metrics_file.write(json.dumps({"step": 0, **check.measure(trainer.algorithm)}) + "\n")
             for step, metrics in trainer.fitter():
                 bar.update(1)
                 if step % config.log_every == 0 or step == config.optim.steps:
+                    metrics.update(check.measure(trainer.algorithm))
                     metrics = trainer.average_metrics(metrics)
                     metrics_file.write(json.dumps({"step": step, **metrics}) + "\n")
                     metrics_file.flush()
@@ -266,8 +313,20 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
         bar.close()
         trainer.save_checkpoint()
         trainer.barrier()  # the checkpoint is on disk before any rank returns
+        seconds = time.perf_counter() - started
     finally:
         trainer.close()
     if main:
-        log.info("trained %s for %d steps into %s", config.algo, trainer.step, run_dir)
+        summary = summarize(
+            run_dir,
+            read_metrics(run_dir / METRICS_FILE),
+            config=config,
+            steps=trainer.step,
+            trained=trainer.step - first_step,
+            seconds=seconds,
+            threads=trainer.threads,
+            check=check,
+        )
+        trainer.summary = summary
+        log.info("%s into %s", summary.lines()[0], run_dir)
     return trainer

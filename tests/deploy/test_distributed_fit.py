@@ -87,9 +87,10 @@ def test_two_ranks_stay_equal_and_resume_in_one_process(tmp_path: Path, dataset:
     for name in rank0:
         assert torch.equal(rank0[name], rank1[name]), f"{name} differs between the ranks"
 
-    # Rank 0 alone wrote the run: one metric line per logged step, a checkpoint of step 6 holding both streams.
+    # Rank 0 alone wrote the run: the untrained net's learning check (step 0), one metric line per logged step,
+    # a checkpoint of step 6 holding both streams.
     lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert [line["step"] for line in lines] == [2, 4, 6]
+    assert [line["step"] for line in lines] == [0, 2, 4, 6]
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     assert state["step"] == 6
     assert len(state["rank_generators"]) == 2

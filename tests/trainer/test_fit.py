@@ -52,7 +52,8 @@ def test_resume_gives_the_same_next_step_as_an_uninterrupted_run(didactic_data, 
     ):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
     lines = (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()
-    assert [json.loads(line)["step"] for line in lines] == list(range(1, 11))
+    # Step 0 is the untrained net's learning check (trainer/summary.py), then one line per step.
+    assert [json.loads(line)["step"] for line in lines] == list(range(0, 11))
 
 
 def test_resume_refuses_a_changed_config(didactic_data, tmp_path):

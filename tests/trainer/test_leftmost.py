@@ -127,7 +127,7 @@ def test_cli_datagen_leftmost(tmp_path, capsys) -> None:
     from trainer.cli import main
 
     out = tmp_path / "x.hdf5"
-    assert main(["datagen", "leftmost", "--dim", "4", "--size", "300", "--out", str(out)]) == 0
+    assert main(["datagen", "leftmost", "--dim", "4", "--episodes", "300", "--out", str(out)]) == 0
     data = load_offline_dataset(str(out))
     assert data.obs_dim == 12 and data.act_dim == 4 and len(data.episodes) == 300
 

@@ -27,8 +27,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--radius", type=float, default=0.1, help="goals uniform in [-radius, radius]^D (default 0.1)"
     )
     parser.add_argument(
-        "--size", type=int, default=100_000, help="demonstrations (episodes) to roll out (default 100000)"
+        "--episodes", type=int, default=100_000, help="demonstrations (episodes) to roll out (default 100000)"
     )
+    # The old name of --episodes, kept so earlier commands still run.
+    parser.add_argument("--size", dest="episodes", type=int, help=argparse.SUPPRESS)
     parser.add_argument(
         "--noise",
         type=float,
@@ -44,6 +46,6 @@ def run(args: argparse.Namespace) -> int:
 
     spec = LeftmostSpec(dim=args.dim, delta=args.delta, goal_radius=args.radius)
     noise = DEFAULT_NOISE if args.noise is None else args.noise
-    path = generate_leftmost(args.out, spec=spec, size=args.size, noise=noise, seed=args.seed)
+    path = generate_leftmost(args.out, spec=spec, size=args.episodes, noise=noise, seed=args.seed)
     print(f"wrote {path}")
     return 0

@@ -5,17 +5,62 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
-from trainer.config import ALGORITHMS, TrainConfig, merge, preset
+from trainer.config import ALGORITHMS, PRESETS, TrainConfig, merge, preset
+
+# What `trainer fit` writes into a run folder; --force removes these (and nothing else) before a fresh run.
+RUN_FILES = (
+    "config.json",
+    "dataset.json",
+    "metrics.jsonl",
+    "checkpoint.pt",
+    "checkpoint.tmp",
+    "summary.json",
+    "learning-curve.png",
+    "eval.json",
+)
+
+
+def _flat(raw: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in raw.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def presets_table() -> str:
+    """Every config key with its value in each preset (`trainer fit --help`)."""
+    columns = {name: _flat(preset(name).to_dict()) for name in PRESETS}
+    keys = [k for k in columns[PRESETS[0]] if k not in ("algo", "dataset")]
+    width = max(len(k) for k in keys)
+    cells = {name: [json.dumps(columns[name][k]) for k in keys] for name in PRESETS}
+    sizes = {name: max(len(name), *map(len, cells[name])) for name in PRESETS}
+    lines = [f"  {'config key':<{width}}  " + "  ".join(f"{name:>{sizes[name]}}" for name in PRESETS)]
+    for i, key in enumerate(keys):
+        values = "  ".join(f"{cells[name][i]:>{sizes[name]}}" for name in PRESETS)
+        lines.append(f"  {key:<{width}}  {values}")
+    return "\n".join(lines)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from trainer.threads import THREADS_RULE
+
     parser = subparsers.add_parser(
         "fit",
         help="train a policy on an offline dataset",
         description="Train an algorithm on an offline dataset. The run folder receives config.json (the "
-        "resolved config), dataset.json, metrics.jsonl (one JSON line every log_every steps) and "
-        "checkpoint.pt (networks, optimiser, schedule, step and generator state: --resume continues exactly).",
+        "resolved config), dataset.json, metrics.jsonl (one JSON line every log_every steps), checkpoint.pt "
+        "(networks, optimiser, schedule, step and generator state: --resume continues exactly), summary.json "
+        "and learning-curve.png (did it learn: see the README's 'Did it learn?').",
+        epilog="presets (the base of every run; --config and the flags below override single keys):\n"
+        + presets_table()
+        + "\n\n--algo rvs sets inference.eta_inv 10 (the paper's tilt for RvS) unless the config sets it.\n"
+        + f"threads 0 means: {THREADS_RULE}.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--algo", choices=ALGORITHMS, required=True, help="algorithm to train")
     parser.add_argument(
@@ -23,7 +68,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         required=True,
         help="Minari id in the local store, a Minari dataset folder, or a D4RL-style .hdf5 file",
     )
-    parser.add_argument("--out", required=True, type=Path, help="run folder to write")
+    parser.add_argument("--out", required=True, type=Path, help="run folder to write (must be new or empty)")
     parser.add_argument(
         "--config",
         type=Path,
@@ -31,13 +76,25 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--preset",
-        choices=("cpu", "paper"),
+        choices=PRESETS,
         default="cpu",
-        help="base hyper-parameters: 'cpu' (default, sized for a small CPU) or 'paper' (the appendix tables)",
+        help="base hyper-parameters: 'cpu' (default, sized for a small CPU) or 'paper' (the appendix tables); "
+        "the table below lists what each sets",
     )
-    parser.add_argument("--steps", type=int, help="gradient steps (overrides the config)")
-    parser.add_argument("--seed", type=int, help="seed (overrides the config)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    parser.add_argument("--steps", type=int, help="gradient steps (default: the preset's optim.steps)")
+    parser.add_argument("--seed", type=int, help="seed (default: the preset's seed, 0)")
+    parser.add_argument(
+        "--threads", type=int, help="torch threads (default: the config's threads; 0 chooses, see below)"
+    )
+    run_folder = parser.add_mutually_exclusive_group()
+    run_folder.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from its checkpoint"
+    )
+    run_folder.add_argument(
+        "--force",
+        action="store_true",
+        help="start afresh in an --out that holds an earlier run (its run files are removed first)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
@@ -59,14 +116,39 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
         cli["optim"] = {"steps": args.steps}
     if args.seed is not None:
         cli["seed"] = args.seed
+    if getattr(args, "threads", None) is not None:
+        cli["threads"] = args.threads
     cli["algo"], cli["dataset"] = args.algo, args.dataset
     return merge(config, cli)
 
 
+def check_run_folder(out: Path, *, resume: bool, force: bool) -> None:
+    """Refuse to start a fresh run over an earlier one unless --force (which removes its run files)."""
+    if resume or not out.exists():
+        return
+    if not out.is_dir():
+        raise NotADirectoryError(f"--out {out} exists and is not a folder")
+    if not any(out.iterdir()):
+        return
+    if not force:
+        raise FileExistsError(
+            f"--out {out} already holds files; pass --resume to continue its run, --force to start afresh there, "
+            "or choose a new --out"
+        )
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
+
+
 def run(args: argparse.Namespace) -> int:
+    config = resolve_config(args)
+    check_run_folder(args.out, resume=args.resume, force=args.force)
     from trainer.fit import fit
 
-    config = resolve_config(args)
     trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet)
-    print(f"trained {config.algo} for {trainer.step} steps: {args.out}")
+    from trainer.summary import CURVE_FILE
+
+    # The first summary line ("trained ... into RUN") is fit()'s log line; the learning check follows.
+    for line in trainer.summary.lines()[1:]:
+        print(line.strip())
+    print(f"learning curve: {args.out / CURVE_FILE}")
     return 0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from trainer.commands.common import add_list
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -23,19 +25,24 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="one seed (eta_inv chosen on separate episodes of it) and 300 test episodes; same training as the "
         "full protocol (~10 CPU-minutes)",
     )
-    parser.add_argument(
+    add_list(
+        parser,
         "--experiments",
-        nargs="+",
-        choices=("delta", "dim", "radius", "ablation"),
+        allowed=("delta", "dim", "radius", "ablation"),
+        metavar="NAME",
         help="experiments to run (default delta dim radius; 'ablation' measures each IRvS default on held-out "
         "seeds and selection episodes); the doc keeps the others' latest results",
     )
-    parser.add_argument("--deltas", type=float, nargs="+", help="delta values (default 1e-1 1e-2 1e-3 1e-4)")
-    parser.add_argument("--dims", type=int, nargs="+", help="dimensions (default 1 2 4 8 16)")
-    parser.add_argument(
-        "--radii", type=float, nargs="+", help="test goal radii (default 0.1 0.2 0.4 0.7 1.0)"
+    add_list(parser, "--deltas", convert=float, help="delta values (default 1e-1 1e-2 1e-3 1e-4)")
+    add_list(parser, "--dims", convert=int, help="dimensions (default 1 2 4 8 16)")
+    add_list(
+        parser,
+        "--radii",
+        convert=float,
+        metavar="RADIUS",
+        help="test goal radii (default 0.1 0.2 0.4 0.7 1.0)",
     )
-    parser.add_argument("--seeds", type=int, nargs="+", help="training seeds (default 0 1 2; --quick: 0)")
+    add_list(parser, "--seeds", convert=int, help="training seeds (default 0 1 2; --quick: 0)")
     parser.add_argument("--episodes", type=int, help="test episodes per run (default 1000; --quick: 300)")
     parser.add_argument("--steps", type=int, help="gradient steps of every method (default 3200)")
     parser.add_argument(

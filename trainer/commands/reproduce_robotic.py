@@ -7,6 +7,12 @@ import argparse
 import json
 from pathlib import Path
 
+from trainer.commands.common import add_list
+
+# The methods --algos may name (trainer.experiments.robotic's PROJECT_ALGOS + D3RLPY_ALGOS; a test holds them
+# equal), here so the command line is checked without importing torch.
+METHODS = ("irvs", "ibc", "bc", "rvs", "iql", "td3bc", "cql")
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -23,19 +29,33 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where robotic.md goes")
     parser.add_argument("--cpu-seconds", type=float, help="training CPU seconds per run (default 120)")
-    parser.add_argument("--seeds", type=int, default=3, help="tested training seeds per cell (default 3)")
+    add_list(
+        parser,
+        "--seeds",
+        convert=int,
+        default=(0, 1, 2),
+        help="tested training seeds of every cell (default 0 1 2)",
+    )
     parser.add_argument(
         "--episodes", type=int, default=50, help="test episodes per training seed (default 50)"
     )
     parser.add_argument(
         "--selection-episodes", type=int, help="selection episodes per candidate (default 20)"
     )
-    parser.add_argument(
-        "--curve-fractions", help="comma-separated fractions of the budget for the curve (default 0.25,0.5)"
+    add_list(
+        parser,
+        "--curve-fractions",
+        convert=float,
+        metavar="FRACTION",
+        help="fractions of the budget for the curve (default 0.25 0.5)",
     )
-    parser.add_argument("--datasets", help="comma-separated subset of the dataset names (default: all)")
-    parser.add_argument(
-        "--algos", help="comma-separated subset of irvs,ibc,bc,rvs,iql,td3bc,cql (default: all)"
+    add_list(parser, "--datasets", metavar="NAME", help="subset of the dataset names (default: all)")
+    add_list(
+        parser,
+        "--algos",
+        allowed=METHODS,
+        metavar="ALGO",
+        help=f"subset of the methods (default: all of {' '.join(METHODS)})",
     )
     parser.add_argument("--jobs", type=int, default=1, help="runs at once, one process each (default 1)")
     parser.add_argument(
@@ -78,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {write_doc(results, page, command=results['command'])}")
         _export(results, args.export_kitchen)
         return 0
-    config = RoboticConfig(seeds=tuple(range(args.seeds)), test_episodes=args.episodes)
+    config = RoboticConfig(seeds=tuple(args.seeds), test_episodes=args.episodes)
     if args.controller_only:
         print(
             json.dumps(
@@ -96,14 +116,14 @@ def run(args: argparse.Namespace) -> int:
     if args.selection_episodes is not None:
         config.selection_episodes = args.selection_episodes
     if args.curve_fractions:
-        fractions = tuple(float(f) for f in args.curve_fractions.split(","))
+        fractions = tuple(args.curve_fractions)
         if not all(0 < f < 1 for f in fractions):
             raise ValueError(
-                f"--curve-fractions must lie strictly between 0 and 1, got {args.curve_fractions}"
+                f"--curve-fractions must lie strictly between 0 and 1, got {' '.join(map(str, fractions))}"
             )
         config.curve_fractions = fractions
     if args.datasets:
-        wanted = args.datasets.split(",")
+        wanted = list(args.datasets)
         unknown = sorted(set(wanted) - {d.name for d in config.datasets})
         if unknown:
             raise ValueError(
@@ -111,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
             )
         config.datasets = [d for d in config.datasets if d.name in wanted]
     if args.algos:
-        algos = tuple(args.algos.split(","))
+        algos = tuple(args.algos)
         unknown = sorted(set(algos) - set(config.algos))
         if unknown:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(config.algos)}")
@@ -150,18 +170,18 @@ def _command(args: argparse.Namespace) -> str:
     parts = ["trainer reproduce robotic"]
     if args.cpu_seconds is not None:
         parts.append(f"--cpu-seconds {args.cpu_seconds:g}")
-    if args.seeds != 3:
-        parts.append(f"--seeds {args.seeds}")
+    if tuple(args.seeds) != (0, 1, 2):
+        parts.append("--seeds " + " ".join(map(str, args.seeds)))
     if args.episodes != 50:
         parts.append(f"--episodes {args.episodes}")
     if args.selection_episodes is not None:
         parts.append(f"--selection-episodes {args.selection_episodes}")
     if args.curve_fractions:
-        parts.append(f"--curve-fractions {args.curve_fractions}")
+        parts.append("--curve-fractions " + " ".join(f"{f:g}" for f in args.curve_fractions))
     if args.datasets:
-        parts.append(f"--datasets {args.datasets}")
+        parts.append("--datasets " + " ".join(args.datasets))
     if args.algos:
-        parts.append(f"--algos {args.algos}")
+        parts.append("--algos " + " ".join(args.algos))
     if args.skip_controller:
         parts.append("--skip-controller")
     return " ".join(parts)

@@ -36,10 +36,23 @@ class Transitions:
         return self.obs[index], self.actions[index], self.returns[index]
 
 
-def build_transitions(dataset: OfflineDataset, config: DataConfig) -> Transitions:
+def build_transitions(
+    dataset: OfflineDataset,
+    config: DataConfig,
+    *,
+    normalization: Normalization | None = None,
+    horizon: int | None = None,
+) -> Transitions:
+    """(s, a, G) of every step; `normalization` and `horizon` default to the ones fitted on these episodes
+    (pass the training set's to build held-out transitions in the same units)."""
     if not dataset.episodes:
         raise DatasetError(f"dataset {dataset.source!r} holds no episodes")
-    horizon = config.max_episode_steps or dataset.max_episode_steps or max(len(e) for e in dataset.episodes)
+    horizon = (
+        horizon
+        or config.max_episode_steps
+        or dataset.max_episode_steps
+        or max(len(e) for e in dataset.episodes)
+    )
     longest = max(len(e) for e in dataset.episodes)
     if config.return_definition == "average" and horizon < longest:
         raise DatasetError(
@@ -50,14 +63,20 @@ def build_transitions(dataset: OfflineDataset, config: DataConfig) -> Transition
     ret = np.concatenate(
         [returns_to_go(e.rewards, config.return_definition, horizon) for e in dataset.episodes]
     )
-    norm = Normalization.fit(obs, act, ret)
-    normalized_returns = norm.normalize_return(ret)
-    if config.return_scaling == "percentile":
-        # The chosen percentiles map to -1 and 1; the returns beyond them are clipped onto the ends.
-        low, high = np.percentile(ret, config.return_percentiles)
-        if high - low > 0:
-            norm = dataclasses.replace(norm, return_low=float(low), return_high=float(high))
-        normalized_returns = np.clip(norm.normalize_return(ret), -1.0, 1.0).astype(np.float32)
+    if normalization is not None:  # held-out episodes in the training set's units
+        norm = normalization
+        normalized_returns = norm.normalize_return(ret)
+        if config.return_scaling == "percentile":
+            normalized_returns = np.clip(normalized_returns, -1.0, 1.0).astype(np.float32)
+    else:
+        norm = Normalization.fit(obs, act, ret)
+        normalized_returns = norm.normalize_return(ret)
+        if config.return_scaling == "percentile":
+            # The chosen percentiles map to -1 and 1; the returns beyond them are clipped onto the ends.
+            low, high = np.percentile(ret, config.return_percentiles)
+            if high - low > 0:
+                norm = dataclasses.replace(norm, return_low=float(low), return_high=float(high))
+            normalized_returns = np.clip(norm.normalize_return(ret), -1.0, 1.0).astype(np.float32)
     return Transitions(
         obs=torch.from_numpy(obs.astype(np.float32)),
         actions=torch.from_numpy(norm.normalize_action(act)),
