@@ -47,7 +47,7 @@ def test_a_fit_is_cached_by_its_config_and_resumed(tiny_dataset, tmp_path):
     cached_fit(longer, run_dir)
     assert is_finished(run_dir, longer)
     steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [5, 6, 9]
+    assert steps == [0, 5, 6, 9]  # step 0: the untrained net's learning check (trainer/summary.py)
 
 
 def test_sweep_trains_only_what_is_missing(tiny_dataset, tmp_path):

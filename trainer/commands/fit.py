@@ -147,8 +147,9 @@ def run(args: argparse.Namespace) -> int:
     trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet)
     from trainer.summary import CURVE_FILE
 
-    # The first summary line ("trained ... into RUN") is fit()'s log line; the learning check follows.
-    for line in trainer.summary.lines()[1:]:
-        print(line.strip())
-    print(f"learning curve: {args.out / CURVE_FILE}")
+    if trainer.summary is not None:  # under torchrun, rank 0 alone
+        # The first summary line ("trained ... into RUN") is fit()'s log line; the learning check follows.
+        for line in trainer.summary.lines()[1:]:
+            print(line.strip())
+        print(f"learning curve: {args.out / CURVE_FILE}")
     return 0

@@ -252,6 +252,9 @@ def plot_learning_curve(metrics_file: Path, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
+    rows = [
+        r for r in rows if "infonce" in r
+    ]  # not the step-0 line of the learning check (trainer/summary.py)
     steps = [r["step"] for r in rows]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     ax[0].plot(steps, [r["infonce"] for r in rows], label="InfoNCE")
