@@ -414,6 +414,11 @@ class Batcher:
             # Jobs already answered (deadline, drain) or whose caller gave up are skipped; so is a cancelled future.
             live = [job for job in batch if job in self._live and not job.future.cancelled()]
             self._running = (sum(job.work for job in live), time.monotonic())
+        for job in batch:
+            if job.future.cancelled():
+                self._finish(
+                    job
+                )  # answered by its own cancellation: no longer live, so a drain does not wait for it
         self._set_depth()
         groups: dict[SamplerSpec, list[Job]] = {}
         for job in live:

@@ -42,7 +42,8 @@ logger = logging.getLogger(__name__)
 
 # Buffer sets kept per (B, N) shape; batch shapes repeat, so a handful covers steady traffic.
 _MAX_CACHED_SHAPES = 8
-# Chain rows per tile: ~256 rows keep a 512-wide net's activations in a core's L2 (measured best of 128-1024).
+# Chain rows per tile: ~256 rows are meant to keep a 512-wide net's activations (256 x 512 float32 = 512 KiB a
+# layer) in a core's L2. No benchmark varies it: `bench.tiles` compares tiles of this size with one call.
 TILE_ROWS = 256
 # Smaller blocks run as one multi-threaded call: at 1x64 two 32-row tiles ran 0.79x as fast, and from 256 to 512
 # rows tiles gained 2-7% at most (the paper's 512x8 net, 2 cores: `python -m bench.tiles --min-rows 64 ...`).

@@ -137,7 +137,8 @@ def folded_copy(policy: TrainedPolicy) -> Algorithm:
 def export_graph(
     policy: TrainedPolicy,
 ) -> tuple[nn.Module, tuple[torch.Tensor, ...], list[str], list[str], dict]:
-    """The module to trace (a folded deep copy), example inputs, input/output names and dynamic axes."""
+    """The module to trace (a folded copy rebuilt from the state dict), example inputs, input/output names and
+    dynamic axes."""
     algorithm = folded_copy(policy)
     obs_dim, act_dim = policy.dataset.obs_dim, policy.dataset.act_dim
     batch, chains = 2, 3

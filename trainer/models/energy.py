@@ -63,7 +63,8 @@ class EnergyNet(nn.Module):
         return energy, grad_y
 
     def energy(self, obs_feat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Energy alone (the training loss path: no input gradient needed)."""
+        """Energy alone, no input gradient: the autograd reference for the hand-written backward (tests, the export
+        check) and energy landscapes for plots."""
         h = obs_feat.unsqueeze(1) + torch.matmul(y, self.proj_y.weight.t())
         for first, second in self.blocks:
             h = h + second(torch.relu(first(torch.relu(h))))
