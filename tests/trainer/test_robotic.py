@@ -4,6 +4,7 @@ per (dataset, method, seed), curves, cached fits and evaluations, and a page rew
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -103,7 +104,8 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     assert all("selection_return" in r for r in rows)
     best = best_kitchen_irvs(results)
     assert best["selection_return"] == max(r["selection_return"] for r in rows)
-    card = load_model(export_kitchen(results, tmp_path / "kitchen.onnx")).card
+    card = load_model(export_kitchen(results, tmp_path / "kitchen.onnx", tmp_path / "work")).card
+    assert not Path(best["run_dir"]).is_absolute()
     assert card.algorithm == "irvs" and card.env_id == "irvs/FrankaKitchen-v1"
     assert card.sampler.eta_inv == 2.0 == card.evaluation["eta_inv"]
     assert card.evaluation["dataset"] == "kitchen-tiny" and card.evaluation["budget_cpu_seconds"] == 0.3

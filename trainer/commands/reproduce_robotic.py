@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"{results_file} does not exist; run `trainer reproduce robotic` first")
         results = json.loads(results_file.read_text())
         print(f"wrote {write_doc(results, page, command=results['command'])}")
-        _export(results, args.export_kitchen)
+        _export(results, args.export_kitchen, args.work)
         return 0
     config = RoboticConfig(seeds=tuple(args.seeds), test_episodes=args.episodes)
     if args.controller_only:
@@ -153,16 +153,16 @@ def run(args: argparse.Namespace) -> int:
     )
     write(results)
     print(f"wrote {page} and {folder / 'results.json'}")
-    _export(results, args.export_kitchen)
+    _export(results, args.export_kitchen, args.work)
     return 0
 
 
-def _export(results: dict, out: Path | None) -> None:
+def _export(results: dict, out: Path | None, work: Path) -> None:
     from trainer.experiments.robotic import export_kitchen
 
     if out is None:
         return
-    written = export_kitchen(results, out)
+    written = export_kitchen(results, out, work)
     print(f"wrote {written}" if written else "no kitchen IRvS run to export")
 
 

@@ -395,7 +395,8 @@ def test_row(
         "returns": test["returns"],
         "eval_cpu_seconds": test["eval_cpu_seconds"],
         "curve": curve,
-        "run_dir": fit["run_dir"],
+        # Relative to the work folder (`--work`), where the run's checkpoints live.
+        "run_dir": _relative_to(fit["run_dir"], work),
     }
     if algo == "irvs" and spec.kind == "kitchen":
         # kitchen.onnx is chosen among these on the selection episodes, never on the test ones.
@@ -404,6 +405,13 @@ def test_row(
         )["mean_return"]
     log.info("%s %s seed %d: return %.3f", spec.name, algo, seed, row["mean_return"])
     return row
+
+
+def _relative_to(path: str, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return path
 
 
 def _pool_map(jobs: int, fn: Any, calls: list[tuple]) -> list[Any]:
@@ -602,7 +610,7 @@ def best_kitchen_irvs(results: dict[str, Any]) -> dict[str, Any] | None:
     return max(rows, key=lambda r: r["selection_return"])
 
 
-def export_kitchen(results: dict[str, Any], out: Path) -> Path | None:
+def export_kitchen(results: dict[str, Any], out: Path, work: Path) -> Path | None:
     """Export the kitchen IRvS run chosen on selection episodes (`best_kitchen_irvs`) to `out`, with its selected
     eta_inv as the card's sampler default and the card's `evaluation` saying how it was chosen and scored."""
     from trainer.export import export_policy
@@ -611,7 +619,7 @@ def export_kitchen(results: dict[str, Any], out: Path) -> Path | None:
     best = best_kitchen_irvs(results)
     if best is None:
         return None
-    policy = load_policy(Path(best["run_dir"]) / _point_name(1.0))
+    policy = load_policy(Path(work) / best["run_dir"] / _point_name(1.0))
     policy.config.inference = policy.config.inference.replace(eta_inv=best["eta_inv"])
     evaluation = {
         "protocol": results["command"],
