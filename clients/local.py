@@ -13,13 +13,18 @@ from clients.policy import ActResult, SamplerSettings, as_observation_batch
 
 class LocalPolicy:
     def __init__(
-        self, model: str | Path, *, settings: SamplerSettings | None = None, threads: int | None = None
+        self,
+        model: str | Path,
+        *,
+        settings: SamplerSettings | None = None,
+        threads: int | None = None,
+        precision: str = "fp32",
     ) -> None:
         from service.model import load_model
         from service.sampler import Sampler
 
         self.model_path = Path(model)
-        self._sampler = Sampler(load_model(self.model_path, threads=threads))
+        self._sampler = Sampler(load_model(self.model_path, threads=threads, precision=precision))
         self.settings = settings or SamplerSettings()
         self.name = self.model_path.stem
 

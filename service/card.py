@@ -64,7 +64,9 @@ class PrecisionCheck(BaseModel):
     # [-1, 1] units, as a fraction of the box width 2 (max norm over action dims).
     action_error_median: float
     action_error_p90: float
-    # The bars it was held to.
+    # The same measure between two fp32 runs with other initial chains and noise (the sampler's own spread).
+    fp32_spread_p90: float
+    # The bars it was held to (the action bar is the fp32 spread unless set by hand).
     min_ranking_agreement: float
     max_action_error_p90: float
     # Where it ran: runtime and version, CPU features (amx, avx512_bf16, none).

@@ -59,6 +59,9 @@ class ServedModel:
     # sampler splits a large [B, N] block into row tiles and runs them on it, concurrently when threads > 1, one
     # tile per core (see service.sampler). None for OpenVINO, which runs a block on its own threads.
     tile_engine: Engine | None = None
+    # fp32 ONNX Runtime on `threads` threads beside a reduced-precision engine: the sampler's last steps and final
+    # energies (see service.sampler.POLISH_FRACTION); None when `engine` is fp32.
+    reference_engine: Engine | None = None
     # The precision the energy graph is served at and why (explicit models are always fp32).
     precision: Precision = "fp32"
     precision_reason: str = "fp32"
@@ -155,6 +158,7 @@ def load_model(path: str | Path, *, threads: int | None = None, precision: str =
         tile_engine=tile_engine,
         precision=served,
         precision_reason=reason,
+        reference_engine=OrtEngine(session, threads) if served != "fp32" and engine is not None else None,
     )
 
 

@@ -49,6 +49,12 @@ TILE_ROWS = 256
 # rows tiles gained 2-7% at most (the paper's 512x8 net, 2 cores: `python -m bench.tiles --min-rows 64 ...`).
 MIN_TILED_ROWS = 1024
 
+# A reduced precision (bf16, int8) moves the chains for most steps; the last tenth of the steps and the final
+# energies (which select the chain) run in fp32. bf16's gradient error is absolute, so it shifts where a chain
+# settles near a minimum: on the didactic model the chosen action moved 5.3% of the box (p90 over dataset
+# states) with every step in bf16, twice as far as two fp32 runs with different noise differ (2.6%).
+POLISH_FRACTION = 0.1
+
 Tile = tuple[slice, slice]  # (states, chains) of the [B, N] block
 
 
@@ -121,6 +127,7 @@ class _Buffers:
         act_dim: int,
         has_return: bool,
         tiles: tuple[Engine, list[Tile]] | None = None,
+        reference: Engine | None = None,
     ) -> None:
         shape = (batch, chains)
         dim = act_dim + int(has_return)
@@ -143,6 +150,8 @@ class _Buffers:
             outputs["grad_ret"] = self.grad_ret
         # The engine reads and writes these arrays in place (no copies per step).
         self.run: Runner = engine.bind(inputs, outputs)
+        # The fp32 engine over the same arrays, for the last steps and the selection of a reduced precision.
+        self.run_reference: Runner | None = reference.bind(inputs, outputs) if reference is not None else None
         # One runner per tile, over views of the same arrays (obs rows of the tile's states).
         self.tile_runners: list[Runner] = []
         if tiles is not None:
@@ -157,10 +166,20 @@ class _Buffers:
 class Sampler:
     """Serves one loaded model: `sample(obs, spec)` for a single request, `sample_segments` for a merged batch."""
 
-    def __init__(self, model: ServedModel, *, min_tiled_rows: int | None = MIN_TILED_ROWS) -> None:
+    def __init__(
+        self,
+        model: ServedModel,
+        *,
+        min_tiled_rows: int | None = MIN_TILED_ROWS,
+        polish_fraction: float = POLISH_FRACTION,
+    ) -> None:
         """Blocks of at least `min_tiled_rows` chain rows are tiled; None runs every block as one call (for
-        comparisons and for tuning the threshold on another CPU: `python -m bench.tiles`)."""
+        comparisons and for tuning the threshold on another CPU: `python -m bench.tiles`). A model served at a
+        reduced precision runs the last `polish_fraction` of the steps and the final energies in fp32 (0: none)."""
+        if not 0.0 <= polish_fraction <= 1.0:
+            raise ValueError(f"polish_fraction must be in [0, 1], got {polish_fraction}")
         self.model = model
+        self.polish_fraction = polish_fraction
         self.min_tiled_rows = min_tiled_rows
         self.card: ModelCard = model.card
         self.norm = model.card.normalization
@@ -257,7 +276,14 @@ class Sampler:
                 tiles = (self.model.tile_engine, plan_tiles(batch, chains, self.model.threads))
             assert self.model.engine is not None  # every energy model is loaded with one
             buf = _Buffers(
-                self.model.engine, batch, chains, self.obs_dim, self.act_dim, self.chain_has_return, tiles
+                self.model.engine,
+                batch,
+                chains,
+                self.obs_dim,
+                self.act_dim,
+                self.chain_has_return,
+                tiles,
+                self.model.reference_engine if self.polish_fraction > 0 else None,
             )
             self._buffers[key] = buf
             if len(self._buffers) > _MAX_CACHED_SHAPES:
@@ -336,10 +362,14 @@ class Sampler:
                 buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
 
         sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
+        # A reduced precision moves the chains; the last steps and the final energies run in fp32 (see polish).
+        polish_from = (
+            len(sizes) - self.polish_steps(len(sizes)) if buf.run_reference is not None else len(sizes) + 1
+        )
         for k, alpha in enumerate(sizes):
             if should_stop is not None and should_stop():
                 raise SamplingStopped(k)
-            self._evaluate(buf)
+            self._evaluate(buf, reference=k >= polish_from)
             if noise is not None:
                 eps = noise[k]
             else:
@@ -376,11 +406,21 @@ class Sampler:
                     ret_low,
                     ret_high,
                 )
-        self._evaluate(buf)
+        self._evaluate(buf, reference=polish_from <= len(sizes))
         return self._select(buf, segments, bounds, spec.select)
 
-    def _evaluate(self, buf: _Buffers) -> None:
+    def polish_steps(self, steps: int) -> int:
+        """Of `steps` Langevin steps, how many run in fp32 at the end when the model is served at a reduced
+        precision (the final energies that select the chain always do)."""
+        if self.model.reference_engine is None or self.polish_fraction <= 0:
+            return 0
+        return min(steps, math.ceil(self.polish_fraction * steps))
+
+    def _evaluate(self, buf: _Buffers, reference: bool = False) -> None:
         """Energy and gradients of every chain, into the buffers: one call, or the tiles concurrently."""
+        if reference and buf.run_reference is not None:
+            buf.run_reference()
+            return
         if not buf.tile_runners:
             buf.run()
             return

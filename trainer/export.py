@@ -285,9 +285,10 @@ def parity_error(policy: TrainedPolicy, path: Path | str, *, seed: int = 0) -> f
 
 # ------------------------------------------------------------------------------------- reduced precisions
 
-# Bars a reduced precision must meet on the dataset's states to be recorded in the card.
+# Bars a reduced precision must meet on the dataset's states to be recorded in the card: the energy ranking
+# agreement, and the chosen-action error (same chains and noise as fp32) no larger than the fp32 sampler's own
+# spread (fp32 against fp32 with other initial chains and noise), both at the 90th percentile over states.
 MIN_RANKING_AGREEMENT = 0.95
-MAX_ACTION_ERROR_P90 = 0.05
 
 
 class PrecisionCheckFailed(ValueError):
@@ -313,14 +314,16 @@ def check_precision(
     steps: int | None = None,
     seed: int = 0,
     min_ranking_agreement: float = MIN_RANKING_AGREEMENT,
-    max_action_error_p90: float = MAX_ACTION_ERROR_P90,
+    max_action_error_p90: float | None = None,
 ) -> PrecisionCheck:
     """Hold `precision` (served by the service's own engine) to fp32 on `states`:
 
     - ranking agreement: for each state, the energies of `chains` chains uniform in the box, ordered by both
       precisions; the fraction of chain pairs in the same order (1: the same ranking);
     - action error: the full sampler run at both precisions from the same initial chains and noise; per state the
-      chosen action's largest coordinate difference in the normalised box, as a fraction of its width 2.
+      chosen action's largest coordinate difference in the normalised box, as a fraction of its width 2;
+    - its bar (unless `max_action_error_p90` is given): the same error between two fp32 runs with different
+      initial chains and noise, i.e. a reduced precision may move the chosen action no more than resampling does.
     """
     from service.backends import cpu_features
 
@@ -333,7 +336,7 @@ def check_precision(
     rng = np.random.default_rng(seed)
     low, high = spec.box
     dim = card.act_dim + (1 if card.algorithm == "irvs" else 0)
-    agree, errors = [], []
+    agree, errors, spread = [], [], []
     for start in range(0, len(states), 32):
         obs = np.ascontiguousarray(states[start : start + 32], dtype=np.float32)
         y = rng.uniform(low, high, (len(obs), chains, dim)).astype(np.float32)
@@ -349,10 +352,18 @@ def check_precision(
         noise = rng.standard_normal((spec.steps, len(obs), chains, dim)).astype(np.float32)
         a32 = Sampler(fp32).sample(obs, spec, init=init.copy(), noise=noise).actions
         alow = Sampler(reduced).sample(obs, spec, init=init.copy(), noise=noise).actions
+        init2 = rng.uniform(low, high, init.shape).astype(np.float32)
+        noise2 = rng.standard_normal(noise.shape).astype(np.float32)
+        again = Sampler(fp32).sample(obs, spec, init=init2, noise=noise2).actions
         span = np.asarray(card.action_high) - np.asarray(card.action_low)
-        errors.extend((np.abs(alow - a32) / np.where(span > 0, span, 1.0)).max(axis=1).tolist())
+        span = np.where(span > 0, span, 1.0)
+        errors.extend((np.abs(alow - a32) / span).max(axis=1).tolist())
+        spread.extend((np.abs(again - a32) / span).max(axis=1).tolist())
     ranking = float(np.mean(agree))
     p90 = float(np.percentile(errors, 90))
+    spread_p90 = float(np.percentile(spread, 90))
+    if max_action_error_p90 is None:
+        max_action_error_p90 = spread_p90
     assert reduced.engine is not None
     return PrecisionCheck(
         precision=precision,
@@ -363,6 +374,7 @@ def check_precision(
         ranking_agreement=ranking,
         action_error_median=float(np.median(errors)),
         action_error_p90=p90,
+        fp32_spread_p90=spread_p90,
         min_ranking_agreement=min_ranking_agreement,
         max_action_error_p90=max_action_error_p90,
         runtime=f"{reduced.engine.runtime} {_runtime_version(reduced.engine.runtime)}",
@@ -421,7 +433,7 @@ def validate_precisions(
             failed.append(
                 f"{precision} missed its bars (ranking agreement {check.ranking_agreement:.3f}, needs >= "
                 f"{check.min_ranking_agreement}; action error p90 {check.action_error_p90:.3f} of the box, needs "
-                f"<= {check.max_action_error_p90}): not recorded"
+                f"<= {check.max_action_error_p90:.3f}, the fp32 sampler's own spread): not recorded"
             )
     record_precisions(path, checks)
     return [c for c in checks if c.passed], failed

@@ -31,9 +31,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="append",
         choices=["bf16", "int8"],
         default=[],
-        help="check a reduced precision against fp32 on 256 of the dataset's states (energy ranking agreement "
-        ">= 0.95, chosen-action error p90 <= 0.05 of the box, through the service's own engine) and record it in "
-        "the card if it passes, so `irvs-service --precision auto` may serve it (repeatable). A failing "
+        help="check a reduced precision against fp32 on 256 of the dataset's states, through the service's own "
+        "engine (energy ranking agreement >= 0.95; chosen-action error under the same chains and noise no larger "
+        "than two fp32 runs with different noise differ, at the 90th percentile) and record it in the card if it passes, so `irvs-service --precision auto` may serve it (repeatable). A failing "
         "precision is not recorded and the command exits 1",
     )
     parser.set_defaults(func=run)
@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"{check.precision} recorded ({check.runtime}, CPU {check.cpu}): ranking agreement "
                 f"{check.ranking_agreement:.3f}, action error median {check.action_error_median:.4f} / p90 "
-                f"{check.action_error_p90:.4f} of the box on {check.states} dataset states"
+                f"{check.action_error_p90:.4f} of the box (fp32 spread p90 {check.fp32_spread_p90:.4f}) on "
+                f"{check.states} dataset states"
             )
         for sentence in failed:
             print(f"trainer export: error: {sentence}", file=sys.stderr)
