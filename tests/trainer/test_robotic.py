@@ -83,6 +83,13 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     assert "## Which claims hold" in text and "pm-tiny: IRvS" in text
     assert (docs / "robotic" / "pm-tiny-curve.png").stat().st_size > 0
     assert len(claims(results)) == 1
+    # A cached-only run with a third seed reports the cached cells and names the missing ones, training nothing.
+    config.seeds, config.cached_only = (0, 1, 2), True
+    partial = run_robotic(work, config, progress=False, skip_controller=True, command="c")
+    assert partial["rows"] == rows
+    assert partial["missing"] == ["pm-tiny irvs seed 2", "pm-tiny bc seed 2", "pm-tiny iql seed 2"]
+    assert not any("seed2-" in p.name for p in (work / "runs" / "pm-tiny" / "bc").iterdir())
+    assert "**Not run yet**" in write_doc(partial, docs / "partial.md", command="c").read_text()
 
 
 def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) -> None:

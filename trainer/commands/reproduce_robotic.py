@@ -68,6 +68,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="ONNX",
         help="also export the kitchen IRvS run chosen on selection episodes (e.g. models/kitchen.onnx)",
     )
+    parser.add_argument(
+        "--cached-only",
+        action="store_true",
+        help="train and roll out nothing: report the cells already cached under --work and list the missing ones",
+    )
     parser.add_argument("--controller-only", action="store_true", help="only the kitchen controller check")
     parser.add_argument("--skip-controller", action="store_true", help="skip the controller check")
     parser.add_argument(
@@ -113,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     config.jobs = args.jobs
+    config.cached_only = args.cached_only
     if args.selection_episodes is not None:
         config.selection_episodes = args.selection_episodes
     if args.curve_fractions:

@@ -49,6 +49,10 @@ TEST_SEED_BASE = 100_000
 SELECTION_SEED_BASE = 900_000
 
 
+class NotCached(LookupError):
+    """A fit or an evaluation that a cached-only run would have to compute."""
+
+
 @dataclass
 class DatasetSpec:
     # Short name used in the tables and folder names.
@@ -99,6 +103,9 @@ class RoboticConfig:
     # Runs trained and scored at once, one process each (every run has its own CPU-second budget on one thread,
     # so this changes the wall time only).
     jobs: int = 1
+    # Train and roll out nothing: report only the cells whose fits and evaluations are already cached (the page
+    # lists the missing ones).
+    cached_only: bool = False
     # Shared settings of the project's methods (algo, dataset and seed are filled in per run; optim.steps is
     # only a cap: the CPU budget ends a run).
     train: TrainConfig = field(
@@ -174,7 +181,9 @@ def _task_completion_step(record: Any, task: str) -> int | None:
 DATA_VERSION = 2
 
 
-def generate(spec: DatasetSpec, root: Path, *, progress: bool = True) -> tuple[Path, float]:
+def generate(
+    spec: DatasetSpec, root: Path, *, progress: bool = True, cached_only: bool = False
+) -> tuple[Path, float]:
     """Generate one dataset under root/<name> (or reuse the one there made from the same spec); returns (path,
     CPU seconds it took to make)."""
     from trainer.datagen.kitchen import generate_kitchen
@@ -187,6 +196,8 @@ def generate(spec: DatasetSpec, root: Path, *, progress: bool = True) -> tuple[P
         made = json.loads(stamp.read_text())
         if made.get("spec") == wanted:
             return Path(made["path"]), float(made["cpu_seconds"])
+    if cached_only:
+        raise NotCached(f"{spec.name} data")
     started = time.process_time()
     out = str(folder / "dataset")
     if spec.kind == "kitchen":
@@ -279,6 +290,8 @@ def fit_cached(
     done = run_dir / "fit.json"
     if done.is_file():
         return json.loads(done.read_text())
+    if cfg.cached_only:
+        raise NotCached(f"{name} {algo} seed {seed}")
     run_dir.mkdir(parents=True, exist_ok=True)
     if algo in PROJECT_ALGOS:
         info = _train_project(cfg.train_config(algo, dataset, seed), run_dir, cfg.cpu_seconds, fractions)
@@ -302,7 +315,14 @@ def _load(fit: dict[str, Any], fraction: float) -> Any:
 
 
 def evaluate_cached(
-    fit: dict[str, Any], fraction: float, *, seed: int, episodes: int, eta_inv: float | None, work: Path
+    fit: dict[str, Any],
+    fraction: float,
+    *,
+    seed: int,
+    episodes: int,
+    eta_inv: float | None,
+    work: Path,
+    cached_only: bool = False,
 ) -> dict[str, Any]:
     """Roll out one saved model on env seeds seed .. seed + episodes - 1 (cached)."""
     from trainer.evaluate import evaluate
@@ -317,6 +337,8 @@ def evaluate_cached(
     file = work / "evals" / f"{_key(payload)}.json"
     if file.is_file():
         return json.loads(file.read_text())
+    if cached_only:
+        raise NotCached(f"evaluation of {fit['run_dir']} at {fraction:g} on env seeds {seed}+")
     torch.set_num_threads(1)
     policy = _load(fit, fraction)
     overrides = {} if eta_inv is None else {"eta_inv": eta_inv}
@@ -346,7 +368,13 @@ def select_eta(
     fit = fit_cached(cfg, name, dataset, algo, cfg.selection_seed, work)
     scores = {
         str(eta): evaluate_cached(
-            fit, 1.0, seed=SELECTION_SEED_BASE, episodes=cfg.selection_episodes, eta_inv=eta, work=work
+            fit,
+            1.0,
+            seed=SELECTION_SEED_BASE,
+            episodes=cfg.selection_episodes,
+            eta_inv=eta,
+            work=work,
+            cached_only=cfg.cached_only,
         )["mean_return"]
         for eta in grid
     }
@@ -360,14 +388,22 @@ def test_row(
     """Fit (or find) one test run, score it on its test episodes and its curve points: one results row."""
     fit = fit_cached(cfg, spec.name, path, algo, seed, work)
     base = TEST_SEED_BASE + 1000 * seed
-    test = evaluate_cached(fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work)
+    test = evaluate_cached(
+        fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work, cached_only=cfg.cached_only
+    )
     curve = []
     for point in fit["points"]:
         if point["fraction"] == 1.0:
             score = test
         else:
             score = evaluate_cached(
-                fit, point["fraction"], seed=base, episodes=cfg.curve_episodes, eta_inv=eta, work=work
+                fit,
+                point["fraction"],
+                seed=base,
+                episodes=cfg.curve_episodes,
+                eta_inv=eta,
+                work=work,
+                cached_only=cfg.cached_only,
             )
         curve.append(
             {
@@ -401,7 +437,13 @@ def test_row(
     if algo == "irvs" and spec.kind == "kitchen":
         # kitchen.onnx is chosen among these on the selection episodes, never on the test ones.
         row["selection_return"] = evaluate_cached(
-            fit, 1.0, seed=SELECTION_SEED_BASE, episodes=cfg.selection_episodes, eta_inv=eta, work=work
+            fit,
+            1.0,
+            seed=SELECTION_SEED_BASE,
+            episodes=cfg.selection_episodes,
+            eta_inv=eta,
+            work=work,
+            cached_only=cfg.cached_only,
         )["mean_return"]
     log.info("%s %s seed %d: return %.3f", spec.name, algo, seed, row["mean_return"])
     return row
@@ -425,18 +467,41 @@ def _pool_map(jobs: int, fn: Any, calls: list[tuple]) -> list[Any]:
         return list(pool.map(fn, *zip(*calls, strict=True)))
 
 
+def _or_missing(fn: Any, *args: Any) -> Any:
+    """fn(*args), or the NotCached sentence of a cached-only run."""
+    try:
+        return fn(*args)
+    except NotCached as missing:
+        return missing
+
+
 def run_dataset(cfg: RoboticConfig, spec: DatasetSpec, path: Path, work: Path) -> dict[str, Any]:
     """Selection, then the test runs and curves of every method on one dataset (`cfg.jobs` processes at a time);
-    rows for the results JSON."""
+    rows for the results JSON (and, in a cached-only run, what was missing)."""
     tuned = [algo for algo in cfg.algos if cfg.eta_grid.get(algo)]
-    picked = _pool_map(cfg.jobs, select_eta, [(cfg, spec.name, path, algo, work) for algo in tuned])
-    etas = {algo: eta for algo, (eta, _) in zip(tuned, picked, strict=True)}
+    picked = _pool_map(cfg.jobs, _or_missing, [(select_eta, cfg, spec.name, path, a, work) for a in tuned])
+    missing = [
+        f"{spec.name} {algo} selection"
+        for algo, got in zip(tuned, picked, strict=True)
+        if isinstance(got, NotCached)
+    ]
+    chosen = {algo: got for algo, got in zip(tuned, picked, strict=True) if not isinstance(got, NotCached)}
     selection = {
-        algo: {"eta_inv": eta, "selection_returns": scores}
-        for algo, (eta, scores) in zip(tuned, picked, strict=True)
+        algo: {"eta_inv": eta, "selection_returns": scores} for algo, (eta, scores) in chosen.items()
     }
-    calls = [(cfg, spec, path, algo, seed, etas.get(algo), work) for algo in cfg.algos for seed in cfg.seeds]
-    return {"rows": _pool_map(cfg.jobs, test_row, calls), "selection": selection}
+    calls = [
+        (test_row, cfg, spec, path, algo, seed, chosen[algo][0] if algo in chosen else None, work)
+        for algo in cfg.algos
+        if algo in chosen or algo not in tuned
+        for seed in cfg.seeds
+    ]
+    rows = []
+    for call, got in zip(calls, _pool_map(cfg.jobs, _or_missing, calls), strict=True):
+        if isinstance(got, NotCached):
+            missing.append(f"{spec.name} {call[4]} seed {call[5]}")
+        else:
+            rows.append(got)
+    return {"rows": rows, "selection": selection, "missing": missing}
 
 
 def run_robotic(
@@ -457,19 +522,28 @@ def run_robotic(
         "datasets": {},
         "selection": {},
         "rows": [],
+        "missing": [],
     }
     if not skip_controller:
         file = work / f"controller-{config.controller_episodes}-v{DATA_VERSION}.json"
-        if not file.is_file():
+        if not file.is_file() and config.cached_only:
+            results["missing"].append("kitchen controller check")
+        elif not file.is_file():
             file.write_text(
                 json.dumps(check_kitchen_controller(config.controller_episodes, progress=progress))
             )
-        results["controller"] = json.loads(file.read_text())
+        if file.is_file():
+            results["controller"] = json.loads(file.read_text())
     for spec in config.datasets:
-        path, cpu = generate(spec, work / "data", progress=progress)
+        try:
+            path, cpu = generate(spec, work / "data", progress=progress, cached_only=config.cached_only)
+        except NotCached as missing:
+            results["missing"].append(str(missing))
+            continue
         results["datasets"][spec.name] = {**asdict(spec), "cpu_seconds": cpu, **dataset_stats(path)}
         done = run_dataset(config, spec, path, work)
         results["rows"] += done["rows"]
+        results["missing"] += done["missing"]
         results["selection"][spec.name] = done["selection"]
         if on_dataset is not None:
             on_dataset(results)
@@ -690,6 +764,13 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
     ]
     if cfg.get("reduced"):
         lines += [f"**Reduced run.** {cfg['reduced']}", ""]
+    if results.get("missing"):
+        lines += [
+            "**Not run yet** (the command above trains and scores them, reusing everything cached): "
+            + "; ".join(results["missing"])
+            + ".",
+            "",
+        ]
     rows = claims(results)
     if rows:
         from trainer.experiments.report import claims_table
