@@ -169,12 +169,12 @@ async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
 def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
     import zenoh
 
-    config = zenoh.Config()
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(config)
+    from service.protocol.keys import ZenohKeys
+    from service.protocol.zenoh_config import zenoh_config
+
+    session = zenoh.open(zenoh_config(connect=[endpoint]))
     payload = json.dumps(body)
-    key = f"irvs/{name}/act"
+    key = ZenohKeys(name).query
     latencies: list[float] = []
     timings: list[dict] = []
     lock = threading.Lock()

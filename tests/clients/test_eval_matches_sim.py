@@ -44,7 +44,9 @@ def test_trainer_eval_reports_what_irvs_sim_reports(kitchen_run: tuple[Path, Pat
         assert sim_main(["--server", service.url, *seeds, "--out", str(sim_out), "--quiet"]) == 0
     trainer_report = json.loads((tmp_path / "eval.json").read_text())
     sim_report = json.loads(sim_out.read_text())
-    assert trainer_report["env_id"] == sim_report["env_id"] == "FrankaKitchen-v1"
+    from trainer.datagen.kitchen import ENV_ID
+
+    assert trainer_report["env_id"] == sim_report["env_id"] == ENV_ID
     for mine, theirs in zip(trainer_report["results"], sim_report["results"], strict=True):
         assert (mine["seed"], mine["steps"], mine["success"]) == (
             theirs["seed"],
