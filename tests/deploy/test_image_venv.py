@@ -184,7 +184,9 @@ def test_every_console_script_left_in_the_image_runs(image_venv: ImageVenv) -> N
 @pytest.mark.parametrize("module", ["torch", "mujoco", "gymnasium", "trainer", "clients"])
 def test_heavy_and_foreign_packages_are_absent(image_venv: ImageVenv, module: str) -> None:
     probe = f"import importlib.util, sys; sys.exit(importlib.util.find_spec({module!r}) is not None)"
-    done = subprocess.run([str(image_venv.bin / "python"), "-c", probe], cwd=image_venv.venv)
+    # The image sets no PYTHONPATH; a developer's (pointing at a checkout) must not leak into the probe.
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    done = subprocess.run([str(image_venv.bin / "python"), "-c", probe], cwd=image_venv.venv, env=env)
     assert done.returncode == 0, f"{module} is importable in the service image"
 
 
