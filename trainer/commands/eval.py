@@ -27,6 +27,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--out", type=Path, help="report file (default RUN/eval.json)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--no-diagnostics",
+        action="store_true",
+        help="skip the return diagnostics (return-aware models: the model's G against the data's G at 1,000 "
+        "dataset states, and E over G at the data action, drawn to RUN/eval_energy_over_G.png)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -47,6 +53,21 @@ def run(args: argparse.Namespace) -> int:
         select=args.select,
     )
     out = args.out or args.run / "eval.json"
-    out.write_text(report.to_json() + "\n")
-    print(json.dumps(report.summary(), indent=2))
+    payload, summary = json.loads(report.to_json()), report.summary()
+    if not args.no_diagnostics and policy.algorithm.uses_return and policy.config.algo != "rvs-target":
+        from trainer.diagnostics import diagnose, plot_energy_over_return
+
+        diagnostics = diagnose(policy)
+        payload["diagnostics"] = summary["diagnostics"] = diagnostics
+        curves = diagnostics["energy_over_return"]
+        if curves:
+            figure = out.with_name(out.stem + "_energy_over_G.png")
+            plot_energy_over_return({policy.config.algo: curves}, figure, title=f"{args.run}")
+            summary["diagnostics"] = {
+                "return_agreement": diagnostics["return_agreement"],
+                "energy_range_over_G": curves["range"],
+                "figure": str(figure),
+            }
+    out.write_text(json.dumps(payload, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
     return 0

@@ -7,43 +7,76 @@ from pathlib import Path
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from trainer.experiments.core import QUICK_HELP
+
     parser = subparsers.add_parser(
         "didactic",
         help="the four-goal room of the paper's section 3.2 (Figure 2)",
-        description="Generate the four-goal dataset, train IRvS, roll out 200 episodes from the start region "
-        "for eta_inv = 0 (softmax selection: a draw from p(a, G | s)) and eta_inv = 5 (argmin), draw the "
-        "Figure 2 panels and rewrite docs/results/didactic.md. About 10 minutes on 2 CPU cores.",
+        description="Generate the four-goal dataset, train IRvS with the cpu preset (a cached run: a rerun with "
+        "the same settings reuses it), roll out episodes from the start region for eta_inv = 0 (softmax "
+        "selection: a draw from p(a, G | s)) and eta_inv = 5 (argmin), draw the Figure 2 panels and the "
+        "diagnostics, and rewrite docs/results/didactic.md.",
     )
     parser.add_argument(
-        "--work", type=Path, default=Path("runs/didactic"), help="folder for data and the run"
+        "--work", type=Path, default=Path("runs/didactic"), help="folder for data and the cached run"
     )
     parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where the doc and PNGs go")
     parser.add_argument("--seed", type=int, default=0, help="seed of data, training and rollouts")
-    parser.add_argument("--steps", type=int, help="gradient steps (default: the experiment's 2000)")
+    parser.add_argument("--steps", type=int, help="gradient steps (default: the cpu preset's)")
     parser.add_argument("--rollouts", type=int, default=200, help="rollouts per setting (default 200)")
-    parser.add_argument("--width", type=int, help="energy-net width (default: the experiment's 128)")
-    parser.add_argument("--depth", type=int, help="energy-net depth, even (default: the experiment's)")
-    parser.add_argument("--quick", action="store_true", help="a 2-minute smoke run: 300 steps, 50 rollouts")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        help="JSON file of training-config overrides on the cpu preset (nested like config.json), for variants",
+    )
+    parser.add_argument("--quick", action="store_true", help=QUICK_HELP)
+    parser.add_argument(
+        "--doc-only",
+        action="store_true",
+        help="run nothing: rewrite the doc from the results files in --docs",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.experiments.didactic import DidacticConfig, run_didactic, write_doc
+    from trainer.experiments.core import results_dir
+    from trainer.experiments.didactic import QUICK_ROLLOUTS, DidacticConfig, run_didactic, write_doc
 
-    config = DidacticConfig(seed=args.seed, rollouts=50 if args.quick else args.rollouts)
-    if args.width is not None:
-        config.train.network.width = args.width
-    if args.depth is not None:
-        config.train.network.depth = args.depth
-    if args.steps is not None:
-        config.train.optim.steps = args.steps
-    elif args.quick:
-        config.train.optim.steps = 300
-    results = run_didactic(args.work, args.docs / "didactic", config, progress=not args.quiet)
-    doc = write_doc(results, args.docs / "didactic.md", command=_command(args))
-    print(f"wrote {doc}")
+    docs_dir = args.docs / "didactic"
+    if not args.doc_only:
+        config = DidacticConfig(
+            seed=args.seed,
+            rollouts=QUICK_ROLLOUTS if args.quick else args.rollouts,
+            train_overrides=_overrides(args),
+        )
+        run_didactic(
+            args.work,
+            results_dir(docs_dir, args.quick),
+            config,
+            progress=not args.quiet,
+            command=_command(args),
+        )
+    print(f"wrote {write_doc(docs_dir, args.docs / 'didactic.md')}")
     return 0
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    import json
+
+    from trainer.config import _deep_update
+
+    overrides: dict = {}
+    if args.config is not None:
+        try:
+            overrides = json.loads(args.config.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"config file {args.config} does not exist") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"config file {args.config} is not valid JSON: {exc}") from None
+    if args.steps is not None:
+        _deep_update(overrides, {"optim": {"steps": args.steps}})
+    return overrides
 
 
 def _command(args: argparse.Namespace) -> str:
@@ -52,9 +85,10 @@ def _command(args: argparse.Namespace) -> str:
         parts.append("--quick")
     if args.seed:
         parts.append(f"--seed {args.seed}")
-    for flag in ("steps", "width", "depth"):
-        if getattr(args, flag) is not None:
-            parts.append(f"--{flag} {getattr(args, flag)}")
+    if args.steps is not None:
+        parts.append(f"--steps {args.steps}")
+    if args.config is not None:
+        parts.append(f"--config {args.config}")
     if args.rollouts != 200 and not args.quick:
         parts.append(f"--rollouts {args.rollouts}")
     return " ".join(parts)

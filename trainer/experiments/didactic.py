@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,11 +21,20 @@ import numpy as np
 import torch
 
 from clients.envs.four_goal_room import GOAL_REWARDS, GOALS
-from service.protocol.sampler import SamplerSpec
-from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, TrainConfig
+from trainer.config import TrainConfig, merge, preset
+from trainer.diagnostics import diagnose, plot_energy_over_return
 from trainer.evaluate import evaluate
+from trainer.experiments.core import (
+    Clock,
+    cached_fit,
+    load_results,
+    machine,
+    markdown_table,
+    render,
+    run_dir_for,
+    save_results,
+)
 from trainer.experiments.report import claims_table
-from trainer.fit import fit
 from trainer.run import TrainedPolicy, load_policy
 
 log = logging.getLogger(__name__)
@@ -34,7 +42,7 @@ log = logging.getLogger(__name__)
 GOAL_NAMES = [f"{r:+g} ({int(x):+d},{int(y):+d})" for r, (x, y) in zip(GOAL_REWARDS, GOALS, strict=True)]
 
 
-@dataclass
+@dataclass(frozen=True)
 class DidacticSetting:
     """One evaluated setting of Figure 2."""
 
@@ -44,56 +52,71 @@ class DidacticSetting:
     select: str
 
 
-@dataclass
+@dataclass(frozen=True)
 class DidacticConfig:
     # Episodes in the generated dataset.
     episodes: int = 2000
     # Seed of data, training and evaluation.
     seed: int = 0
-    # Rollouts per setting.
+    # Rollouts per setting (--quick: QUICK_ROLLOUTS).
     rollouts: int = 200
-    # Training configuration: sized for a 2-core CPU (see the doc for the reasoning).
-    train: TrainConfig = field(
-        default_factory=lambda: TrainConfig(
-            algo="irvs",
-            data=DataConfig(return_definition="cumulative"),
-            network=NetworkConfig(width=128, depth=4),
-            optim=OptimConfig(batch_size=256, steps=2000, lr=1e-3),
-            ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=30)),
-            inference=SamplerSpec(steps=50, num_samples=32),
-            log_every=25,
-            threads=1,
-            checkpoint_every=500,
+    # Changes to the training config below (e.g. {"optim": {"steps": 500}}), applied with `merge`.
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    settings: tuple[DidacticSetting, ...] = (DidacticSetting(0.0, "softmax"), DidacticSetting(5.0, "argmin"))
+
+    def train_config(self, dataset: str) -> TrainConfig:
+        """The cpu preset as `trainer fit` uses it (trainer/config.py says why each value is what it is), with the
+        figure's cumulative return; a new object each call (the caller's config is never changed)."""
+        base = merge(
+            preset("cpu"),
+            {
+                "algo": "irvs",
+                "dataset": dataset,
+                "seed": self.seed,
+                "threads": 1,
+                "log_every": 25,
+                "data": {"return_definition": "cumulative"},
+            },
         )
-    )
-    settings: list[DidacticSetting] = field(
-        default_factory=lambda: [DidacticSetting(0.0, "softmax"), DidacticSetting(5.0, "argmin")]
-    )
+        return merge(base, self.train_overrides) if self.train_overrides else base
+
+
+# --quick: the same training run (reused when present), fewer rollouts; results beside the full ones.
+QUICK_ROLLOUTS = 50
 
 
 def run_didactic(
-    out_dir: Path, docs_dir: Path, config: DidacticConfig, *, progress: bool = True
+    work: Path, docs_dir: Path, config: DidacticConfig, *, progress: bool = True, command: str = ""
 ) -> dict[str, Any]:
+    """Data, the (cached) training run, rollouts and panels; writes `docs_dir/didactic.json` and the PNGs."""
     from trainer.datagen.didactic import generate_didactic
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    work, docs_dir = Path(work), Path(docs_dir)
+    work.mkdir(parents=True, exist_ok=True)
     docs_dir.mkdir(parents=True, exist_ok=True)
+    clock = Clock()
     started = time.perf_counter()
-    data_path = generate_didactic(
-        str(out_dir / "data"), episodes=config.episodes, seed=config.seed, progress=progress
-    )
-    train_config = config.train
-    train_config.dataset = str(data_path)
-    train_config.seed = config.seed
-    fit_start = time.perf_counter()
-    fit(train_config, out_dir / "run", progress=progress)
-    fit_seconds = time.perf_counter() - fit_start
-    results = evaluate_didactic(load_policy(out_dir / "run"), config, docs_dir, progress=progress)
+    data_dir = work / f"data-e{config.episodes}-s{config.seed}"
+    stamp = data_dir / "complete.json"
+    with clock.phase("datagen"):
+        if not stamp.is_file():
+            path = generate_didactic(
+                str(data_dir), episodes=config.episodes, seed=config.seed, progress=progress
+            )
+            save_results(stamp, {"path": str(path)})
+        data_path = json.loads(stamp.read_text())["path"]
+    train_config = config.train_config(str(data_path))
+    run_dir = run_dir_for(train_config, work, "didactic")
+    with clock.phase("train"):
+        fit_seconds = cached_fit(train_config, run_dir, progress=progress)
+    with clock.phase("evaluate"):
+        results = evaluate_didactic(load_policy(run_dir), config, docs_dir, progress=progress)
+    results["command"] = command
     results["fit_seconds"] = fit_seconds
     results["total_seconds"] = time.perf_counter() - started
-    # Timings mean little on a shared machine: record how busy it was.
-    results["load_average_at_end"] = list(os.getloadavg())
-    (docs_dir / "didactic.json").write_text(json.dumps(results, indent=2) + "\n")
+    results["timings"] = clock.snapshot()
+    results["machine"] = machine()
+    save_results(docs_dir / "didactic.json", results)
     return results
 
 
@@ -108,6 +131,7 @@ def evaluate_didactic(
             "seed": config.seed,
             "rollouts": config.rollouts,
             "train": train_config.to_dict(),
+            "settings": [asdict(x) for x in config.settings],
         },
         "settings": [],
     }
@@ -137,6 +161,12 @@ def evaluate_didactic(
             }
         )
     plot_learning_curve(policy.run_dir / "metrics.jsonl", docs_dir / "didactic_learning_curve.png")
+    results["diagnostics"] = diagnose(policy, states=1000, seed=config.seed)
+    plot_energy_over_return(
+        {"IRvS": results["diagnostics"]["energy_over_return"]},
+        docs_dir / "didactic_energy_over_G.png",
+        title="E(s, a_data, G) over G at 4 dataset states (dotted: their data G)",
+    )
     return results
 
 
@@ -146,7 +176,7 @@ def _grid_energy(policy: TrainedPolicy, s0: np.ndarray, n_action: int = 61, n_re
     spec = policy.config.inference
     low, high = spec.box
     ax = np.linspace(low, high, n_action)
-    gs = np.linspace(low, high, n_return)
+    gs = np.linspace(*spec.return_box, n_return)
     mesh = np.stack(np.meshgrid(ax, ax, gs, indexing="ij"), axis=-1).reshape(1, -1, 3).astype(np.float32)
     net = policy.algorithm.net  # type: ignore[attr-defined]
     with torch.no_grad():
@@ -256,13 +286,22 @@ def plot_learning_curve(metrics_file: Path, path: Path) -> None:
         r for r in rows if "infonce" in r
     ]  # not the step-0 line of the learning check (trainer/summary.py)
     steps = [r["step"] for r in rows]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, ax = plt.subplots(1, 3, figsize=(15, 3.6))
     ax[0].plot(steps, [r["infonce"] for r in rows], label="InfoNCE")
     ax[0].plot(steps, [r["grad_penalty"] for r in rows], label="gradient penalty")
     ax[0].set(xlabel="step", title="losses")
     ax[0].legend()
     ax[1].plot(steps, [r["pos_is_lowest"] for r in rows])
     ax[1].set(xlabel="step", title="positive has the lowest energy (of 1 + 8)")
+    for key, label in (
+        ("grad_norm_pos", "||dE/dy|| at positives"),
+        ("grad_norm_neg", "||dE/dy|| at counter-examples"),
+        ("energy_range", "energy range per state"),
+    ):
+        if key in rows[-1]:
+            ax[2].plot(steps, [r.get(key, np.nan) for r in rows], label=label)
+    ax[2].set(xlabel="step", title="landscape: gradients and energy range")
+    ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -296,7 +335,11 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     if 5.0 in by_eta:
         fr = by_eta[5.0]["goal_fractions"]
         out.append(
-            ("eta_inv = 5: the +1 goal in at least 80%", fr[GOAL_NAMES[0]] >= 0.8, f"{fr[GOAL_NAMES[0]]:.1%}")
+            (
+                "eta_inv = 5: the +1 goal in at least 95%",
+                fr[GOAL_NAMES[0]] >= 0.95,
+                f"{fr[GOAL_NAMES[0]]:.1%}",
+            )
         )
     worst = max(s["goal_fractions"]["none"] for s in results["settings"])
     out.append(
@@ -305,149 +348,155 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     return out
 
 
-# Earlier runs of this experiment with other settings, kept as a record (each line names its command).
-TRIED = [
-    "- `trainer reproduce didactic --depth 2` (a 128x2 net, one residual block, otherwise the same): eta_inv = 0 "
-    "reached the goals 31.5% / 17.5% / 20.0% / 31.0% (+1, +1/2, -1/4, -1; all inside 25% +- 8%), eta_inv = 5 "
-    "reached +1 in 100%, no rollout stalled; but the sampled p(G | s0) put only 72% of its mass within 0.125 of the "
-    "four returns (a uniform law: 40%). Doubling the depth (two residual blocks, so E may be 4- instead of "
-    "2-Lipschitz under spectral norm) sharpened the return peaks to the figures above, which is why depth 4 is the "
-    "default.",
-    "- A 1,500-step 128x2 run with the grid density exp(-E) in panel (ii) instead of the sampler's law: the grid "
-    "density of G at s0 was almost flat (0.45 to 0.49), which is what led to plotting what the sampler draws.",
-]
-
-
-def _uniform_share(window: float = 0.125) -> float:
-    """Share of a uniform law over the return box [-1.05, 1.05] within `window` of the four returns."""
-    grid = np.linspace(-1.05, 1.05, 20_001)
-    return float(np.mean(np.min(np.abs(grid[:, None] - GOAL_REWARDS[None, :]), axis=1) <= window))
-
-
-def _notes(results: dict[str, Any]) -> list[str]:
-    """Reading of the claims, with the numbers of this run."""
+def _notes(results: dict[str, Any]) -> str:
+    """Reading of the claims, from this run's numbers."""
     by_eta = {s["eta_inv"]: s for s in results["settings"]}
     notes = ["**Reading.**"]
-    depth = results["config"]["train"]["network"]["depth"]
     if 0.0 in by_eta:
         mass = sum(by_eta[0.0]["p_return_at_s0"]["mass_near"].values())
         grid = sum(by_eta[0.0]["p_return_at_s0"]["grid_mass_near"].values())
         notes.append(
             f"The sampled p(G | s0) at eta_inv = 0 puts {mass:.0%} of its mass within 0.125 of the four returns, "
-            f"against {_uniform_share():.0%} for a uniform law over the box and {grid:.0%} for the model's own "
-            "density exp(-E) on the grid, and the joint (panel iii) pairs each return with the angle of its goal."
+            f"against {_uniform_share():.0%} for a uniform law over [-1, 1] and {grid:.0%} for the model's own "
+            "density exp(-E) on the grid."
         )
-        if mass < 0.8:
-            notes.append(
-                "The peaks are broad. Spectral norm on every layer bounds how fast E can change in (a, G) (this "
-                f"net's {depth // 2} residual block(s) make it at most {2 ** (depth // 2)}-Lipschitz), and the "
-                "gradient penalty caps ||dE/dy||_inf near 1 at the counter-examples; in the sampler the noise "
-                "sigma * eps (sigma = 0.5) is as large as the drift 0.5 * dE/dy, so chains diffuse before the step "
-                "size decays and freezes them."
-            )
-        notes.append(
-            "The exact grid density exp(-E) is much flatter than what the sampler draws: spectral norm bounds how "
-            "fast E can change over the box, and the chain, whose step size decays to 1e-5, concentrates on the "
-            "modes of E rather than sampling exp(-E) itself."
-        )
-    if 0.0 in by_eta:
         fr = by_eta[0.0]["goal_fractions"]
         outside = [f"{name} at {fr[name]:.1%}" for name in GOAL_NAMES if abs(fr[name] - 0.25) > 0.08]
+        se = float(np.sqrt(0.25 * 0.75 / results["config"]["rollouts"]))
         if outside:
-            se = float(np.sqrt(0.25 * 0.75 / results["config"]["rollouts"]))
             notes.append(
                 f"At eta_inv = 0 {', '.join(outside)} fall outside 25% +- 8% (one binomial standard error is "
                 f"{se:.1%} with {results['config']['rollouts']} rollouts). The policy re-draws a chain at every "
-                "step, so a goal's share is set by the first few draws near the start region, where the four "
-                "modes' weights under softmax(-E) are unequal by a few points; nothing holds a drawn goal fixed."
+                "step, so a goal's share is set by the first few draws near the start region."
+            )
+        else:
+            notes.append(
+                f"Every goal's share at eta_inv = 0 is within 25% +- 8% (one binomial standard error: {se:.1%})."
             )
     if 5.0 in by_eta:
-        notes.append(
-            "At eta_inv = 5 the tilt moves all the mass to G = +1 (panel ii); the joint (panel iii) keeps a "
-            "second, weaker mode at the angle of the +1/2 goal with the same optimistic G, which the argmin rule "
-            "never picks from the start region."
-        )
-    return [" ".join(notes)]
+        fr = by_eta[5.0]["goal_fractions"]
+        notes.append(f"At eta_inv = 5 the tilt sends {fr[GOAL_NAMES[0]]:.1%} of the rollouts to the +1 goal.")
+    return " ".join(notes)
 
 
-def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
-    train = results["config"]["train"]
-    net, ebm, opt, inf = train["network"], train["ebm"], train["optim"], train["inference"]
-    lines = [
-        "# Didactic example: the four-goal room (paper section 3.2, Figure 2)",
-        "",
-        f"Regenerate everything on this page (numbers, JSON and PNGs) with `{command}`"
-        + (
-            " (`--quick` is a smoke run; the figures below come from the full command)"
-            if "--quick" in command
-            else ""
-        )
-        + ".",
-        "",
-        "**Setup.** `irvs/FourGoalRoom-v0`: a point in [-1, 1]^2, s' = s + 0.1 a, goals at the corners with rewards "
-        "+1 (top right), +1/2 (top left), -1/4 (bottom right), -1 (bottom left), reached within 0.15; episodes "
-        "start uniformly in [-0.1, 0.1]^2 and are truncated after 50 steps. The dataset "
-        f"({results['config']['episodes']} episodes) comes from a behaviour policy that heads to a uniformly chosen "
-        "goal with Gaussian action noise (std 0.3), so 25% of the episodes are optimal. G is the cumulative "
-        "return-to-go (the figure's non-discounted return).",
-        "",
-        "**What was chosen for a 2-core CPU.** Energy net "
-        f"{net['width']}x{net['depth']} (residual, spectral norm), batch {opt['batch_size']}, "
-        f"{opt['steps']} gradient steps (the paper's count for this example), lr {opt['lr']} decayed x0.99 every 100 "
-        f"steps, {ebm['num_counter_examples']} counter-examples from {ebm['train_sampler']['steps']} Langevin steps "
-        "(the paper uses 100; the counter-example chain is the cost of training, and 30 steps fit the time budget); "
-        f"inference {inf['num_samples']} chains x {inf['steps']} steps. "
-        f"Training took {results['fit_seconds']:.0f} s, the whole command {results['total_seconds']:.0f} s"
-        + (
-            " (load average {:.1f} / {:.1f} / {:.1f} over 1 / 5 / 15 minutes at the end, on 2 cores{})".format(
-                *results["load_average_at_end"],
-                ": other jobs shared the machine" if max(results["load_average_at_end"]) > 2.5 else "",
-            )
-            if "load_average_at_end" in results
-            else ""
-        )
-        + ".",
-        "",
-        "**Selection rule.** eta_inv = 0 is a claim about the sampled distribution p(a, G | s), so its rollouts and "
-        "policy panel draw one chain per state from softmax(-E) (`select=softmax`); eta_inv = 5 takes the chain "
-        "of lowest tilted energy E - eta_inv G (`select=argmin`). Panels (ii) and (iii) show what the sampler "
-        "draws at s0 = (0, 0): 4096 chains run under the setting's tilt, weighted by softmax(-(E - eta_inv G)) "
-        "(the law of one `softmax` draw). The black line in (ii) is the model's unnormalised density "
-        "exp(-E + eta_inv G) itself on a 61x61x81 grid over (a, G), marginalised: the Langevin chain, whose "
-        "noise is small against its drift and whose step size decays to 1e-5, draws from a much sharper law than "
-        "exp(-E), so the two differ, and the policy acts by the sampler.",
-        "",
-        "## Claims",
-        "",
-        *claims_table(claims(results)),
-    ]
-    lines += [
-        "",
-        *_notes(results),
-        "",
-        f"## Rollouts ({results['config']['rollouts']} per setting, from the start region)",
-        "",
-    ]
-    lines.append("| eta_inv | select | " + " | ".join(GOAL_NAMES) + " | no goal | mean return | mean steps |")
-    lines.append("| --- | --- |" + " --- |" * (len(GOAL_NAMES) + 3))
+def _uniform_share(window: float = 0.125) -> float:
+    """Share of a uniform law over the return box [-1, 1] within `window` of the four returns."""
+    grid = np.linspace(-1.0, 1.0, 20_001)
+    return float(np.mean(np.min(np.abs(grid[:, None] - GOAL_REWARDS[None, :]), axis=1) <= window))
+
+
+def _rollout_table(results: dict[str, Any]) -> str:
+    rows = []
     for s in results["settings"]:
         fr = s["goal_fractions"]
-        cells = " | ".join(f"{fr[name]:.1%}" for name in GOAL_NAMES)
-        lines.append(
-            f"| {s['eta_inv']:g} | {s['select']} | {cells} | {fr['none']:.1%} | {s['mean_return']:+.3f} | "
-            f"{s['mean_steps']:.1f} |"
+        rows.append(
+            [
+                f"{s['eta_inv']:g}",
+                s["select"],
+                *(f"{fr[name]:.1%}" for name in GOAL_NAMES),
+                f"{fr['none']:.1%}",
+            ]
+            + [f"{s['mean_return']:+.3f}", f"{s['mean_steps']:.1f}"]
         )
-    lines += ["", "## Figure 2", ""]
+    header = ["eta_inv", "select", *GOAL_NAMES, "no goal", "mean return", "mean steps"]
+    return "\n".join(markdown_table(header, rows))
+
+
+def _diagnostics(results: dict[str, Any], rel: str) -> str:
+    diag = results.get("diagnostics")
+    if not diag:
+        return "Not recorded in this results file."
+    agree = diag["return_agreement"]
+    curves = diag["energy_over_return"]
+    ranges = ", ".join(f"{r:.2f}" for r in curves.get("range", []))
+    return (
+        f"At {agree['states']} dataset states, the G the model picks at eta_inv = 0 (argmin chain) correlates "
+        f"{agree['correlation']:.2f} with the G recorded in the data (normalised: model mean "
+        f"{agree['model_mean']:+.2f}, data mean {agree['data_mean']:+.2f}). E over the whole G range at the data "
+        f"action moves by {ranges} at four dataset states (a flat curve would give the tilt nothing to act on):"
+        f"\n\n![E over G]({rel}/didactic_energy_over_G.png)"
+    )
+
+
+def _figures(results: dict[str, Any], rel: str) -> str:
+    lines = []
     for s in results["settings"]:
         lines += [
             f"eta_inv = {s['eta_inv']:g} ({s['select']}): (i) the chosen action at a grid of states, coloured by "
             "the predicted G; (ii) p(G | s0) tilted by exp(eta_inv G); (iii) the joint over (action angle, G).",
             "",
-            f"![eta_inv = {s['eta_inv']:g}](didactic/{s['figure']})",
+            f"![eta_inv = {s['eta_inv']:g}]({rel}/{s['figure']})",
             "",
         ]
-    lines += ["Training curves:", "", "![learning curve](didactic/didactic_learning_curve.png)", ""]
-    lines += ["## What else was tried", "", *TRIED, ""]
-    lines += ["Raw results: [`didactic/didactic.json`](didactic/didactic.json).", ""]
-    path.write_text("\n".join(lines))
-    return path
+    return "\n".join(lines).rstrip()
+
+
+def write_doc(docs_dir: Path, path: Path) -> Path:
+    """Render the page from `docs_dir/didactic.json` (and `docs_dir/quick/didactic.json` when present)."""
+    results = load_results(docs_dir, ["didactic"]).get("didactic")
+    quick = load_results(Path(docs_dir) / "quick", ["didactic"]).get("didactic")
+    if results is None and quick is not None:
+        results, quick = (
+            quick,
+            None,
+        )  # only the quick protocol has run: the page is its (and says so by command)
+    if results is None:
+        raise ValueError(f"no didactic results in {docs_dir}; run `trainer reproduce didactic` first")
+    rel = Path(docs_dir).name
+    train = results["config"]["train"]
+    net, ebm, opt, inf = train["network"], train["ebm"], train["optim"], train["inference"]
+    fit = results.get("fit_seconds") or {}
+    load = results.get("machine", {}).get("load_average")
+    timing = (
+        f"Training took {fit.get('wall_seconds', 0):.0f} s of wall time and {fit.get('cpu_seconds', 0):.0f} CPU "
+        f"seconds (one torch thread), the whole command {results['total_seconds']:.0f} s"
+        + (
+            f" (load average {load[0]:.1f} on {results['machine']['cpu_count']} cores at the end)"
+            if load
+            else ""
+        )
+        + f"; CPU flags {results.get('machine', {}).get('cpu_flags', {})}."
+    )
+    quick_section = ""
+    if quick:
+        quick_section = "\n".join(
+            [
+                "",
+                f"## The --quick variant (`{quick['command']}`)",
+                "",
+                f"The same training run, {quick['config']['rollouts']} rollouts per setting "
+                f"(results in [`{rel}/quick/didactic.json`]({rel}/quick/didactic.json)):",
+                "",
+                *claims_table(claims(quick)),
+                "",
+                _rollout_table(quick),
+                "",
+            ]
+        )
+    notes_file = Path(docs_dir) / "notes.md"
+    text = render(
+        "didactic.md",
+        written_notes=notes_file.read_text().strip() if notes_file.is_file() else "None written.",
+        command=results["command"] or "trainer reproduce didactic",
+        quick_rollouts=QUICK_ROLLOUTS,
+        episodes=results["config"]["episodes"],
+        net=f"{net['width']}x{net['depth']} (residual, {'spectral norm' if net['spectral_norm'] else 'plain dense layers'})",
+        batch=opt["batch_size"],
+        steps=opt["steps"],
+        lr=f"{opt['lr']:g}",
+        counter=ebm["num_counter_examples"],
+        chain_steps=ebm["train_sampler"]["steps"],
+        penalty=f"{ebm['grad_penalty_weight']:g}",
+        inf_chains=inf["num_samples"],
+        inf_steps=inf["steps"],
+        timing=timing,
+        claims="\n".join(claims_table(claims(results))),
+        notes=_notes(results),
+        rollouts=results["config"]["rollouts"],
+        rollout_table=_rollout_table(results),
+        figures=_figures(results, rel),
+        diagnostics=_diagnostics(results, rel),
+        quick_section=quick_section,
+    )
+    Path(path).write_text(text)
+    return Path(path)

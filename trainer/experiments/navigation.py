@@ -25,7 +25,18 @@ from clients.envs import LEFTMOST_GOAL, make_env
 from trainer.config import TrainConfig, default_eta_inv, merge, preset
 from trainer.datagen.leftmost import DEFAULT_NOISE, LeftmostSpec, generate_leftmost
 from trainer.evaluate import act_raw, evaluate, policy_spec
-from trainer.experiments.core import Clock, Sweep, cached_fit, fit_seconds, is_finished, machine, save_results
+from trainer.experiments.core import (
+    Clock,
+    Sweep,
+    cached_fit,
+    fit_seconds,
+    is_finished,
+    machine,
+    markdown_table,
+    render,
+    save_results,
+)
+from trainer.experiments.core import load_results as load_core_results
 from trainer.experiments.report import claims_table
 from trainer.run import TrainedPolicy, load_policy
 
@@ -212,6 +223,19 @@ class Navigation:
         save_results(cache, stored)
         return out
 
+    def return_agreement(self, policy: TrainedPolicy) -> dict[str, Any]:
+        """The model's G (eta_inv = 0) against the data's G at 1,000 dataset states (cached in the run folder)."""
+        from trainer.diagnostics import dataset_sample, return_agreement
+
+        cache = policy.run_dir / "evaluations.json"
+        stored = json.loads(cache.read_text()) if cache.is_file() else {}
+        if "return_agreement" not in stored:
+            stored["return_agreement"] = return_agreement(
+                policy, dataset_sample(policy, 1000, seed=0), seed=0
+            )
+            save_results(cache, stored)
+        return stored["return_agreement"]
+
     def choose_eta(self, spec: LeftmostSpec) -> dict[str, Any]:
         """IRvS eta_inv for a dataset: best success on the selection run and selection episodes with training goals
         (ties: the smaller eta_inv). The extrapolation settings reuse it: the test radius is not known in training."""
@@ -262,6 +286,10 @@ class Navigation:
                 "std": float(rates.std()),
                 "no_goal_mean": float(np.mean([r["no_goal"] for r in per_seed])),
             }
+            if algo in ("irvs", "rvs"):
+                out["algos"][algo]["return_agreement"] = self.return_agreement(
+                    self.policy(spec, algo, self.config.seeds[0])
+                )
         log.info(
             "%s radius %g: %s",
             spec.dataset_id(),
@@ -508,6 +536,31 @@ def claims(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
             if i < e - se:
                 fails.append(f"{label}={r['value']:g}: {i:.3f} < {e:.3f}")
         out.append((f"IRvS >= RvS at every {label}", not fails, "; ".join(fails or all_rows)))
+    spreads = []
+    for exp, res in results.items():
+        n_sel = res["config"]["selection_episodes"]
+        for r in res["rows"]:
+            sel = r.get("irvs_selection")
+            if sel and exp != "radius":  # the radius rows reuse the D=2 dataset's selection
+                scores = list(sel["scores"].values())
+                spreads.append((f"{VARIABLE[exp]}={r['value']:g}", max(scores) - min(scores), max(scores)))
+    if spreads:
+        # Two binomial standard errors of the best score on the selection episodes.
+        flat = [
+            f"{name} (spread {d:.2f})"
+            for name, d, p in spreads
+            if d < 2 * np.sqrt(max(p * (1 - p), 0.01) / n_sel)
+        ]
+        out.append(
+            (
+                "the selection scores differ across eta_inv (the tilt matters): best - worst > 2 standard errors "
+                "in every dataset",
+                not flat,
+                "flat: " + ", ".join(flat)
+                if flat
+                else ", ".join(f"{name}: {d:.2f}" for name, d, _ in spreads),
+            )
+        )
     res = results.get("delta")
     if res is None:
         return out
@@ -550,6 +603,12 @@ def _protocol(res: dict[str, Any]) -> str:
         f"(setting, algorithm, seed); IRvS eta_inv chosen on {selection} with {cfg['selection_episodes']} "
         f"selection episodes per candidate; {res['timings']['total'] / 60:.1f} min wall time here"
         + (
+            f" ({sum(res['cpu_timings'].values()) / 60:.1f} CPU-minutes in this process, training processes not "
+            "counted)"
+            if res.get("cpu_timings")
+            else ""
+        )
+        + (
             f", {res['timings']['train'] / 60:.1f} of them training"
             if res["timings"]["train"]
             else " (evaluation only: the trained runs were reused from an earlier run with the same configs)"
@@ -572,8 +631,8 @@ def _tables(results: dict[str, dict[str, Any]], rel: str, heading: str) -> list[
             f"Produced by {_protocol(res)}.",
             "",
             "| " + " | ".join([VARIABLE[exp]] + [LABELS[a] for a in algos]) + " | IRvS eta_inv (selection "
-            "success per candidate) |",
-            "| --- " * (len(algos) + 2) + "|",
+            "success per candidate) | G corr. IRvS / RvS |",
+            "| --- " * (len(algos) + 3) + "|",
         ]
         for r in res["rows"]:
             cells = [_cell(r["algos"][a], seeds) for a in algos]
@@ -583,13 +642,24 @@ def _tables(results: dict[str, dict[str, Any]], rel: str, heading: str) -> list[
                 if sel
                 else "-"
             )
-            lines.append(f"| {r['value']:g} | " + " | ".join(cells) + f" | {chosen} |")
+            corr = " / ".join(
+                f"{r['algos'][a]['return_agreement']['correlation']:.2f}"
+                if r["algos"].get(a, {}).get("return_agreement")
+                else "-"
+                for a in ("irvs", "rvs")
+            )
+            lines.append(f"| {r['value']:g} | " + " | ".join(cells) + f" | {chosen} | {corr} |")
         no_goal = "; ".join(
             f"{VARIABLE[exp]}={r['value']:g}: "
             + ", ".join(f"{LABELS[a].split(' ')[0]} {r['algos'][a]['no_goal_mean']:.0%}" for a in algos)
             for r in res["rows"]
         )
-        lines += ["", f"Episodes that reached neither goal within 5 steps: {no_goal}.", ""]
+        lines += [
+            "",
+            f"Episodes that reached neither goal within 5 steps: {no_goal}. G corr.: correlation of the model's G "
+            "(eta_inv = 0) with the data's G at 1,000 dataset states (seed-0 run).",
+            "",
+        ]
         traj = res.get("trajectories")
         if traj:
             lines += [
@@ -606,98 +676,123 @@ def _tables(results: dict[str, dict[str, Any]], rel: str, heading: str) -> list[
     return lines
 
 
-def write_doc(docs_dir: Path, path: Path) -> Path:
-    """Rewrite the doc from every experiment's results file in `docs_dir`; `docs_dir/notes.md`, when present
-    (the written analysis), becomes its Notes section."""
-    results = load_results(docs_dir)
-    if not results:
-        raise ValueError(f"no navigation results in {docs_dir}; run `trainer reproduce navigation` first")
-    any_res = next(iter(results.values()))
-    cfg = any_res["config"]
-    tc = any_res["train_configs"]
-    rel = Path(docs_dir).name
-    lines = [
-        "# Navigation: implicit vs explicit RvS on discontinuity, dimension and extrapolation (paper section 5.1)",
-        "",
-        "Every number, table and plot on this page was written by `trainer reproduce navigation` (module "
-        "`trainer/experiments/navigation.py`); each experiment below names the exact command that produced it. "
-        "`--quick` is one training seed and 300 test episodes; the full protocol is 3 seeds and 1,000 test episodes "
-        "(add `--experiments delta` etc. to run one experiment).",
-        "",
-        "## The task, an episode and a success",
-        "",
-        "`irvs/LeftmostGoal-v0` (`clients/envs/leftmost_goal.py`): a point in D dimensions, start uniform in "
-        "[-1, 1]^D, two goals uniform in [-r, r]^D (r = 0.1 in training), linear dynamics s' = s + a with "
-        "a in [-2, 2]^D. The state is (position, goal 1, goal 2), 3·D numbers; the optimal action is g* - s, g* the "
-        "goal with the smaller first coordinate. With discontinuity delta, goal 2's first coordinate is goal 1's "
-        "plus U(-delta, delta).",
-        "",
-        "* A goal is **reached** when, after a step, the position is within 0.01·sqrt(D) (Euclidean) of it: 0.01 "
-        "per coordinate in every dimension. Within reach of both goals, the nearer one counts.",
-        "* Reaching a goal **ends the episode**; otherwise it is truncated after **5 steps**.",
-        "* Reward 1 when the reached goal is the left-most one, else 0; **success** = the left-most goal was reached.",
-        "  The same rule, tolerance and time limit hold for every method and every setting.",
-        "",
-        f"**Data** (`trainer datagen leftmost`, `trainer/datagen/leftmost.py`): {cfg['size']:,} demonstrations "
-        "(episodes) per dataset, one dataset per (D, delta). The behaviour policy picks one of the two goals with "
-        "probability 1/2 per episode and jumps to it with Gaussian noise of relative size "
-        f"{cfg['noise']:g} (each jump misses by about {cfg['noise']:g} x the distance left), repeating until it "
-        "reaches a goal (2-3 jumps), so half the demonstrations are sub-optimal and G, the cumulative "
-        "return-to-go (0 or 1), tells which. The experiment writes each dataset as one flat D4RL-style HDF5 file "
-        "(`--out x.hdf5`): the same episodes as the Minari writer, but 100,000 tiny episodes load in seconds "
-        "(Minari's one group per episode took 32 s to write and 22 s to read back for 20,000 episodes in a "
-        "timing probe here: `generate_leftmost` into a folder, then `load_offline_dataset`, on the shared box).",
-        "",
-        "## Models (the same for every experiment and seed)",
-        "",
-    ]
+def _models(res: dict[str, Any]) -> str:
+    cfg, tc = res["config"], res["train_configs"]
+    lines = []
     if "irvs" in tc:
         c = tc["irvs"]
         lines.append(
-            f"* **IRvS**: energy net {c['network']['width']}x{c['network']['depth']} (residual, plain dense "
-            f"layers), batch {c['optim']['batch_size']}, {c['optim']['steps']} steps, lr {c['optim']['lr']:g}, "
+            f"* **IRvS**: the `cpu` preset (`trainer/config.py` says why each value is what it is): energy net "
+            f"{c['network']['width']}x{c['network']['depth']} (residual, "
+            f"{'spectral norm' if c['network']['spectral_norm'] else 'plain dense layers'}), "
             f"{c['ebm']['num_counter_examples']} counter-examples from {c['ebm']['train_sampler']['steps']}-step "
-            f"Langevin chains, gradient penalty as in the paper; inference {c['inference']['num_samples']} chains "
-            f"x {c['inference']['steps']} steps, argmin of the tilted energy. eta_inv from "
-            f"{list(cfg['eta_grid'])}, chosen per dataset by success on selection episodes with training goals "
-            "(episode seeds from 2,000,000; test episodes use seeds from 1,000,000); the extrapolation settings use "
-            "the eta_inv chosen for their dataset."
+            f"Langevin chains, gradient penalty weight {c['ebm']['grad_penalty_weight']:g}, G chains in the data's "
+            f"[-1, 1]; inference {c['inference']['num_samples']} chains x {c['inference']['steps']} steps, argmin of "
+            f"the tilted energy. eta_inv from {list(cfg['eta_grid'])}, chosen per dataset by success on selection "
+            "episodes with training goals (episode seeds from 2,000,000; test episodes use seeds from 1,000,000), "
+            "on a separate training seed in the full protocol; the extrapolation settings use the eta_inv chosen "
+            "for their dataset."
         )
     if "rvs" in tc:
         c = tc["rvs"]
         lines.append(
             f"* **RvS** (explicit): categorical p(G|s) over {c['rvs']['num_atoms']} atoms and a return-conditioned "
-            f"policy, both {c['rvs']['width']}x{c['rvs']['depth']} MLPs, {c['optim']['steps']} steps, batch "
-            f"{c['optim']['batch_size']}; G^ = argmax log p(G|s) + {c['inference']['eta_inv']:g}·G (the paper's "
-            "eta_inv = 10)."
+            f"policy, both {c['rvs']['width']}x{c['rvs']['depth']} MLPs; G^ = argmax log p(G|s) + "
+            f"{c['inference']['eta_inv']:g}·G (the paper's eta_inv, `trainer.config.default_eta_inv`)."
         )
     if "bc" in tc:
         c = tc["bc"]
-        lines.append(
-            f"* **BC**: {c['network']['width']}x{c['network']['depth']} MLP, MSE, {c['optim']['steps']} steps, "
-            f"batch {c['optim']['batch_size']}."
-        )
-    lines += [
+        lines.append(f"* **BC**: {c['network']['width']}x{c['network']['depth']} MLP, MSE.")
+    steps = {a: (c["optim"]["steps"], c["optim"]["batch_size"]) for a, c in tc.items()}
+    fit = res.get("fit_seconds", {})
+    spent = ", ".join(
+        f"{LABELS[a].split(' ')[0]} {v['cpu_seconds']:.0f} CPU s ({v['wall_seconds']:.0f} s wall)"
+        for a, v in fit.items()
+        if isinstance(v, dict) and "cpu_seconds" in v
+    )
+    lines.append(
+        "* **Budget**: the same number of training samples for every method ("
+        + ", ".join(f"{LABELS[a].split(' ')[0]} {n} steps x batch {b}" for a, (n, b) in steps.items())
+        + ")"
+        + (f"; mean training time per run: {spent}" if spent else "")
+        + ". The energy model spends several times the CPU seconds of the explicit models on the same samples "
+        "(its counter-example chains); equal CPU seconds would give the explicit models more steps."
+    )
+    lines.append(
         "* The paper trains 10,000 steps with a 512x8 spectrally normalised energy net and 100-step chains, and "
-        "2048x2 RvS networks with batch 16,384. Here everything is sized for a shared 2-core CPU (see the notes).",
+        "2048x2 RvS networks with batch 16,384; here everything is sized for a shared 2-core CPU."
+    )
+    return "\n".join(lines)
+
+
+def _ablation(res: dict[str, Any] | None, rel: str) -> str:
+    if res is None:
+        return "Not run yet (`trainer reproduce navigation --experiments ablation`)."
+    grid = list(res["rows"][0]["mean_scores"])
+    header = ["row", "what it changes", *[f"eta_inv={g}" for g in grid], "best", "G corr.", "grad-E norm +/-"]
+    header += ["E range", "CPU s"]
+    rows = []
+    for r in res["rows"]:
+        m = r["per_seed"][0]["metrics"]
+        cpu = np.mean([s["fit_seconds"].get("cpu_seconds", np.nan) for s in r["per_seed"]])
+        rows.append(
+            [r["name"], r["what"], *(f"{r['mean_scores'][g]:.3f}" for g in grid)]
+            + [f"{r['best']:.3f} (eta_inv {r['best_eta_inv']:g})", f"{r['correlation']:.2f}"]
+            + [f"{m.get('grad_norm_pos', np.nan):.2f} / {m.get('grad_norm_neg', np.nan):.2f}"]
+            + [f"{m.get('energy_range', np.nan):.2f}", f"{cpu:.0f}"]
+        )
+    seeds = ", ".join(str(x) for x in res["seeds"])
+    lines = [
+        f"Produced by `{res['command']}`. Dataset `{res['dataset']}` (D = 2, independent goals); every row is the "
+        f"cpu preset with one change, trained on seed(s) {seeds} for {ABLATION_STEPS} steps (a quarter of the "
+        "protocol's budget; the last row is the reported full-budget run) and scored by success on "
+        f"{res['config']['selection_episodes']} selection episodes per eta_inv (episode seeds from 2,000,000: never "
+        "the test episodes). \"G corr.\" is the correlation of the model's G (eta_inv = 0) with the data's G at "
+        "1,000 dataset states; the gradient norms and the energy range are the training metrics of the last logged "
+        "steps; CPU s is the training time of the row's run (rows without it share the default's runs).",
         "",
-        "## Claims",
+        *markdown_table(header, rows),
         "",
-        *claims_table(claims(results), ("paper claim", "holds here", "measured")),
+        "E over G at the data action (the default and each training change, 4 dataset states):",
+        "",
+        f"![E over G]({rel}/energy_over_G.png)",
     ]
-    lines += [
-        "",
-        "IRvS >= RvS is read with one binomial standard error of slack.",
-        "",
-        "## Success rate",
-        "",
-        f"![success against epsilon, D and delta]({rel}/success.png)",
-        "",
-    ]
-    lines += _tables(results, rel, "###")
+    return "\n".join(lines)
+
+
+def _status(results: dict[str, Any], quick: dict[str, Any]) -> str:
+    missing = [e for e in EXPERIMENTS if e not in results]
+    if not missing:
+        return ""
+    done = [e for e in EXPERIMENTS if e in quick]
+    return (
+        "**Status.** The full protocol has not been run to the end for: "
+        + ", ".join(missing)
+        + ' (its sections say "Not run yet"); '
+        + (
+            f"the --quick protocol's results for {', '.join(done)} are below. "
+            if done
+            else "no --quick results either. "
+        )
+        + "Resume with `trainer reproduce navigation` (finished runs in the work folder are reused)."
+    )
+
+
+def write_doc(docs_dir: Path, path: Path) -> Path:
+    """Render the page from every results file in `docs_dir` (and `docs_dir/quick`); `docs_dir/notes.md`, when
+    present (the written analysis), becomes its Notes section."""
+    results = load_results(docs_dir)
     quick = load_results(Path(docs_dir) / "quick")
-    if quick:
-        lines += [
+    ablation = load_core_results(docs_dir, [ABLATION]).get(ABLATION)
+    if not results and not quick and ablation is None:
+        raise ValueError(f"no navigation results in {docs_dir}; run `trainer reproduce navigation` first")
+    rel = Path(docs_dir).name
+    main = results or quick
+    any_res = next(iter(main.values())) if main else None
+    quick_lines: list[str] = []
+    if quick and results:
+        quick_lines = [
+            "",
             "## The --quick variant",
             "",
             "The same models' seed-0 runs with the quick protocol (one seed, 300 test episodes, eta_inv chosen on "
@@ -705,25 +800,40 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
             "",
             f"![quick: success against epsilon, D and delta]({rel}/quick/success.png)",
             "",
+            *_tables(quick, f"{rel}/quick", "###"),
         ]
-        lines += _tables(quick, f"{rel}/quick", "###")
     notes = Path(docs_dir) / "notes.md"
-    if notes.is_file():
-        lines += ["## Notes", "", notes.read_text().strip(), ""]
-    lines += [
-        "Raw results: " + ", ".join(f"[`{rel}/{exp}.json`]({rel}/{exp}.json)" for exp in results) + ".",
-        "",
-    ]
-    path.write_text("\n".join(lines))
-    return path
+    raw = [f"[`{rel}/{e}.json`]({rel}/{e}.json)" for e in results]
+    raw += [f"[`{rel}/quick/{e}.json`]({rel}/quick/{e}.json)" for e in quick]
+    if ablation is not None:
+        raw.append(f"[`{rel}/{ABLATION}.json`]({rel}/{ABLATION}.json)")
+    main_rel = rel if results else f"{rel}/quick"
+    text = render(
+        "navigation.md",
+        status=_status(results, quick),
+        size=f"{any_res['config']['size']:,}" if any_res else "100,000",
+        noise=f"{any_res['config']['noise']:g}" if any_res else "0.1",
+        models=_models(any_res) if any_res else "Not run yet.",
+        claims="\n".join(claims_table(claims(main), ("paper claim", "holds here", "measured"))),
+        rel=main_rel,
+        tables="\n".join(_tables(main, main_rel, "###")),
+        ablation=_ablation(ablation, rel),
+        quick="\n".join(quick_lines),
+        notes=notes.read_text().strip() if notes.is_file() else "None written.",
+        raw=", ".join(raw) + ".",
+    )
+    Path(path).write_text(text)
+    return Path(path)
 
 
 # ------------------------------------------------------------------------------------------------ ablation
 # Each row changes one energy-model setting of the cpu preset (trainer/config.py). Rows are judged on the selection
-# episodes only (episode seeds from 2,000,000; never the test episodes), on training seed ABLATION_SEEDS: the
-# reported seed-0 run is the "default" row, so the ablation costs one run per other row. A row is (name, what it
-# changes, ebm overrides, network overrides, steps or None for the protocol's, inference overrides).
+# episodes only (episode seeds from 2,000,000; never the test episodes), on training seed ABLATION_SEEDS. To fit a
+# 2-core CPU, the rows are trained at a quarter of the protocol's steps (ABLATION_STEPS) and compared with the
+# default at the same budget; the "default, full budget" row is the reported seed-0 run itself. A row is (name,
+# what it changes, ebm overrides, network overrides, steps or None for ABLATION_STEPS, inference overrides).
 ABLATION_SEEDS = (0,)
+ABLATION_STEPS = 800
 ABLATION_ROWS: tuple[tuple[str, str, dict[str, Any], dict[str, Any], int | None, dict[str, Any]], ...] = (
     ("default", "the cpu preset: no spectral norm, no gradient penalty", {}, {}, None, {}),
     ("spectral norm", "spectral norm on every dense layer", {}, {"spectral_norm": True}, None, {}),
@@ -739,15 +849,6 @@ ABLATION_ROWS: tuple[tuple[str, str, dict[str, Any], dict[str, Any], int | None,
         "penalty over a (IBC)",
         "IBC's penalty: weight 1, margin 1, norm over the action only, positives and counter-examples",
         {"grad_penalty_weight": 1.0, "grad_penalty_coords": "action", "grad_penalty_samples": "all"},
-        {},
-        None,
-        {},
-    ),
-    ("800 steps", "a quarter of the training steps (the old IRvS budget)", {}, {}, 800, {}),
-    (
-        "20-step chains",
-        "counter-examples from 20-step Langevin chains instead of 10",
-        {"train_sampler": {"steps": 20}},
         {},
         None,
         {},
@@ -768,6 +869,7 @@ ABLATION_ROWS: tuple[tuple[str, str, dict[str, Any], dict[str, Any], int | None,
         None,
         {"steps": 100, "num_samples": 64},
     ),
+    ("default, full budget", "the reported run: 4x the ablation's steps", {}, {}, -1, {}),
 )
 
 
@@ -777,7 +879,8 @@ def ablation_config(config: NavigationConfig, row: tuple[Any, ...]) -> Navigatio
         config,
         ebm_overrides=dict(ebm),
         network_overrides=dict(network),
-        steps=steps or config.steps,
+        # -1: the protocol's own steps (the reported run); None: the ablation's budget.
+        steps=config.steps if steps == -1 else (steps or ABLATION_STEPS),
         seeds=ABLATION_SEEDS,
         selection_seed=None,
         experiments=(ABLATION,),

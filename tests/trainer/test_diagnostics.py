@@ -1,0 +1,49 @@
+"""Return diagnostics: the model's G against the data's at the same states, and E over G at the data action."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from trainer.cli import main
+from trainer.diagnostics import dataset_sample, energy_over_return, return_agreement
+from trainer.run import load_policy
+
+
+def test_energy_curve_is_the_network_at_the_data_action(tiny_runs):
+    policy = load_policy(tiny_runs["irvs"])
+    sample = dataset_sample(policy, 50, seed=0)
+    curves = energy_over_return(policy, sample, states=3, points=11)
+    assert np.array(curves["energy"]).shape == (3, 11)
+    net = policy.algorithm.net
+    y = torch.cat([sample.actions[1], torch.tensor([curves["G"][7]])]).view(1, 1, -1)
+    with torch.no_grad():
+        direct = net.energy(net.encode_obs(sample.obs[1:2]), y)
+    assert abs(float(direct) - curves["energy"][1][7]) < 1e-5
+    e = np.array(curves["energy"])
+    np.testing.assert_allclose(curves["range"], e.max(axis=1) - e.min(axis=1), rtol=1e-6)
+    # Models without an energy over G have no curve and (rvs-target, bc) no correlation.
+    assert energy_over_return(load_policy(tiny_runs["rvs"]), sample) == {}
+    assert return_agreement(load_policy(tiny_runs["bc"]), sample)["correlation"] is None
+
+
+def test_agreement_is_the_correlation_of_the_chosen_and_data_returns(tiny_runs):
+    policy = load_policy(tiny_runs["rvs"])
+    sample = dataset_sample(policy, 200, seed=1)
+    out = return_agreement(policy, sample)
+    chosen = policy.algorithm.choose_return(sample.obs, 0.0).numpy()
+    data = sample.returns[:, 0].numpy()
+    want = np.corrcoef(chosen, data)[0, 1] if chosen.std() > 0 else 0.0
+    assert abs(out["correlation"] - want) < 1e-6 and out["states"] == 200
+
+
+def test_eval_reports_the_diagnostics(tiny_runs, tmp_path):
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(tiny_runs["irvs"]), "--episodes", "2", "--quiet", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert -1.0 <= report["diagnostics"]["return_agreement"]["correlation"] <= 1.0
+    assert (tmp_path / "eval_energy_over_G.png").stat().st_size > 5_000
+    assert main(["eval", str(tiny_runs["bc"]), "--episodes", "2", "--quiet", "--out", str(out)]) == 0
+    assert "diagnostics" not in json.loads(out.read_text())
