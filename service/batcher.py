@@ -440,7 +440,11 @@ class Batcher:
         try:
             obs = jobs[0].obs if len(jobs) == 1 else np.concatenate([job.obs for job in jobs])
             segments = [segment_for(job.rows, job.spec.eta_inv, job.seed) for job in jobs]
-            result = self.sampler.sample_segments(obs, jobs[0].spec, segments, should_stop=should_stop)
+            # The sampler stops its chains at the last step that fits the earliest deadline of the call.
+            deadlines = [job.deadline for job in jobs if job.deadline is not None]
+            result = self.sampler.sample_segments(
+                obs, jobs[0].spec, segments, should_stop=should_stop, deadline=min(deadlines, default=None)
+            )
         except SamplingStopped as stopped:
             # Every job of the call was answered (deadline, drain) or abandoned: nothing more to say.
             self._idle_since = time.monotonic()

@@ -216,6 +216,7 @@ class Runtime:
                 queue_ms=round(1000 * out.queue_s, 3),
                 sampler_ms=round(1000 * out.sampler_s, 3),
                 batch_rows=out.batch_rows,
+                steps=result.steps if result.energies is not None else None,
             ),
             id=request_id,
         )

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -54,6 +55,8 @@ MIN_TILED_ROWS = 1024
 # settles near a minimum: on the didactic model the chosen action moved 5.3% of the box (p90 over dataset
 # states) with every step in bf16, twice as far as two fp32 runs with different noise differ (2.6%).
 POLISH_FRACTION = 0.1
+# A deadline leaves room for the final energies and the selection: this many steps' worth.
+_FINAL_COST = 1.0
 
 Tile = tuple[slice, slice]  # (states, chains) of the [B, N] block
 
@@ -94,6 +97,8 @@ class SampleResult:
     returns: np.ndarray | None
     # Untilted energy of the selected chain [B] (energy models); else None.
     energies: np.ndarray | None
+    # Langevin steps run: the spec's steps, fewer when a deadline stopped the chains early (0 for explicit models).
+    steps: int = 0
 
 
 @dataclass
@@ -150,6 +155,8 @@ class _Buffers:
             outputs["grad_ret"] = self.grad_ret
         # The engine reads and writes these arrays in place (no copies per step).
         self.run: Runner = engine.bind(inputs, outputs)
+        # Seconds of one Langevin step at this shape (slowest recent), for deadlines; 0 until measured.
+        self.step_seconds = 0.0
         # The fp32 engine over the same arrays, for the last steps and the selection of a reduced precision.
         self.run_reference: Runner | None = reference.bind(inputs, outputs) if reference is not None else None
         # One runner per tile, over views of the same arrays (obs rows of the tile's states).
@@ -180,6 +187,8 @@ class Sampler:
             raise ValueError(f"polish_fraction must be in [0, 1], got {polish_fraction}")
         self.model = model
         self.polish_fraction = polish_fraction
+        # The clock deadlines are read on (tests pass a counting one).
+        self.clock: Callable[[], float] = time.monotonic
         self.min_tiled_rows = min_tiled_rows
         self.card: ModelCard = model.card
         self.norm = model.card.normalization
@@ -219,16 +228,17 @@ class Sampler:
         seed: int | None = None,
         init: np.ndarray | None = None,
         noise: np.ndarray | None = None,
+        deadline: float | None = None,
     ) -> SampleResult:
         """Actions for observations [B, obs_dim] (raw units).
 
         `init` [B, N, D] and `noise` [K, B, N, D] (D = act_dim, plus 1 for IRvS) replace the generator's draws,
-        for parity tests; otherwise both come from `seed`.
+        for parity tests; otherwise both come from `seed`. `deadline`: see `sample_segments`.
         """
         spec = spec or self.default_spec
         obs = self._check_obs(obs)
         return self.sample_segments(
-            obs, spec, [segment_for(len(obs), spec.eta_inv, seed)], init=init, noise=noise
+            obs, spec, [segment_for(len(obs), spec.eta_inv, seed)], init=init, noise=noise, deadline=deadline
         )
 
     def sample_segments(
@@ -240,10 +250,16 @@ class Sampler:
         init: np.ndarray | None = None,
         noise: np.ndarray | None = None,
         should_stop: Callable[[], bool] | None = None,
+        deadline: float | None = None,
     ) -> SampleResult:
         """One call for a merged batch: `segments` partition the rows of `obs` (in order), each with its own tilt
         and generator. `spec.eta_inv` is ignored in favour of the segments'. `should_stop`, asked between
-        Langevin steps, ends the call with `SamplingStopped` (its callers have gone)."""
+        Langevin steps, ends the call with `SamplingStopped` (its callers have gone).
+
+        `deadline` (absolute, on the sampler's clock, `time.monotonic()` by default): before each step the
+        sampler checks that the step, the final energies and the selection still fit before it, from the times
+        of this shape's earlier steps; when they do not, it stops the chains there, selects the best chain so far
+        and reports the steps it ran in `SampleResult.steps` (0 when even the first does not fit)."""
         obs = self._check_obs(obs)
         if sum(seg.rows for seg in segments) != len(obs):
             raise ValueError(
@@ -252,7 +268,7 @@ class Sampler:
         with self._lock:
             if not self.is_energy:
                 return self._explicit(obs, segments)
-            return self._langevin(obs, spec, segments, init, noise, should_stop)
+            return self._langevin(obs, spec, segments, init, noise, should_stop, deadline)
 
     # ---------------------------------------------------------------------------------------------- checks
 
@@ -325,6 +341,7 @@ class Sampler:
         init: np.ndarray | None,
         noise: np.ndarray | None,
         should_stop: Callable[[], bool] | None = None,
+        deadline: float | None = None,
     ) -> SampleResult:
         batch, chains, dim, act = len(obs), spec.num_samples, self.y_dim, self.act_dim
         sizes = spec.step_sizes()
@@ -366,9 +383,15 @@ class Sampler:
         polish_from = (
             len(sizes) - self.polish_steps(len(sizes)) if buf.run_reference is not None else len(sizes) + 1
         )
+        clock = self.clock
+        steps_run = len(sizes)
+        last = clock()
         for k, alpha in enumerate(sizes):
             if should_stop is not None and should_stop():
                 raise SamplingStopped(k)
+            if deadline is not None and last + buf.step_seconds * (1 + _FINAL_COST) > deadline:
+                steps_run = k
+                break
             self._evaluate(buf, reference=k >= polish_from)
             if noise is not None:
                 eps = noise[k]
@@ -406,8 +429,14 @@ class Sampler:
                     ret_low,
                     ret_high,
                 )
+            now = clock()
+            # The slowest recent step of this shape, decaying: a stall counts at once, a recovery slowly.
+            buf.step_seconds = max(now - last, 0.9 * buf.step_seconds)
+            last = now
         self._evaluate(buf, reference=polish_from <= len(sizes))
-        return self._select(buf, segments, bounds, spec.select)
+        result = self._select(buf, segments, bounds, spec.select)
+        result.steps = steps_run
+        return result
 
     def polish_steps(self, steps: int) -> int:
         """Of `steps` Langevin steps, how many run in fp32 at the end when the model is served at a reduced

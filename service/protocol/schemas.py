@@ -45,6 +45,8 @@ class Timing(BaseModel):
     sampler_ms: float
     # Observation rows in that sampler call (this request's and any merged with it).
     batch_rows: int = 1
+    # Langevin steps that call ran: fewer than asked when a deadline stopped the chains early (None: explicit).
+    steps: int | None = None
 
 
 class ActResponse(BaseModel):

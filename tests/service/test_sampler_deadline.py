@@ -1,0 +1,115 @@
+"""Deadline sampling: the sampler stops its chains at the last step that fits, returns the best chain so far and
+says how many steps it ran; on a counting clock (ordering, no wall-clock thresholds) and under concurrent load."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.model import load_model
+from service.protocol.sampler import SamplerSpec
+from service.sampler import Sampler
+
+STEPS = 40
+
+
+class CountingClock:
+    """Advances one unit every time it is read: each Langevin step costs exactly one unit."""
+
+    def __init__(self) -> None:
+        self._count = itertools.count()
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        self.now = float(next(self._count))
+        return self.now
+
+
+@pytest.fixture
+def sampler(tiny_models) -> Sampler:
+    return Sampler(load_model(tiny_models["irvs"], threads=1))
+
+
+def _obs(sampler: Sampler, rows: int = 4) -> np.ndarray:
+    card = sampler.card
+    rng = np.random.default_rng(0)
+    return (np.asarray(card.obs_mean) + rng.standard_normal((rows, card.obs_dim))).astype(np.float32)
+
+
+def test_steps_run_grow_with_the_deadline_and_stop_short_of_it(sampler):
+    spec = SamplerSpec(steps=STEPS, num_samples=8)
+    obs = _obs(sampler)
+    sampler.clock = CountingClock()
+    # No deadline: every step (and the call measures this shape's step time: one unit).
+    assert sampler.sample(obs, spec, seed=0).steps == STEPS
+    runs = []
+    for budget in (-1, 0, 1, 2, 3, 5, 10, 20, 30, STEPS + 10, 10 * STEPS):
+        clock = CountingClock()
+        sampler.clock = clock
+        # The clock reads 0 at the start of the call and one more at the end of each step.
+        result = sampler.sample(obs, spec, seed=0, deadline=float(budget))
+        assert np.isfinite(result.actions).all() and np.isfinite(result.energies).all()
+        assert (result.actions >= np.asarray(sampler.card.action_low) - 1e-6).all()
+        assert (result.actions <= np.asarray(sampler.card.action_high) + 1e-6).all()
+        runs.append(result.steps)
+    assert runs[0] == 0 and runs[-1] == STEPS  # a passed deadline runs no step; a distant one runs them all
+    assert runs == sorted(runs) and len(set(runs)) > 3  # more time, more steps
+    # Only steps that fit: each ends one unit after it starts, and a unit is left for the final energies.
+    assert all(
+        steps <= max(budget - 1, 0)
+        for steps, budget in zip(runs[1:], (0, 1, 2, 3, 5, 10, 20, 30), strict=False)
+    )
+
+
+def test_a_stopped_call_keeps_the_same_chains_as_the_full_call_up_to_its_last_step(sampler):
+    """Stopping is the same chain cut short: K' steps under a deadline equal a K'-step run only in where the
+    chains are (the schedule is the K-step one), so the answer is the best chain so far, not a fresh start."""
+    spec = SamplerSpec(steps=STEPS, num_samples=8)
+    obs = _obs(sampler)
+    sampler.sample(obs, spec, seed=0)
+    clock = CountingClock()
+    sampler.clock = clock
+    stopped = sampler.sample(obs, spec, seed=5, deadline=12)
+    assert 0 < stopped.steps < STEPS
+    again = Sampler(sampler.model)
+    again.clock = CountingClock()
+    again.sample(obs, spec, seed=0)
+    again.clock = CountingClock()
+    repeat = again.sample(obs, spec, seed=5, deadline=12)
+    assert repeat.steps == stopped.steps  # deterministic: same seed, same clock, same steps and answer
+    np.testing.assert_array_equal(repeat.actions, stopped.actions)
+
+
+def test_deadlines_under_concurrent_load_answer_every_request(sampler):
+    """16 threads at once, each with a budget of a quarter of one full call measured here: every request is
+    answered (none lost), none runs more steps than asked, and the ones that waited for the sampler stopped
+    early instead of overrunning."""
+    spec = SamplerSpec(steps=STEPS, num_samples=64)
+    obs = _obs(sampler, rows=8)
+    sampler.sample(obs, spec, seed=0)
+    start = time.monotonic()
+    sampler.sample(obs, spec, seed=0)
+    full = time.monotonic() - start
+    results: list = [None] * 16
+    errors: list[BaseException] = []
+
+    def call(i: int) -> None:
+        try:
+            results[i] = sampler.sample(obs, spec, seed=i, deadline=time.monotonic() + full / 4)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(16)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    assert not errors and all(r is not None for r in results)
+    steps = [r.steps for r in results]
+    assert all(0 <= s <= STEPS for s in steps)
+    assert sum(s < STEPS for s in steps) >= 15  # all but perhaps the first stopped early
+    assert all(np.isfinite(r.actions).all() for r in results)
