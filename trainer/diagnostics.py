@@ -114,3 +114,53 @@ def diagnose(policy: TrainedPolicy, states: int = 1000, seed: int = 0) -> dict[s
         "return_agreement": return_agreement(policy, sample, seed),
         "energy_over_return": energy_over_return(policy, sample),
     }
+
+
+def return_scaling_summary(source: str, **data: Any) -> dict[str, Any]:
+    """Normalised returns of a dataset under each `DataConfig.return_scaling`: mean, quartiles and the share
+    of transitions within 0.1 of either end of [-1, 1] (where the tilt has no room)."""
+    from trainer.config import DataConfig
+
+    dataset = load_offline_dataset(source)
+    out: dict[str, Any] = {"dataset_id": dataset.dataset_id}
+    for scaling in ("minmax", "percentile"):
+        g = build_transitions(dataset, DataConfig(return_scaling=scaling, **data)).returns[:, 0].numpy()
+        q1, q2, q3 = np.percentile(g, [25, 50, 75])
+        out[scaling] = {
+            "mean": float(g.mean()),
+            "q25": float(q1),
+            "median": float(q2),
+            "q75": float(q3),
+            "near_ends": float(np.mean(np.abs(g) >= 0.9)),
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m trainer.diagnostics DATASET ...`: the return-scaling table of each dataset (markdown)."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("datasets", nargs="+", help="Minari ids or folders, or D4RL-style HDF5 files")
+    parser.add_argument("--json", type=Path, help="also write the numbers here")
+    args = parser.parse_args(argv)
+    rows, payload = [], {}
+    for source in args.datasets:
+        payload[source] = summary = return_scaling_summary(source)
+        for scaling in ("minmax", "percentile"):
+            s = summary[scaling]
+            rows.append(
+                f"| `{summary['dataset_id']}` | {scaling} | {s['mean']:+.2f} | {s['q25']:+.2f} / {s['median']:+.2f} / "
+                f"{s['q75']:+.2f} | {s['near_ends']:.0%} |"
+            )
+    print("| dataset | return_scaling | mean G | quartiles | within 0.1 of -1 or 1 |")
+    print("| --- | --- | --- | --- | --- |")
+    print("\n".join(rows))
+    if args.json:
+        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
