@@ -54,3 +54,31 @@ def test_tiles_benchmark_compares_tiles_with_one_call(tmp_path: Path) -> None:
     report = json.loads(out.read_text())
     assert [(r["size"], r["tiled"]) for r in report["results"]] == [("1x8", False), ("4x16", True)]
     assert all(r["speedup"] > 0 for r in report["results"])
+
+
+def test_precision_benchmark_runs_every_precision_side_by_side(tmp_path: Path) -> None:
+    from bench import precision as bench_precision
+
+    out = tmp_path / "precision.json"
+    argv = ["--width", "32", "--depth", "2", "--steps", "3", "--sizes", "1x8,4x8", "--repeats", "1",
+            "--min-seconds", "0.1", "--threads", "1", "--json", str(out)]  # fmt: skip
+    assert bench_precision.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert [r["size"] for r in report["results"]] == ["1x8", "4x8"]
+    for row in report["results"]:
+        assert set(row["actions_per_s"]) == {"fp32", "bf16", "int8"} and row["ratio_to_fp32"]["fp32"] == 1.0
+    assert set(report["served"]) == {"fp32", "bf16", "int8"} and "cpu_flags" in report["machine"]
+
+
+def test_quality_benchmark_rolls_out_every_precision(tiny_models, tmp_path: Path) -> None:
+    from bench import quality as bench_quality
+
+    out = tmp_path / "quality.json"
+    argv = ["--model", str(tiny_models["irvs"]), "--precisions", "fp32,int8", "--steps", "2,4", "--chains", "4",
+            "--episodes", "3", "--threads", "1", "--rate-rounds", "1", "--json", str(out)]  # fmt: skip
+    assert bench_quality.main(argv) == 0
+    report = json.loads(out.read_text())
+    cells = {(r["precision"], r["steps"], r["chains"]) for r in report["results"]}
+    assert cells == {(p, s, 4) for p in ("fp32", "int8") for s in (2, 4)}
+    for row in report["results"]:
+        assert 0.0 <= row["success"] <= 1.0 and row["actions_per_s"] > 0 and "rate_ratio_to_fp32" in row
