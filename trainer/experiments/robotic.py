@@ -616,8 +616,10 @@ def cells(results: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
 def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     """Per dataset: IRvS >= every other method within one standard error of the difference."""
     out = []
+    algos, seeds = results["config"]["algos"], len(results["config"]["seeds"])
     for name, methods in cells(results).items():
-        if "irvs" not in methods or len(methods) < 2:
+        # Only where every method has every tested seed: a claim over a partial table would not mean much.
+        if "irvs" not in methods or any(len(methods.get(a, {"rows": []})["rows"]) < seeds for a in algos):
             continue
         irvs = methods["irvs"]
         behind = []
@@ -758,8 +760,8 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         "- **Evaluation noise**: kitchen episodes start from a seeded perturbation of FrankaKitchen-v1's fixed "
         "reset (`irvs/FrankaKitchen-v1`, `reset_noise` robot 0.5 / object 1.0: robot joints up to ±0.05 rad, "
         "kettle and slide cabinet ±5 mm, on top of the env's own observation noise), the data's too; PointMaze "
-        "draws the goal and start cell per seed and adds its ±0.25 position noise. So 50 test episodes are 50 "
-        "different episodes.",
+        "draws the goal and start cell per seed and adds its ±0.25 position noise. So the "
+        f"{cfg['test_episodes']} test episodes of a seed are {cfg['test_episodes']} different episodes.",
         "",
     ]
     if cfg.get("reduced"):
@@ -772,15 +774,16 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
             "",
         ]
     rows = claims(results)
-    if rows:
-        from trainer.experiments.report import claims_table
+    from trainer.experiments.report import claims_table
 
-        lines += ["## Which claims hold", "", *claims_table(rows), ""]
-        lines += [
-            "Slack: IRvS counts as ≥ a method when its mean is at most one standard error of the difference "
-            "(√(SE₁² + SE₂²), over training seeds) below it.",
-            "",
-        ]
+    lines += ["## Which claims hold", ""]
+    lines += [*claims_table(rows), ""] if rows else ["No dataset has every method at every seed yet.", ""]
+    lines += [
+        "Slack: IRvS counts as ≥ a method when its mean is at most one standard error of the difference "
+        "(√(SE₁² + SE₂²), over training seeds) below it. A dataset gets a claim only once every method has "
+        "every tested seed.",
+        "",
+    ]
     lines += [
         "## Results",
         "",
