@@ -6,14 +6,15 @@ the controller adapter work with any of them. Results are numpy arrays in raw un
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, get_args, get_origin, runtime_checkable
 
 import numpy as np
 from pydantic import ValidationError
 
 from service.protocol.errors import validation_message
-from service.protocol.sampler import SamplerSettings
+from service.protocol.sampler import REQUEST_LIMITS, SamplerSettings, SamplerSpec
 from service.protocol.schemas import ActRequest, ActResponse
 
 __all__ = [
@@ -112,3 +113,25 @@ def error_message(raw: Any) -> str:
                     return error_message(value)
                 return str(value)
     return str(raw)[:500]
+
+
+def add_sampler_arguments(parser: argparse.ArgumentParser, defaults_from: str) -> None:
+    """The per-request sampler settings as command-line flags (--eta-inv, --num-samples, ...), made from the
+    settings schema itself: its fields, types and descriptions. `defaults_from` says whose defaults apply."""
+    for name in REQUEST_LIMITS:
+        annotation = SamplerSpec.__pydantic_fields__[name].annotation
+        kind: dict[str, Any] = (
+            {"choices": get_args(annotation)} if get_origin(annotation) is Literal else {"type": annotation}
+        )
+        description = (SamplerSettings.model_fields[name].description or "").rstrip(".")
+        parser.add_argument(
+            "--" + name.replace("_", "-"), dest=name, help=f"{description} (default: {defaults_from})", **kind
+        )
+
+
+def sampler_arguments(args: argparse.Namespace) -> SamplerSettings:
+    """The settings given by `add_sampler_arguments`' flags (None where not given), checked by the schema."""
+    try:
+        return SamplerSettings(**{name: getattr(args, name) for name in REQUEST_LIMITS})
+    except ValidationError as exc:
+        raise ValueError(validation_message(list(exc.errors()))) from None

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.errors import PolicyConnectionError, PolicyError, ServiceError
-from clients.policy import SamplerSettings, error_message
+from clients.policy import add_sampler_arguments, error_message, sampler_arguments
 from clients.rollout import EpisodeStats, RolloutReport, run_episodes
 from clients.sim import plot_paths
 
@@ -52,10 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed; also seeds the sampler")
-    parser.add_argument("--eta-inv", type=float, help="exponential tilt eta^-1 (default: the card's)")
-    parser.add_argument("--num-samples", type=int, help="Langevin chains per state (default: the card's)")
-    parser.add_argument("--steps", type=int, help="Langevin steps (default: the card's)")
-    parser.add_argument("--select", choices=("argmin", "softmax"), help="chain selection rule")
+    add_sampler_arguments(parser, "the model card's")
     parser.add_argument(
         "--max-hz", type=float, help="cap the environment step rate (default: as fast as answers)"
     )
@@ -179,14 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     from tqdm import tqdm
 
-    settings = SamplerSettings(
-        eta_inv=args.eta_inv, num_samples=args.num_samples, steps=args.steps, select=args.select
-    )
     if args.wait < 0:
         print(f"irvs-sim: error: --wait must be >= 0, got {args.wait:g}", file=sys.stderr)
         return 2
     policy = None
     try:
+        settings = sampler_arguments(args)  # checked before anything connects
         policy, transport = _open_policy(args)
         card = _wait_and_card(policy, args)
         env_id = args.env or card.get("env_id")

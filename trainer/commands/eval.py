@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from clients.policy import add_sampler_arguments, sampler_arguments
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -19,12 +21,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--env", help="gymnasium id (default: the environment recorded with the dataset)")
     parser.add_argument("--episodes", type=int, default=20, help="episodes to roll out (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed; also seeds the sampler")
-    parser.add_argument("--eta-inv", type=float, help="exponential tilt eta^-1 (default: the run's)")
-    parser.add_argument("--num-samples", type=int, help="Langevin chains per state (energy models)")
-    parser.add_argument("--steps", type=int, help="Langevin steps (energy models)")
-    parser.add_argument(
-        "--select", choices=("argmin", "softmax"), help="chain selection rule (energy models)"
-    )
+    add_sampler_arguments(parser, "the run's")
     parser.add_argument("--out", type=Path, help="report file (default RUN/eval.json)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
@@ -47,10 +44,7 @@ def run(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         progress=not args.quiet,
-        eta_inv=args.eta_inv,
-        num_samples=args.num_samples,
-        steps=args.steps,
-        select=args.select,
+        **sampler_arguments(args).to_payload(),
     )
     out = args.out or args.run / "eval.json"
     payload, summary = json.loads(report.to_json()), report.summary()
