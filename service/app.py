@@ -11,6 +11,7 @@ import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import numpy as np
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -100,6 +101,7 @@ def create_app(
         app.include_router(router)
     app.state.route_templates = _templates(app, routers)
     _install_error_handlers(app)
+    _install_openapi(app, settings, model)
     # Added last = outermost: the metrics see every answer, 401s and 413s included; the key is checked before
     # a body is read.
     app.add_middleware(
@@ -149,6 +151,105 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         logger.exception("unexpected error on %s %s", request.method, request.url.path)
         return error_json(500, "internal error while serving the request; the server log has the details")
+
+
+# ---------------------------------------------------------------------------------------------- openapi
+
+
+def _install_openapi(app: FastAPI, settings: ServiceSettings, model: ServedModel | None) -> None:
+    """The OpenAPI document as the server behaves: the bearer scheme (required on every guarded operation when
+    an API key is set), the statuses every operation can answer before its handler runs (401, and 408/413 for
+    bodies), errors as ErrorResponse, the served name as the only valid {name}, the KServe request schema."""
+    from service.auth import OPEN_PATHS
+    from service.protocol.schemas import ErrorResponse, InferRequest
+
+    def openapi() -> dict:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = FastAPI.openapi(app)
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        for kind in (ErrorResponse, InferRequest):
+            schema = kind.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in schema.pop("$defs", {}).items():
+                schemas.setdefault(name, sub)
+            schemas.setdefault(kind.__name__, schema)
+        runtime = getattr(app.state, "runtime", None)
+        runtime_card = (
+            model.card if model is not None else runtime.model.card if runtime is not None else None
+        )
+        if runtime_card is not None:
+            names = (
+                ["action"]
+                + (["return"] if runtime_card.uses_return else [])
+                + (["energy"] if runtime_card.is_energy_model else [])
+            )
+            schemas["ServedInferRequest"] = kserve.served_infer_schema(
+                runtime_card.obs_dim, settings.max_batch, names
+            )
+        else:
+            schemas["ServedInferRequest"] = {"$ref": "#/components/schemas/InferRequest"}
+        if runtime_card is not None and "ActRequest" in schemas:
+            # The served model's shape: rows of obs_dim numbers, at most --max-batch of them.
+            rows = schemas["ActRequest"]["properties"]["observations"]
+            rows["maxItems"] = settings.max_batch
+            rows["items"]["minItems"] = rows["items"]["maxItems"] = runtime_card.obs_dim
+            top = float(np.finfo(np.float32).max)
+            # float32's range: the service computes in float32 (a larger number would be Inf).
+            rows["items"]["items"] = {"type": "number", "minimum": -top, "maximum": top}
+        _cap_int64(schemas)
+        schemas.pop("HTTPValidationError", None)
+        schemas.pop("ValidationError", None)
+        doc["components"]["securitySchemes"] = {
+            "bearer": {
+                "type": "http",
+                "scheme": "bearer",
+                "description": "the service's --api-key (IRVS_API_KEY); health probes and docs are open",
+            }
+        }
+        error = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorResponse"}}}
+        texts = {
+            401: "missing or wrong API key",
+            408: "the request body did not arrive within --body-timeout-s",
+            413: f"request body over {settings.max_body_bytes} bytes",
+        }
+        for path, operations in doc.get("paths", {}).items():
+            for method, operation in operations.items():
+                responses = operation.setdefault("responses", {})
+                codes = [401] if path not in OPEN_PATHS and settings.api_key is not None else []
+                if method in ("post", "put", "patch"):
+                    codes += [408, 413]
+                for code in codes:
+                    responses.setdefault(str(code), {"description": texts[code], "content": error})
+                if "422" in responses and "HTTPValidationError" in json.dumps(responses["422"]):
+                    responses["422"] = {
+                        "description": "the request cannot be served as sent",
+                        "content": error,
+                    }
+                if path not in OPEN_PATHS and settings.api_key is not None:
+                    operation["security"] = [{"bearer": []}]
+                for parameter in operation.get("parameters", []):
+                    if parameter.get("in") == "path" and parameter.get("name") == "name":
+                        parameter["schema"] = {"type": "string", "enum": [settings.served_name]}
+                    if parameter.get("in") == "path" and parameter.get("name") == "model_version":
+                        parameter["schema"] = {"type": "string", "enum": ["1"]}
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _cap_int64(node: object) -> None:
+    """A maximum of 2**63 - 1 (the seed's) is written as the double 2**63, one past what the server takes: say the
+    largest double below it instead."""
+    if isinstance(node, dict):
+        top = node.get("maximum")
+        if isinstance(top, int | float) and 2**63 - 1024 < top <= 2**63:
+            node["maximum"] = 2**63 - 1024
+        for value in node.values():
+            _cap_int64(value)
+    elif isinstance(node, list):
+        for value in node:
+            _cap_int64(value)
 
 
 # -------------------------------------------------------------------------------------------- middleware

@@ -48,6 +48,13 @@ class DeadlineExceeded(ServiceError):
     status = 504
 
 
+class DeadlineTooShort(Overloaded):
+    """The queue's estimated wait (with this request's own work) exceeds its deadline: refused at once with 429
+    and Retry-After (the load is too high for this caller's deadline, not a fault of the server)."""
+
+    status = 429
+
+
 class ClientGone(ServiceError):
     """The caller went away before its answer (nginx's 499: nobody reads it, the metrics count it)."""
 
@@ -259,11 +266,12 @@ class Batcher:
                     f"the request queue is full ({self.queue_limit} waiting); retry after {self.retry_after_s} s",
                     retry_after_s=self.retry_after_s,
                 )
-            if deadline is not None and self._rate:
-                wait = self._estimated_wait_locked(job.arrived) + work / self._rate
-                if job.arrived + wait > deadline:
+            if deadline is not None:
+                wait = self._estimated_wait_locked(job.arrived) + (work / self._rate if self._rate else 0.0)
+                # Room for the estimate's error (x1.5) and the worker's hand-off (1 ms).
+                if job.arrived + 1.5 * wait + 0.001 > deadline:
                     self._reject("deadline")
-                    raise Overloaded(
+                    raise DeadlineTooShort(
                         f"the queue's estimated wait ({wait:.3f} s with this request) exceeds the request's "
                         f"deadline ({deadline - job.arrived:.3f} s); retry later or on another replica",
                         retry_after_s=self.retry_after_s,
@@ -341,7 +349,8 @@ class Batcher:
                     wake = [self._deadlines[0][0]] if self._deadlines else []
                     if self._drain_deadline is not None and now < self._drain_deadline:
                         wake.append(self._drain_deadline)
-                    self._wake.wait(max(min(wake) - now, 0.001) if wake else None)
+                    # Bounded waits: a far deadline must not overflow the platform's timeout.
+                    self._wake.wait(min(max(min(wake) - now, 0.001), 60.0) if wake else None)
                     continue
             for job in expired:
                 budget = job.deadline - job.arrived if job.deadline is not None else 0.0

@@ -27,6 +27,10 @@ from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+# The longest per-request deadline (one hour): past it a request is better sent without one.
+MAX_DEADLINE_MS = 3.6e6
+
 
 class Runtime:
     """Everything one served model needs at request time (built in the app's lifespan)."""
@@ -61,7 +65,8 @@ class Runtime:
         self.batcher.start()
         obs = np.asarray(self.model.card.obs_mean, dtype=np.float32)[None]
         start = time.perf_counter()
-        self.batcher.submit(obs, self.defaults, seed=0).result()
+        # With its work, so the throughput is measured before the first request's deadline is judged.
+        self.batcher.submit(obs, self.defaults, seed=0, work=self.work(1, self.defaults)).result()
         logger.info("warm-up call of %s took %.1f ms", self.name, 1000 * (time.perf_counter() - start))
         self.ready = True
 
@@ -106,7 +111,12 @@ class Runtime:
             raise BadRequest(validation_message(list(exc.errors()))) from None
 
     def observations(self, rows: list[list[float]] | np.ndarray) -> np.ndarray:
-        obs = np.asarray(rows, dtype=np.float32)
+        wide = np.asarray(rows, dtype=np.float64)
+        if wide.size and np.isfinite(wide).all() and np.abs(wide).max() > _FLOAT32_MAX:
+            raise BadRequest(
+                f"observations hold a number beyond float32's range (+-{_FLOAT32_MAX:.7g}); the model computes in float32"
+            )
+        obs = wide.astype(np.float32)
         dim = self.model.card.obs_dim
         if obs.ndim != 2 or obs.shape[1] != dim:
             raise BadRequest(
@@ -158,8 +168,10 @@ class Runtime:
             deadline_ms = getattr(overrides, "deadline_ms", None)
         deadline = None
         if deadline_ms is not None:
-            if not math.isfinite(deadline_ms) or deadline_ms <= 0:
-                raise BadRequest(f"deadline_ms must be a positive number of milliseconds, got {deadline_ms}")
+            if not math.isfinite(deadline_ms) or not 0 < deadline_ms <= MAX_DEADLINE_MS:
+                raise BadRequest(
+                    f"the deadline must be between 0 and {MAX_DEADLINE_MS:.0f} ms (one hour), got {deadline_ms} ms"
+                )
             deadline = time.monotonic() + deadline_ms / 1000.0
         return self.batcher.submit_job(obs, spec, overrides.seed, work=work, deadline=deadline)
 
@@ -191,13 +203,13 @@ class Runtime:
         raise ClientGone("the client closed the connection before its answer")
 
     def checked(self, result: SampleResult) -> SampleResult:
-        """The result, if every number in it is finite: an energy that overflows float32 (observations far
-        outside the training data) is an error, never a JSON null."""
-        for name, values in (
-            ("actions", result.actions),
-            ("returns", result.returns),
-            ("energies", result.energies),
-        ):
+        """The result with finite numbers only, never a JSON null: an energy that overflows float32 (observations
+        far outside the training data) is reported as float32's largest magnitude (NaN as the largest, the
+        worst energy); actions or returns that are not finite are an error."""
+        if result.energies is not None and not np.isfinite(result.energies).all():
+            top = np.finfo(np.float32).max
+            result.energies = np.nan_to_num(result.energies, nan=top, posinf=top, neginf=-top)
+        for name, values in (("actions", result.actions), ("returns", result.returns)):
             if values is not None and not np.isfinite(values).all():
                 raise BadRequest(
                     f"the model's {name} overflowed float32 for these observations (are they in the units and "

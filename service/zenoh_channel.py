@@ -47,25 +47,30 @@ def open_session(settings) -> zenoh.Session:
         raise ZenohStartError(f"cannot open the Zenoh session (listen {where}): {first[:300]}") from None
 
 
-def parse_request(payload: bytes | None) -> ActRequest:
-    """An ActRequest from a Zenoh payload, or BadRequest saying what is wrong with it."""
+def parse_request(payload: bytes | None, max_bytes: int = MAX_PAYLOAD_BYTES) -> ActRequest:
+    """An ActRequest from a Zenoh payload, or BadRequest saying what is wrong with it. Payloads over `max_bytes`
+    are refused unparsed; nesting past the JSON parser's depth limit (about 200 levels; a request needs 2) is
+    refused by the parser itself, with no recursion in Python."""
     if payload is None or not payload:
         raise BadRequest('the payload is empty; send an /act request as JSON: {"observations": [[...]]}')
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise BadRequest(
-            f"the payload exceeds {MAX_PAYLOAD_BYTES} bytes; send fewer observations per message"
-        )
+    if len(payload) > max_bytes:
+        raise BadRequest(f"the payload exceeds {max_bytes} bytes; send fewer observations per message")
     try:
         return ActRequest.model_validate_json(payload)
     except ValidationError as exc:
-        raise BadRequest(validation_message(list(exc.errors()))) from None
+        errors = list(exc.errors())
+        if errors and "recursion limit" in str(errors[0].get("msg", "")):
+            raise BadRequest(
+                "the payload nests arrays or objects too deep for the JSON parser; an /act request nests 2 levels"
+            ) from None
+        raise BadRequest(validation_message(errors)) from None
 
 
 def _request_id(payload: bytes | None) -> str | None:
     """Best-effort id of a payload that failed validation, so the client can still match the error."""
     try:
         raw = json.loads(payload or b"")
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         return None
     value = raw.get("id") if isinstance(raw, dict) else None
     return value if isinstance(value, str) else None
@@ -136,7 +141,7 @@ class ZenohChannel:
         client = self.keys.client_of(str(sample.key_expr))
         payload = sample.payload.to_bytes()
         try:
-            request = parse_request(payload)
+            request = parse_request(payload, self.runtime.settings.max_body_bytes)
             future = self.runtime.submit_act(request)
         except ServiceError as exc:
             self._publish_error(client, exc, _request_id(payload), start)
@@ -171,7 +176,7 @@ class ZenohChannel:
         start = time.perf_counter()
         payload = query.payload.to_bytes() if query.payload is not None else None
         try:
-            request = parse_request(payload)
+            request = parse_request(payload, self.runtime.settings.max_body_bytes)
             future = self.runtime.submit_act(request)
         except ServiceError as exc:
             self._reply_error(query, exc, _request_id(payload), start)

@@ -125,7 +125,8 @@ def _optional(name: str) -> tuple[Any, FieldInfo]:
 
 # Per-request sampler settings: the fields of REQUEST_LIMITS taken from SamplerSpec (None keeps the model card's
 # default), plus the seed of the chains' start and noise (same seed, same observations and settings: same
-# actions, also when merged with other requests). Subclassed by ActRequest; clients send it as it is.
+# actions, also when merged with other requests) and the request's deadline. Subclassed by ActRequest; clients
+# send it as it is.
 SamplerSettings = create_model(
     "SamplerSettings",
     __base__=_Settings,
@@ -134,6 +135,17 @@ SamplerSettings = create_model(
     seed=(
         int | None,
         Field(None, ge=0, le=2**63 - 1, description="Seed of the chains: same seed, same actions."),
+    ),
+    deadline_ms=(
+        float | None,
+        Field(
+            None,
+            gt=0,
+            le=3.6e6,
+            allow_inf_nan=False,
+            description="Milliseconds from arrival by which the answer is needed: refused at once (429) when the "
+            "queue's estimated wait exceeds it, answered 504 if it passes while the request waits.",
+        ),
     ),
 )
 SETTINGS_FIELDS: tuple[str, ...] = tuple(SamplerSettings.model_fields)

@@ -7,9 +7,9 @@ fails in the client with the same rule.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator
 
 from service.protocol.sampler import SamplerSettings
 
@@ -17,8 +17,14 @@ from service.protocol.sampler import SamplerSettings
 class ActRequest(SamplerSettings):
     """`POST /act` and the Zenoh payload: a batch of raw observations, flattened in the card's key order."""
 
-    # [B, obs_dim] raw observations.
-    observations: list[list[float]]
+    # [B, obs_dim] raw observations (at least one row of at least one number; the validator below says so).
+    # Numbers only (strict: true/false are not 1.0/0.0).
+    observations: list[list[Annotated[float, Strict()]]] = Field(
+        json_schema_extra={
+            "minItems": 1,
+            "items": {"type": "array", "items": {"type": "number"}, "minItems": 1},
+        }
+    )
     # Echoed in the answer so a pub-sub client can match answers to requests.
     id: str | None = Field(default=None, max_length=256)
 

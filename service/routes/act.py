@@ -15,9 +15,12 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in (
         (401, "missing or wrong API key"),
+        (408, "the request body did not arrive within --body-timeout-s"),
         (413, "request body too large"),
-        (422, "observations or sampler settings cannot be served as sent"),
+        (422, "observations, sampler settings or the work they ask for cannot be served as sent"),
+        (429, "the queue's estimated wait exceeds deadline_ms; retry after Retry-After seconds"),
         (503, "queue full or shutting down; retry after Retry-After seconds"),
+        (504, "deadline_ms passed before the request was served"),
     )
 }
 
@@ -37,11 +40,20 @@ async def act(body: ActRequest, request: Request) -> Response:
     return Response(answer.model_dump_json(), media_type="application/json")
 
 
-@router.get("/v1/model", tags=["model"], summary="The served model's card")
+@router.get("/v1/model", tags=["model"], summary="The served model's card", responses={401: ERRORS[401]})
 async def model_card(runtime: RuntimeDep) -> dict[str, Any]:
     return runtime.model.card.model_dump(mode="json")
 
 
-@router.get("/metrics", tags=["metrics"], summary="Prometheus metrics")
+@router.get(
+    "/metrics",
+    tags=["metrics"],
+    summary="Prometheus metrics (text exposition format)",
+    response_class=Response,
+    responses={
+        200: {"content": {"text/plain; version=0.0.4; charset=utf-8": {"schema": {"type": "string"}}}},
+        401: ERRORS[401],
+    },
+)
 async def metrics(runtime: RuntimeDep) -> Response:
     return Response(runtime.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")

@@ -26,6 +26,19 @@ async def healthz() -> dict[str, str]:
     "/readyz",
     summary="The model is loaded, a warm-up call is done, intake is open and the queue's estimated wait is "
     "within --max-queue-wait-s",
+    responses={
+        503: {
+            "description": "warming up, draining, or busy (the status says which)",
+            "content": {
+                "application/json": {
+                    "schema": {
+                        "type": "object",
+                        "properties": {"status": {"type": "string"}, "model": {"type": "string"}},
+                    }
+                }
+            },
+        }
+    },
 )
 async def readyz(runtime: RuntimeDep) -> JSONResponse:
     return _ready_response(runtime)
@@ -36,7 +49,20 @@ async def v2_live() -> dict[str, bool]:
     return {"live": True}
 
 
-@router.get("/v2/health/ready", summary="KServe v2 readiness")
+@router.get(
+    "/v2/health/ready",
+    summary="KServe v2 readiness",
+    responses={
+        503: {
+            "description": "not ready",
+            "content": {
+                "application/json": {
+                    "schema": {"type": "object", "properties": {"ready": {"type": "boolean"}}}
+                }
+            },
+        }
+    },
+)
 async def v2_ready(runtime: RuntimeDep) -> JSONResponse:
     ok, _ = runtime.readiness()
     return JSONResponse({"ready": ok}, status_code=200 if ok else 503)

@@ -62,6 +62,7 @@ def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         413: "request body too large",
         422: "tensors, parameters or settings cannot be served as sent (also a body that does not split into "
         "the JSON header and binary tensors its Inference-Header-Content-Length promises)",
+        429: "the queue's estimated wait exceeds the request's timeout; retry after Retry-After seconds",
         503: "not ready, queue full or shutting down; retry after Retry-After seconds",
         504: "the request's timeout passed before it was served",
     }
@@ -201,6 +202,73 @@ async def repository_index(runtime: RuntimeDep) -> list[dict[str, str]]:
 
 # ------------------------------------------------------------------------------------------------ infer
 
+# The largest magnitude a float32 holds: observations past it cannot be represented.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def served_infer_schema(obs_dim: int, max_rows: int, outputs: list[str]) -> dict[str, Any]:
+    """The JSON schema of an inference request this model serves, as exact as JSON schema allows: one `obs`
+    tensor of shape [B, obs_dim] (B from 1 to the max batch) carrying B * obs_dim finite float32 numbers, the
+    sampler settings and standard parameters, outputs by name."""
+    number = {"type": "number", "minimum": -FLOAT32_MAX, "maximum": FLOAT32_MAX}
+    tensors = [
+        {
+            "type": "object",
+            "required": ["name", "shape", "datatype", "data"],
+            "properties": {
+                "name": {"const": "obs"},
+                "shape": {"const": [rows, obs_dim]},
+                "datatype": {"enum": ["FP32", "FP64"]},
+                "data": {
+                    "type": "array",
+                    "items": number,
+                    "minItems": rows * obs_dim,
+                    "maxItems": rows * obs_dim,
+                },
+            },
+        }
+        for rows in range(1, max_rows + 1)
+    ]
+    sampler = SamplerSettings.model_json_schema()
+    parameters = {
+        "type": ["object", "null"],
+        "additionalProperties": False,
+        "properties": {
+            **sampler["properties"],
+            "binary_data_output": {"type": ["boolean", "null"]},
+            "timeout": {
+                "type": ["integer", "null"],
+                "minimum": 1,
+                "maximum": 3_600_000_000,
+                "description": "deadline in microseconds (at most one hour)",
+            },
+            "priority": {"type": ["integer", "null"], "minimum": 0},
+        },
+    }
+    return {
+        "type": "object",
+        "required": ["inputs"],
+        "properties": {
+            "id": {"type": ["string", "null"]},
+            "parameters": parameters,
+            "inputs": {"type": "array", "minItems": 1, "maxItems": 1, "items": {"oneOf": tensors}},
+            "outputs": {
+                "type": ["array", "null"],
+                "items": {
+                    "type": "object",
+                    "required": ["name"],
+                    "properties": {
+                        "name": {"enum": outputs},
+                        "parameters": {
+                            "type": ["object", "null"],
+                            "properties": {"binary_data": {"type": "boolean"}},
+                        },
+                    },
+                },
+            },
+        },
+    }
+
 
 def _split_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes]:
     if header_length is None:
@@ -239,6 +307,11 @@ def _settings(parameters: dict[str, Any]) -> tuple[SamplerSettings, float | None
                 f"parameters.timeout must be a positive number of microseconds, got {timeout_us!r}"
             )
         deadline_ms = timeout_us / 1000.0
+    if not isinstance(parameters.get("binary_data_output") or False, bool):
+        raise BadRequest("parameters.binary_data_output must be true or false")
+    priority = parameters.get("priority") or 0
+    if isinstance(priority, bool) or not isinstance(priority, int | float) or priority < 0 or priority % 1:
+        raise BadRequest(f"parameters.priority must be an integer >= 0, got {priority!r}")
     sampler = {k: v for k, v in parameters.items() if k not in STANDARD_PARAMETERS}
     try:
         return SamplerSettings.model_validate(sampler), deadline_ms
@@ -269,14 +342,16 @@ def _observations(runtime: Runtime, request: InferRequest, binary: bytes) -> np.
                 f"input 'obs' has binary_data_size {size!r} but the body carries {len(binary)} bytes after the "
                 f"header and shape {tensor.shape} of {datatype} needs {count * itemsize}"
             )
-        flat = np.frombuffer(binary, dtype=DTYPES[datatype]).astype(np.float32)
+        flat = np.frombuffer(binary, dtype=DTYPES[datatype]).astype(np.float64)
     else:
         if binary:
             raise BadRequest(f"{len(binary)} bytes follow the JSON header but no input has binary_data_size")
         if tensor.data is None:
             raise BadRequest("input 'obs' has neither data nor parameters.binary_data_size")
+        if _holds_bool(tensor.data):
+            raise BadRequest("input 'obs' data must be numbers (true/false are not)")
         try:
-            flat = np.asarray(tensor.data, dtype=np.float32).reshape(-1)
+            flat = np.asarray(tensor.data, dtype=np.float64).reshape(-1)
         except (ValueError, TypeError, OverflowError):
             raise BadRequest("input 'obs' data must be a (flat or nested) list of numbers") from None
     if flat.size != count:
@@ -286,6 +361,17 @@ def _observations(runtime: Runtime, request: InferRequest, binary: bytes) -> np.
     return runtime.observations(flat.reshape(tensor.shape))
 
 
+def _holds_bool(data: list[Any]) -> bool:
+    stack = [data]
+    while stack:
+        for item in stack.pop():
+            if isinstance(item, bool):
+                return True
+            if isinstance(item, list):
+                stack.append(item)
+    return False
+
+
 def _wanted(runtime: Runtime, request: InferRequest, binary_default: bool) -> list[tuple[str, bool]]:
     names = _output_names(runtime)
     if not request.outputs:
@@ -293,10 +379,16 @@ def _wanted(runtime: Runtime, request: InferRequest, binary_default: bool) -> li
     wanted = []
     for spec in request.outputs:
         name = spec.get("name")
-        if name not in names:
+        if not isinstance(name, str) or name not in names:
             raise BadRequest(f"unknown output {name!r}; this model has {names}")
-        flag = (spec.get("parameters") or {}).get("binary_data", binary_default)
-        wanted.append((name, bool(flag)))
+        parameters = spec.get("parameters")
+        parameters = {} if parameters is None else parameters
+        flag = parameters.get("binary_data", binary_default) if isinstance(parameters, dict) else None
+        if not isinstance(flag, bool):
+            raise BadRequest(
+                f"outputs[{name!r}].parameters must be an object whose binary_data is true or false"
+            )
+        wanted.append((name, flag))
     return wanted
 
 
@@ -305,19 +397,19 @@ def _wanted(runtime: Runtime, request: InferRequest, binary_default: bool) -> li
     response_model=InferResponse,
     summary="Inference (KServe v2, JSON or binary tensors)",
     responses={
-        **_errors(401, 404, 408, 413, 422, 503, 504),
+        **_errors(401, 404, 408, 413, 422, 429, 503, 504),
         200: {
             "description": "the outputs (JSON, or a JSON header followed by binary tensors)",
             "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
         },
     },
+    description="The body is the JSON request below; with the binary tensor extension it is that JSON header "
+    "followed by the raw little-endian tensor bytes, and the Inference-Header-Content-Length header gives the "
+    "JSON header's length (any Content-Type, or none).",
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {
-                "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}},
-                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
-            },
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ServedInferRequest"}}},
         }
     },
 )
@@ -330,11 +422,17 @@ async def infer(name: str, request: Request, runtime: RuntimeDep) -> Response:
     "/models/{name}/versions/{model_version}/infer",
     response_model=InferResponse,
     summary="Inference, one version",
-    responses=_errors(401, 404, 408, 413, 422, 503, 504),
+    responses={
+        **_errors(401, 404, 408, 413, 422, 429, 503, 504),
+        200: {
+            "description": "the outputs (JSON, or a JSON header followed by binary tensors)",
+            "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        },
+    },
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}},
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ServedInferRequest"}}},
         }
     },
 )
@@ -348,7 +446,7 @@ async def _infer(request: Request, runtime: Runtime) -> Response:
     infer_request = _parse_header(header)
     parameters = infer_request.parameters or {}
     settings, deadline_ms = _settings(parameters)
-    wanted = _wanted(runtime, infer_request, bool(parameters.get("binary_data_output", False)))
+    wanted = _wanted(runtime, infer_request, bool(parameters.get("binary_data_output") or False))
     obs = _observations(runtime, infer_request, binary)
     job = runtime.submit_job(obs, settings, deadline_ms=deadline_ms)
     out = await runtime.wait(job, request.receive)

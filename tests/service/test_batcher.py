@@ -109,11 +109,11 @@ LONG = SamplerSpec(steps=1000, num_samples=4096)
 def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_still_runs(sampler):
     from service.batcher import ClientGone, DeadlineExceeded
 
-    batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
     batcher.start()
     try:
-        long = batcher.submit_job(_obs(1), LONG, seed=0)
-        short = batcher.submit_job(_obs(1), SPEC, seed=1, deadline=time.monotonic() + 0.001)
+        long = batcher.submit_job(_obs(8), LONG, seed=0)  # 8 x 4096 chains x 1001 steps
+        short = batcher.submit_job(_obs(1), SPEC, seed=1, deadline=time.monotonic() + 0.02)
         with pytest.raises(DeadlineExceeded, match="deadline"):
             short.future.result(timeout=30)
         assert not long.future.done(), "the call ahead should still be running"
@@ -164,8 +164,9 @@ def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
         assert batcher.estimated_wait_s() == 0.0  # nothing measured yet
         batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=30)
         assert batcher.rate is not None and batcher.rate > 0
-        with pytest.raises(Overloaded, match="estimated wait"):
+        with pytest.raises(Overloaded, match="estimated wait") as refused:
             batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + 1e-9)
+        assert refused.value.status == 429 and "Retry-After" in refused.value.headers
         # Without a deadline the same job is taken.
         assert batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=30).result.actions.shape == (1, 2)
     finally:
