@@ -68,3 +68,20 @@ def test_quick_results_go_beside_the_full_ones(tmp_path):
     save_results(quick / "x.json", {"protocol": "quick"})
     assert load_results(full, ["x", "y"]) == {"x": {"protocol": "full"}}
     assert load_results(quick, ["x"]) == {"x": {"protocol": "quick"}}
+
+
+def test_the_same_dataset_by_another_path_is_the_same_run(tiny_dataset, tmp_path):
+    link = tmp_path / "data-link"
+    link.symlink_to(tiny_dataset)
+    config = _config(tiny_dataset)
+    run_dir = run_dir_for(config, tmp_path, "tiny")
+    cached_fit(config, run_dir)
+    mtime = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+    via_link = _config(link)
+    assert is_finished(run_dir, via_link)
+    cached_fit(via_link, run_dir)
+    assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == mtime
+    # More steps through the other path resume the run instead of starting it again.
+    cached_fit(_config(link, optim={"batch_size": 16, "steps": 9}), run_dir)
+    steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert steps.count(5) == 1 and steps[-2:] == [6, 9]

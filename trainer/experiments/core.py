@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trainer.config import TrainConfig
+from trainer.config import TrainConfig, merge
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,15 @@ def _relative(path: str, work: Path) -> str:
         return path
 
 
+def _comparable(raw: dict[str, Any]) -> dict[str, Any]:
+    """A config dict with its dataset path resolved, so the same file reached by another path (a relative work
+    folder, a link) is the same config."""
+    out = dict(raw)
+    if out.get("dataset") and Path(out["dataset"]).exists():
+        out["dataset"] = str(Path(out["dataset"]).resolve())
+    return out
+
+
 def run_dir_for(config: TrainConfig, work: Path, label: str) -> Path:
     """Where the run of `config` lives in `work`."""
     return Path(work) / "runs" / label / f"{config.algo}-s{config.seed}-{config_key(config, work)}"
@@ -69,7 +78,7 @@ def is_finished(run_dir: Path, config: TrainConfig) -> bool:
 
     if not (run_dir / CHECKPOINT_FILE).is_file() or not (run_dir / CONFIG_FILE).is_file():
         return False
-    if TrainConfig.load(run_dir / CONFIG_FILE).to_dict() != config.to_dict():
+    if _comparable(TrainConfig.load(run_dir / CONFIG_FILE).to_dict()) != _comparable(config.to_dict()):
         return False
     step = torch.load(run_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=True)["step"]
     return int(step) == config.optim.steps
@@ -87,11 +96,14 @@ def cached_fit(config: TrainConfig, run_dir: Path, *, progress: bool = False) ->
         return json.loads(seconds_file.read_text()) if seconds_file.is_file() else {}
     resume = (run_dir / CHECKPOINT_FILE).is_file() and (run_dir / CONFIG_FILE).is_file()
     if resume:
-        saved = TrainConfig.load(run_dir / CONFIG_FILE).to_dict()
-        saved["optim"].pop("steps")
-        current = config.to_dict()
-        current["optim"].pop("steps")
+        saved = _comparable(TrainConfig.load(run_dir / CONFIG_FILE).to_dict())
+        saved["optim"] = {k: v for k, v in saved["optim"].items() if k != "steps"}
+        current = _comparable(config.to_dict())
+        current["optim"] = {k: v for k, v in current["optim"].items() if k != "steps"}
         resume = saved == current
+        if resume:
+            # The same dataset may be named by another path: continue under the saved config's name for it.
+            config = merge(config, {"dataset": TrainConfig.load(run_dir / CONFIG_FILE).dataset})
     before = json.loads(seconds_file.read_text()) if resume and seconds_file.is_file() else {}
     wall, cpu = time.perf_counter(), _cpu_seconds()
     fit(config, run_dir, resume=resume, progress=progress)
