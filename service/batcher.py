@@ -11,7 +11,8 @@ answer while it works. Every accepted job's future is completed exactly once, wi
 Bounded work and time. Each job carries its `work` (FLOPs for energy models, rows otherwise) and an optional
 absolute `deadline` (time.monotonic()). The worker measures its throughput (work per second of sampler call), so
 the queue's estimated wait is known (`estimated_wait_s`; readiness goes 503 past a bound). A reaper thread answers
-a job whose deadline passes while it waits (`DeadlineExceeded`, 504) and, once a drain deadline is set
+a job whose deadline passes while it waits in the queue (`DeadlineExceeded`, 504; once in a call, the sampler
+stops its chains by the call's earliest deadline and answers with the best so far) and, once a drain deadline is set
 (`close_intake(deadline)`), every job still unanswered at that moment (`Overloaded`, 503, counted in `dropped`).
 A job whose caller has gone (`abandon`: the HTTP client disconnected) is skipped before it runs; a sampler call
 whose jobs are all gone or answered stops between Langevin steps.
@@ -84,6 +85,8 @@ class Job:
     arrived: float = field(default_factory=time.monotonic)
     # Answered (or its caller gone) before the worker got to it: skip it, stop the call between steps.
     gone: bool = False
+    # Taken into a sampler call: from then on the sampler honours the deadline (best chains so far).
+    running: bool = False
 
     @property
     def rows(self) -> int:
@@ -340,7 +343,8 @@ class Batcher:
                 now = time.monotonic()
                 while self._deadlines and self._deadlines[0][0] <= now:
                     _, _, job = heapq.heappop(self._deadlines)
-                    if job in self._live:
+                    # A running job's deadline is the sampler's to keep (it stops its chains in time).
+                    if job in self._live and not job.running:
                         expired.append(job)
                 drain_due = (
                     self._drain_deadline is not None and now >= self._drain_deadline and bool(self._live)
@@ -422,6 +426,8 @@ class Batcher:
             self._pending_work = max(self._pending_work - sum(job.work for job in batch), 0.0)
             # Jobs already answered (deadline, drain) or whose caller gave up are skipped; so is a cancelled future.
             live = [job for job in batch if job in self._live and not job.future.cancelled()]
+            for job in live:
+                job.running = True
             self._running = (sum(job.work for job in live), time.monotonic())
         for job in batch:
             if job.future.cancelled():

@@ -1,0 +1,87 @@
+"""A raw Zenoh peer written from docs/zenoh.md alone (no irvs import: key strings, payloads and fields as the
+document spells them) gets actions and errors over pub-sub and query, and survives hostile payloads."""
+
+from __future__ import annotations
+
+import json
+import queue
+
+import zenoh
+
+from tests.service.conftest import free_port, live_server
+
+
+def _session(endpoint: str) -> zenoh.Session:
+    config = zenoh.Config()
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
+def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with live_server(tiny_models["irvs"], no_zenoh=False, zenoh_listen=[endpoint], name="m") as server:
+        session = _session(endpoint)
+        try:
+            # Wait until the service is reachable: a get on irvs/<name>/model answers with the card.
+            card = None
+            for _ in range(50):
+                replies = list(session.get("irvs/m/model", timeout=2))
+                if replies and replies[0].ok is not None:
+                    card = json.loads(replies[0].ok.payload.to_string())
+                    break
+            assert card is not None and card["obs_dim"] == 2
+            row = [0.0] * card["obs_dim"]
+
+            # Query mode: the reply is the answer, or an error reply carrying the error.
+            reply = list(
+                session.get("irvs/m/act", payload=json.dumps({"observations": [row], "seed": 7}), timeout=10)
+            )[0]
+            answer = json.loads(reply.ok.payload.to_string())
+            assert str(reply.ok.encoding).startswith("application/json")
+            assert len(answer["actions"]) == 1 and len(answer["actions"][0]) == card["act_dim"]
+            assert answer["model"] == "m"
+            assert set(answer["timing"]) == {"queue_ms", "sampler_ms", "batch_rows", "steps"}
+            assert all(isinstance(e, float) for e in answer["energies"])
+            reply = list(
+                session.get("irvs/m/act", payload=json.dumps({"observations": [row + [1.0]]}), timeout=10)
+            )[0]
+            error = json.loads(reply.err.payload.to_string())
+            assert error["status"] == 422 and "obs_dim" in error["error"]
+
+            # Pub-sub: subscribe to act/<client> and error/<client>, then put on obs/<client> with ids.
+            got: queue.Queue = queue.Queue()
+            subs = [
+                session.declare_subscriber(f"irvs/m/{kind}/robot-1", lambda s, k=kind: got.put((k, s.payload.to_string())))
+                for kind in ("act", "error")
+            ]  # fmt: skip
+            hostile = [
+                ("deep", b'{"observations":' + b"[" * 100_000 + b"]" * 100_000 + b"}"),
+                ("big", b'{"id": "big", "observations": [[' + b"0.0," * 1_200_000 + b"0.0]]}"),
+                ("junk", b"\xff\xfe not json"),
+                ("e1", json.dumps({"id": "e1", "observations": [row], "steps": -1}).encode()),
+                ("a1", json.dumps({"id": "a1", "observations": [row, row], "seed": 7}).encode()),
+            ]
+            for _, payload in hostile:
+                session.put("irvs/m/obs/robot-1", payload)
+            seen = {}
+            for _ in hostile:
+                try:
+                    kind, text = got.get(timeout=30)
+                except queue.Empty:
+                    raise AssertionError(f"only {len(seen)} answers: {seen}") from None
+                body = json.loads(text)
+                seen[body.get("id") or f"anon-{len(seen)}"] = (kind, body)
+            assert seen["a1"][0] == "act" and len(seen["a1"][1]["actions"]) == 2
+            assert seen["e1"][0] == "error" and seen["e1"][1]["status"] == 422
+            errors = [body for kind, body in seen.values() if kind == "error"]
+            assert len(errors) == 4 and all(e["status"] == 422 and e["error"] for e in errors)
+            assert any("too deep" in e["error"] for e in errors)
+            assert any("exceeds" in e["error"] and "bytes" in e["error"] for e in errors)
+            for sub in subs:
+                sub.undeclare()
+        finally:
+            session.close()
+        # The service logged no traceback for any of it and still serves HTTP.
+        with server.client() as client:
+            assert client.post("/act", json={"observations": [row]}).status_code == 200
