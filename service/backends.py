@@ -121,7 +121,8 @@ def choose_precision(
 
     An explicit fp32/bf16/int8 is served as asked when the machine can run it (bf16 needs OpenVINO and a CPU
     with AMX or AVX512_BF16), else fp32; `auto` picks the fastest precision the card validated that the
-    machine runs well: bf16 on AMX/AVX512_BF16, then int8, then fp32.
+    machine runs well: bf16 on AMX/AVX512_BF16, then int8, then fp32 (`service.model.load_model` then times it
+    against fp32 on this machine and keeps fp32 when it is not faster).
     """
     if requested not in REQUESTS:
         raise ValueError(f"precision must be one of {', '.join(REQUESTS)}, got {requested!r}")
@@ -293,6 +294,27 @@ def open_engine(data: bytes, precision: Precision, threads: int, *, card=None) -
     raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
 
 
+def time_engine(engine: Engine, card, *, batch: int = 16, repeats: int = 3) -> float:
+    """Best seconds of one call at [batch, the card's chains] (the time of one Langevin step's evaluation)."""
+    import time
+
+    chains = card.sampler.num_samples if card.sampler is not None else 64
+    rng = np.random.default_rng(0)
+    feeds = {
+        "obs": np.tile(np.asarray(card.obs_mean, dtype=np.float32), (batch, 1)),
+        "action": rng.uniform(-1, 1, (batch, chains, card.act_dim)).astype(np.float32),
+    }
+    if card.algorithm == "irvs":
+        feeds["ret"] = rng.uniform(-1, 1, (batch, chains, 1)).astype(np.float32)
+    engine.run(feeds)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        engine.run(feeds)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 # ----------------------------------------------------------------------------------------- graph rewrites
 
 
@@ -390,5 +412,6 @@ __all__ = [
     "ort_session",
     "openvino_version",
     "quantize_int8",
+    "time_engine",
     "untie_weights",
 ]

@@ -26,7 +26,7 @@ import onnxruntime as ort
 from google.protobuf.message import DecodeError
 from pydantic import ValidationError
 
-from service.backends import Engine, OrtEngine, Precision, choose_precision, open_engine
+from service.backends import Engine, OrtEngine, Precision, choose_precision, open_engine, time_engine
 from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
 
 log = logging.getLogger(__name__)
@@ -60,7 +60,7 @@ class ServedModel:
     # tile per core (see service.sampler). None for OpenVINO, which runs a block on its own threads.
     tile_engine: Engine | None = None
     # fp32 ONNX Runtime on `threads` threads beside a reduced-precision engine: the sampler's last steps and final
-    # energies (see service.sampler.POLISH_FRACTION); None when `engine` is fp32.
+    # energies that select the chain (see service.sampler); None when `engine` is fp32.
     reference_engine: Engine | None = None
     # The precision the energy graph is served at and why (explicit models are always fp32).
     precision: Precision = "fp32"
@@ -143,6 +143,20 @@ def load_model(path: str | Path, *, threads: int | None = None, precision: str =
             served = "fp32"
             engine = OrtEngine(session, threads)
             tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
+        if precision == "auto" and served != "fp32":
+            # Fastest means measured: a small net's GEMMs are too small for the matrix units to pay off.
+            fp32_engine = OrtEngine(session, threads)
+            t32, tlow = time_engine(fp32_engine, card), time_engine(engine, card)
+            # A reduced precision computes the final (selecting) energies in fp32: one fp32 call per K steps.
+            steps = max(card.sampler.steps if card.sampler is not None else 1, 1)
+            effective = tlow + t32 / steps
+            timing = f"{1e3 * effective:.2f} ms vs fp32 {1e3 * t32:.2f} ms per step at 16 states"
+            if effective >= t32:
+                reason += f"; measured slower than fp32 here ({timing}): serving fp32"
+                served, engine = "fp32", fp32_engine
+                tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
+            else:
+                reason += f" ({timing})"
     log.info(
         "loaded %s model %s (obs_dim %d, act_dim %d, %d threads); precision %s",
         card.algorithm, path, card.obs_dim, card.act_dim, threads, reason,

@@ -50,11 +50,11 @@ TILE_ROWS = 256
 # rows tiles gained 2-7% at most (the paper's 512x8 net, 2 cores: `python -m bench.tiles --min-rows 64 ...`).
 MIN_TILED_ROWS = 1024
 
-# A reduced precision (bf16, int8) moves the chains for most steps; the last tenth of the steps and the final
-# energies (which select the chain) run in fp32. bf16's gradient error is absolute, so it shifts where a chain
-# settles near a minimum: on the didactic model the chosen action moved 5.3% of the box (p90 over dataset
-# states) with every step in bf16, twice as far as two fp32 runs with different noise differ (2.6%).
-POLISH_FRACTION = 0.1
+# A reduced precision (bf16, int8) moves the chains; the final energies, which select the chain, are fp32's. bf16's
+# energy error picks a slightly worse chain among near-equal ones: on the didactic model the chosen action moved
+# 5.3% of the box from fp32's (p90 over dataset states, same chains and noise) with bf16 selection, 1.8% with fp32
+# selection, less than two fp32 runs with different noise differ (2.6%). Running the last steps in fp32 as well
+# changed nothing measurable (1.9% with the last 10% of steps) at 3 fp32 calls in 21 (K = 20), so they do not.
 # A deadline leaves room for the final energies and the selection: this many steps' worth.
 _FINAL_COST = 1.0
 
@@ -157,7 +157,7 @@ class _Buffers:
         self.run: Runner = engine.bind(inputs, outputs)
         # Seconds of one Langevin step at this shape (slowest recent), for deadlines; 0 until measured.
         self.step_seconds = 0.0
-        # The fp32 engine over the same arrays, for the last steps and the selection of a reduced precision.
+        # The fp32 engine over the same arrays, for the selecting energies of a reduced precision.
         self.run_reference: Runner | None = reference.bind(inputs, outputs) if reference is not None else None
         # One runner per tile, over views of the same arrays (obs rows of the tile's states).
         self.tile_runners: list[Runner] = []
@@ -178,15 +178,13 @@ class Sampler:
         model: ServedModel,
         *,
         min_tiled_rows: int | None = MIN_TILED_ROWS,
-        polish_fraction: float = POLISH_FRACTION,
+        fp32_selection: bool = True,
     ) -> None:
         """Blocks of at least `min_tiled_rows` chain rows are tiled; None runs every block as one call (for
         comparisons and for tuning the threshold on another CPU: `python -m bench.tiles`). A model served at a
-        reduced precision runs the last `polish_fraction` of the steps and the final energies in fp32 (0: none)."""
-        if not 0.0 <= polish_fraction <= 1.0:
-            raise ValueError(f"polish_fraction must be in [0, 1], got {polish_fraction}")
+        reduced precision selects its chains on fp32 energies unless `fp32_selection` is False."""
         self.model = model
-        self.polish_fraction = polish_fraction
+        self.fp32_selection = fp32_selection
         # The clock deadlines are read on (tests pass a counting one).
         self.clock: Callable[[], float] = time.monotonic
         self.min_tiled_rows = min_tiled_rows
@@ -299,7 +297,7 @@ class Sampler:
                 self.act_dim,
                 self.chain_has_return,
                 tiles,
-                self.model.reference_engine if self.polish_fraction > 0 else None,
+                self.model.reference_engine if self.fp32_selection else None,
             )
             self._buffers[key] = buf
             if len(self._buffers) > _MAX_CACHED_SHAPES:
@@ -379,10 +377,6 @@ class Sampler:
                 buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
 
         sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
-        # A reduced precision moves the chains; the last steps and the final energies run in fp32 (see polish).
-        polish_from = (
-            len(sizes) - self.polish_steps(len(sizes)) if buf.run_reference is not None else len(sizes) + 1
-        )
         clock = self.clock
         steps_run = len(sizes)
         last = clock()
@@ -392,7 +386,7 @@ class Sampler:
             if deadline is not None and last + buf.step_seconds * (1 + _FINAL_COST) > deadline:
                 steps_run = k
                 break
-            self._evaluate(buf, reference=k >= polish_from)
+            self._evaluate(buf)
             if noise is not None:
                 eps = noise[k]
             else:
@@ -433,17 +427,11 @@ class Sampler:
             # The slowest recent step of this shape, decaying: a stall counts at once, a recovery slowly.
             buf.step_seconds = max(now - last, 0.9 * buf.step_seconds)
             last = now
-        self._evaluate(buf, reference=polish_from <= len(sizes))
+        # The selecting energies: fp32's when a reduced precision moved the chains.
+        self._evaluate(buf, reference=True)
         result = self._select(buf, segments, bounds, spec.select)
         result.steps = steps_run
         return result
-
-    def polish_steps(self, steps: int) -> int:
-        """Of `steps` Langevin steps, how many run in fp32 at the end when the model is served at a reduced
-        precision (the final energies that select the chain always do)."""
-        if self.model.reference_engine is None or self.polish_fraction <= 0:
-            return 0
-        return min(steps, math.ceil(self.polish_fraction * steps))
 
     def _evaluate(self, buf: _Buffers, reference: bool = False) -> None:
         """Energy and gradients of every chain, into the buffers: one call, or the tiles concurrently."""

@@ -143,29 +143,27 @@ def test_reduced_precision_picks_the_actions_of_fp32(tiny_models, algo, precisio
 
 
 @pytest.mark.parametrize("precision", [pytest.param("bf16", marks=needs_bf16), "int8"])
-def test_a_reduced_precision_ends_in_fp32(tiny_models, precision):
-    """The last tenth of the steps and the final energies run in fp32: the energies a reduced-precision call
-    returns are fp32's energies of the chains it chose, and turning the polish off changes the answer."""
+def test_a_reduced_precision_selects_on_fp32_energies(tiny_models, precision):
+    """The final energies, which select the chain, are fp32's: the energies a reduced-precision call returns are
+    fp32's energies of the chains it chose, and selecting on the reduced energies changes them."""
     model = load_model(tiny_models["irvs"], threads=1, precision=precision)
     assert model.reference_engine is not None and model.reference_engine.precision == "fp32"
-    assert Sampler(model).polish_steps(50) == 5 and Sampler(model, polish_fraction=0).polish_steps(50) == 0
-    assert Sampler(load_model(tiny_models["irvs"], threads=1)).polish_steps(50) == 0
     card = model.card
     spec = SamplerSpec(steps=20, num_samples=16)
     obs = (np.asarray(card.obs_mean) + np.random.default_rng(1).standard_normal((8, card.obs_dim))).astype(
         np.float32
     )
-    polished = Sampler(model).sample(obs, spec, seed=3)
-    raw = Sampler(model, polish_fraction=0).sample(obs, spec, seed=3)
-    assert not np.array_equal(polished.energies, raw.energies)
+    fp32_chosen = Sampler(model).sample(obs, spec, seed=3)
+    raw = Sampler(model, fp32_selection=False).sample(obs, spec, seed=3)
+    assert not np.array_equal(fp32_chosen.energies, raw.energies)
     norm = card.normalization
     feeds = {
         "obs": obs,
-        "action": norm.normalize_action(polished.actions).astype(np.float32)[:, None, :],
-        "ret": norm.normalize_return(polished.returns).astype(np.float32).reshape(-1, 1, 1),
+        "action": norm.normalize_action(fp32_chosen.actions).astype(np.float32)[:, None, :],
+        "ret": norm.normalize_return(fp32_chosen.returns).astype(np.float32).reshape(-1, 1, 1),
     }
     want = model.reference_engine.run(feeds)["energy"][:, 0]
     # Actions are clipped to the raw bounds after selection; chains inside the bounds give back their energy.
     inside = (np.abs(feeds["action"][:, 0]) < 1 - 1e-5).all(axis=1)
     assert inside.sum() >= 2
-    np.testing.assert_allclose(polished.energies[inside], want[inside], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(fp32_chosen.energies[inside], want[inside], rtol=1e-4, atol=1e-5)

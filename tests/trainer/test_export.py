@@ -212,7 +212,12 @@ def test_export_records_a_reduced_precision_only_when_it_passes(tiny_runs, tmp_p
     assert card.precisions["int8"].passed and load_model(out).card.validated_precisions()["int8"]
     served = load_model(out, threads=1, precision="auto")
     want = "bf16" if "bf16" in card.precisions and openvino_version() else "int8"
-    assert served.precision == want, served.precision_reason
+    # auto serves it unless it measures slower than fp32 here (a tiny net's GEMMs are too small to gain).
+    assert "ms vs fp32" in served.precision_reason
+    if "measured slower" in served.precision_reason:
+        assert served.precision == "fp32"
+    else:
+        assert served.precision == want, served.precision_reason
 
 
 def test_export_cli_refuses_to_record_a_failing_precision(tiny_runs, tmp_path, monkeypatch, capsys):
