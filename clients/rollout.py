@@ -143,8 +143,7 @@ def run_episodes(
     """Roll out `episodes` episodes (env seeds seed, seed+1, ...). `parallel` environments step in lockstep, one
     policy call for all live ones per step (1: one request per step, as a robot asks). `card` is the model card
     (or any dict with its `obs_dim`, `obs_keys`, `env_id`, `env_kwargs`, `ref_min_score`, `ref_max_score`)."""
-    from tqdm import tqdm
-
+    from clients.console import progress as progress_bar
     from clients.envs import make_env
 
     if episodes < 1:
@@ -189,7 +188,15 @@ def run_episodes(
         next_episode += 1
 
     start_time = time.monotonic()
-    bar = tqdm(total=episodes, desc=f"{env_id} via {transport or 'policy'}", unit="ep", disable=not progress)
+    # The bar counts environment steps, not episodes: episodes in lockstep all finish near the end. An episode
+    # that ends before the time limit adds its unused steps, so the bar ends at episodes x limit.
+    limit = getattr(envs[0].spec, "max_episode_steps", None) if envs[0].spec is not None else None
+    bar = progress_bar(
+        total=episodes * limit if limit else None,
+        desc=f"{env_id} via {transport or 'policy'} ({episodes} episodes)",
+        unit="step",
+        disable=not progress,
+    )
     try:
         policy.reset()
         for slot in range(len(envs)):
@@ -202,6 +209,7 @@ def run_episodes(
             result = policy.infer(batch, seed=call_seed, **settings)
             model = result.model or model
             all_latencies.append(result.latency_ms)
+            bar.update(len(slots))
             for slot, action in zip(slots, result.actions, strict=True):
                 episode = live[slot]
                 if low is not None and high is not None:
@@ -232,7 +240,8 @@ def run_episodes(
                 del live[slot]
                 if on_episode is not None:
                     on_episode(stats)
-                bar.update(1)
+                if limit and episode.steps < limit:
+                    bar.update(limit - episode.steps)
                 if next_episode < episodes:
                     policy.reset()
                     start(slot)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import sys
 from pathlib import Path
@@ -85,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--plot", type=Path, help="PNG of the episode paths (first two observation numbers)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no per-episode lines")
+    parser.add_argument(
+        "-v", "--verbose", action="store_true", help="debug logs and third-party warnings and notices"
+    )
     return parser
 
 
@@ -173,8 +175,11 @@ def _summary(report: RolloutReport) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     from tqdm import tqdm
+
+    from clients.console import setup_output
+
+    setup_output(args.verbose)
 
     if args.wait < 0:
         print(f"irvs-sim: error: --wait must be >= 0, got {args.wait:g}", file=sys.stderr)

@@ -18,7 +18,9 @@ COMMANDS = ("datagen", "fit", "eval", "export", "reproduce")
 
 # Exit codes of every `trainer` command (also in `trainer --help` and docs/cli.md).
 EXIT_OK = 0
-EXIT_INTERNAL = 1  # an unexpected error: a bug, or a failure of a library underneath
+EXIT_INTERNAL = (
+    1  # an unexpected error (a bug, a library failure), or a check that failed (export --precision)
+)
 EXIT_USAGE = 2  # bad command line, input or files (argparse's own errors too)
 EXIT_INTERRUPTED = 130  # Ctrl-C
 
@@ -27,7 +29,8 @@ USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryErro
 
 EXIT_CODES = f"""exit codes:
   {EXIT_OK:<4} success
-  {EXIT_INTERNAL:<4} unexpected error (a bug or a library failure; -v shows the traceback)
+  {EXIT_INTERNAL:<4} unexpected error (a bug or a library failure; -v shows the traceback), or a check that
+       failed (trainer export --precision)
   {EXIT_USAGE:<4} bad command line, input or files (one sentence on stderr)
   {EXIT_INTERRUPTED:<4} interrupted (Ctrl-C)
 """

@@ -31,6 +31,18 @@ from trainer.run import TrainedPolicy, load_policy
 
 log = logging.getLogger(__name__)
 
+
+def _check_servable(tmp: Path) -> None:
+    """`load_model` on the file about to be kept, without its "loaded ..." line naming the temporary file."""
+    model_log = logging.getLogger("service.model")
+    level = model_log.level
+    model_log.setLevel(max(level, logging.WARNING))
+    try:
+        load_model(tmp)
+    finally:
+        model_log.setLevel(level)
+
+
 DEFAULT_OPSET = 17
 PRODUCER = "irvs-trainer"
 
@@ -214,12 +226,12 @@ def export_policy(
     onnx.checker.check_model(proto, full_check=True)
     onnx.save(proto, str(tmp))
     try:
-        load_model(tmp)  # the service's own check: what is written must be servable
+        _check_servable(tmp)  # the service's own check: what is written must be servable
     except Exception:
         tmp.unlink(missing_ok=True)
         raise
     tmp.replace(out)
-    log.info(
+    log.debug(
         "exported %s (%d steps) to %s, %.2f MB",
         policy.config.algo,
         policy.step,
@@ -405,7 +417,7 @@ def record_precisions(path: Path | str, checks: list[PrecisionCheck]) -> ModelCa
             entry.value = card.to_json()
     tmp = path.with_name(path.name + ".tmp")
     onnx.save(proto, str(tmp))
-    load_model(tmp)
+    _check_servable(tmp)
     tmp.replace(path)
     return card
 

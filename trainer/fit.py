@@ -39,7 +39,7 @@ from trainer.run import (
     DatasetInfo,
     save_json,
 )
-from trainer.threads import threads_for
+from trainer.threads import net_width, threads_for
 
 log = logging.getLogger(__name__)
 
@@ -108,8 +108,7 @@ class Trainer:
         self.config = config
         self.run_dir = Path(run_dir)
         self.dist = DistributedContext.from_env()
-        width = config.rvs.width if config.algo in ("rvs", "rvs-target") else config.network.width
-        self.threads, why = threads_for(config.threads, width, processes=self.dist.world_size)
+        self.threads, why = threads_for(config.threads, net_width(config), processes=self.dist.world_size)
         torch.set_num_threads(self.threads)
         torch.manual_seed(config.seed)
         dataset = load_offline_dataset(config.dataset)

@@ -8,6 +8,8 @@ shared, so the default gives one thread per 256 units of width, capped by the CP
 
 from __future__ import annotations
 
+from typing import Any
+
 # One thread per this many units of network width.
 WIDTH_PER_THREAD = 256
 
@@ -15,6 +17,11 @@ THREADS_RULE = (
     f"one torch thread per {WIDTH_PER_THREAD} units of network width (at least 1), at most the CPUs this "
     "process may use (affinity mask capped by a cgroup CPU quota)"
 )
+
+
+def net_width(config: Any) -> int:
+    """The width of the networks a TrainConfig trains (RvS's own for rvs and rvs-target)."""
+    return config.rvs.width if config.algo in ("rvs", "rvs-target") else config.network.width
 
 
 def default_threads(width: int, cores: int | None = None) -> int:
@@ -37,3 +44,12 @@ def threads_for(config_threads: int, width: int, processes: int = 1) -> tuple[in
     share = max(1, cores // max(1, processes))
     where = f"{cores} usable CPU(s)" + (f" shared by {processes} processes" if processes > 1 else "")
     return default_threads(width, share), f"the default for width {width} on {where}"
+
+
+def use_default_threads(config: Any) -> int:
+    """Set torch's thread count for running (not training) a run's networks by the same rule; returns it."""
+    import torch
+
+    threads, _ = threads_for(config.threads, net_width(config))
+    torch.set_num_threads(threads)
+    return threads

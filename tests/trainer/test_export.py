@@ -171,7 +171,9 @@ def test_trainer_export_command(tiny_runs, tmp_path, capsys):
     out = tmp_path / "model.onnx"
     assert trainer_main(["export", str(tiny_runs["irvs"]), "-o", str(out)]) == 0
     assert load_model(out).card.algorithm == "irvs"
-    assert "exported" in capsys.readouterr().out
+    out_text, err = capsys.readouterr()
+    assert "exported irvs" in out_text and (out_text + err).count("exported") == 1  # one line per event
+    assert ".tmp" not in out_text + err  # the file checked before it is kept is not named
     # An existing file is kept unless --force.
     assert trainer_main(["export", str(tiny_runs["ibc"]), "-o", str(out)]) == 2
     assert "--force" in capsys.readouterr().err

@@ -36,8 +36,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from trainer.evaluate import evaluate
     from trainer.run import load_policy
+    from trainer.threads import use_default_threads
 
     policy = load_policy(args.run)
+    use_default_threads(policy.config)
     report = evaluate(
         policy,
         env_id=args.env,

@@ -47,7 +47,10 @@ def run(args: argparse.Namespace) -> int:
         raise FileExistsError(f"{args.out} exists; pass --force to overwrite it or choose another -o")
     policy = load_policy(args.run)
     path = export_policy(policy, args.out, opset=args.opset or DEFAULT_OPSET)
-    print(f"exported {args.run} to {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    print(
+        f"exported {policy.config.algo} ({policy.step} steps) from {args.run} to {path} "
+        f"({path.stat().st_size / 1e6:.2f} MB)"
+    )
     if args.check:
         error = parity_error(policy, path)
         print(f"max relative error against the training module (B in 1, 7; N in 1, 16): {error:.2e}")

@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from clients.console import progress as progress_bar
 from clients.envs import FOUR_GOAL_ROOM, make_env
 from clients.envs.four_goal_room import GOAL_REWARDS, behaviour_action
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
@@ -23,7 +23,7 @@ def generate_didactic(
     env = make_env(FOUR_GOAL_ROOM)
     rng = np.random.default_rng(seed)
     records: list[EpisodeRecord] = []
-    for index in tqdm(range(episodes), desc="didactic episodes", disable=not progress):
+    for index in progress_bar(range(episodes), desc="didactic episodes", disable=not progress):
         goal = int(rng.integers(len(GOAL_REWARDS)))
         obs, _ = env.reset(seed=seed * 1_000_003 + index)
         observations, actions, rewards, terms, truncs = [obs], [], [], [], []

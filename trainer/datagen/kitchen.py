@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from clients.console import progress as progress_bar
 from clients.envs import make_env
 from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.datagen.kitchen_controller import COMPLETE_ORDER, KitchenController
@@ -166,7 +166,7 @@ def generate_kitchen(
     env = make_kitchen_env()
     rng = np.random.default_rng(seed)
     records: list[EpisodeRecord] = []
-    for index in tqdm(range(episodes), desc=f"kitchen {variant}", disable=not progress):
+    for index in progress_bar(range(episodes), desc=f"kitchen {variant}", disable=not progress):
         tasks = task_plan(variant, rng)
         wander = None if len(tasks) == len(COMPLETE_ORDER) else MIXED_EPISODE_STEPS
         records.append(

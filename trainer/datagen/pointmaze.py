@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from tqdm import tqdm
 
+from clients.console import progress as progress_bar
 from clients.envs import make_env
 from trainer.datagen.maze_planner import MazeGeometry, WaypointController, free_cells
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
@@ -156,7 +156,9 @@ def generate_pointmaze(
     plan = behaviours_for(variant, episodes, rng)
     records: list[EpisodeRecord] = []
     stats: list[EpisodeStats] = []
-    for index, behaviour in enumerate(tqdm(plan, desc=f"pointmaze {maze} {variant}", disable=not progress)):
+    for index, behaviour in enumerate(
+        progress_bar(plan, desc=f"pointmaze {maze} {variant}", disable=not progress)
+    ):
         record = rollout(env, controller, behaviour, seed * 1_000_003 + index, rng)
         records.append(record)
         stats.append(EpisodeStats(behaviour, float(record.rewards.sum())))

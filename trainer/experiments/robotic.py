@@ -137,15 +137,14 @@ class RoboticConfig:
 def check_kitchen_controller(episodes: int = 50, *, progress: bool = True) -> dict[str, Any]:
     """Run the scripted controller without action noise from `episodes` seeded (reset-noise) starts; report how
     often it completes all four tasks within the env's 280-step limit, per-task rates and steps."""
-    from tqdm import tqdm
-
+    from clients.console import progress as progress_bar
     from trainer.datagen.kitchen import COMPLETE_ORDER, make_kitchen_env, run_episode
 
     env = make_kitchen_env()
     rng = np.random.default_rng(0)
     started = time.process_time()
     rows = []
-    for seed in tqdm(range(episodes), desc="kitchen controller", disable=not progress):
+    for seed in progress_bar(range(episodes), desc="kitchen controller", disable=not progress):
         record = run_episode(env, list(COMPLETE_ORDER), seed, rng, noise=0.0)
         done_at = {}
         for task in COMPLETE_ORDER:
