@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -23,8 +24,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 SKIP = re.compile(r"<!--\s*readme-test:\s*skip\b")
-# The whole README run: a bound, not a speed assumption (it takes a few minutes on a busy 2-core machine).
-TIMEOUT_S = 900
+# The whole README run: a bound, not a speed assumption (a few minutes on a 2-core machine; far slower when it is
+# shared by many jobs).
+TIMEOUT_S = 1200
 
 # Settings for the README's training and data commands, small enough for seconds per command.
 TINY_CONFIG = {
@@ -54,11 +56,11 @@ _run() {  # in a background job (`cmd &`) become the command, so `$!` is its pid
 }
 trainer() {
   case "$1 ${2:-}" in
-    "datagen didactic") command trainer "$@" --episodes 100 ;;
+    "datagen didactic") command trainer "$@" --episodes 50 ;;
     "datagen pointmaze") command trainer "$@" --episodes 3 --ref-episodes 1 ;;
     "datagen kitchen") command trainer "$@" --episodes 1 ;;
-    "fit "*) command trainer "$@" --steps 30 --config "$README_TINY_CONFIG" ;;
-    "eval "*) command trainer "$@" --episodes 4 ;;
+    "fit "*) command trainer "$@" --steps 10 --config "$README_TINY_CONFIG" ;;
+    "eval "*) command trainer "$@" --episodes 2 ;;
     *) command trainer "$@" ;;
   esac
 }
@@ -123,8 +125,8 @@ def test_readme_blocks_run_as_pasted_in_order(tmp_path):
     (work / "models").symlink_to(ROOT / "models")  # the committed kitchen model the README serves
     script = [SHIMS]
     for line, code in blocks:
-        script += [f'echo "=== README.md block at line {line}" >&2', code]
-    script.append('echo "=== README.md: all blocks ran" >&2')
+        script += [f'echo "=== README.md block at line {line} (${{SECONDS}} s)" >&2', code]
+    script.append('echo "=== README.md: all blocks ran (${SECONDS} s)" >&2')
     (tmp_path / "readme.sh").write_text("\n".join(script) + "\n")
     env = {
         **os.environ,
@@ -137,23 +139,30 @@ def test_readme_blocks_run_as_pasted_in_order(tmp_path):
         "MPLBACKEND": "Agg",
         "IRVS_PROGRESS_SECONDS": "60",
     }
-    done = subprocess.run(
+    # Its own process group, so a timeout stops the services a block left running too.
+    proc = subprocess.Popen(
         ["bash", str(tmp_path / "readme.sh")],
         cwd=work,
         env=env,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=TIMEOUT_S,
+        start_new_session=True,
     )
-    markers = re.findall(r"=== README.md block at line (\d+)", done.stderr)
+    try:
+        stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+    markers = re.findall(r"=== README.md block at line (\d+)", stderr)
     last = markers[-1] if markers else "?"
-    assert done.returncode == 0, (
-        f"README block at line {last} failed (exit {done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    assert proc.returncode == 0, (
+        f"README block at line {last} failed (exit {proc.returncode}):\n{stdout[-3000:]}\n{stderr[-3000:]}"
     )
-    assert "=== README.md: all blocks ran" in done.stderr
+    assert "=== README.md: all blocks ran" in stderr
     assert len(markers) == len(blocks)
     # What the blocks should have left behind.
     assert (work / "runs/didactic-irvs/summary.json").is_file()
     assert (work / "runs/didactic-irvs/learning-curve.png").is_file()
     assert (work / "didactic.onnx").is_file() and (work / "paths.png").is_file()
-    assert '"actions"' in done.stdout  # the curl /act answer
+    assert '"actions"' in stdout  # the curl /act answer

@@ -164,3 +164,25 @@ def test_progress_off_a_terminal_is_whole_lines():
     with progress(range(4), desc="q", file=quiet) as items:
         assert list(items) == [0, 1, 2, 3]
     assert len(quiet.getvalue().splitlines()) == 1  # only the closing line within the default interval
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_third_party_notices_and_warnings_only_with_verbose(verbose):
+    import subprocess
+    import sys
+
+    code = (
+        "import warnings\n"
+        "from clients.console import setup_output\n"
+        f"setup_output({verbose})\n"
+        "import gymnasium_robotics\n"  # prints a notice on import in some versions
+        "from gymnasium import logger\n"
+        "logger.warn('the env checker')\n"  # how gymnasium's passive env checker warns
+        "warnings.warn('a library warning', DeprecationWarning)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    if verbose:
+        assert "the env checker" in done.stderr
+    else:
+        assert done.stderr == ""
