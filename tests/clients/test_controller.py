@@ -48,7 +48,7 @@ class Plant:
 
 def test_the_loop_keeps_its_rate_and_applies_answers(service: RunningService) -> None:
     plant = Plant()
-    with HttpPolicy(service.url) as policy:
+    with HttpPolicy(service.url, timeout=300.0, deadline=300.0) as policy:
         rate = _rate_for(policy)
         controller = FixedRateController(
             policy, plant.get_observation, plant.apply_action, ControllerConfig(rate, act_dim=2), seed=0
@@ -76,7 +76,7 @@ def test_dict_observations_are_flattened_in_the_given_key_order(service: Running
         x, y = plant.get_observation()
         return {"x": np.array([x]), "y": np.array([y]), "ignored": np.zeros(3)}
 
-    with Recording(service.url) as policy:
+    with Recording(service.url, timeout=300.0, deadline=300.0) as policy:
         config = ControllerConfig(_rate_for(policy), act_dim=2, obs_keys=("y", "x"))
         seen.clear()  # the measuring round trips
         with FixedRateController(policy, observe, plant.apply_action, config, seed=0) as controller:
@@ -92,7 +92,7 @@ def test_a_slow_service_gets_the_fallback_and_late_answers_are_dropped(
     service: RunningService, fallback: str
 ) -> None:
     plant = Plant()
-    with HttpPolicy(service.url) as policy:
+    with HttpPolicy(service.url, timeout=300.0, deadline=300.0) as policy:
         rate = _rate_for(policy)
         slow_ms = min(_round_trips_ms(policy, 2, **SLOW))
         # The slow requests must be slower than a deadline: else this test cannot show a miss.

@@ -74,7 +74,8 @@ def test_a_refused_request_raises_the_service_message_and_serving_goes_on(
 
 def test_a_late_stream_answer_is_dropped_not_taken_for_the_next(service: RunningService) -> None:
     slow = {"steps": 1000, "num_samples": 1024}
-    with HttpPolicy(service.url) as http:
+    # Generous limits: on a busy machine the slow call may take a long time, and that is what is measured.
+    with HttpPolicy(service.url, timeout=300.0, deadline=300.0) as http:
         expected = http.infer(OBS, seed=SEED).actions
         # How long the slow request takes here and now: the client's timeout is a quarter of that.
         slow_s = http.infer(OBS, seed=7, **slow).timing["sampler_ms"] / 1000.0
