@@ -14,12 +14,14 @@ table says so.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 from bench.common import export_bench_model, machine, print_table, write_json
-from bench.sampler import Contender, _serve, best_times
+from bench.sampler import OBS_DIM, Contender, best_times
 
 DEFAULT_SIZES = "1x64,16x64,64x64"
 PRECISIONS = ("fp32", "bf16", "int8")
@@ -40,8 +42,12 @@ def cpu_flags() -> list[str]:
     return []
 
 
-def _precision_worker(conn, model_path: str, precision: str, threads: int) -> None:
-    def make():
+def _precision_worker(conn, model_path: str, precision: str, threads: int, clock: str) -> None:
+    """(batch, chains, steps) in, seconds of one full sampler call out: wall time, or the CPU time of every
+    thread of this process (`--clock cpu`: what the call cost, whatever else the machine runs)."""
+    import numpy as np
+
+    try:
         from service.model import load_model
         from service.sampler import Sampler
 
@@ -49,13 +55,16 @@ def _precision_worker(conn, model_path: str, precision: str, threads: int) -> No
         conn.send((model.precision, model.engine.runtime if model.engine else "none", model.precision_reason))
         sampler = Sampler(model)
         spec = sampler.default_spec
-
-        def run(obs, chains: int, steps: int) -> None:
+        now = time.process_time if clock == "cpu" else time.perf_counter
+        rng = np.random.default_rng(0)
+        while (job := conn.recv()) is not None:
+            batch, chains, steps = job
+            obs = rng.standard_normal((batch, OBS_DIM)).astype(np.float32)
+            start = now()
             sampler.sample(obs, spec.replace(num_samples=chains, steps=steps), seed=0)
-
-        return run
-
-    _serve(conn, make)
+            conn.send(now() - start)
+    except Exception as exc:  # the parent reports it; a worker must not hang the benchmark
+        conn.send(f"{type(exc).__name__}: {exc}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,6 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="rounds per size at least")
     parser.add_argument("--min-seconds", type=float, default=2.0, help="more rounds for quick sizes")
     parser.add_argument("--precisions", default=",".join(PRECISIONS))
+    parser.add_argument(
+        "--clock",
+        choices=["wall", "cpu"],
+        default="wall",
+        help="time a call by the wall clock, or by the CPU time of the process's threads (a shared machine: "
+        "with --threads 1 no runtime spins idle threads, so CPU time is the call's own cost)",
+    )
     parser.add_argument("--json", type=Path, default=Path("bench/results/precision.json"))
     args = parser.parse_args(argv)
 
@@ -78,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         contenders: dict[str, Contender] = {}
         served: dict[str, dict[str, str]] = {}
         for precision in precisions:
-            contender = Contender(_precision_worker, str(model_path), precision, args.threads)
+            contender = Contender(_precision_worker, str(model_path), precision, args.threads, args.clock)
             answer = contender.conn.recv()
             if isinstance(answer, str):
                 raise RuntimeError(f"{precision}: {answer}")
@@ -110,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     flags = cpu_flags()
     print(
         f"\n{args.width}x{args.depth} energy net, {args.steps} steps, {args.threads} threads; actions/s = states "
-        f"per full sampler call (best of the rounds); CPU flags: {' '.join(flags) or 'none'}"
+        f"per full sampler call, {args.clock} clock (best of the rounds); CPU flags: {' '.join(flags) or 'none'}"
     )
     headers = ["BxN", "rounds"] + [f"{p} act/s" for p in precisions] + [f"{p}/fp32" for p in precisions]
     print_table(headers, rows)
@@ -134,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
             "net": {"width": args.width, "depth": args.depth},
             "steps": args.steps,
             "threads": args.threads,
+            "clock": args.clock,
+            "load_average": list(os.getloadavg()),
             "served": served,
             "results": results,
             "bars": bars,
