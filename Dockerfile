@@ -39,7 +39,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     IRVS_HOST=0.0.0.0 \
     IRVS_PORT=8000 \
-    IRVS_ZENOH_LISTEN=tcp/0.0.0.0:7447
+    IRVS_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
+    IRVS_ZENOH_REQUIRE_LOGIN=1
 # `--model kitchen.onnx` resolves against the folder mounted here.
 WORKDIR /models
 USER 10001:10001

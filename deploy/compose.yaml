@@ -25,7 +25,9 @@ services:
     environment:
       # The service joins the router; clients anywhere reach it through tcp/<host>:7447.
       IRVS_ZENOH_CONNECT: tcp/router:7447
-    # Optional settings, e.g. IRVS_API_KEY=... (the sim below reads the same file).
+    # Optional settings, e.g. IRVS_API_KEY=... (the sim below reads the same file). With a key, Zenoh peers that
+    # connect to the service directly log in as user "irvs" with the key (the image's
+    # IRVS_ZENOH_REQUIRE_LOGIN=1); close the router too with a users file and ACL rules (docs/deploy.md).
     env_file:
       - path: irvs.env
         required: false

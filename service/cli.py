@@ -52,6 +52,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint (router or peer) to connect to (repeatable)",
     )
     add(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh config file (JSON5) the settings here are applied on: ACL rules (access_control), TLS "
+        "(transport/link/tls), anything Zenoh configures",
+    )
+    add(
+        "--zenoh-users-file",
+        metavar="FILE",
+        help="peers allowed to connect, one 'user:password' line each (Zenoh user/password authentication)",
+    )
+    add(
+        "--zenoh-user", metavar="USER", help="the user this service logs in as (to a router that requires it)"
+    )
+    add("--zenoh-password", metavar="PASSWORD", help="its password (better: IRVS_ZENOH_PASSWORD)")
+    add("--zenoh-tls-cert", metavar="FILE", help="TLS certificate for tls/ listen endpoints")
+    add("--zenoh-tls-key", metavar="FILE", help="its private key")
+    add("--zenoh-tls-ca", metavar="FILE", help="CA certificate peers' certificates are checked against")
+    add(
+        "--zenoh-require-login",
+        action="store_const",
+        const=True,
+        help="with --api-key and no --zenoh-users-file: Zenoh peers log in as user 'irvs' with the API key as "
+        "password (the image sets IRVS_ZENOH_REQUIRE_LOGIN=1)",
+    )
+    add(
         "--zenoh",
         action=argparse.BooleanOptionalAction,
         default=None,

@@ -25,6 +25,19 @@ class ServiceSettings(BaseSettings):
     # Zenoh endpoints to listen on / connect to (e.g. tcp/127.0.0.1:7447); none: Zenoh's defaults (peer mode).
     zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
     zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    # Zenoh's own access control (separate from the HTTP API key; see docs/deploy.md): a Zenoh config file (JSON5)
+    # the service's settings are applied on (ACL rules under access_control, TLS under transport/link/tls, ...);
+    # the peers allowed to connect ("user:password" lines); the credentials this service presents (to a router
+    # that requires them); TLS certificate, key and CA for tls/ endpoints; and, with --api-key and no users file,
+    # peers must log in as user "irvs" with the API key as password (the image turns this on).
+    zenoh_config: Path | None = None
+    zenoh_users_file: Path | None = None
+    zenoh_user: str | None = None
+    zenoh_password: SecretStr | None = None
+    zenoh_tls_cert: Path | None = None
+    zenoh_tls_key: Path | None = None
+    zenoh_tls_ca: Path | None = None
+    zenoh_require_login: bool = False
     # Turn the Zenoh channel off entirely.
     no_zenoh: bool = False
     # Most observation rows merged into one sampler call (and the most one request may send).

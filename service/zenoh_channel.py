@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 import threading
 import time
 from concurrent.futures import Future
+from pathlib import Path
 
 import zenoh
 from pydantic import ValidationError
@@ -30,10 +32,84 @@ class ZenohStartError(RuntimeError):
     """The Zenoh session could not be opened (one sentence: which endpoint, why)."""
 
 
+# The user a peer logs in as when the API key is its password (--zenoh-require-login).
+API_KEY_USER = "irvs"
+_LOOPBACK = ("127.", "localhost", "[::1]")
+
+
+def service_zenoh_config(settings) -> tuple[zenoh.Config, bool]:
+    """The service's Zenoh config from its settings, and whether peers must authenticate to reach it."""
+    base = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config is not None else None
+    config = zenoh_config(connect=settings.zenoh_connect, listen=settings.zenoh_listen, base=base)
+    users_file = settings.zenoh_users_file
+    if users_file is None and settings.zenoh_require_login and settings.api_key is not None:
+        users_file = _api_key_users_file(settings.api_key.get_secret_value())
+    if users_file is not None:
+        config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
+    user, password = settings.zenoh_user, settings.zenoh_password
+    if user is None and users_file is not None and settings.zenoh_require_login and settings.api_key:
+        user, password = API_KEY_USER, settings.api_key
+    if user is not None:
+        secret = password.get_secret_value() if password is not None else ""
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(secret))
+    for key, path in (
+        ("listen_certificate", settings.zenoh_tls_cert),
+        ("listen_private_key", settings.zenoh_tls_key),
+        ("root_ca_certificate", settings.zenoh_tls_ca),
+    ):
+        if path is not None:
+            config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(path)))
+    closed = users_file is not None or _config_has(config, "transport/auth/usrpwd/dictionary_file")
+    return config, closed
+
+
+def _config_has(config: zenoh.Config, key: str) -> bool:
+    try:
+        return json.loads(config.get_json(key)) not in (None, "", [])
+    except (zenoh.ZError, ValueError):
+        return False
+
+
+def _api_key_users_file(key: str) -> Path:
+    """A private dictionary file with the one user `irvs` whose password is the API key."""
+    folder = Path(tempfile.mkdtemp(prefix="irvs-zenoh-"))
+    path = folder / "users.txt"
+    path.touch(mode=0o600)
+    path.write_text(f"{API_KEY_USER}:{key}\n")
+    return path
+
+
+def warn_if_open(settings, closed: bool) -> None:
+    """One start-up warning when any peer that reaches the service's Zenoh endpoints may use it."""
+    if closed:
+        return
+    local = settings.zenoh_listen and all(
+        e.split("/", 1)[-1].startswith(_LOOPBACK) for e in settings.zenoh_listen
+    )
+    if local and not settings.zenoh_connect:
+        return
+    where = (
+        ", ".join(settings.zenoh_listen + settings.zenoh_connect)
+        or "every network multicast scouting reaches"
+    )
+    logger.warning(
+        "zenoh is open (%s): any peer there can send requests and subscribe to other clients' answers, whatever "
+        "--api-key says; require authentication with --zenoh-users-file (or --zenoh-require-login with "
+        "--api-key) and ACL rules in --zenoh-config, or listen on loopback only",
+        where,
+    )
+
+
 def open_session(settings) -> zenoh.Session:
     """Open the service's Zenoh session from its settings, or raise ZenohStartError in one sentence."""
     try:
-        return zenoh.open(zenoh_config(connect=settings.zenoh_connect, listen=settings.zenoh_listen))
+        config, closed = service_zenoh_config(settings)
+    except (zenoh.ZError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ZenohStartError(f"the Zenoh settings cannot be used: {first[:300]}") from None
+    try:
+        session = zenoh.open(config)
     except zenoh.ZError as exc:
         text = str(exc)
         busy = "Address already in use" in text or "AddrInUse" in text
@@ -45,6 +121,8 @@ def open_session(settings) -> zenoh.Session:
             ) from None
         first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
         raise ZenohStartError(f"cannot open the Zenoh session (listen {where}): {first[:300]}") from None
+    warn_if_open(settings, closed)
+    return session
 
 
 def parse_request(payload: bytes | None, max_bytes: int = MAX_PAYLOAD_BYTES) -> ActRequest:
@@ -101,7 +179,7 @@ class ZenohChannel:
 
     def start(self) -> None:
         if self.session is None:
-            self.session = zenoh.open(zenoh_config(connect=self.connect, listen=self.listen))
+            self.session = open_session(self.runtime.settings)
         self._subscriber = self.session.declare_subscriber(self.keys.all_obs, self._on_sample)
         self._queryable = self.session.declare_queryable(self.keys.query, self._on_query)
         self._card_queryable = self.session.declare_queryable(self.keys.model, self._on_card_query)

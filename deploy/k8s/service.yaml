@@ -28,7 +28,8 @@ spec:
         prometheus.io/path: /metrics
     spec:
       automountServiceAccountToken: false
-      # SIGTERM stops intake and answers what is queued (IRVS_DRAIN_TIMEOUT_S); give it that long.
+      # SIGTERM stops intake; everything accepted is served or answered 503 by the drain deadline
+      # (IRVS_DRAIN_TIMEOUT_S, 30 s), and the process exits within 2 s of it: preStop 5 s + 30 s + 2 s < 45 s.
       terminationGracePeriodSeconds: 45
       securityContext:
         runAsNonRoot: true
@@ -49,8 +50,14 @@ spec:
             # One sampler thread per core of the CPU limit (the default reads the same limit from the cgroup).
             - name: IRVS_THREADS
               value: "2"
+            # One shutdown deadline: answer or 503 everything by then. The grace period below (45 s) covers the
+            # preStop pause (5 s), this deadline (30 s) and the exit (under 2 s more).
             - name: IRVS_DRAIN_TIMEOUT_S
               value: "30"
+            # With the API key set, Zenoh peers that connect to a replica directly log in as user "irvs" with
+            # the key as password (the image's default, spelled out here); the router is the gate for the rest.
+            - name: IRVS_ZENOH_REQUIRE_LOGIN
+              value: "1"
             - name: IRVS_API_KEY
               valueFrom:
                 secretKeyRef:

@@ -10,8 +10,13 @@ from collections.abc import Sequence
 import zenoh
 
 
-def zenoh_config(connect: Sequence[str] | None = None, listen: Sequence[str] | None = None) -> zenoh.Config:
-    config = zenoh.Config()
+def zenoh_config(
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    base: zenoh.Config | None = None,
+) -> zenoh.Config:
+    """`base`: a config read from a file (access control, TLS, ...) that these settings are applied on."""
+    config = base if base is not None else zenoh.Config()
     config.insert_json5("mode", json.dumps("peer"))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))

@@ -85,3 +85,37 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
         # The service logged no traceback for any of it and still serves HTTP.
         with server.client() as client:
             assert client.post("/act", json={"observations": [row]}).status_code == 200
+
+
+def test_with_an_api_key_zenoh_peers_must_log_in_with_it(tiny_models):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with live_server(
+        tiny_models["bc"], no_zenoh=False, zenoh_listen=[endpoint], name="m", api_key="s3cret",
+        zenoh_require_login=True,
+    ):  # fmt: skip
+        request = json.dumps({"observations": [[0.0, 0.0]]})
+        answers = {}
+        for who, user, password in (
+            ("anonymous", None, None),
+            ("wrong", "irvs", "nope"),
+            ("irvs", "irvs", "s3cret"),
+        ):
+            config = zenoh.Config()
+            config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            config.insert_json5("scouting/multicast/enabled", "false")
+            if user is not None:
+                config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+                config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+            session = zenoh.open(config)
+            try:
+                got = []
+                for _ in range(10):  # the logged-in peer may need a moment to meet the service
+                    got = [
+                        r for r in session.get("irvs/m/act", payload=request, timeout=1) if r.ok is not None
+                    ]
+                    if got or who != "irvs":
+                        break
+                answers[who] = len(got)
+            finally:
+                session.close()
+        assert answers == {"anonymous": 0, "wrong": 0, "irvs": 1}
