@@ -46,9 +46,9 @@ def service_zenoh_config(settings) -> tuple[zenoh.Config, bool]:
         users_file = _api_key_users_file(settings.api_key.get_secret_value())
     if users_file is not None:
         config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
+    # Credentials only when asked for: a session that presents them cannot join a router that has no users
+    # file, so logging in to the service's own listener does not make the service log in anywhere.
     user, password = settings.zenoh_user, settings.zenoh_password
-    if user is None and users_file is not None and settings.zenoh_require_login and settings.api_key:
-        user, password = API_KEY_USER, settings.api_key
     if user is not None:
         secret = password.get_secret_value() if password is not None else ""
         config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))

@@ -7,6 +7,7 @@ import json
 import queue
 
 import zenoh
+from pydantic import SecretStr
 
 from tests.service.conftest import free_port, live_server
 
@@ -119,3 +120,25 @@ def test_with_an_api_key_zenoh_peers_must_log_in_with_it(tiny_models):
             finally:
                 session.close()
         assert answers == {"anonymous": 0, "wrong": 0, "irvs": 1}
+
+
+def test_zenoh_settings_a_config_file_and_the_open_warning(tiny_models, tmp_path, caplog):
+    from service.settings import ServiceSettings
+    from service.zenoh_channel import service_zenoh_config, warn_if_open
+
+    acl = tmp_path / "zenoh.json5"
+    acl.write_text('{ access_control: { enabled: true, default_permission: "deny" } }')
+    settings = ServiceSettings(model=tiny_models["bc"], zenoh_config=acl, zenoh_listen=["tcp/0.0.0.0:7447"])
+    config, closed = service_zenoh_config(settings)
+    assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+    assert json.loads(config.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+    assert not closed
+    with caplog.at_level("WARNING"):
+        warn_if_open(settings, closed)
+        warn_if_open(settings.model_copy(update={"zenoh_listen": ["tcp/127.0.0.1:7447"]}), False)
+    warnings = [r.getMessage() for r in caplog.records if "zenoh is open" in r.getMessage()]
+    assert len(warnings) == 1 and "0.0.0.0" in warnings[0]
+    # With the API key and --zenoh-require-login, the listener needs a login; the service presents none itself.
+    keyed = settings.model_copy(update={"api_key": SecretStr("k"), "zenoh_require_login": True})
+    config, closed = service_zenoh_config(keyed)
+    assert closed and json.loads(config.get_json("transport/auth/usrpwd/user")) in (None, "")
