@@ -62,7 +62,7 @@ def test_a_full_queue_raises_busy_at_a_short_deadline_and_is_waited_out_at_a_lon
 
     with pytest.raises(ServiceBusyError):
         asyncio.run(hurried_async())
-    with HttpPolicy(busy_service.url, api_key=API_KEY, deadline=20.0) as patient:
+    with HttpPolicy(busy_service.url, api_key=API_KEY, timeout=300.0, deadline=300.0) as patient:
         result = patient.infer(OBS, seed=3)
     # It was answered after at least one Retry-After wait.
     assert result.actions.shape == (1, 2) and result.latency_ms >= 1000

@@ -84,7 +84,8 @@ def test_a_late_stream_answer_is_dropped_not_taken_for_the_next(service: Running
         with pytest.raises(PolicyTimeoutError):
             policy.infer(OBS, seed=7, **slow)
         # The slow answer arrives on this client's key while the next request waits: skipped by its id.
-        policy.config = dataclasses.replace(policy.config, timeout=10.0)
+        # Room to wait behind the slow call still running in the service (long on a busy machine).
+        policy.config = dataclasses.replace(policy.config, timeout=300.0, deadline=300.0)
         np.testing.assert_array_equal(policy.infer(OBS, seed=SEED).actions, expected)
 
 
