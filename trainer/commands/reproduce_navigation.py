@@ -9,6 +9,8 @@ from trainer.commands.common import add_list
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    from trainer.experiments.core import QUICK_HELP
+
     parser = subparsers.add_parser(
         "navigation",
         help="the left-most-goal navigation task: IRvS vs RvS vs BC on delta, D and epsilon (section 5.1)",
@@ -22,8 +24,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help="one seed (eta_inv chosen on separate episodes of it) and 300 test episodes; same training as the "
-        "full protocol (~10 CPU-minutes)",
+        help=QUICK_HELP + " (here: 300 test episodes)",
     )
     add_list(
         parser,

@@ -107,9 +107,11 @@ class NavigationConfig:
 
 
 def quick_config() -> NavigationConfig:
-    """The --quick variant: one seed (eta_inv chosen on separate episodes of that run) and fewer episodes. Its
-    runs are the full protocol's seed-0 runs (same training configs), so a full run after it reuses them."""
-    return NavigationConfig(seeds=(0,), selection_seed=None, test_episodes=300, selection_episodes=100)
+    """The --quick variant: one seed (eta_inv chosen on separate episodes of that run) and 300 test episodes. Its
+    runs are the full protocol's seed-0 runs (same training configs), so a full run after it reuses them. The
+    selection keeps the full protocol's 300 episodes per candidate: with 100, two standard errors (0.1) are wider
+    than the differences between candidates."""
+    return NavigationConfig(seeds=(0,), selection_seed=None, test_episodes=300, selection_episodes=300)
 
 
 def train_config(algo: str, dataset: str, seed: int, config: NavigationConfig) -> TrainConfig:
@@ -796,7 +798,7 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
             "## The --quick variant",
             "",
             "The same models' seed-0 runs with the quick protocol (one seed, 300 test episodes, eta_inv chosen on "
-            "separate episodes of the same run):",
+            "300 separate selection episodes of the same run):",
             "",
             f"![quick: success against epsilon, D and delta]({rel}/quick/success.png)",
             "",
