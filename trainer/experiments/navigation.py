@@ -766,17 +766,18 @@ def _status(results: dict[str, Any], quick: dict[str, Any]) -> str:
     missing = [e for e in EXPERIMENTS if e not in results]
     if not missing:
         return ""
-    done = [e for e in EXPERIMENTS if e in quick]
-    return (
-        "**Status.** The full protocol has not been run to the end for: "
-        + ", ".join(missing)
-        + ' (its sections say "Not run yet"); '
-        + (
-            f"the --quick protocol's results for {', '.join(done)} are below. "
-            if done
-            else "no --quick results either. "
+    shown = [e for e in EXPERIMENTS if e in quick]
+    if not results:
+        where = (
+            f"every table, plot and claim below is the --quick protocol's ({', '.join(shown)})"
+            if shown
+            else "there are no --quick results either"
         )
-        + "Resume with `trainer reproduce navigation` (finished runs in the work folder are reused)."
+    else:
+        where = 'its sections for them say "Not run yet"'
+    return (
+        f"**Status.** The full protocol has not been run for: {', '.join(missing)}; {where}. Run it with "
+        "`trainer reproduce navigation` (finished runs in the work folder are reused)."
     )
 
 
