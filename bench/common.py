@@ -4,7 +4,12 @@ the fp32 GEMM roofline, table printing."""
 from __future__ import annotations
 
 import json
+import os
 import platform
+import signal
+import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -138,3 +143,63 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2) + "\n")
     print(f"wrote {path}")
+
+
+def cpu_flags() -> list[str]:
+    """The CPU flags that decide reduced-precision speed, as /proc/cpuinfo lists them (recorded beside figures)."""
+    wanted = ("amx_bf16", "amx_int8", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f", "avx_vnni")
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                have = set(line.split(":", 1)[1].split())
+                return [flag for flag in wanted if flag in have]
+    except OSError:
+        pass
+    return []
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class ServiceProcess:
+    """`irvs-service` in a process of its own on a free loopback port, returned once /readyz answers 200.
+
+    `capture` pipes its stdout/stderr (read them after `stop` or `proc.communicate`); otherwise they are inherited.
+    """
+
+    def __init__(self, model: Path, *args: str, capture: bool = False) -> None:
+        import httpx
+
+        root = Path(__file__).resolve().parents[1]
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        pipe = subprocess.PIPE if capture else None
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "--model", str(model), "--port", str(self.port),
+             "--log-level", "warning", *args],
+            cwd=root, stdout=pipe, stderr=pipe, text=True, env={**os.environ, "PYTHONPATH": str(root)},
+        )  # fmt: skip
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                err = self.proc.stderr.read()[-2000:] if capture and self.proc.poll() is not None else ""
+                self.stop()
+                raise RuntimeError(f"irvs-service did not become ready {err}".strip())
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()

@@ -20,8 +20,6 @@ import os
 import signal
 import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -30,53 +28,13 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.common import export_bench_model, machine, print_table, write_json
-from bench.http import free_port
+from bench.common import ServiceProcess, cpu_flags, export_bench_model, machine, print_table, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def cpu_flags() -> list[str]:
-    wanted = ("amx_bf16", "amx_int8", "avx512_bf16")
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("flags"):
-            flags = set(line.split(":", 1)[1].split())
-            return [f for f in wanted if f in flags]
-    return []
-
-
-class Service:
-    def __init__(self, model: Path, *args: str) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "--model", str(model), "--port", str(self.port), "--no-zenoh",
-             "--log-level", "warning", *args],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "PYTHONPATH": str(ROOT)},
-        )  # fmt: skip
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"irvs-service did not start: {self.proc.stderr.read()[-2000:]}")
-            time.sleep(0.1)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.communicate(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-
-
 def refusal(model: Path, obs_dim: int, repeats: int) -> dict:
-    svc = Service(model)
+    svc = ServiceProcess(model, "--no-zenoh", capture=True)
     try:
         body = json.dumps({"observations": [[0.5] * obs_dim] * 64, "num_samples": 4096, "steps": 1000})
         times, status, message = [], None, ""
@@ -116,7 +74,7 @@ def refusal(model: Path, obs_dim: int, repeats: int) -> dict:
 
 
 def behind_heavy(model: Path, obs_dim: int, deadline_ms: float) -> dict:
-    svc = Service(model, "--max-batch", "64")
+    svc = ServiceProcess(model, "--no-zenoh", "--max-batch", "64", capture=True)
     try:
         heavy = {"observations": [[0.5] * obs_dim] * 16, "num_samples": 1024, "steps": 200}
         done: dict = {}
@@ -145,7 +103,7 @@ def behind_heavy(model: Path, obs_dim: int, deadline_ms: float) -> dict:
 
 
 def flood(model: Path, sockets: int, probes: int) -> dict:
-    svc = Service(model, "--max-connections", "64")
+    svc = ServiceProcess(model, "--no-zenoh", "--max-connections", "64", capture=True)
     held: list[socket.socket] = []
     try:
         for i in range(sockets):
@@ -169,7 +127,9 @@ def flood(model: Path, sockets: int, probes: int) -> dict:
 
 
 def drain(model: Path, obs_dim: int, requests: int, drain_s: float) -> dict:
-    svc = Service(model, "--max-batch", "1", "--drain-timeout-s", str(drain_s))
+    svc = ServiceProcess(
+        model, "--no-zenoh", "--max-batch", "1", "--drain-timeout-s", str(drain_s), capture=True
+    )
     codes: list[int] = []
     lock = threading.Lock()
     heavy = {"observations": [[0.5] * obs_dim], "num_samples": 512, "steps": 200}
@@ -207,7 +167,7 @@ def drain(model: Path, obs_dim: int, requests: int, drain_s: float) -> dict:
 def triton_equal(model: Path, obs_dim: int) -> dict:
     import tritonclient.http as triton
 
-    svc = Service(model)
+    svc = ServiceProcess(model, "--no-zenoh", capture=True)
     try:
         obs = np.random.default_rng(0).standard_normal((4, obs_dim)).astype(np.float32)
         want = httpx.post(f"{svc.url}/act", json={"observations": obs.tolist(), "seed": 5}, timeout=60).json()

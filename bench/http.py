@@ -16,8 +16,6 @@ import argparse
 import asyncio
 import json
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -27,42 +25,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.common import export_bench_model, machine, print_table, write_json
+from bench.common import ServiceProcess, export_bench_model, free_port, machine, print_table, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class Server:
-    def __init__(self, model: Path, threads: int, extra: list[str]) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "--model", str(model), "--port", str(self.port), "--threads",
-             str(threads), "--log-level", "warning", "--queue-limit", "4096", *extra],
-            cwd=ROOT,
-        )  # fmt: skip
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("irvs-service did not become ready")
-            time.sleep(0.2)
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(60)
 
 
 def median_ms(call, repeats: int) -> float:
@@ -264,7 +229,10 @@ def main(argv: list[str] | None = None) -> int:
         ],
         "off": ["--max-batch", "1", "--no-zenoh"],
     }
-    servers = {mode: Server(model, args.threads, extra) for mode, extra in modes.items()}
+    servers = {
+        mode: ServiceProcess(model, "--threads", str(args.threads), "--queue-limit", "4096", *extra)
+        for mode, extra in modes.items()
+    }
     try:
         for c in levels:
             total = max(args.requests, 16 * c)

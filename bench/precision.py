@@ -20,26 +20,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.common import export_bench_model, machine, print_table, write_json
+from bench.common import cpu_flags, export_bench_model, machine, print_table, write_json
 from bench.sampler import OBS_DIM, Contender, best_times
 
 DEFAULT_SIZES = "1x64,16x64,64x64"
 PRECISIONS = ("fp32", "bf16", "int8")
 # The issue's bar: bf16 at least this many times fp32's actions/s at these sizes.
 TARGET_BF16 = {"16x64": 3.0, "64x64": 3.0}
-
-
-def cpu_flags() -> list[str]:
-    """The CPU flags that decide reduced-precision speed, as /proc/cpuinfo lists them."""
-    wanted = ("amx_bf16", "amx_int8", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f", "avx_vnni")
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                have = set(line.split(":", 1)[1].split())
-                return [flag for flag in wanted if flag in have]
-    except OSError:
-        pass
-    return []
 
 
 def _precision_worker(conn, model_path: str, precision: str, threads: int, clock: str) -> None:

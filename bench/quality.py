@@ -21,8 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import machine, print_table, write_json
-from bench.precision import cpu_flags
+from bench.common import cpu_flags, machine, print_table, write_json
 
 
 def _ints(text: str) -> list[int]:
