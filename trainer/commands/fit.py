@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from trainer.config import ALGORITHMS, PRESETS, TrainConfig, merge, preset
+from trainer.config import ALGORITHMS, PRESETS, TrainConfig, merge, preset, read_config_file
 
 # What `trainer fit` writes into a run folder; --force removes these (and nothing else) before a fresh run.
 RUN_FILES = (
@@ -104,13 +104,7 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
     # `merge` moves the tilt to the algorithm's default (RvS: 10; trainer.config.default_eta_inv).
     config = merge(config, {"algo": args.algo, "dataset": args.dataset})
     if args.config is not None:
-        try:
-            raw = json.loads(args.config.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"config file {args.config} does not exist") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"config file {args.config} is not valid JSON: {exc}") from None
-        config = merge(config, raw)
+        config = merge(config, read_config_file(args.config))
     cli: dict = {}
     if args.steps is not None:
         cli["optim"] = {"steps": args.steps}

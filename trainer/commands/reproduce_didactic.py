@@ -62,18 +62,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-    import json
 
-    from trainer.config import _deep_update
+    from trainer.config import _deep_update, read_config_file
 
     overrides: dict = {}
     if args.config is not None:
-        try:
-            overrides = json.loads(args.config.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"config file {args.config} does not exist") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"config file {args.config} is not valid JSON: {exc}") from None
+        overrides = read_config_file(args.config)
     if args.steps is not None:
         _deep_update(overrides, {"optim": {"steps": args.steps}})
     return overrides

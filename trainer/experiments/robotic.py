@@ -357,6 +357,19 @@ def evaluate_cached(
     return out
 
 
+def _selection_return(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> float:
+    """Mean return of a fit on the selection episodes (never the test ones) at one tilt."""
+    return evaluate_cached(
+        fit,
+        1.0,
+        seed=SELECTION_SEED_BASE,
+        episodes=cfg.selection_episodes,
+        eta_inv=eta,
+        work=work,
+        cached_only=cfg.cached_only,
+    )["mean_return"]
+
+
 def select_eta(
     cfg: RoboticConfig, name: str, dataset: Path, algo: str, work: Path
 ) -> tuple[float | None, dict[str, float]]:
@@ -365,18 +378,7 @@ def select_eta(
     if not grid:
         return None, {}
     fit = fit_cached(cfg, name, dataset, algo, cfg.selection_seed, work)
-    scores = {
-        str(eta): evaluate_cached(
-            fit,
-            1.0,
-            seed=SELECTION_SEED_BASE,
-            episodes=cfg.selection_episodes,
-            eta_inv=eta,
-            work=work,
-            cached_only=cfg.cached_only,
-        )["mean_return"]
-        for eta in grid
-    }
+    scores = {str(eta): _selection_return(fit, eta, cfg, work) for eta in grid}
     best = max(grid, key=lambda eta: scores[str(eta)])  # ties: the first listed
     return float(best), scores
 
@@ -435,15 +437,7 @@ def test_row(
     }
     if algo == "irvs" and spec.kind == "kitchen":
         # kitchen.onnx is chosen among these on the selection episodes, never on the test ones.
-        row["selection_return"] = evaluate_cached(
-            fit,
-            1.0,
-            seed=SELECTION_SEED_BASE,
-            episodes=cfg.selection_episodes,
-            eta_inv=eta,
-            work=work,
-            cached_only=cfg.cached_only,
-        )["mean_return"]
+        row["selection_return"] = _selection_return(fit, eta, cfg, work)
     log.info("%s %s seed %d: return %.3f", spec.name, algo, seed, row["mean_return"])
     return row
 
