@@ -83,6 +83,7 @@ class NavigationConfig:
     # Energy-model settings changed from the cpu preset (the ablation's rows; empty for the reported runs).
     ebm_overrides: dict[str, Any] = field(default_factory=dict)
     network_overrides: dict[str, Any] = field(default_factory=dict)
+    optim_overrides: dict[str, Any] = field(default_factory=dict)
     # Training processes at a time (each with one torch thread).
     jobs: int = 2
     # Trajectory figure (paper Figure 4b): delta and number of start states.
@@ -131,7 +132,11 @@ def train_config(algo: str, dataset: str, seed: int, config: NavigationConfig) -
             "checkpoint_every": 500,
             # G in {0, 1}: whether the episode reached the left-most goal.
             "data": {"return_definition": "cumulative"},
-            "optim": {"batch_size": config.batch_size, "steps": config.steps},
+            "optim": {
+                "batch_size": config.batch_size,
+                "steps": config.steps,
+                **(config.optim_overrides if algo == "irvs" else {}),
+            },
             "rvs": {"num_atoms": 101, "width": 256, "depth": 2},
             "network": {"width": 256, "depth": 2}
             if algo == "bc"
@@ -511,6 +516,10 @@ def plot_success(results: dict[str, dict[str, Any]], path: Path) -> None:
 
 # ------------------------------------------------------------------------------------------------ the doc
 VARIABLE = {"delta": "delta", "dim": "D", "radius": "epsilon"}
+# At delta <= 1e-3 the first coordinates of the two goals differ by at most 0.001 (a tenth of the reach tolerance),
+# which no feature the models learn resolves: every tilt lands on either goal about half the time (the paper's
+# delta = 1e-4 claim), so a flat selection score there is the task's, not a flat landscape.
+TILT_MIN_DELTA = 0.01
 TITLES = {
     "delta": "Discontinuity (D = 2, test goals as in training)",
     "dim": "Dimension (independent goals, test goals as in training)",
@@ -538,14 +547,19 @@ def claims(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
             if i < e - se:
                 fails.append(f"{label}={r['value']:g}: {i:.3f} < {e:.3f}")
         out.append((f"IRvS >= RvS at every {label}", not fails, "; ".join(fails or all_rows)))
-    spreads = []
+    spreads, indistinct = [], []
     for exp, res in results.items():
         n_sel = res["config"]["selection_episodes"]
         for r in res["rows"]:
             sel = r.get("irvs_selection")
-            if sel and exp != "radius":  # the radius rows reuse the D=2 dataset's selection
-                scores = list(sel["scores"].values())
-                spreads.append((f"{VARIABLE[exp]}={r['value']:g}", max(scores) - min(scores), max(scores)))
+            if not sel or exp == "radius":  # the radius rows reuse the D=2 dataset's selection
+                continue
+            scores = list(sel["scores"].values())
+            name = f"{VARIABLE[exp]}={r['value']:g}"
+            if exp == "delta" and r["value"] < TILT_MIN_DELTA:
+                indistinct.append(f"{name} (spread {max(scores) - min(scores):.2f})")
+                continue
+            spreads.append((name, max(scores) - min(scores), max(scores)))
     if spreads:
         # Two binomial standard errors of the best score on the selection episodes.
         flat = [
@@ -556,11 +570,10 @@ def claims(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
         out.append(
             (
                 "the selection scores differ across eta_inv (the tilt matters): best - worst > 2 standard errors "
-                "in every dataset",
+                f"in every dataset whose goals the state tells apart (independent goals, delta >= {TILT_MIN_DELTA:g})",
                 not flat,
-                "flat: " + ", ".join(flat)
-                if flat
-                else ", ".join(f"{name}: {d:.2f}" for name, d, _ in spreads),
+                ("flat: " + ", ".join(flat) if flat else ", ".join(f"{name}: {d:.2f}" for name, d, _ in spreads))
+                + (f"; not expected to differ: {', '.join(indistinct)}" if indistinct else ""),
             )
         )
     res = results.get("delta")
@@ -747,7 +760,8 @@ def _ablation(res: dict[str, Any] | None, rel: str) -> str:
     lines = [
         f"Produced by `{res['command']}`. Dataset `{res['dataset']}` (D = 2, independent goals); every row is the "
         f"cpu preset with one change, trained on seed(s) {seeds} for {ABLATION_STEPS} steps (a quarter of the "
-        "protocol's budget; the last row is the reported full-budget run) and scored by success on "
+        "protocol's budget; rows named \"full budget\" train the protocol's steps, and \"default, full budget\" is "
+        "the reported run) and scored by success on "
         f"{res['config']['selection_episodes']} selection episodes per eta_inv (episode seeds from 2,000,000: never "
         "the test episodes). \"G corr.\" is the correlation of the model's G (eta_inv = 0) with the data's G at "
         "1,000 dataset states; the gradient norms and the energy range are the training metrics of the last logged "
@@ -830,60 +844,63 @@ def write_doc(docs_dir: Path, path: Path) -> Path:
 
 
 # ------------------------------------------------------------------------------------------------ ablation
-# Each row changes one energy-model setting of the cpu preset (trainer/config.py). Rows are judged on the selection
-# episodes only (episode seeds from 2,000,000; never the test episodes), on training seed ABLATION_SEEDS. To fit a
-# 2-core CPU, the rows are trained at a quarter of the protocol's steps (ABLATION_STEPS) and compared with the
-# default at the same budget; the "default, full budget" row is the reported seed-0 run itself. A row is (name,
-# what it changes, ebm overrides, network overrides, steps or None for ABLATION_STEPS, inference overrides).
+# Each row changes one setting of the cpu preset (trainer/config.py). Rows are judged on the selection episodes only
+# (episode seeds from 2,000,000; never the test episodes), on training seed ABLATION_SEEDS. To fit a 2-core CPU, most
+# rows are trained at a quarter of the protocol's steps (ABLATION_STEPS) and compared with the default at the same
+# budget; the "full budget" rows train the protocol's steps, and "default, full budget" is the reported seed-0 run
+# itself.
 ABLATION_SEEDS = (0,)
 ABLATION_STEPS = 800
-ABLATION_ROWS: tuple[tuple[str, str, dict[str, Any], dict[str, Any], int | None, dict[str, Any]], ...] = (
-    ("default", "the cpu preset: no spectral norm, no gradient penalty", {}, {}, None, {}),
-    ("spectral norm", "spectral norm on every dense layer", {}, {"spectral_norm": True}, None, {}),
-    (
+FULL_BUDGET = -1
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    name: str
+    what: str
+    ebm: dict[str, Any] = field(default_factory=dict)
+    network: dict[str, Any] = field(default_factory=dict)
+    optim: dict[str, Any] = field(default_factory=dict)
+    # Gradient steps: None for ABLATION_STEPS, FULL_BUDGET for the protocol's.
+    steps: int | None = None
+    # Inference overrides (evaluation only: the row shares the default's trained runs).
+    inference: dict[str, Any] = field(default_factory=dict)
+
+
+ABLATION_ROWS: tuple[AblationRow, ...] = (
+    AblationRow("default", "the cpu preset: no spectral norm, no gradient penalty"),
+    AblationRow("spectral norm", "spectral norm on every dense layer", network={"spectral_norm": True}),
+    AblationRow(
         "penalty over a and G, negatives",
         "the old default: penalty weight 1, margin 1, norm over a and G, counter-examples only",
-        {"grad_penalty_weight": 1.0, "grad_penalty_coords": "all", "grad_penalty_samples": "negatives"},
-        {},
-        None,
-        {},
+        ebm={"grad_penalty_weight": 1.0, "grad_penalty_coords": "all", "grad_penalty_samples": "negatives"},
     ),
-    (
+    AblationRow(
         "penalty over a (IBC)",
         "IBC's penalty: weight 1, margin 1, norm over the action only, positives and counter-examples",
-        {"grad_penalty_weight": 1.0, "grad_penalty_coords": "action", "grad_penalty_samples": "all"},
-        {},
-        None,
-        {},
+        ebm={"grad_penalty_weight": 1.0, "grad_penalty_coords": "action", "grad_penalty_samples": "all"},
     ),
-    (
+    AblationRow(
         "inference 20x16",
         "inference: 20 Langevin steps x 16 chains (same runs as default)",
-        {},
-        {},
-        None,
-        {"steps": 20, "num_samples": 16},
+        inference={"steps": 20, "num_samples": 16},
     ),
-    (
+    AblationRow(
         "inference 100x64",
         "inference: 100 Langevin steps x 64 chains (same runs as default)",
-        {},
-        {},
-        None,
-        {"steps": 100, "num_samples": 64},
+        inference={"steps": 100, "num_samples": 64},
     ),
-    ("default, full budget", "the reported run: 4x the ablation's steps", {}, {}, -1, {}),
+    AblationRow("default, full budget", "the reported run: 4x the ablation's steps", steps=FULL_BUDGET),
 )
 
 
-def ablation_config(config: NavigationConfig, row: tuple[Any, ...]) -> NavigationConfig:
-    _, _, ebm, network, steps, _ = row
+def ablation_config(config: NavigationConfig, row: AblationRow) -> NavigationConfig:
     return dataclasses.replace(
         config,
-        ebm_overrides=dict(ebm),
-        network_overrides=dict(network),
-        # -1: the protocol's own steps (the reported run); None: the ablation's budget.
-        steps=config.steps if steps == -1 else (steps or ABLATION_STEPS),
+        ebm_overrides=dict(row.ebm),
+        network_overrides=dict(row.network),
+        optim_overrides=dict(row.optim),
+        steps=config.steps if row.steps == FULL_BUDGET else (row.steps or ABLATION_STEPS),
         seeds=ABLATION_SEEDS,
         selection_seed=None,
         experiments=(ABLATION,),
@@ -907,7 +924,7 @@ def run_ablation(
 
     sample = None
     for nav, row in zip(navs, ABLATION_ROWS, strict=True):
-        name, what, _, _, _, inference = row
+        name, what, inference = row.name, row.what, row.inference
         per_seed = []
         for seed in ABLATION_SEEDS:
             policy = nav.policy(spec, "irvs", seed)
