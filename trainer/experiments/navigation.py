@@ -572,7 +572,11 @@ def claims(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
                 "the selection scores differ across eta_inv (the tilt matters): best - worst > 2 standard errors "
                 f"in every dataset whose goals the state tells apart (independent goals, delta >= {TILT_MIN_DELTA:g})",
                 not flat,
-                ("flat: " + ", ".join(flat) if flat else ", ".join(f"{name}: {d:.2f}" for name, d, _ in spreads))
+                (
+                    "flat: " + ", ".join(flat)
+                    if flat
+                    else ", ".join(f"{name}: {d:.2f}" for name, d, _ in spreads)
+                )
                 + (f"; not expected to differ: {', '.join(indistinct)}" if indistinct else ""),
             )
         )
@@ -760,7 +764,7 @@ def _ablation(res: dict[str, Any] | None, rel: str) -> str:
     lines = [
         f"Produced by `{res['command']}`. Dataset `{res['dataset']}` (D = 2, independent goals); every row is the "
         f"cpu preset with one change, trained on seed(s) {seeds} for {ABLATION_STEPS} steps (a quarter of the "
-        "protocol's budget; rows named \"full budget\" train the protocol's steps, and \"default, full budget\" is "
+        'protocol\'s budget; rows named "full budget" train the protocol\'s steps, and "default, full budget" is '
         "the reported run) and scored by success on "
         f"{res['config']['selection_episodes']} selection episodes per eta_inv (episode seeds from 2,000,000: never "
         "the test episodes). \"G corr.\" is the correlation of the model's G (eta_inv = 0) with the data's G at "
