@@ -41,7 +41,9 @@ def create_app(
         served = (
             model
             if model is not None
-            else load_model(settings.model, threads=settings.threads, precision=settings.precision)
+            else load_model(
+                settings.model, threads=settings.threads, precision=settings.precision, device=settings.device
+            )
         )
         runtime = Runtime(served, settings)
         app.state.runtime = runtime

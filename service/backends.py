@@ -11,6 +11,12 @@ and outputs; the runner it returns evaluates the graph in place (no copies, no a
            seeded, so the same file always gives the same int8 graph), run by OpenVINO where installed (AMX int8,
            VNNI) and by ONNX Runtime otherwise.
 
+Devices: `choose_device` turns `--device auto|cpu|cuda` into ONNX Runtime execution providers. `cuda` runs the
+fp32 graph on an NVIDIA GPU through the CUDA execution provider (TensorRT's first where the install has it),
+from the optional extra `gpu` (onnxruntime-gpu in place of onnxruntime); bf16 and int8 are CPU engines. An
+engine on the GPU binds the sampler's arrays as host memory: ONNX Runtime copies the inputs to the GPU and the
+energies and gradients back for every Langevin step, because the chains' update runs in numpy on the host.
+
 `choose_precision` turns a request (`fp32`, `bf16`, `int8`, `auto`) into the precision served, from what the CPU
 offers (`cpu_features`: amx, avx512_bf16 or none), whether OpenVINO is installed and what the model card says was
 validated; it always says why in a sentence the service logs.
@@ -43,6 +49,12 @@ Precision = Literal["fp32", "bf16", "int8"]
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "int8")
 REQUESTS: tuple[str, ...] = (*PRECISIONS, "auto")
 CpuFeatures = Literal["amx", "avx512_bf16", "none"]
+ServeDevice = Literal["cpu", "cuda"]
+DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+CPU_PROVIDERS = ("CPUExecutionProvider",)
+# Where present, TensorRT compiles the graph first; CUDA runs what TensorRT does not take, the CPU the rest.
+GPU_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+GPU_EXTRA = "pip install 'irvs[gpu]' (onnxruntime-gpu in place of onnxruntime)"
 
 # Calibration for int8: this many batches of CALIBRATION_SHAPE (states, chains), seeded.
 CALIBRATION_BATCHES = 8
@@ -161,6 +173,48 @@ def choose_precision(
     return Choice("fp32", f"auto: fp32, the card validates no reduced precision ({machine})")
 
 
+# ------------------------------------------------------------------------------------------------ devices
+
+
+class DeviceUnavailable(ValueError):
+    """The device asked for cannot serve here; the message is one sentence saying what to do."""
+
+
+@dataclass(frozen=True)
+class DeviceChoice:
+    device: ServeDevice
+    # ONNX Runtime execution providers, in order of preference.
+    providers: tuple[str, ...]
+    # One sentence: what was asked, what ONNX Runtime offers, what is served.
+    reason: str
+
+
+def choose_device(requested: str, available: list[str] | None = None) -> DeviceChoice:
+    """The device and providers for `requested` (auto, cpu, cuda), from ONNX Runtime's available providers
+    (`available`, default `ort.get_available_providers()`). `cuda` without the CUDA provider raises
+    DeviceUnavailable; `auto` takes the GPU when the provider is there and says why it did or did not."""
+    if requested not in DEVICES:
+        raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {requested!r}")
+    available = list(ort.get_available_providers() if available is None else available)
+    gpu = tuple(p for p in GPU_PROVIDERS if p in available)
+    has_cuda = "CUDAExecutionProvider" in gpu
+    offered = ", ".join(p.removesuffix("ExecutionProvider") for p in available) or "none"
+    if requested == "cpu":
+        return DeviceChoice("cpu", CPU_PROVIDERS, "cpu as asked")
+    if requested == "cuda":
+        if not has_cuda:
+            raise DeviceUnavailable(
+                f"--device cuda needs ONNX Runtime's CUDA execution provider, which this install lacks "
+                f"(it offers {offered}): {GPU_EXTRA} on a machine with an NVIDIA GPU, or use --device cpu"
+            )
+        return DeviceChoice("cuda", gpu, f"cuda as asked (providers {', '.join(gpu)})")
+    if has_cuda:
+        return DeviceChoice("cuda", gpu, f"auto: ONNX Runtime offers CUDA (providers {', '.join(gpu)}): cuda")
+    return DeviceChoice(
+        "cpu", CPU_PROVIDERS, f"auto: ONNX Runtime offers no CUDA provider here ({offered}): cpu"
+    )
+
+
 # ---------------------------------------------------------------------------------------------- engines
 
 
@@ -271,11 +325,21 @@ def _check_bindable(name: str, arr: np.ndarray) -> None:
         raise ValueError(f"array {name!r} must be C-contiguous float32 to be bound in place")
 
 
-def ort_session(data: bytes, threads: int) -> ort.InferenceSession:
+def ort_session(
+    data: bytes, threads: int, providers: tuple[str, ...] = CPU_PROVIDERS
+) -> ort.InferenceSession:
+    """A session on `providers`; refuses (DeviceUnavailable) when a GPU provider was asked for and the session
+    fell back to the CPU (onnxruntime-gpu lists CUDA on machines whose GPU or CUDA libraries it cannot use)."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
-    return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(data, sess_options=options, providers=list(providers))
+    if "CUDAExecutionProvider" in providers and "CUDAExecutionProvider" not in session.get_providers():
+        raise DeviceUnavailable(
+            "ONNX Runtime lists the CUDA execution provider but could not open it (no usable NVIDIA GPU, driver "
+            "or CUDA libraries; its log above says which): fix that, or use --device cpu"
+        )
+    return session
 
 
 def open_engine(data: bytes, precision: Precision, threads: int, *, card=None) -> Engine:
@@ -400,12 +464,16 @@ def quantize_int8(data: bytes, card) -> bytes:
 __all__ = [
     "PRECISIONS",
     "REQUESTS",
+    "DEVICES",
     "Choice",
+    "DeviceChoice",
+    "DeviceUnavailable",
     "Engine",
     "OpenVinoEngine",
     "OrtEngine",
     "Runner",
     "calibration_feeds",
+    "choose_device",
     "choose_precision",
     "cpu_features",
     "open_engine",

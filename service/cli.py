@@ -108,6 +108,13 @@ def build_parser() -> argparse.ArgumentParser:
         "AVX512_BF16), int8 (quantised), or auto: the fastest precision the model card validated that this "
         "machine runs (default auto; fp32 when the card validates none). The log says what was chosen and why",
     )
+    add(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        help="where the energy graph runs: cpu, cuda (an NVIDIA GPU through ONNX Runtime's CUDA execution "
+        "provider, TensorRT first where present; needs pip install 'irvs[gpu]'), or auto: cuda when ONNX Runtime "
+        "offers it, else cpu (default auto; the log says which and why)",
+    )
     add("--max-body-bytes", type=int, metavar="BYTES", help="largest request body (default 4 MiB)")
     add(
         "--max-work-gflop",
@@ -206,13 +213,16 @@ def serve(argv: list[str]) -> int:
     )
 
     from service.app import create_app
+    from service.backends import DeviceUnavailable
     from service.model import ModelContractError, load_model
     from service.server import Server, server_config
 
     # Check the model before any port opens: a bad file exits 2 with one sentence.
     try:
-        model = load_model(settings.model, threads=settings.threads, precision=settings.precision)
-    except ModelContractError as exc:
+        model = load_model(
+            settings.model, threads=settings.threads, precision=settings.precision, device=settings.device
+        )
+    except (ModelContractError, DeviceUnavailable) as exc:
         return _error(str(exc), EXIT_USAGE)
     try:
         sock = _bind(settings.host, settings.port)

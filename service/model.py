@@ -26,7 +26,18 @@ import onnxruntime as ort
 from google.protobuf.message import DecodeError
 from pydantic import ValidationError
 
-from service.backends import Engine, OrtEngine, Precision, choose_precision, open_engine, time_engine
+from service.backends import (
+    CPU_PROVIDERS,
+    DeviceUnavailable,
+    Engine,
+    OrtEngine,
+    Precision,
+    choose_device,
+    choose_precision,
+    open_engine,
+    ort_session,
+    time_engine,
+)
 from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
 
 log = logging.getLogger(__name__)
@@ -65,6 +76,9 @@ class ServedModel:
     # The precision the energy graph is served at and why (explicit models are always fp32).
     precision: Precision = "fp32"
     precision_reason: str = "fp32"
+    # Where the graph runs ("cpu", or "cuda": ONNX Runtime's GPU providers) and why.
+    device: str = "cpu"
+    device_reason: str = "cpu"
 
 
 def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
@@ -90,11 +104,16 @@ def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
     raise ModelContractError(f"the card names an unknown algorithm {card.algorithm!r}")
 
 
-def load_model(path: str | Path, *, threads: int | None = None, precision: str = "fp32") -> ServedModel:
+def load_model(
+    path: str | Path, *, threads: int | None = None, precision: str = "fp32", device: str = "cpu"
+) -> ServedModel:
     """Read, check and open a model file; raise ModelContractError saying what is wrong with it.
 
     `precision` (fp32, bf16, int8 or auto) picks the energy graph's engine through
-    `service.backends.choose_precision`, which falls back to fp32 where the machine cannot run the request."""
+    `service.backends.choose_precision`, which falls back to fp32 where the machine cannot run the request.
+    `device` (cpu, cuda, auto: `service.backends.choose_device`) picks ONNX Runtime's execution providers; a GPU
+    serves fp32 on one engine (no CPU row tiles), and `cuda` where it cannot raises DeviceUnavailable."""
+    placement = choose_device(device)
     path = Path(path)
     if path.is_dir():
         raise ModelContractError(
@@ -115,7 +134,7 @@ def load_model(path: str | Path, *, threads: int | None = None, precision: str =
     proto = _parse(path, data)
     card = read_card(proto, path)
     threads = threads if threads is not None else available_cores()
-    session = _open_session(path, data, threads)
+    session = _open_session(path, data, threads, placement.providers)
     inputs = {arg.name: _shape(arg.shape) for arg in session.get_inputs()}
     outputs = {arg.name: _shape(arg.shape) for arg in session.get_outputs()}
     _check_types(path, session)
@@ -125,7 +144,11 @@ def load_model(path: str | Path, *, threads: int | None = None, precision: str =
     engine = tile_engine = None
     choice = choose_precision(precision, validated=card.validated_precisions(), openvino=True)
     served, reason = choice.precision, choice.reason
-    if not card.is_energy_model:
+    if placement.device == "cuda":
+        # bf16 and int8 are CPU engines (OpenVINO, ORT's CPU kernels); the GPU runs the graph as exported.
+        served, reason = "fp32", f"fp32 on the GPU (asked {precision}; bf16 and int8 are CPU engines)"
+        engine = OrtEngine(session, threads) if card.is_energy_model else None
+    elif not card.is_energy_model:
         served, reason = (
             "fp32",
             f"fp32: {card.algorithm} is an explicit model (no Langevin steps to speed up)",
@@ -158,8 +181,8 @@ def load_model(path: str | Path, *, threads: int | None = None, precision: str =
             else:
                 reason += f" ({timing})"
     log.info(
-        "loaded %s model %s (obs_dim %d, act_dim %d, %d threads); precision %s",
-        card.algorithm, path, card.obs_dim, card.act_dim, threads, reason,
+        "loaded %s model %s (obs_dim %d, act_dim %d, %d threads); device %s; precision %s",
+        card.algorithm, path, card.obs_dim, card.act_dim, threads, placement.reason, reason,
     )  # fmt: skip
     return ServedModel(
         path=path,
@@ -172,6 +195,8 @@ def load_model(path: str | Path, *, threads: int | None = None, precision: str =
         tile_engine=tile_engine,
         precision=served,
         precision_reason=reason,
+        device=placement.device,
+        device_reason=placement.reason,
         reference_engine=OrtEngine(session, threads) if served != "fp32" and engine is not None else None,
     )
 
@@ -247,12 +272,13 @@ def _parse(path: Path, data: bytes) -> onnx.ModelProto:
     return proto
 
 
-def _open_session(path: Path, data: bytes, threads: int) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
+def _open_session(
+    path: Path, data: bytes, threads: int, providers: tuple[str, ...] = CPU_PROVIDERS
+) -> ort.InferenceSession:
     try:
-        return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+        return ort_session(data, threads, providers)
+    except DeviceUnavailable:
+        raise
     except Exception as exc:  # ORT raises its own exception types for invalid graphs
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelContractError(

@@ -53,6 +53,9 @@ class ServiceSettings(BaseSettings):
     # Precision of the energy graph: fp32, bf16 (OpenVINO on AMX/AVX512_BF16), int8, or auto (the fastest one the
     # model card validated that this machine runs; fp32 when none). See service.backends.
     precision: Literal["fp32", "bf16", "int8", "auto"] = "auto"
+    # Where the graph runs: cpu, cuda (ONNX Runtime's CUDA provider, TensorRT first where present; the `gpu`
+    # extra), or auto (cuda when ONNX Runtime offers it, else cpu). See service.backends.choose_device.
+    device: Literal["auto", "cpu", "cuda"] = "auto"
     # Largest accepted request body (413 past it).
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)
     # Seconds a client is told to wait after a 503.

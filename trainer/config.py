@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -29,6 +30,18 @@ PenaltySamples = Literal["negatives", "all"]
 # it on separate seeds and episodes). The one definition: `TrainConfig(algo=...)`, `merge` and every experiment
 # read it from here.
 DEFAULT_ETA_INV: dict[str, float] = {"rvs": 10.0}
+
+# `device`: auto (a CUDA GPU when torch finds one, else the CPU), cpu, cuda (under torchrun: each rank's
+# LOCAL_RANK GPU) or cuda:N. trainer.device resolves it; a run's config.json records what it resolved to.
+DEVICE_PATTERN = re.compile(r"auto|cpu|cuda(:\d+)?")
+# Keys that say where a run computed, not what it is: a checkpoint resumes on any device, and cached runs
+# (trainer.experiments.core) are keyed and compared without them.
+PLACEMENT_KEYS = ("device", "device_name")
+
+
+def without_placement(raw: dict[str, Any]) -> dict[str, Any]:
+    """A config dict without `PLACEMENT_KEYS`, for comparing and keying runs."""
+    return {k: v for k, v in raw.items() if k not in PLACEMENT_KEYS}
 
 
 def default_eta_inv(algo: str) -> float:
@@ -189,6 +202,10 @@ class TrainConfig:
     checkpoint_every: int = 500
     # Torch intra-op threads (0: trainer.threads.default_threads, chosen for network.width and the usable CPUs).
     threads: int = 0
+    # Where to train: auto, cpu, cuda or cuda:N (see DEVICE_PATTERN). trainer fit saves the device it resolved to.
+    device: str = "auto"
+    # Written by trainer fit: the name of that device (the GPU's, or the CPU's model name); ignored as input.
+    device_name: str = ""
     data: DataConfig = field(default_factory=DataConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -206,6 +223,8 @@ class TrainConfig:
             self.inference = SamplerSpec(**self.inference)
         if self.inference is None:
             self.inference = SamplerSpec(steps=50, num_samples=32, eta_inv=default_eta_inv(self.algo))
+        if not isinstance(self.device, str) or not DEVICE_PATTERN.fullmatch(self.device):
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
         if self.log_every < 1 or self.checkpoint_every < 1:
             raise ValueError(
                 f"log_every and checkpoint_every must be >= 1, got {self.log_every}, {self.checkpoint_every}"

@@ -8,6 +8,12 @@ its own shard (optim.batch_size / N transitions, its own generator) of each batc
 averages the gradients, so one step still covers optim.batch_size transitions. Rank 0 alone writes config.json,
 metrics.jsonl (metrics averaged over the ranks) and checkpoints (holding every rank's generator state). A single
 process (no torchrun) runs exactly as before.
+
+Devices (`device`: auto, cpu, cuda, cuda:N; trainer.device): the networks, the data and the Langevin chains live
+on the device, the random draws stay on the run's CPU generator (so a CPU run is what it always was), a CUDA step
+runs its forward pass under bf16 autocast where the GPU supports it, and torchrun ranks on GPUs average over NCCL
+(gloo on CPUs), each rank on its LOCAL_RANK GPU. Checkpoints hold CPU tensors, so they load on either device.
+config.json records the device the run resolved to and its name.
 """
 
 from __future__ import annotations
@@ -28,9 +34,10 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from trainer.algos import Algorithm, build_algorithm
-from trainer.config import TrainConfig
+from trainer.config import TrainConfig, without_placement
 from trainer.data.loaders import OfflineDataset, load_offline_dataset
 from trainer.data.transitions import Transitions, build_transitions
+from trainer.device import Device, DeviceUnavailable, resolve_device
 from trainer.run import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -50,6 +57,8 @@ class DistributedContext:
 
     rank: int = 0
     world_size: int = 1
+    # This worker's index on its machine (torchrun's LOCAL_RANK): the GPU it trains on.
+    local_rank: int = 0
 
     @classmethod
     def from_env(cls) -> DistributedContext:
@@ -58,7 +67,7 @@ class DistributedContext:
         rank = int(os.environ.get("RANK", "0"))
         if world_size < 1 or not 0 <= rank < world_size:
             raise ValueError(f"RANK={rank} and WORLD_SIZE={world_size} do not describe a torchrun job")
-        return cls(rank=rank, world_size=world_size)
+        return cls(rank=rank, world_size=world_size, local_rank=int(os.environ.get("LOCAL_RANK", "0")))
 
     @property
     def enabled(self) -> bool:
@@ -101,6 +110,27 @@ class _LossModule(nn.Module):
         return self.algorithm.loss(obs, action, ret, generator)
 
 
+def run_device(config: TrainConfig, dist_context: DistributedContext) -> Device:
+    """The device a run (or one torchrun rank of it) trains on; refuses one GPU named for several ranks."""
+    if dist_context.enabled and config.device.startswith("cuda:"):
+        raise DeviceUnavailable(
+            f"--device {config.device} puts all {dist_context.world_size} torchrun processes on one GPU; "
+            "use --device cuda (each process on its LOCAL_RANK GPU)"
+        )
+    return resolve_device(config.device, local_rank=dist_context.local_rank)
+
+
+def _cpu_state(value: Any) -> Any:
+    """A state dict with every tensor on the CPU (a checkpoint that loads on any device)."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, dict):
+        return {k: _cpu_state(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_cpu_state(v) for v in value)
+    return value
+
+
 class Trainer:
     """Holds the state of one run: data, algorithm, optimiser, schedule, generator, step."""
 
@@ -108,27 +138,37 @@ class Trainer:
         self.config = config
         self.run_dir = Path(run_dir)
         self.dist = DistributedContext.from_env()
+        self.device = run_device(config, self.dist)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device.torch)  # NCCL and the default stream of this rank's GPU
         self.threads, why = threads_for(config.threads, net_width(config), processes=self.dist.world_size)
         torch.set_num_threads(self.threads)
         torch.manual_seed(config.seed)
         dataset = load_offline_dataset(config.dataset)
         train_set, heldout_set = split_episodes(dataset, config.data.validation_fraction, config.seed)
-        self.data: Transitions = build_transitions(train_set, config.data)
+        self.data: Transitions = build_transitions(train_set, config.data).to(self.device.torch)
         # Held-out episodes (data.validation_fraction), in the training set's units; None without a split.
         self.heldout: Transitions | None = (
             build_transitions(
                 heldout_set, config.data, normalization=self.data.normalization, horizon=self.data.horizon
-            )
+            ).to(self.device.torch)
             if heldout_set is not None
             else None
         )
         if self.dist.is_main:
             log.info("%d torch thread%s (%s)", self.threads, "s" if self.threads != 1 else "", why)
+            log.info(
+                "device %s (%s), %s: %s", self.device.torch, self.device.name, self.device.precision, self.device.why
+            )
         self.dataset_info = DatasetInfo.from_dataset(
             dataset, config.data.return_definition, self.data.horizon
         )
         self.algorithm: Algorithm = build_algorithm(
             config, dataset.obs_dim, dataset.act_dim, self.data.normalization
+        ).to(self.device.torch)
+        # What config.json records: the device this run resolved to, and its name.
+        self.config = config = dataclasses.replace(
+            config, device=str(self.device.torch), device_name=self.device.name
         )
         self.optimizer = torch.optim.Adam(self.algorithm.parameters(), lr=config.optim.lr)
         self.schedule = torch.optim.lr_scheduler.StepLR(
@@ -153,11 +193,11 @@ class Trainer:
             )
         self.batch_size = self.config.optim.batch_size // world
         if not dist.is_initialized():
-            # NCCL needs the networks on a GPU; the trainer keeps them on the CPU, where gloo is the backend.
-            on_gpu = next(self.algorithm.parameters()).is_cuda
-            dist.init_process_group(backend="nccl" if on_gpu else "gloo")
+            # NCCL for networks on GPUs, gloo on CPUs.
+            dist.init_process_group(backend="nccl" if self.device.type == "cuda" else "gloo")
             self._owns_process_group = True
-        self._loss = DistributedDataParallel(_LossModule(self.algorithm))
+        on_gpu = [self.device.torch.index] if self.device.type == "cuda" else None
+        self._loss = DistributedDataParallel(_LossModule(self.algorithm), device_ids=on_gpu)
         log.info("rank %d of %d: %d transitions per step", self.dist.rank, world, self.batch_size)
 
     def close(self) -> None:
@@ -174,15 +214,16 @@ class Trainer:
         """The mean of each metric over the ranks (a collective: every rank calls it at the same step)."""
         if not self.dist.enabled:
             return metrics
-        values = torch.tensor(list(metrics.values()), dtype=torch.float64)
+        # float64 on the device: NCCL reduces GPU tensors only.
+        values = torch.tensor(list(metrics.values()), dtype=torch.float64, device=self.device.torch)
         dist.all_reduce(values)
         return dict(zip(metrics, (values / self.dist.world_size).tolist(), strict=True))
 
     # ------------------------------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
         return {
-            "model": self.algorithm.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "model": _cpu_state(self.algorithm.state_dict()),
+            "optimizer": _cpu_state(self.optimizer.state_dict()),
             "schedule": self.schedule.state_dict(),
             "generator": self.generator.get_state(),
             "step": self.step,
@@ -230,10 +271,12 @@ class Trainer:
         current = self.config.to_dict()
         saved["optim"].pop("steps")
         current["optim"].pop("steps")
+        # A checkpoint resumes on any device: where the run computed is not compared.
+        saved, current = without_placement(saved), without_placement(current)
         if saved != current:
             raise ValueError(
                 f"--resume: the config differs from the one saved in {self.run_dir / CONFIG_FILE} "
-                "(only optim.steps may change); resume with the same settings or use a new --out"
+                "(only optim.steps and the device may change); resume with the same settings or use a new --out"
             )
         self.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
 
@@ -241,7 +284,8 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         self.algorithm.train()
         obs, action, ret = self.data.sample(self.batch_size, self.generator)
-        loss, metrics = self._loss(obs, action, ret, self.generator)
+        with self.device.autocast_context():
+            loss, metrics = self._loss(obs, action, ret, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.optim.grad_clip is not None:
@@ -284,7 +328,7 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
             (run_dir / METRICS_FILE).unlink(missing_ok=True)
         trainer.barrier()  # every rank has read config.json before rank 0 rewrites it
         if main:
-            config.save(run_dir / CONFIG_FILE)
+            trainer.config.save(run_dir / CONFIG_FILE)  # with the device it resolved to
             save_json(run_dir / DATASET_FILE, trainer.dataset_info.__dict__)
 
         started = time.perf_counter()
@@ -319,7 +363,7 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
         summary = summarize(
             run_dir,
             read_metrics(run_dir / METRICS_FILE),
-            config=config,
+            config=trainer.config,
             steps=trainer.step,
             trained=trainer.step - first_step,
             seconds=seconds,

@@ -2,7 +2,9 @@
 
 The spec, its constants and its step-size schedule live in `service.protocol.sampler`; the numpy/ONNX Runtime
 implementation in `service.sampler` follows the same spec and a test holds the two equal under fixed noise.
-Everything is vectorised over batch x chains: one call of `energy_grad` per step for all of them.
+Everything is vectorised over batch x chains: one call of `energy_grad` per step for all of them. The chains
+live on the device of the tensors given; every random draw comes from the CPU generator and is moved there
+(`trainer.device.to_device`), so a seed draws the same numbers on every device.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from collections.abc import Callable
 import torch
 
 from service.protocol.sampler import SamplerSpec
+from trainer.device import to_device
 
 EnergyGrad = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
@@ -33,11 +36,12 @@ def uniform_init(
     generator: torch.Generator | None = None,
     *,
     has_return: bool = False,
+    device: torch.device | str = "cpu",
 ) -> torch.Tensor:
-    """Chains drawn uniformly in the box: low + (high - low) * U per coordinate (see `box_bounds`)."""
+    """Chains drawn uniformly in the box: low + (high - low) * U per coordinate (see `box_bounds`), on `device`."""
     low, high = box_bounds(dim, spec, has_return)
     u = torch.rand(batch, chains, dim, generator=generator)
-    return low + (high - low) * u
+    return to_device(low + (high - low) * u, torch.device(device))
 
 
 def tilt_vector(dim: int, eta_inv: float, has_return: bool) -> torch.Tensor:
@@ -71,14 +75,17 @@ def langevin(
     `generator`.
     """
     eta = spec.eta_inv if eta_inv is None else eta_inv
-    low, high = (b.to(y.dtype) for b in box_bounds(y.shape[-1], spec, has_return))
-    tilt = tilt_vector(y.shape[-1], eta, has_return).to(y.dtype)
+    low, high = (b.to(y.device, y.dtype) for b in box_bounds(y.shape[-1], spec, has_return))
+    tilt = tilt_vector(y.shape[-1], eta, has_return).to(y.device, y.dtype)
     sizes = spec.step_sizes()
     if noise is not None and noise.shape != (len(sizes), *y.shape):
         raise ValueError(f"noise must have shape {(len(sizes), *y.shape)}, got {tuple(noise.shape)}")
     for k, alpha in enumerate(sizes):
         _, grad = energy_grad(y)
-        eps = noise[k] if noise is not None else torch.randn(y.shape, generator=generator, dtype=y.dtype)
+        if noise is not None:
+            eps = noise[k].to(y.device)
+        else:
+            eps = to_device(torch.randn(y.shape, generator=generator, dtype=y.dtype), y.device)
         u = torch.clamp(0.5 * (grad + tilt) + spec.noise_scale * eps, -spec.delta_clip, spec.delta_clip)
         y = torch.minimum(torch.maximum(y - float(alpha) * u, low), high)
     energy, _ = energy_grad(y)
@@ -100,9 +107,10 @@ def select_chains(
     if rule == "argmin":
         index = torch.argmin(score, dim=1)
     elif rule == "softmax":
-        probs = torch.softmax(-score.double(), dim=1)
-        index = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+        # The draw on the CPU, where the generator is.
+        probs = torch.softmax(-score.double(), dim=1).cpu()
+        index = torch.multinomial(probs, 1, generator=generator).squeeze(1).to(y.device)
     else:
         raise ValueError(f"select must be 'argmin' or 'softmax', got {rule!r}")
-    rows = torch.arange(y.shape[0])
+    rows = torch.arange(y.shape[0], device=y.device)
     return y[rows, index], energy[rows, index]

@@ -46,7 +46,7 @@ class Check:
     def __init__(self, data: Transitions, algorithm: Algorithm, config: TrainConfig, heldout: bool) -> None:
         generator = torch.Generator().manual_seed(config.seed + 7919)
         count = min(CHECK_STATES, len(data))
-        index = torch.randperm(len(data), generator=generator)[:count]
+        index = torch.randperm(len(data), generator=generator)[:count].to(data.obs.device)
         self.obs, self.action, self.ret = data.obs[index], data.actions[index], data.returns[index]
         self.heldout = heldout
         self.states = count
@@ -55,7 +55,9 @@ class Check:
         self.mean_action_error: float | None = None
         if algorithm.is_energy_model:
             y_dim = self.action.shape[1] + (1 if algorithm.uses_return else 0)
-            self.negatives = uniform_init(count, CHECK_NEGATIVES, y_dim, config.ebm.train_sampler, generator)
+            self.negatives = uniform_init(
+                count, CHECK_NEGATIVES, y_dim, config.ebm.train_sampler, generator, device=data.obs.device
+            )
         else:
             mean = data.actions.mean(dim=0, keepdim=True)
             self.mean_action_error = float(((self.action - mean) ** 2).mean())
@@ -89,6 +91,9 @@ class Summary:
     seconds: float
     steps_per_s: float
     threads: int
+    # The device trained on ("cpu", "cuda:0") and its name.
+    device: str
+    device_name: str
     check_states: int
     check_heldout: bool
     loss_first: float | None
@@ -174,6 +179,8 @@ def summarize(
         seconds=seconds,
         steps_per_s=trained / seconds if seconds > 0 else 0.0,
         threads=threads,
+        device=config.device,
+        device_name=config.device_name,
         check_states=check.states,
         check_heldout=check.heldout,
         loss_first=losses[0]["loss"] if losses else None,

@@ -65,6 +65,7 @@ class EnergyPolicy(Algorithm):
                     spec,
                     generator,
                     has_return=self.uses_return,
+                    device=obs.device,
                 )
                 feat_const = feat.detach()
                 y_neg, _ = langevin(
@@ -77,7 +78,7 @@ class EnergyPolicy(Algorithm):
                 )
             y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
             energy, grad = self.net.energy_and_grad(feat, y_all)
-        labels = torch.zeros(len(obs), dtype=torch.long)
+        labels = torch.zeros(len(obs), dtype=torch.long, device=obs.device)
         infonce = F.cross_entropy(-energy, labels)
         loss = infonce
         penalised = grad if cfg.grad_penalty_samples == "all" else grad[:, 1:]
@@ -90,22 +91,25 @@ class EnergyPolicy(Algorithm):
         with torch.no_grad():
             accuracy = (energy.argmin(dim=1) == 0).float().mean()
             grad_l2 = grad.norm(dim=-1)
-            metrics = {
-                "loss": float(loss),
-                "infonce": float(infonce),
-                "grad_penalty": float(penalty),
-                "grad_norm_max": float(penalty_norm.max()),
+            values = {
+                "loss": loss,
+                "infonce": infonce,
+                "grad_penalty": penalty,
+                "grad_norm_max": penalty_norm.max(),
                 # ||dE/dy|| (L2) at the positives and the counter-examples: a net that cannot get steep shows here.
-                "grad_norm_pos": float(grad_l2[:, 0].mean()),
-                "grad_norm_neg": float(grad_l2[:, 1:].mean()),
-                "energy_pos": float(energy[:, 0].mean()),
-                "energy_neg": float(energy[:, 1:].mean()),
+                "grad_norm_pos": grad_l2[:, 0].mean(),
+                "grad_norm_neg": grad_l2[:, 1:].mean(),
+                "energy_pos": energy[:, 0].mean(),
+                "energy_neg": energy[:, 1:].mean(),
                 # max - min energy over each state's positive and counter-examples, averaged over states.
-                "energy_range": float((energy.amax(dim=1) - energy.amin(dim=1)).mean()),
-                "pos_is_lowest": float(accuracy),
+                "energy_range": (energy.amax(dim=1) - energy.amin(dim=1)).mean(),
+                "pos_is_lowest": accuracy,
             }
             if self.uses_return:
-                metrics["grad_return_abs"] = float(grad[..., -1].abs().mean())
+                values["grad_return_abs"] = grad[..., -1].abs().mean()
+            # One copy to the host for all of them (on a GPU, one synchronisation per step, not eleven).
+            stacked = torch.stack([v.detach().float() for v in values.values()]).tolist()
+            metrics = dict(zip(values, stacked, strict=True))
         return loss, metrics
 
     @torch.no_grad()
@@ -115,7 +119,13 @@ class EnergyPolicy(Algorithm):
         """All N final chains per state: (y [B, N, y_dim], energy [B, N]); used for plots of p(a, G | s)."""
         feat = self.net.encode_obs(obs)
         y0 = uniform_init(
-            len(obs), spec.num_samples, self.y_dim, spec, generator, has_return=self.uses_return
+            len(obs),
+            spec.num_samples,
+            self.y_dim,
+            spec,
+            generator,
+            has_return=self.uses_return,
+            device=obs.device,
         )
         return langevin(
             lambda y: self.net.energy_and_grad(feat, y),

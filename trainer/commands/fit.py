@@ -7,7 +7,16 @@ import json
 from pathlib import Path
 from typing import Any
 
-from trainer.config import ALGORITHMS, PRESETS, TrainConfig, merge, preset, read_config_file
+from trainer.config import (
+    ALGORITHMS,
+    DEVICE_PATTERN,
+    PLACEMENT_KEYS,
+    PRESETS,
+    TrainConfig,
+    merge,
+    preset,
+    read_config_file,
+)
 
 # What `trainer fit` writes into a run folder; --force removes these (and nothing else) before a fresh run.
 RUN_FILES = (
@@ -35,7 +44,7 @@ def _flat(raw: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def presets_table() -> str:
     """Every config key with its value in each preset (`trainer fit --help`)."""
     columns = {name: _flat(preset(name).to_dict()) for name in PRESETS}
-    keys = [k for k in columns[PRESETS[0]] if k not in ("algo", "dataset")]
+    keys = [k for k in columns[PRESETS[0]] if k not in ("algo", "dataset", *PLACEMENT_KEYS)]
     width = max(len(k) for k in keys)
     cells = {name: [json.dumps(columns[name][k]) for k in keys] for name in PRESETS}
     sizes = {name: max(len(name), *map(len, cells[name])) for name in PRESETS}
@@ -86,6 +95,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--threads", type=int, help="torch threads (default: the config's threads; 0 chooses, see below)"
     )
+    parser.add_argument(
+        "--device",
+        type=_device,
+        metavar="{auto,cpu,cuda,cuda:N}",
+        help="where to train (default: the config's device, auto): auto takes a CUDA GPU when torch finds one "
+        "and the CPU otherwise (the log says which and why); cuda trains on a GPU (under torchrun each process "
+        "on its LOCAL_RANK GPU, NCCL between them) with bf16 autocast where the GPU supports it, and refuses "
+        "on a machine without one",
+    )
     run_folder = parser.add_mutually_exclusive_group()
     run_folder.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its checkpoint"
@@ -97,6 +115,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
+
+
+def _device(value: str) -> str:
+    if not DEVICE_PATTERN.fullmatch(value):
+        raise argparse.ArgumentTypeError(f"choose auto, cpu, cuda or cuda:N, got {value!r}")
+    return value
 
 
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
@@ -112,6 +136,8 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
         cli["seed"] = args.seed
     if getattr(args, "threads", None) is not None:
         cli["threads"] = args.threads
+    if getattr(args, "device", None) is not None:
+        cli["device"] = args.device
     cli["algo"], cli["dataset"] = args.algo, args.dataset
     return merge(config, cli)
 
@@ -135,8 +161,10 @@ def check_run_folder(out: Path, *, resume: bool, force: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = resolve_config(args)
+    from trainer.fit import DistributedContext, fit, run_device
+
+    run_device(config, DistributedContext.from_env())  # a device this machine lacks: one sentence, no run folder
     check_run_folder(args.out, resume=args.resume, force=args.force)
-    from trainer.fit import fit
 
     trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet)
     from trainer.summary import CURVE_FILE

@@ -12,6 +12,7 @@ from service.normalization import Normalization
 from trainer.config import DataConfig
 from trainer.data.episodes import returns_to_go
 from trainer.data.loaders import DatasetError, OfflineDataset
+from trainer.device import to_device
 
 
 @dataclass
@@ -29,10 +30,17 @@ class Transitions:
     def __len__(self) -> int:
         return len(self.obs)
 
+    def to(self, device: torch.device) -> Transitions:
+        """The same transitions with their tensors on `device`."""
+        return dataclasses.replace(
+            self, obs=self.obs.to(device), actions=self.actions.to(device), returns=self.returns.to(device)
+        )
+
     def sample(
         self, batch_size: int, generator: torch.Generator
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        index = torch.randint(len(self), (batch_size,), generator=generator)
+        # Indices from the CPU generator (the same draws on every device), gathered where the data lives.
+        index = to_device(torch.randint(len(self), (batch_size,), generator=generator), self.obs.device)
         return self.obs[index], self.actions[index], self.returns[index]
 
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trainer.config import TrainConfig, merge
+from trainer.config import TrainConfig, merge, without_placement
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,8 @@ FIT_SECONDS_FILE = "fit_seconds.json"
 # ------------------------------------------------------------------------------------------------ cached fits
 def config_key(config: TrainConfig, work: Path) -> str:
     """12 hex digits naming `config` (dataset written relative to `work` when inside it)."""
-    raw = config.to_dict()
+    # Where a run computes is not part of what it is (and keys of runs from before devices stay the same).
+    raw = without_placement(config.to_dict())
     raw["dataset"] = _relative(raw["dataset"], work)
     digest = hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest()
     return digest[:12]
@@ -59,7 +60,7 @@ def _relative(path: str, work: Path) -> str:
 def _comparable(raw: dict[str, Any]) -> dict[str, Any]:
     """A config dict with its dataset path resolved, so the same file reached by another path (a relative work
     folder, a link) is the same config."""
-    out = dict(raw)
+    out = without_placement(raw)
     if out.get("dataset") and Path(out["dataset"]).exists():
         out["dataset"] = str(Path(out["dataset"]).resolve())
     return out
