@@ -3,9 +3,14 @@
 # eclipse-zenoh). No torch, no MuJoCo, no compilers in the final stage.
 #   docker build -t irvs-service .
 #   docker run -p 8000:8000 -v "$PWD/models:/models" irvs-service --model kitchen.onnx
+# The GPU image (ONNX Runtime's CUDA and TensorRT providers, the `gpu` extra in place of onnxruntime; run it with
+# `--gpus all` on a host whose NVIDIA driver supports CUDA 13):
+#   docker build --build-arg IRVS_DEVICE=gpu -t irvs-service:gpu .
 # tests/deploy installs what the build stage installs (its COPY sources and pip commands, read from this file) into
 # a fresh virtual environment, checks torch is absent there and serves a real model from it.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+# cpu (default) or gpu: which venv stage the final image takes (BuildKit builds only the one named).
+ARG IRVS_DEVICE=cpu
 
 FROM ${PYTHON_IMAGE} AS build
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -24,6 +29,19 @@ RUN pip install --no-cache-dir "./[service]" \
     && pip check \
     && rm /opt/venv/bin/trainer /opt/venv/bin/irvs-sim
 
+FROM build AS venv-cpu
+
+# onnxruntime-gpu installs the same `onnxruntime` module as onnxruntime: the CPU build goes first.
+FROM build AS venv-gpu
+RUN pip uninstall --yes onnxruntime \
+    && pip install --no-cache-dir "./[gpu]" \
+    && pip check \
+    && rm -f /opt/venv/bin/trainer /opt/venv/bin/irvs-sim
+
+# One of the two stages above, not an image to tag (hadolint cannot see through the build argument).
+# hadolint ignore=DL3006
+FROM venv-${IRVS_DEVICE} AS venv
+
 FROM ${PYTHON_IMAGE} AS service
 LABEL org.opencontainers.image.title="irvs-service" \
       org.opencontainers.image.description="Batched tilted Langevin inference for implicit offline RL policies exported to ONNX, over HTTP and Zenoh" \
@@ -32,7 +50,7 @@ LABEL org.opencontainers.image.title="irvs-service" \
       org.opencontainers.image.vendor="irvs"
 RUN groupadd --system --gid 10001 irvs \
     && useradd --system --uid 10001 --gid irvs --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin irvs
-COPY --from=build /opt/venv /opt/venv
+COPY --from=venv /opt/venv /opt/venv
 # Inside a container the service must answer on every interface; Zenoh listens for peers and routers on 7447.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -333,6 +333,9 @@ def ort_session(
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
+    if "CUDAExecutionProvider" in providers and hasattr(ort, "preload_dlls"):
+        # The CUDA and cuDNN libraries of the gpu extra's nvidia-* wheels, which the loader does not search.
+        ort.preload_dlls()
     session = ort.InferenceSession(data, sess_options=options, providers=list(providers))
     if "CUDAExecutionProvider" in providers and "CUDAExecutionProvider" not in session.get_providers():
         raise DeviceUnavailable(

@@ -28,6 +28,7 @@ from pydantic import ValidationError
 
 from service.backends import (
     CPU_PROVIDERS,
+    DeviceChoice,
     DeviceUnavailable,
     Engine,
     OrtEngine,
@@ -134,7 +135,18 @@ def load_model(
     proto = _parse(path, data)
     card = read_card(proto, path)
     threads = threads if threads is not None else available_cores()
-    session = _open_session(path, data, threads, placement.providers)
+    try:
+        session = _open_session(path, data, threads, placement.providers)
+    except DeviceUnavailable:
+        if device != "auto":
+            raise
+        # onnxruntime-gpu on a machine without a usable GPU: auto serves on the CPU (the reason says so).
+        placement = DeviceChoice(
+            "cpu",
+            CPU_PROVIDERS,
+            "auto: ONNX Runtime offers CUDA but could not open it here (see its log): cpu",
+        )
+        session = _open_session(path, data, threads, placement.providers)
     inputs = {arg.name: _shape(arg.shape) for arg in session.get_inputs()}
     outputs = {arg.name: _shape(arg.shape) for arg in session.get_outputs()}
     _check_types(path, session)

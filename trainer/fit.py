@@ -158,7 +158,11 @@ class Trainer:
         if self.dist.is_main:
             log.info("%d torch thread%s (%s)", self.threads, "s" if self.threads != 1 else "", why)
             log.info(
-                "device %s (%s), %s: %s", self.device.torch, self.device.name, self.device.precision, self.device.why
+                "device %s (%s), %s: %s",
+                self.device.torch,
+                self.device.name,
+                self.device.precision,
+                self.device.why,
             )
         self.dataset_info = DatasetInfo.from_dataset(
             dataset, config.data.return_definition, self.data.horizon

@@ -89,7 +89,11 @@ def test_final_stage_is_a_slim_non_root_service_image() -> None:
     assert "slim" in final.base and final.base == build.base
     # Nothing but the finished virtual environment comes across from the build stage.
     copies = final.all("COPY")
-    assert [c.args for c in copies] == ["--from=build /opt/venv /opt/venv"]
+    assert [c.args for c in copies] == ["--from=venv /opt/venv /opt/venv"]
+    # The venv stage is the build stage's CPU venv unless --build-arg IRVS_DEVICE=gpu names the GPU one.
+    by_name = {stage.name: stage for stage in stages()}
+    assert by_name["venv"].base == "venv-cpu" and by_name["venv-cpu"].base == "build"
+    assert not by_name["venv-cpu"].instructions
     assert not final.all("RUN") or all(
         "apt-get" not in r.args and "pip" not in r.args for r in final.all("RUN")
     )
@@ -149,3 +153,35 @@ def test_sim_image_sources_suffice_for_irvs_sim() -> None:
         assert any(relative == s or relative.startswith(s.rstrip("/") + "/") for s in copied), (
             f"irvs-sim imports {relative}, which deploy/sim.Dockerfile does not copy"
         )
+
+
+def test_gpu_venv_swaps_onnxruntime_for_the_gpu_extra_at_the_same_version() -> None:
+    by_name = {stage.name: stage for stage in stages()}
+    gpu = by_name["venv-gpu"]
+    assert gpu.base == "build"
+    (run,) = gpu.all("RUN")
+    steps = [part.strip() for part in run.args.split("&&")]
+    assert steps[:3] == [
+        "pip uninstall --yes onnxruntime",
+        'pip install --no-cache-dir "./[gpu]"',
+        "pip check",
+    ]
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    (gpu_runtime,) = [Requirement(r) for r in extras["gpu"]]
+    assert gpu_runtime.name == "onnxruntime-gpu"
+    assert gpu_runtime.specifier.contains(_pins()["onnxruntime"])  # the CPU image's ONNX Runtime version
+
+    # onnxruntime-gpu and onnxruntime install the same module: no extra the suite installs pulls in the GPU one.
+    def pulled(extra: str, seen: frozenset[str] = frozenset()) -> set[str]:
+        names: set[str] = set()
+        for line in extras[extra]:
+            requirement = Requirement(line)
+            if requirement.name == project["name"]:
+                for inner in requirement.extras - seen:
+                    names |= pulled(inner, seen | {inner})
+            else:
+                names.add(requirement.name)
+        return names
+
+    assert "onnxruntime-gpu" not in pulled("dev") and "onnxruntime" in pulled("dev")

@@ -1,5 +1,6 @@
 """deploy/k8s validated offline with kubernetes-validate (strict: unknown fields are errors) against named
-Kubernetes releases, and checked for what the deployment promises: probes, limits, non-root, read-only root."""
+Kubernetes releases, and checked for what the deployment promises: probes, limits, non-root, read-only root. The
+GPU variant (deploy/k8s-gpu, a kustomize overlay of JSON patches) is applied here and held to the same checks."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import yaml
 from tests.deploy.dockerfile import ROOT, stages
 
 K8S = ROOT / "deploy" / "k8s"
+K8S_GPU = ROOT / "deploy" / "k8s-gpu"
 # The oldest release still commonly run and the newest the validator knows.
 KUBERNETES_VERSIONS = ("1.33.0", "1.37.0")
 
@@ -28,8 +30,48 @@ def _documents() -> list[tuple[Path, dict[str, Any]]]:
     return documents
 
 
-def _one(kind: str, name: str) -> dict[str, Any]:
-    (found,) = [d for _, d in _documents() if d["kind"] == kind and d["metadata"]["name"] == name]
+def _gpu_documents() -> list[tuple[Path, dict[str, Any]]]:
+    """The base documents with the GPU overlay's patches applied (what `kubectl apply -k deploy/k8s-gpu` sends)."""
+    overlay = yaml.safe_load((K8S_GPU / "kustomization.yaml").read_text())
+    assert overlay["resources"] == ["../k8s"] and set(overlay) == {
+        "apiVersion",
+        "kind",
+        "resources",
+        "patches",
+    }
+    documents = copy.deepcopy(_documents())
+    for patch in overlay["patches"]:
+        target = patch["target"]
+        (document,) = [
+            d for _, d in documents if d["kind"] == target["kind"] and d["metadata"]["name"] == target["name"]
+        ]
+        for op in yaml.safe_load(patch["patch"]):
+            _json_patch(document, op)
+    return documents
+
+
+def _json_patch(document: dict[str, Any], op: dict[str, Any]) -> None:
+    """One RFC 6902 add or replace (the ops the overlay uses); a path that does not resolve fails."""
+    *parents, last = [p.replace("~1", "/").replace("~0", "~") for p in op["path"].split("/")[1:]]
+    node: Any = document
+    for part in parents:
+        node = node[int(part)] if isinstance(node, list) else node[part]
+    if op["op"] == "add" and isinstance(node, list):
+        node.insert(len(node) if last == "-" else int(last), op["value"])
+    elif op["op"] == "add":
+        node[last] = op["value"]
+    elif op["op"] == "replace":
+        key = int(last) if isinstance(node, list) else last
+        assert isinstance(node, list) or key in node, f"replace of {op['path']}, which the base lacks"
+        node[key] = op["value"]
+    else:
+        raise AssertionError(f"the overlay uses op {op['op']!r}, which this test does not apply")
+
+
+def _one(kind: str, name: str, documents: list[tuple[Path, dict[str, Any]]] | None = None) -> dict[str, Any]:
+    (found,) = [
+        d for _, d in (documents or _documents()) if d["kind"] == kind and d["metadata"]["name"] == name
+    ]
     return found
 
 
@@ -38,10 +80,11 @@ def test_kustomization_lists_every_manifest() -> None:
     assert listed == {p.name for p in K8S.glob("*.yaml")} - {"kustomization.yaml"}
 
 
+@pytest.mark.parametrize("variant", ["cpu", "gpu"])
 @pytest.mark.parametrize("version", KUBERNETES_VERSIONS)
-def test_manifests_validate_strictly(version: str) -> None:
+def test_manifests_validate_strictly(version: str, variant: str) -> None:
     kinds = set()
-    for path, document in _documents():
+    for path, document in _documents() if variant == "cpu" else _gpu_documents():
         try:
             kubernetes_validate.validate(document, version, strict=True)
         except kubernetes_validate.ValidationError as exc:
@@ -60,14 +103,15 @@ def test_validation_catches_a_misspelt_field() -> None:
         kubernetes_validate.validate(deployment, KUBERNETES_VERSIONS[0], strict=True)
 
 
-def test_service_deployment_probes_limits_and_security() -> None:
-    pod = _one("Deployment", "irvs-service")["spec"]["template"]["spec"]
+@pytest.mark.parametrize("variant", ["cpu", "gpu"])
+def test_service_deployment_probes_limits_and_security(variant: str) -> None:
+    documents = _documents() if variant == "cpu" else _gpu_documents()
+    pod = _one("Deployment", "irvs-service", documents)["spec"]["template"]["spec"]
     (container,) = pod["containers"]
     assert container["readinessProbe"]["httpGet"]["path"] == "/readyz"
     assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
-    assert (
-        set(container["resources"]["requests"]) == set(container["resources"]["limits"]) == {"cpu", "memory"}
-    )
+    resources = {"cpu", "memory"} | ({"nvidia.com/gpu"} if variant == "gpu" else set())
+    assert set(container["resources"]["requests"]) == set(container["resources"]["limits"]) == resources
     security = container["securityContext"]
     assert security["readOnlyRootFilesystem"] is True and security["allowPrivilegeEscalation"] is False
     assert security["capabilities"]["drop"] == ["ALL"]
@@ -116,3 +160,35 @@ def test_router_config_map_is_the_repository_router_config() -> None:
     assert container["args"] == ["-c", f"{mount['mountPath']}/router.json5"]
     assert container["image"].startswith("eclipse/zenoh:")
     assert container["securityContext"]["readOnlyRootFilesystem"] is True
+
+
+def test_gpu_variant_asks_for_one_gpu_and_serves_cuda_from_the_gpu_image() -> None:
+    from service.settings import ServiceSettings
+
+    base = _one("Deployment", "irvs-service")["spec"]["template"]["spec"]
+    gpu = _one("Deployment", "irvs-service", _gpu_documents())["spec"]["template"]["spec"]
+    (container,) = gpu["containers"]
+    assert container["resources"]["limits"]["nvidia.com/gpu"] == "1"
+    assert container["resources"]["requests"]["nvidia.com/gpu"] == "1"
+    env = {e["name"]: e.get("value") for e in container["env"]}
+    assert env["IRVS_DEVICE"] == "cuda"
+    assert ServiceSettings(model="/models/kitchen.onnx", device=env["IRVS_DEVICE"]).device == "cuda"
+    # The image the GPU build argument makes (the Dockerfile's venv-gpu stage), at the base's version.
+    assert container["image"] == base["containers"][0]["image"] + "-gpu"
+    assert "venv-gpu" in {stage.name for stage in stages()}
+    assert {"key": "nvidia.com/gpu", "operator": "Exists", "effect": "NoSchedule"} in gpu["tolerations"]
+    # Nothing else moved: the base's pod with the patched fields put back is the GPU pod.
+    restored = copy.deepcopy(gpu)
+    (patched,) = restored["containers"]
+    patched["image"] = base["containers"][0]["image"]
+    patched["env"] = [e for e in patched["env"] if e["name"] != "IRVS_DEVICE"]
+    patched["resources"] = base["containers"][0]["resources"]
+    patched["startupProbe"] = base["containers"][0]["startupProbe"]
+    del restored["tolerations"]
+    assert restored == base
+
+
+def test_the_overlay_patcher_refuses_a_path_the_base_lacks() -> None:
+    document = copy.deepcopy(_one("Deployment", "irvs-service"))
+    with pytest.raises(AssertionError, match="which the base lacks"):
+        _json_patch(document, {"op": "replace", "path": "/spec/template/spec/nodeName", "value": "x"})

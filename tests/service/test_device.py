@@ -50,7 +50,9 @@ def test_cuda_without_the_provider_is_one_sentence_and_exit_2(tiny_models: dict[
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr
-    assert lines[0].startswith("irvs-service: error: --device cuda needs ONNX Runtime's CUDA execution provider")
+    assert lines[0].startswith(
+        "irvs-service: error: --device cuda needs ONNX Runtime's CUDA execution provider"
+    )
     assert "--device cpu" in lines[0] and "irvs[gpu]" in lines[0]
 
 

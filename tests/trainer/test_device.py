@@ -87,7 +87,9 @@ def test_fit_records_the_device_in_config_summary_and_log(
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["device"], summary["device_name"]) == (config["device"], config["device_name"])
     device_lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("device ")]
-    assert device_lines == [f"device {expected.torch} ({expected.name}), {expected.precision}: {expected.why}"]
+    assert device_lines == [
+        f"device {expected.torch} ({expected.name}), {expected.precision}: {expected.why}"
+    ]
 
 
 def test_checkpoint_holds_cpu_tensors_and_resumes_under_another_device_setting(

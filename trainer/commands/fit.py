@@ -163,7 +163,9 @@ def run(args: argparse.Namespace) -> int:
     config = resolve_config(args)
     from trainer.fit import DistributedContext, fit, run_device
 
-    run_device(config, DistributedContext.from_env())  # a device this machine lacks: one sentence, no run folder
+    run_device(
+        config, DistributedContext.from_env()
+    )  # a device this machine lacks: one sentence, no run folder
     check_run_folder(args.out, resume=args.resume, force=args.force)
 
     trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet)
