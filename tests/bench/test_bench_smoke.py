@@ -82,3 +82,25 @@ def test_quality_benchmark_rolls_out_every_precision(tiny_models, tmp_path: Path
     assert cells == {(p, s, 4) for p in ("fp32", "int8") for s in (2, 4)}
     for row in report["results"]:
         assert 0.0 <= row["success"] <= 1.0 and row["actions_per_s"] > 0 and "rate_ratio_to_fp32" in row
+
+
+def test_gpu_check_without_a_gpu_says_so_and_exits_0(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    import onnxruntime
+    import pytest
+    import torch
+
+    if torch.cuda.is_available() or "CUDAExecutionProvider" in onnxruntime.get_available_providers():
+        pytest.skip("this machine has a GPU path: the check would measure it")
+    out = tmp_path / "gpu.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "bench.gpu", "--json", str(out)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.splitlines()[0].startswith("no GPU here: torch ")
+    report = json.loads(out.read_text())
+    assert report["gpu"] is None and report["training"] == [] and report["serving"] == []
+    assert report["reason"] == done.stdout.splitlines()[0]
+    assert report["found"]["onnxruntime_cuda"] is False and report["command"].endswith(str(out))
