@@ -212,7 +212,14 @@ def main(argv: list[str] | None = None) -> int:
         print_table(
             ["device", "BxN", "steps", "actions/s", "GFLOP/s", "of TF32 (measured)"],
             [
-                [r["device"], r["size"], r["steps"], r["actions_per_s"], r["gflops"], r.get("of_measured_tf32")]
+                [
+                    r["device"],
+                    r["size"],
+                    r["steps"],
+                    r["actions_per_s"],
+                    r["gflops"],
+                    r.get("of_measured_tf32"),
+                ]
                 for r in serving
             ],
         )
