@@ -114,3 +114,25 @@ def test_the_device_is_no_part_of_a_cached_runs_key(tmp_path: Path) -> None:
     placed = merge(config, {"device": "cpu", "device_name": "some CPU"})
     assert config_key(placed, tmp_path) == config_key(config, tmp_path)
     assert config_key(merge(config, {"seed": 1}), tmp_path) != config_key(config, tmp_path)
+
+
+def test_the_autocast_step_trains(tiny_dataset: Path, tmp_path: Path) -> None:
+    """A CUDA step runs its loss under bf16 autocast; CPU autocast stands in here for the code the two share
+    (the hand-written input gradient, the Langevin update, the gradient penalty, the metrics' one copy)."""
+    import dataclasses
+    import math
+
+    from trainer.fit import Trainer
+
+    overrides = {**TINY, "network": {"width": 16, "depth": 2, "spectral_norm": True}, "device": "cpu"}
+    overrides["ebm"] = {**TINY["ebm"], "grad_penalty_weight": 1.0}
+    trainer = Trainer(
+        merge(TrainConfig(), {**overrides, "algo": "irvs", "dataset": str(tiny_dataset)}), tmp_path
+    )
+    trainer.device = dataclasses.replace(trainer.device, autocast=torch.bfloat16)
+    before = [p.detach().clone() for p in trainer.algorithm.parameters()]
+    metrics = [trainer.train_step() for _ in range(3)]
+    assert all(math.isfinite(v) for m in metrics for v in m.values())
+    after = list(trainer.algorithm.parameters())
+    assert all(p.dtype == torch.float32 for p in after)  # autocast computes in bf16, the weights stay fp32
+    assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))
