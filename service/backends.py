@@ -13,9 +13,8 @@ and outputs; the runner it returns evaluates the graph in place (no copies, no a
 
 Devices: `choose_device` turns `--device auto|cpu|cuda` into ONNX Runtime execution providers. `cuda` runs the
 fp32 graph on an NVIDIA GPU through the CUDA execution provider (TensorRT's first where the install has it),
-from the optional extra `gpu` (onnxruntime-gpu in place of onnxruntime); bf16 and int8 are CPU engines. An
-engine on the GPU binds the sampler's arrays as host memory: ONNX Runtime copies the inputs to the GPU and the
-energies and gradients back for every Langevin step, because the chains' update runs in numpy on the host.
+from the optional extra `gpu` (onnxruntime-gpu in place of onnxruntime); bf16 and int8 are CPU engines. There
+the sampler keeps the chains in device memory and runs the update inside a step graph (`service.device_steps`).
 
 `choose_precision` turns a request (`fp32`, `bf16`, `int8`, `auto`) into the precision served, from what the CPU
 offers (`cpu_features`: amx, avx512_bf16 or none), whether OpenVINO is installed and what the model card says was

@@ -40,6 +40,7 @@ from service.backends import (
     time_engine,
 )
 from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
+from service.device_steps import StepEngine, step_graph
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +81,9 @@ class ServedModel:
     # Where the graph runs ("cpu", or "cuda": ONNX Runtime's GPU providers) and why.
     device: str = "cpu"
     device_reason: str = "cpu"
+    # Energy models on a GPU: the step graph (energy, gradient and update) that keeps the chains on the device
+    # (service.device_steps); None on the CPU, where the sampler updates the chains in numpy.
+    step_engine: StepEngine | None = None
 
 
 def expected_signature(card: ModelCard) -> tuple[Signature, Signature]:
@@ -153,13 +157,16 @@ def load_model(
     want_in, want_out = expected_signature(card)
     _check_signature(path, "input", inputs, want_in, card)
     _check_signature(path, "output", outputs, want_out, card)
-    engine = tile_engine = None
+    engine = tile_engine = step_engine = None
     choice = choose_precision(precision, validated=card.validated_precisions(), openvino=True)
     served, reason = choice.precision, choice.reason
     if placement.device == "cuda":
         # bf16 and int8 are CPU engines (OpenVINO, ORT's CPU kernels); the GPU runs the graph as exported.
         served, reason = "fp32", f"fp32 on the GPU (asked {precision}; bf16 and int8 are CPU engines)"
-        engine = OrtEngine(session, threads) if card.is_energy_model else None
+        if card.is_energy_model:
+            engine = OrtEngine(session, threads)
+            step_session = _open_session(path, step_graph(data), threads, placement.providers)
+            step_engine = StepEngine(step_session, "cuda")
     elif not card.is_energy_model:
         served, reason = (
             "fp32",
@@ -209,6 +216,7 @@ def load_model(
         precision_reason=reason,
         device=placement.device,
         device_reason=placement.reason,
+        step_engine=step_engine,
         reference_engine=OrtEngine(session, threads) if served != "fp32" and engine is not None else None,
     )
 

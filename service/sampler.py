@@ -18,6 +18,10 @@ layers, and the cores never wait on each other inside a GEMM: on the paper's 512
 Small blocks (a single robot's request) stay one multi-threaded call, which is faster there. Tiles change where
 the arithmetic runs, not the arithmetic: a test holds the results equal to one call's.
 
+On a GPU (`--device cuda`: the model has a `step_engine`) the chains stay in device memory and each step is one
+call of a step graph that also applies the update (`service.device_steps`); the draws, the order and the selection
+are the same, and only the noise crosses to the device per step.
+
 Explicit models (bc, rvs, rvs-target) take their forward path: one call, no chains.
 """
 
@@ -36,6 +40,7 @@ import numpy as np
 
 from service.backends import Engine, Runner
 from service.card import ModelCard
+from service.device_steps import DeviceChains
 from service.model import ServedModel
 from service.protocol.sampler import SamplerSpec
 
@@ -157,6 +162,8 @@ class _Buffers:
         self.run: Runner = engine.bind(inputs, outputs)
         # Seconds of one Langevin step at this shape (slowest recent), for deadlines; 0 until measured.
         self.step_seconds = 0.0
+        # Chains in device memory (a model served on a GPU): the step graph's buffers for this shape.
+        self.device: DeviceChains | None = None
         # The fp32 engine over the same arrays, for the selecting energies of a reduced precision.
         self.run_reference: Runner | None = reference.bind(inputs, outputs) if reference is not None else None
         # One runner per tile, over views of the same arrays (obs rows of the tile's states).
@@ -299,6 +306,8 @@ class Sampler:
                 tiles,
                 self.model.reference_engine if self.fp32_selection else None,
             )
+            if self.model.step_engine is not None:
+                buf.device = self.model.step_engine.chains(batch, chains, self.obs_dim, self.act_dim)
             self._buffers[key] = buf
             if len(self._buffers) > _MAX_CACHED_SHAPES:
                 self._buffers.popitem(last=False)
@@ -377,6 +386,18 @@ class Sampler:
                 buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
 
         sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
+        device = buf.device
+        if device is not None:
+            box = {
+                "sigma": sigma,
+                "clip": clip,
+                "low": low,
+                "high": high,
+                "ret_low": ret_low,
+                "ret_high": ret_high,
+            }
+            ret = (buf.ret, buf.tilt) if self.chain_has_return else (None, None)
+            device.load(buf.obs, buf.action, *ret, box)
         clock = self.clock
         steps_run = len(sizes)
         last = clock()
@@ -386,7 +407,8 @@ class Sampler:
             if deadline is not None and last + buf.step_seconds * (1 + _FINAL_COST) > deadline:
                 steps_run = k
                 break
-            self._evaluate(buf)
+            if device is None:
+                self._evaluate(buf)
             if noise is not None:
                 eps = noise[k]
             else:
@@ -395,21 +417,24 @@ class Sampler:
                     seg.rng.standard_normal(dtype=np.float32, out=eps[r0:r1])
             alpha32 = np.float32(alpha)
             # u = clip(0.5 * (grad + tilt) + sigma * eps, -c, c); y = clip(y - alpha * u, box). Same op order as
-            # the torch twin, so float32 results agree to rounding.
-            self._step(
-                buf.action,
-                buf.grad_action,
-                None,
-                eps[..., :act],
-                buf.u_action,
-                buf.t_action,
-                sigma,
-                clip,
-                alpha32,
-                low,
-                high,
-            )
-            if self.chain_has_return:
+            # the torch twin, so float32 results agree to rounding (the step graph on a device, too).
+            if device is not None:
+                device.step(eps, alpha32)
+            else:
+                self._step(
+                    buf.action,
+                    buf.grad_action,
+                    None,
+                    eps[..., :act],
+                    buf.u_action,
+                    buf.t_action,
+                    sigma,
+                    clip,
+                    alpha32,
+                    low,
+                    high,
+                )
+            if device is None and self.chain_has_return:
                 self._step(
                     buf.ret,
                     buf.grad_ret,
@@ -427,8 +452,11 @@ class Sampler:
             # The slowest recent step of this shape, decaying: a stall counts at once, a recovery slowly.
             buf.step_seconds = max(now - last, 0.9 * buf.step_seconds)
             last = now
-        # The selecting energies: fp32's when a reduced precision moved the chains.
-        self._evaluate(buf, reference=True)
+        # The selecting energies: fp32's when a reduced precision moved the chains; the device's chains come back.
+        if device is not None:
+            device.finish(buf.action, buf.ret if self.chain_has_return else None, buf.energy)
+        else:
+            self._evaluate(buf, reference=True)
         result = self._select(buf, segments, bounds, spec.select)
         result.steps = steps_run
         return result

@@ -69,3 +69,32 @@ def test_auto_serves_on_the_cpu_and_logs_why(tiny_models: dict[str, Path], caplo
     a = Sampler(model).sample(obs, seed=3).actions
     b = Sampler(cpu).sample(obs, seed=3).actions
     np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("algo", ["irvs", "ibc"])
+def test_step_graph_chains_equal_the_numpy_samplers(tiny_models: dict[str, Path], algo: str) -> None:
+    """The GPU path (chains in device memory, the update inside the step graph) run on the CPU provider: the same
+    seeds, segments and tilts give the numpy sampler's actions, returns and energies."""
+    import dataclasses
+
+    from service.backends import ort_session
+    from service.device_steps import StepEngine, step_graph
+    from service.sampler import segment_for
+
+    host = load_model(tiny_models[algo], threads=1, device="cpu")
+    engine = StepEngine(ort_session(step_graph(host.path.read_bytes()), 1), "cpu")
+    on_device = dataclasses.replace(host, step_engine=engine)
+    obs = np.asarray(host.card.obs_mean) + np.random.default_rng(1).standard_normal((5, host.card.obs_dim))
+    obs = obs.astype(np.float32)
+    for select in ("argmin", "softmax"):
+        spec = Sampler(host).default_spec.replace(steps=7, num_samples=6, select=select)
+        results = []
+        for model in (host, on_device):
+            segments = [segment_for(2, 0.0, seed=11), segment_for(3, 2.5, seed=12)]
+            results.append(Sampler(model).sample_segments(obs, spec, segments))
+        want, got = results
+        np.testing.assert_allclose(got.actions, want.actions, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(got.energies, want.energies, rtol=1e-5, atol=1e-6)
+        if algo == "irvs":
+            np.testing.assert_allclose(got.returns, want.returns, rtol=1e-5, atol=1e-6)
+        assert got.steps == want.steps == 7
