@@ -92,7 +92,13 @@ def train_speed(dataset: str, device: str, steps: int, warmup: int, work: Path) 
     from trainer.config import merge, preset
     from trainer.fit import Trainer
 
-    config = merge(preset("paper"), {"algo": "irvs", "dataset": dataset, "device": device})
+    from service.model import available_cores
+
+    # The CPU side gets every core it may use (the width rule would give the 512-wide net 2 threads).
+    threads = available_cores() if device == "cpu" else 0
+    config = merge(
+        preset("paper"), {"algo": "irvs", "dataset": dataset, "device": device, "threads": threads}
+    )
     trainer = Trainer(config, work / f"train-{device}")
     for _ in range(warmup):
         trainer.train_step()
