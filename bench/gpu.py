@@ -89,10 +89,9 @@ def train_speed(dataset: str, device: str, steps: int, warmup: int, work: Path) 
     """Steps/s of the paper preset's training step on `device` (after `warmup` steps)."""
     import torch
 
+    from service.model import available_cores
     from trainer.config import merge, preset
     from trainer.fit import Trainer
-
-    from service.model import available_cores
 
     # The CPU side gets every core it may use (the width rule would give the 512-wide net 2 threads).
     threads = available_cores() if device == "cpu" else 0
