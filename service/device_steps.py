@@ -157,6 +157,10 @@ class DeviceChains:
         self.engine.session.run_with_iobinding(self.bindings[self.current])
         self.current = 1 - self.current
 
+    def energies(self) -> np.ndarray:
+        """The last pass's energies (of the chains it read), copied to the host."""
+        return self.energy.numpy()
+
     def finish(self, action: np.ndarray, ret: np.ndarray | None, energy: np.ndarray) -> None:
         """The chains and their energies (one more pass, zero step) into the host arrays, for the selection."""
         self.scalars["alpha"][...] = 0.0

@@ -400,6 +400,8 @@ class Sampler:
             device.load(buf.obs, buf.action, *ret, box)
         clock = self.clock
         steps_run = len(sizes)
+        # `sample` weighs the chains at their starts: the tilted energies of the first evaluation.
+        start_score: np.ndarray | None = None
         last = clock()
         for k, alpha in enumerate(sizes):
             if should_stop is not None and should_stop():
@@ -409,6 +411,8 @@ class Sampler:
                 break
             if device is None:
                 self._evaluate(buf)
+                if k == 0 and spec.select == "sample":
+                    start_score = self._tilted(buf)
             if noise is not None:
                 eps = noise[k]
             else:
@@ -420,6 +424,10 @@ class Sampler:
             # the torch twin, so float32 results agree to rounding (the step graph on a device, too).
             if device is not None:
                 device.step(eps, alpha32)
+                if k == 0 and spec.select == "sample":
+                    # The first step's energies are the start chains', which the host buffers still hold.
+                    buf.energy[...] = device.energies()
+                    start_score = self._tilted(buf)
             else:
                 self._step(
                     buf.action,
@@ -457,7 +465,7 @@ class Sampler:
             device.finish(buf.action, buf.ret if self.chain_has_return else None, buf.energy)
         else:
             self._evaluate(buf, reference=True)
-        result = self._select(buf, segments, bounds, spec.select)
+        result = self._select(buf, segments, bounds, spec.select, start_score)
         result.steps = steps_run
         return result
 
@@ -510,15 +518,29 @@ class Sampler:
         np.subtract(y, tmp, out=y)
         np.clip(y, low, high, out=y)
 
+    def _tilted(self, buf: _Buffers) -> np.ndarray:
+        """Tilted energy E - eta_inv * G of every chain, as it stands (buf.tilt holds -eta_inv per row)."""
+        if self.chain_has_return:
+            return buf.energy + buf.tilt[..., 0] * buf.ret[..., 0]
+        return buf.energy.copy()
+
     def _select(
-        self, buf: _Buffers, segments: list[Segment], bounds: list[tuple[int, int]], rule: str
+        self,
+        buf: _Buffers,
+        segments: list[Segment],
+        bounds: list[tuple[int, int]],
+        rule: str,
+        start_score: np.ndarray | None = None,
     ) -> SampleResult:
+        """One chain per state by `rule` (see `service.protocol.sampler`); `sample` draws with the weights of
+        `start_score`, the tilted energies at the chains' starts (the final ones when no step ran)."""
         energy = buf.energy
-        # Tilted energy E - eta_inv * G (buf.tilt holds -eta_inv per row).
-        score = energy + buf.tilt[..., 0] * buf.ret[..., 0] if self.chain_has_return else energy
+        score = self._tilted(buf)
         if rule == "argmin":
             index = np.argmin(score, axis=1)
-        elif rule == "softmax":
+        elif rule in ("softmax", "sample"):
+            if rule == "sample" and start_score is not None:
+                score = start_score
             index = np.empty(len(score), dtype=np.int64)
             for (r0, r1), seg in zip(bounds, segments, strict=True):
                 logits = -score[r0:r1].astype(np.float64)
@@ -530,7 +552,7 @@ class Sampler:
                 cdf = np.cumsum(probs, axis=1)
                 index[r0:r1] = np.minimum((cdf < draws[:, None]).sum(axis=1), probs.shape[1] - 1)
         else:
-            raise ValueError(f"select must be 'argmin' or 'softmax', got {rule!r}")
+            raise ValueError(f"select must be 'argmin', 'softmax' or 'sample', got {rule!r}")
         rows = np.arange(len(score))
         actions = self._raw_actions(buf.action[rows, index])
         returns = self._raw_returns(buf.ret[rows, index, 0]) if self.chain_has_return else None

@@ -100,17 +100,23 @@ def select_chains(
     eta_inv: float,
     rule: str,
     generator: torch.Generator | None = None,
+    start: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One chain per state: argmin of the tilted energy, or a draw from softmax(-tilted energy).
-    Returns (y [B, D], energy [B])."""
+    """One chain per state (`service.protocol.sampler` defines the rules): argmin of the tilted energy, a draw
+    from softmax(-tilted energy), or (``sample``) a draw weighted by the tilted energy at the chains' starts,
+    `start` = (y0 [B, N, D], energy at y0 [B, N]). Returns (y [B, D], energy [B])."""
     score = tilted(energy, y, eta_inv, has_return)
     if rule == "argmin":
         index = torch.argmin(score, dim=1)
-    elif rule == "softmax":
+    elif rule in ("softmax", "sample"):
+        if rule == "sample":
+            if start is None:
+                raise ValueError("select='sample' needs the chains' starts and their energies")
+            score = tilted(start[1], start[0], eta_inv, has_return)
         # The draw on the CPU, where the generator is.
         probs = torch.softmax(-score.double(), dim=1).cpu()
         index = torch.multinomial(probs, 1, generator=generator).squeeze(1).to(y.device)
     else:
-        raise ValueError(f"select must be 'argmin' or 'softmax', got {rule!r}")
+        raise ValueError(f"select must be 'argmin', 'softmax' or 'sample', got {rule!r}")
     rows = torch.arange(y.shape[0], device=y.device)
     return y[rows, index], energy[rows, index]

@@ -11,8 +11,13 @@ state, N chains start uniform in the box, then K steps (IRvS paper, Algorithm 1,
     u  = clip(0.5 * g + sigma * eps, -c, c)        eps ~ N(0, I)
     y  = clip(y - alpha_k * u, box)                alpha_k: polynomial decay alpha_0 -> alpha_K, power p
 
-The chain with the lowest tilted energy E - eta_inv * G is selected per state (``argmin``), or one chain is drawn
-from softmax(-(E - eta_inv * G)) (``softmax``).
+The chain with the lowest tilted energy E - eta_inv * G is selected per state (``argmin``); or one chain is drawn
+from softmax(-(E - eta_inv * G)) of the chains' final energies (``softmax``); or one is drawn from the tilted
+density itself (``sample``): the chains' uniform starts are proposals, chain n is drawn with probability
+softmax(-(E(y0_n) - eta_inv * G0_n)) (self-normalised importance sampling of exp(-(E - eta_inv * G))), and its end
+point, the mode of the basin it started in, is returned. The chains' step noise is far below the temperature of
+exp(-E), so they settle in modes rather than sample them: weighting the final energies favours the deepest mode,
+while the start weights give each basin the mass the density puts in it (docs/results/didactic.md).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 from pydantic.dataclasses import dataclass
 from pydantic.fields import FieldInfo
 
-SelectRule = Literal["argmin", "softmax"]
+SelectRule = Literal["argmin", "softmax", "sample"]
 # Where the return coordinate's chains start and stay (normalised units).
 RETURN_BOX = (-1.0, 1.0)
 

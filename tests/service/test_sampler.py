@@ -40,6 +40,20 @@ def test_softmax_selection_is_seeded_and_tilt_raises_the_predicted_return(irvs):
     assert tilted.mean() > flat.mean()
 
 
+def test_sample_selection_weighs_the_first_evaluation_and_is_seeded(irvs):
+    obs = np.random.default_rng(3).standard_normal((32, 2)).astype(np.float32)
+    spec = SPEC.replace(select="sample", num_samples=16)
+    one, two = irvs.sample(obs, spec, seed=4), irvs.sample(obs, spec, seed=4)
+    np.testing.assert_array_equal(one.actions, two.actions)
+    # With no step the chains' starts are their ends: the same draw as softmax from the same generator.
+    still = irvs.sample(obs, spec.replace(steps=0), seed=5)
+    softmax = irvs.sample(obs, spec.replace(steps=0, select="softmax"), seed=5)
+    np.testing.assert_array_equal(still.actions, softmax.actions)
+    # After steps the weights are the starts', not the ends': some states draw another chain than softmax does.
+    moved = irvs.sample(obs, spec, seed=6).actions
+    assert not np.array_equal(moved, irvs.sample(obs, spec.replace(select="softmax"), seed=6).actions)
+
+
 @pytest.mark.parametrize("algo", ["bc", "rvs", "rvs-target", "ibc"])
 def test_every_algorithm_gives_raw_actions_within_bounds(tiny_models, algo):
     sampler = Sampler(load_model(tiny_models[algo], threads=1))

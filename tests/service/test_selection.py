@@ -63,3 +63,19 @@ def test_softmax_draws_are_seeded(sampler: Sampler) -> None:
     one = _frequencies(sampler, 3.0, "softmax", seed=5)
     again = _frequencies(sampler, 3.0, "softmax", seed=5)
     np.testing.assert_array_equal(one, again)
+
+
+@pytest.mark.parametrize("eta_inv", [0.0, 3.0])
+def test_sample_draws_follow_the_tilted_weights_at_the_chains_starts(
+    sampler: Sampler, eta_inv: float
+) -> None:
+    chains = _chains(sampler, eta_inv)
+    # Start energies that rank the chains the other way round from their final ones.
+    start = ENERGIES[::-1].astype(np.float64)
+    start_score = np.broadcast_to(start - eta_inv * RETURNS, (ROWS, len(ENERGIES))).astype(np.float32)
+    result = sampler._select(chains, [segment_for(ROWS, eta_inv, 0)], [(0, ROWS)], "sample", start_score)
+    got = np.bincount(np.searchsorted(ENERGIES, result.energies), minlength=len(ENERGIES)) / ROWS
+    want = np.exp(-(start - eta_inv * RETURNS - (start - eta_inv * RETURNS).min()))
+    want /= want.sum()
+    error = np.sqrt(want * (1 - want) / ROWS)
+    assert np.all(np.abs(got - want) < 5 * error + 1e-12), (got, want)

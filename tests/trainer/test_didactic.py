@@ -20,7 +20,12 @@ def test_didactic_pipeline_caches_its_run_and_renders_from_results(tmp_path):
     # The caller's config is unchanged, and the run used exactly the config it names.
     assert config.train_config("x").to_dict() == before
     assert results["config"]["train"]["optim"]["steps"] == 12
-    assert {s["eta_inv"] for s in results["settings"]} == {0.0, 5.0}
+    assert [(s["eta_inv"], s["select"]) for s in results["settings"]] == [
+        (0.0, "sample"),
+        (0.0, "softmax"),
+        (5.0, "argmin"),
+    ]
+    assert len({s["figure"] for s in results["settings"]}) == 3
     assert -1.0 <= results["diagnostics"]["return_agreement"]["correlation"] <= 1.0
     checkpoints = list((tmp_path / "work" / "runs").glob("*/*/checkpoint.pt"))
     assert len(checkpoints) == 1

@@ -101,3 +101,30 @@ def test_selection_argmin_of_tilted_energy_and_softmax_draws():
     ]
     share_first = np.mean(np.array(draws) == -1.0)
     assert abs(share_first - 1 / (1 + np.exp(-0.5))) < 0.08
+
+
+def test_sample_selection_weighs_the_chains_at_their_starts():
+    # Final energies favour the first chain; the start energies favour the second 3:1 (log 3 apart).
+    y = torch.tensor([[[0.0, -1.0], [0.0, 1.0]]])
+    energy = torch.tensor([[0.0, 5.0]])
+    y0 = torch.zeros(1, 2, 2)
+    start_energy = torch.tensor([[float(np.log(3.0)), 0.0]])
+    gen = torch.Generator().manual_seed(0)
+    draws = [
+        float(
+            select_chains(
+                y,
+                energy,
+                has_return=True,
+                eta_inv=0.0,
+                rule="sample",
+                generator=gen,
+                start=(y0, start_energy),
+            )[0][0, 1]
+        )
+        for _ in range(2000)
+    ]
+    # One binomial standard error is 0.0097: 4 of them.
+    assert abs(np.mean(np.array(draws) == 1.0) - 0.75) < 0.04
+    with pytest.raises(ValueError, match="starts"):
+        select_chains(y, energy, has_return=True, eta_inv=0.0, rule="sample")

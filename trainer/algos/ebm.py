@@ -114,9 +114,15 @@ class EnergyPolicy(Algorithm):
 
     @torch.no_grad()
     def sample_chains(
-        self, obs: torch.Tensor, spec: SamplerSpec, generator: torch.Generator | None = None
+        self,
+        obs: torch.Tensor,
+        spec: SamplerSpec,
+        generator: torch.Generator | None = None,
+        *,
+        start: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """All N final chains per state: (y [B, N, y_dim], energy [B, N]); used for plots of p(a, G | s)."""
+        """All N final chains per state: (y [B, N, y_dim], energy [B, N]); used for plots of p(a, G | s).
+        A `start` list receives (y0, energy at y0): the chains' starts, which ``select='sample'`` weighs."""
         feat = self.net.encode_obs(obs)
         y0 = uniform_init(
             len(obs),
@@ -127,6 +133,9 @@ class EnergyPolicy(Algorithm):
             has_return=self.uses_return,
             device=obs.device,
         )
+        if start is not None:
+            # The same energies the numpy sampler has at its first step (its first evaluation is at y0).
+            start.append((y0, self.net.energy_and_grad(feat, y0)[0]))
         return langevin(
             lambda y: self.net.energy_and_grad(feat, y),
             y0,
@@ -139,7 +148,8 @@ class EnergyPolicy(Algorithm):
     def act(
         self, obs: torch.Tensor, spec: SamplerSpec, generator: torch.Generator | None = None
     ) -> PolicyOutput:
-        y, energy = self.sample_chains(obs, spec, generator)
+        start: list[tuple[torch.Tensor, torch.Tensor]] | None = [] if spec.select == "sample" else None
+        y, energy = self.sample_chains(obs, spec, generator, start=start)
         chosen, chosen_energy = select_chains(
             y,
             energy,
@@ -147,6 +157,7 @@ class EnergyPolicy(Algorithm):
             eta_inv=spec.eta_inv,
             rule=spec.select,
             generator=generator,
+            start=start[0] if start else None,
         )
         return PolicyOutput(
             action=chosen[:, : self.act_dim],

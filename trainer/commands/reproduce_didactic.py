@@ -13,8 +13,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "didactic",
         help="the four-goal room of the paper's section 3.2 (Figure 2)",
         description="Generate the four-goal dataset, train IRvS with the cpu preset (a cached run: a rerun with "
-        "the same settings reuses it), roll out episodes from the start region for eta_inv = 0 (softmax "
-        "selection: a draw from p(a, G | s)) and eta_inv = 5 (argmin), draw the Figure 2 panels and the "
+        "the same settings reuses it), roll out episodes from the start region for eta_inv = 0 (`sample` "
+        "selection, a draw from p(a, G | s), and `softmax` beside it) and eta_inv = 5 (argmin), draw the Figure 2 panels and the "
         "diagnostics, and rewrite docs/results/didactic.md.",
     )
     parser.add_argument(

@@ -48,7 +48,8 @@ class DidacticSetting:
 
     # Exponential tilt.
     eta_inv: float
-    # Chain selection rule: softmax draws from p(a, G | s) (the eta_inv = 0 claim is about the distribution).
+    # Chain selection rule (service.protocol.sampler): `sample` draws from p(a, G | s) itself (the eta_inv = 0
+    # claim is about that distribution); `softmax` weighs the chains' final energies instead, shown beside it.
     select: str
 
 
@@ -62,7 +63,11 @@ class DidacticConfig:
     rollouts: int = 200
     # Changes to the training config below (e.g. {"optim": {"steps": 500}}), applied with `merge`.
     train_overrides: dict[str, Any] = field(default_factory=dict)
-    settings: tuple[DidacticSetting, ...] = (DidacticSetting(0.0, "softmax"), DidacticSetting(5.0, "argmin"))
+    settings: tuple[DidacticSetting, ...] = (
+        DidacticSetting(0.0, "sample"),
+        DidacticSetting(0.0, "softmax"),
+        DidacticSetting(5.0, "argmin"),
+    )
 
     def train_config(self, dataset: str) -> TrainConfig:
         """The cpu preset as `trainer fit` uses it (trainer/config.py says why each value is what it is), with the
@@ -148,7 +153,7 @@ def evaluate_didactic(
         goals = np.array([r.outcome if r.outcome is not None else -1 for r in report.results])
         fractions = {name: float(np.mean(goals == i)) for i, name in enumerate(GOAL_NAMES)}
         fractions["none"] = float(np.mean(goals < 0))
-        tag = f"eta{setting.eta_inv:g}"
+        tag = f"eta{setting.eta_inv:g}_{setting.select}"
         panels = plot_panels(policy, setting, docs_dir / f"didactic_{tag}.png")
         results["settings"].append(
             {
@@ -221,17 +226,18 @@ def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> 
     ax.set(xlim=(-1.05, 1.05), ylim=(-1.05, 1.05), aspect="equal", title=f"(i) policy, {setting.select}")
 
     # (ii) and (iii) at s0 = origin: what the sampler draws (4096 chains run under this setting's tilt, each
-    # weighted by softmax(-(E - eta_inv G)), i.e. the law of a `select=softmax` draw), and as a reference line the
-    # model's own density exp(-E + eta_inv G) on a grid, marginalised.
+    # weighted by softmax(-(E - eta_inv G)) at its start for `sample`, at its end otherwise: the law of one draw
+    # of the rule, or of argmin's softmax relaxation), and as a reference line the model's own density
+    # exp(-E + eta_inv G) on a grid, marginalised.
     s0 = np.zeros(2, dtype=np.float32)
     chain_spec = policy.config.inference.replace(num_samples=4096, eta_inv=setting.eta_inv)
-    y, energy_chains = policy.algorithm.sample_chains(  # type: ignore[attr-defined]
-        torch.as_tensor(s0[None]), chain_spec, torch.Generator().manual_seed(1)
+    start: list[tuple[torch.Tensor, torch.Tensor]] = []
+    y_end, energy_chains = policy.algorithm.sample_chains(  # type: ignore[attr-defined]
+        torch.as_tensor(s0[None]), chain_spec, torch.Generator().manual_seed(1), start=start
     )
-    y = y[0].numpy()
-    weights = torch.softmax(
-        -(energy_chains[0] - setting.eta_inv * torch.as_tensor(y[:, -1])).double(), 0
-    ).numpy()
+    weigh_y, weigh_e = (start[0][0], start[0][1]) if setting.select == "sample" else (y_end, energy_chains)
+    weights = torch.softmax(-(weigh_e[0] - setting.eta_inv * weigh_y[0, :, -1]).double(), 0).numpy()
+    y = y_end[0].numpy()
     g_samples = norm.denormalize_return(y[:, -1])
     a_samples = norm.denormalize_action(y[:, :2])
     bins_g = np.linspace(-1.1, 1.1, 45)
@@ -242,7 +248,7 @@ def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> 
         density=True,
         color="tab:blue",
         alpha=0.7,
-        label="sampler (softmax-weighted chains)",
+        label=f"sampler (chains weighted at their {'starts' if setting.select == 'sample' else 'ends'})",
     )
     a1, a2, gs, energy = _grid_energy(policy, s0)
     density = _tilted_density(energy, gs, setting.eta_inv)
@@ -308,21 +314,29 @@ def plot_learning_curve(metrics_file: Path, path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ the doc
+def _setting(results: dict[str, Any], eta_inv: float, select: str) -> dict[str, Any] | None:
+    return next((s for s in results["settings"] if s["eta_inv"] == eta_inv and s["select"] == select), None)
+
+
+def _shares(setting: dict[str, Any]) -> str:
+    fr = setting["goal_fractions"]
+    return ", ".join(f"{name}: {fr[name]:.1%}" for name in GOAL_NAMES)
+
+
 def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     """The issue's acceptance claims, each (statement, holds, measured)."""
-    by_eta = {s["eta_inv"]: s for s in results["settings"]}
     out: list[tuple[str, bool, str]] = []
-    if 0.0 in by_eta:
-        fr = by_eta[0.0]["goal_fractions"]
-        shares = [fr[name] for name in GOAL_NAMES]
+    sample = _setting(results, 0.0, "sample")
+    if sample is not None:
+        fr = sample["goal_fractions"]
         out.append(
             (
-                "eta_inv = 0 (softmax): each goal reached 25% +- 8% of the time",
-                all(abs(x - 0.25) <= 0.08 for x in shares),
-                ", ".join(f"{name}: {x:.1%}" for name, x in zip(GOAL_NAMES, shares, strict=True)),
+                "eta_inv = 0 (`sample`, a draw from p(a, G | s)): each goal reached 25% +- 8% of the time",
+                all(abs(fr[name] - 0.25) <= 0.08 for name in GOAL_NAMES),
+                _shares(sample),
             )
         )
-        mass = by_eta[0.0]["p_return_at_s0"]["mass_near"]
+        mass = sample["p_return_at_s0"]["mass_near"]
         total = sum(mass.values())
         out.append(
             (
@@ -332,8 +346,9 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
                 ", ".join(f"G={k}: {v:.1%}" for k, v in mass.items()) + f" (total {total:.1%})",
             )
         )
-    if 5.0 in by_eta:
-        fr = by_eta[5.0]["goal_fractions"]
+    tilted = _setting(results, 5.0, "argmin")
+    if tilted is not None:
+        fr = tilted["goal_fractions"]
         out.append(
             (
                 "eta_inv = 5: the +1 goal in at least 95%",
@@ -350,17 +365,17 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
 
 def _notes(results: dict[str, Any]) -> str:
     """Reading of the claims, from this run's numbers."""
-    by_eta = {s["eta_inv"]: s for s in results["settings"]}
     notes = ["**Reading.**"]
-    if 0.0 in by_eta:
-        mass = sum(by_eta[0.0]["p_return_at_s0"]["mass_near"].values())
-        grid = sum(by_eta[0.0]["p_return_at_s0"]["grid_mass_near"].values())
+    sample = _setting(results, 0.0, "sample")
+    if sample is not None:
+        mass = sum(sample["p_return_at_s0"]["mass_near"].values())
+        grid = sample["p_return_at_s0"]["grid_mass_near"]
         notes.append(
             f"The sampled p(G | s0) at eta_inv = 0 puts {mass:.0%} of its mass within 0.125 of the four returns, "
-            f"against {_uniform_share():.0%} for a uniform law over [-1, 1] and {grid:.0%} for the model's own "
-            "density exp(-E) on the grid."
+            f"against {_uniform_share():.0%} for a uniform law over [-1, 1] and {sum(grid.values()):.0%} for the "
+            "model's own density exp(-E) on the grid."
         )
-        fr = by_eta[0.0]["goal_fractions"]
+        fr = sample["goal_fractions"]
         outside = [f"{name} at {fr[name]:.1%}" for name in GOAL_NAMES if abs(fr[name] - 0.25) > 0.08]
         se = float(np.sqrt(0.25 * 0.75 / results["config"]["rollouts"]))
         if outside:
@@ -373,8 +388,17 @@ def _notes(results: dict[str, Any]) -> str:
             notes.append(
                 f"Every goal's share at eta_inv = 0 is within 25% +- 8% (one binomial standard error: {se:.1%})."
             )
-    if 5.0 in by_eta:
-        fr = by_eta[5.0]["goal_fractions"]
+    softmax = _setting(results, 0.0, "softmax")
+    if softmax is not None:
+        notes.append(
+            "Weighting the chains' final energies instead (`softmax`) gives "
+            f"{_shares(softmax)}: the chains settle in the modes of E (their step noise is far below the "
+            "temperature of exp(-E)), and the deepest mode's end energy outweighs the mass of the others; the "
+            "start weights of `sample` give each basin the mass the density puts in it."
+        )
+    tilted = _setting(results, 5.0, "argmin")
+    if tilted is not None:
+        fr = tilted["goal_fractions"]
         notes.append(f"At eta_inv = 5 the tilt sends {fr[GOAL_NAMES[0]]:.1%} of the rollouts to the +1 goal.")
     return " ".join(notes)
 
