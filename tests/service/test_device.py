@@ -86,7 +86,7 @@ def test_step_graph_chains_equal_the_numpy_samplers(tiny_models: dict[str, Path]
     on_device = dataclasses.replace(host, step_engine=engine)
     obs = np.asarray(host.card.obs_mean) + np.random.default_rng(1).standard_normal((5, host.card.obs_dim))
     obs = obs.astype(np.float32)
-    for select in ("argmin", "softmax"):
+    for select in ("argmin", "softmax", "sample"):
         spec = Sampler(host).default_spec.replace(steps=7, num_samples=6, select=select)
         results = []
         for model in (host, on_device):
