@@ -885,6 +885,17 @@ ABLATION_ROWS: tuple[AblationRow, ...] = (
         ebm={"grad_penalty_weight": 1.0, "grad_penalty_coords": "action", "grad_penalty_samples": "all"},
     ),
     AblationRow(
+        "counter-example chains 20 steps",
+        "counter-examples from 20-step Langevin chains instead of 10",
+        ebm={"train_sampler": {"steps": 20}},
+    ),
+    AblationRow(
+        "lr decay to 0.2x, full budget",
+        "learning rate x0.95 every 100 steps (x0.19 by the end) instead of x0.99 (x0.72), the protocol's steps",
+        optim={"lr_decay": 0.95},
+        steps=FULL_BUDGET,
+    ),
+    AblationRow(
         "inference 20x16",
         "inference: 20 Langevin steps x 16 chains (same runs as default)",
         inference={"steps": 20, "num_samples": 16},
