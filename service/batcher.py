@@ -41,6 +41,11 @@ logger = logging.getLogger(__name__)
 
 # Weight of the newest call in the throughput estimate (exponential moving average).
 _RATE_WEIGHT = 0.3
+# An accepted request answered 503 at the drain deadline (a request refused after SIGTERM is told only that the
+# service is shutting down): a client, and a count of what the drain dropped, can tell the two apart.
+DRAIN_MESSAGE = (
+    "the service is shutting down and could not serve this request in time; retry on another replica"
+)
 
 
 class DeadlineExceeded(ServiceError):
@@ -190,7 +195,7 @@ class Batcher:
             self._wake.notify_all()
         if self._reaper is not None:
             self._reaper.join(max(1.0, deadline - time.monotonic() + 1.0))
-        leftover = self._expire_all("the service is shutting down; retry on another replica", "drain")
+        leftover = self._expire_all(DRAIN_MESSAGE, "drain")
         if not finished:
             logger.error(
                 "the sampler call in progress did not end within the drain deadline (%.1f s)", timeout_s
@@ -303,8 +308,10 @@ class Batcher:
             self.metrics.dropped.labels(reason).inc()
 
     def _set_depth(self) -> None:
+        # Under the lock: a gauge written from several threads must not go back to an older count.
         if self.metrics is not None:
-            self.metrics.queue_depth.set(self._pending)
+            with self._intake:
+                self.metrics.queue_depth.set(self._pending)
 
     # ------------------------------------------------------------------------------------------ answers
 
@@ -367,11 +374,7 @@ class Batcher:
                 ):
                     self._drop("deadline")
             if drain_due:
-                self._expire_all(
-                    "the service is shutting down and could not serve this request in time; retry on another "
-                    "replica",
-                    "drain",
-                )
+                self._expire_all(DRAIN_MESSAGE, "drain")
 
     # ------------------------------------------------------------------------------------------- worker
 

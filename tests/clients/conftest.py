@@ -17,7 +17,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-START_TIMEOUT_S = 60.0
+# Limits that only guard against a hang (a loaded machine starts and drains slowly).
+START_TIMEOUT_S = 180.0
+STOP_TIMEOUT_S = 180.0
 
 
 @dataclass
@@ -88,7 +90,7 @@ def start_service(
         if process.poll() is None:
             process.send_signal(signal.SIGTERM)
             try:
-                process.wait(timeout=30)
+                process.wait(timeout=STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import re
 import threading
 import time
 
@@ -12,7 +13,7 @@ import pytest
 
 from clients.errors import ServiceBusyError, ServiceError
 from clients.http import AsyncHttpPolicy, HttpPolicy
-from tests.clients.conftest import API_KEY, SLOW, RunningService
+from tests.clients.conftest import API_KEY, RunningService
 
 OBS = np.zeros((1, 2), dtype=np.float32)
 
@@ -26,19 +27,37 @@ def test_the_api_key_is_sent_and_a_missing_one_is_a_typed_error(busy_service: Ru
         assert policy.card()["obs_dim"] == 2
 
 
+# The longest request the service takes: it holds the one sampler slot far longer than a probe takes.
+LONG = {"steps": 1000, "num_samples": 4096}
+HEADERS = {"Authorization": f"Bearer {API_KEY}"}
+
+
+def _refused(service: RunningService) -> float:
+    """503s for a full queue so far (a counter: the tests below read it before and after a call)."""
+    text = httpx.get(f"{service.url}/metrics", headers=HEADERS, timeout=60).text
+    match = re.search(r'^irvs_rejected_total\{reason="queue_full"\} ([0-9.e+]+)$', text, re.MULTILINE)
+    return float(match.group(1)) if match else 0.0
+
+
 def _fill_queue(service: RunningService) -> list[threading.Thread]:
-    """Two slow requests: one in the sampler, one waiting, so the queue (limit 1) is full for ~1 s."""
+    """Two long requests: one in the sampler, one waiting, so the queue (limit 1) is full until the first one is
+    answered. Sent once each (no retries), so the only 503s while they run are the ones a test asks for."""
     threads = []
     for seed in range(2):
-        policy = HttpPolicy(service.url, api_key=API_KEY, timeout=30.0)
-        thread = threading.Thread(target=policy.infer, args=(OBS,), kwargs={"seed": seed, **SLOW})
+        body = {"observations": OBS.tolist(), "seed": seed, **LONG}
+        thread = threading.Thread(
+            target=httpx.post,
+            args=(f"{service.url}/act",),
+            kwargs={"json": body, "headers": HEADERS, "timeout": 600},
+        )
         thread.start()
         threads.append(thread)
         time.sleep(0.1)
-    headers = {"Authorization": f"Bearer {API_KEY}"}
-    end = time.monotonic() + 30.0
+    end = time.monotonic() + 120.0
     while time.monotonic() < end:  # until the service itself says it is full
-        probe = httpx.post(f"{service.url}/act", json={"observations": OBS.tolist()}, headers=headers)
+        probe = httpx.post(
+            f"{service.url}/act", json={"observations": OBS.tolist()}, headers=HEADERS, timeout=60
+        )
         if probe.status_code == 503:
             assert probe.headers["retry-after"] == "1"
             return threads
@@ -46,25 +65,62 @@ def _fill_queue(service: RunningService) -> list[threading.Thread]:
     raise AssertionError("the queue never filled")
 
 
-def test_a_full_queue_raises_busy_at_a_short_deadline_and_is_waited_out_at_a_long_one(
-    busy_service: RunningService,
-) -> None:
-    threads = _fill_queue(busy_service)
-    hurried = HttpPolicy(busy_service.url, api_key=API_KEY, deadline=0.5)
-    with hurried, pytest.raises(ServiceBusyError) as caught:
-        hurried.infer(OBS)
-    # Retry-After (1 s) is past the 0.5 s deadline: give up after the first try instead of sleeping through it.
-    assert caught.value.retry_after == 1.0 and "after 1 tries" in str(caught.value)
+def _join(threads: list[threading.Thread]) -> None:
+    for thread in threads:
+        thread.join(timeout=600)
+
+
+# A full queue lasts as long as the request in the sampler: on a loaded machine it may end before a check has
+# made its call. A check whose call was served (the queue had room again) says nothing: it is made again on a
+# freshly filled queue, a few times at most.
+ATTEMPTS = 5
+
+
+def test_a_full_queue_raises_busy_at_a_short_deadline(busy_service: RunningService) -> None:
+    # Retry-After (1 s) is past the 0.9 s deadline: give up after the first try instead of sleeping through it.
+    for _ in range(ATTEMPTS):
+        threads = _fill_queue(busy_service)
+        try:
+            with HttpPolicy(busy_service.url, api_key=API_KEY, deadline=0.9) as hurried:
+                hurried.infer(OBS)
+        except ServiceBusyError as caught:
+            assert caught.retry_after == 1.0 and "after 1 tries" in str(caught)
+            break
+        finally:
+            _join(threads)
+    else:
+        raise AssertionError(f"never busy in {ATTEMPTS} tries")
 
     async def hurried_async() -> None:
-        async with AsyncHttpPolicy(busy_service.url, api_key=API_KEY, deadline=0.5) as policy:
+        async with AsyncHttpPolicy(busy_service.url, api_key=API_KEY, deadline=0.9) as policy:
             await policy.infer(OBS)
 
-    with pytest.raises(ServiceBusyError):
-        asyncio.run(hurried_async())
-    with HttpPolicy(busy_service.url, api_key=API_KEY, timeout=300.0, deadline=300.0) as patient:
-        result = patient.infer(OBS, seed=3)
-    # It was answered after at least one Retry-After wait.
-    assert result.actions.shape == (1, 2) and result.latency_ms >= 1000
-    for thread in threads:
-        thread.join(timeout=20)
+    for _ in range(ATTEMPTS):
+        threads = _fill_queue(busy_service)
+        try:
+            asyncio.run(hurried_async())
+        except ServiceBusyError as caught:
+            assert caught.retry_after == 1.0
+            break
+        finally:
+            _join(threads)
+    else:
+        raise AssertionError(f"never busy in {ATTEMPTS} tries")
+
+
+def test_a_full_queue_is_waited_out_at_a_long_deadline(busy_service: RunningService) -> None:
+    with HttpPolicy(busy_service.url, api_key=API_KEY, timeout=600.0, deadline=600.0) as patient:
+        for _ in range(ATTEMPTS):
+            threads = _fill_queue(busy_service)
+            before = _refused(busy_service)
+            try:
+                result = patient.infer(OBS, seed=3)
+            finally:
+                _join(threads)
+            refusals = _refused(busy_service) - before  # the patient client's own: nothing else was sent
+            if refusals:
+                break
+        else:
+            raise AssertionError(f"never busy in {ATTEMPTS} tries")
+    # Answered, after waiting Retry-After (1 s) once per refusal.
+    assert result.actions.shape == (1, 2) and result.latency_ms >= 1000 * refusals

@@ -77,10 +77,12 @@ def test_a_late_stream_answer_is_dropped_not_taken_for_the_next(service: Running
     # Generous limits: on a busy machine the slow call may take a long time, and that is what is measured.
     with HttpPolicy(service.url, timeout=300.0, deadline=300.0) as http:
         expected = http.infer(OBS, seed=SEED).actions
-        # How long the slow request takes here and now: the client's timeout is a quarter of that.
+        # How long the slow request takes here and now: the client's timeout is a twentieth of that (a loaded
+        # machine may run the next one several times faster or slower).
         slow_s = http.infer(OBS, seed=7, **slow).timing["sampler_ms"] / 1000.0
-    with ZenohPolicy(service.name, connect=service.zenoh, mode="stream", timeout=slow_s / 4) as policy:
+    with ZenohPolicy(service.name, connect=service.zenoh, mode="stream", timeout=300.0) as policy:
         policy.card()  # matched on the network before the timed request
+        policy.config = dataclasses.replace(policy.config, timeout=slow_s / 20)
         with pytest.raises(PolicyTimeoutError):
             policy.infer(OBS, seed=7, **slow)
         # The slow answer arrives on this client's key while the next request waits: skipped by its id.

@@ -17,6 +17,20 @@ from service.app import create_app
 from service.server import Server, server_config
 from service.settings import ServiceSettings
 
+# Limits that only guard against a hang (a loaded machine may take a while to answer).
+LIMIT_S = 60.0
+
+
+def zenoh_get(session: Any, key: str, payload: str | bytes | None = None) -> list:
+    """The replies to one Zenoh query; none at all means the service's queryable has not reached this fresh
+    session yet, so it asks again (for up to LIMIT_S)."""
+    end = time.monotonic() + LIMIT_S
+    while True:
+        replies = list(session.get(key, payload=payload, timeout=LIMIT_S))
+        if replies or time.monotonic() > end:
+            return replies
+        time.sleep(0.1)
+
 
 def free_port() -> int:
     with socket.socket() as sock:
@@ -35,7 +49,7 @@ class LiveServer:
 
     def start(self) -> LiveServer:
         self.thread.start()
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120  # a hang guard: a loaded machine starts slowly
         while not self.server.started:
             if not self.thread.is_alive() or time.monotonic() > deadline:
                 raise RuntimeError(f"the test server on {self.url} did not start")
@@ -44,14 +58,14 @@ class LiveServer:
 
     def stop(self) -> None:
         self.server.should_exit = True
-        self.thread.join(30)
+        self.thread.join(120)
 
     @property
     def runtime(self):
         return self.app.state.runtime
 
     def client(self, **kwargs: Any) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=30, **kwargs)
+        return httpx.Client(base_url=self.url, timeout=120, **kwargs)
 
 
 @contextmanager

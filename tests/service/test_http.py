@@ -71,7 +71,7 @@ def test_64_concurrent_requests_are_all_answered_and_merged(irvs_server):
     before = _metric(irvs_server.runtime.metrics.render().decode(), "irvs_batch_requests_count")
 
     async def fire() -> list[httpx.Response]:
-        async with httpx.AsyncClient(base_url=irvs_server.url, timeout=30) as client:
+        async with httpx.AsyncClient(base_url=irvs_server.url, timeout=120) as client:
             return await asyncio.gather(
                 *(
                     client.post("/act", json={"observations": _obs(card, 1, seed=i), "seed": i})

@@ -15,7 +15,7 @@ from service.protocol.keys import MAX_PAYLOAD_BYTES, ZenohKeys
 from service.protocol.sampler import SamplerSpec
 from service.protocol.zenoh_config import zenoh_config
 from service.sampler import Sampler
-from tests.service.conftest import free_port, live_server
+from tests.service.conftest import free_port, live_server, zenoh_get
 
 LIMIT = 4096
 
@@ -46,12 +46,12 @@ def test_a_zenoh_payload_past_the_limit_gets_an_error_reply(tiny_models):
         with zenoh.open(zenoh_config(connect=[endpoint])) as session:
             big = b'{"observations": [[' + b"0.0, " * (MAX_PAYLOAD_BYTES // 5) + b"0.0]]}"
             assert len(big) > MAX_PAYLOAD_BYTES
-            replies = list(session.get(keys.query, payload=big, timeout=30))
+            replies = zenoh_get(session, keys.query, big)
             assert len(replies) == 1 and replies[0].err is not None
             error = json.loads(replies[0].err.payload.to_string())
             assert error["status"] == 422 and f"exceeds {MAX_PAYLOAD_BYTES} bytes" in error["error"]
             # The service goes on serving.
-            (reply,) = session.get(keys.query, payload=json.dumps({"observations": [[0.0, 0.0]]}), timeout=30)
+            (reply,) = zenoh_get(session, keys.query, json.dumps({"observations": [[0.0, 0.0]]}))
             assert reply.ok is not None and len(json.loads(reply.ok.payload.to_string())["actions"]) == 1
 
 

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from tests.service.conftest import LiveServer, free_port, live_server
+from tests.service.conftest import LIMIT_S, LiveServer, free_port, live_server, zenoh_get
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def zenoh_server(tiny_models) -> Iterator[tuple[LiveServer, zenoh.Session]]:
 
 
 def _query(session: zenoh.Session, key: str, payload: str) -> tuple[bool, dict]:
-    replies = list(session.get(key, payload=payload, timeout=10))
+    replies = zenoh_get(session, key, payload)
     assert len(replies) == 1, f"expected one reply on {key}, got {len(replies)}"
     reply = replies[0]
     if reply.ok is not None:
@@ -70,14 +70,27 @@ def test_pub_sub_answers_per_client_and_survives_a_malformed_payload(zenoh_serve
 
     sub = session.declare_subscriber(f"irvs/{name}/*/robot1", on_sample)
     try:
-        time.sleep(0.3)  # let the subscription reach the service
+        # The subscription has reached the service (and its answers reach us) once a probe is answered.
+        end = time.monotonic() + LIMIT_S
+        probe = json.dumps({"observations": [[0.0, 0.0]], "id": "probe"})
+        while True:
+            session.put(f"irvs/{name}/obs/robot1", probe)
+            try:
+                answers.get(timeout=0.5)
+                break
+            except queue.Empty:
+                assert time.monotonic() < end, "no answer to a probe on the subscribed key"
         session.put(f"irvs/{name}/obs/robot1", '{"observations": [[0.0, NaN]], "id": "bad"}')
         session.put(f"irvs/{name}/obs/robot1", "{oops")
         for i in range(3):
             session.put(
                 f"irvs/{name}/obs/robot1", json.dumps({"observations": [[0.1 * i, 0.0]], "id": f"r{i}"})
             )
-        got = [answers.get(timeout=10) for _ in range(5)]
+        got: list[tuple[str, dict]] = []
+        while len(got) < 5:  # late answers to extra probes are left out
+            key, body = answers.get(timeout=LIMIT_S)
+            if body.get("id") != "probe":
+                got.append((key, body))
     finally:
         sub.undeclare()
     errors = [body for key, body in got if key == f"irvs/{name}/error/robot1"]
@@ -97,7 +110,7 @@ def test_the_model_card_is_served_over_zenoh_as_over_http(zenoh_server):
         assert ok and card == client.get("/v1/model").json()
     # The client's card() finds the same one (and retries until the service is matched on a fresh session).
     endpoint = server.settings.zenoh_listen[0]
-    with ZenohPolicy(server.settings.served_name, connect=endpoint, deadline=10) as policy:
+    with ZenohPolicy(server.settings.served_name, connect=endpoint, deadline=LIMIT_S) as policy:
         assert policy.card() == card
     from clients.errors import PolicyConnectionError
 

@@ -36,7 +36,7 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
 
             # Query mode: the reply is the answer, or an error reply carrying the error.
             reply = list(
-                session.get("irvs/m/act", payload=json.dumps({"observations": [row], "seed": 7}), timeout=10)
+                session.get("irvs/m/act", payload=json.dumps({"observations": [row], "seed": 7}), timeout=60)
             )[0]
             answer = json.loads(reply.ok.payload.to_string())
             assert str(reply.ok.encoding).startswith("application/json")
@@ -45,7 +45,7 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
             assert set(answer["timing"]) == {"queue_ms", "sampler_ms", "batch_rows", "steps"}
             assert all(isinstance(e, float) for e in answer["energies"])
             reply = list(
-                session.get("irvs/m/act", payload=json.dumps({"observations": [row + [1.0]]}), timeout=10)
+                session.get("irvs/m/act", payload=json.dumps({"observations": [row + [1.0]]}), timeout=60)
             )[0]
             error = json.loads(reply.err.payload.to_string())
             assert error["status"] == 422 and "obs_dim" in error["error"]
@@ -56,6 +56,17 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
                 session.declare_subscriber(f"irvs/m/{kind}/robot-1", lambda s, k=kind: got.put((k, s.payload.to_string())))
                 for kind in ("act", "error")
             ]  # fmt: skip
+            # The subscriptions have reached the service once a probe put is answered on them.
+            probe = json.dumps({"id": "probe", "observations": [row]}).encode()
+            for _ in range(120):
+                session.put("irvs/m/obs/robot-1", probe)
+                try:
+                    got.get(timeout=0.5)
+                    break
+                except queue.Empty:
+                    pass
+            else:
+                raise AssertionError("no answer to a probe on the subscribed keys")
             hostile = [
                 ("deep", b'{"observations":' + b"[" * 100_000 + b"]" * 100_000 + b"}"),
                 ("big", b'{"id": "big", "observations": [[' + b"0.0," * 1_200_000 + b"0.0]]}"),
@@ -66,13 +77,14 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
             for _, payload in hostile:
                 session.put("irvs/m/obs/robot-1", payload)
             seen = {}
-            for _ in hostile:
+            while len(seen) < len(hostile):
                 try:
-                    kind, text = got.get(timeout=30)
+                    kind, text = got.get(timeout=60)
                 except queue.Empty:
                     raise AssertionError(f"only {len(seen)} answers: {seen}") from None
                 body = json.loads(text)
-                seen[body.get("id") or f"anon-{len(seen)}"] = (kind, body)
+                if body.get("id") != "probe":  # a late answer to an extra probe
+                    seen[body.get("id") or f"anon-{len(seen)}"] = (kind, body)
             assert seen["a1"][0] == "act" and len(seen["a1"][1]["actions"]) == 2
             assert seen["e1"][0] == "error" and seen["e1"][1]["status"] == 422
             errors = [body for kind, body in seen.values() if kind == "error"]
@@ -110,7 +122,9 @@ def test_with_an_api_key_zenoh_peers_must_log_in_with_it(tiny_models):
             session = zenoh.open(config)
             try:
                 got = []
-                for _ in range(10):  # the logged-in peer may need a moment to meet the service
+                for _ in range(
+                    60
+                ):  # the logged-in peer may need a moment to meet the service (more when loaded)
                     got = [
                         r for r in session.get("irvs/m/act", payload=request, timeout=1) if r.ok is not None
                     ]
