@@ -75,10 +75,14 @@ class _Attempts:
         self.start = time.monotonic()
         self.end = self.start + config.deadline
         self.tries = 0
+        # The last try's connection was refused: if the deadline passes now, that is why (not a slow answer).
+        self.refused: Exception | None = None
 
     def request_timeout(self) -> float:
         remaining = self.end - time.monotonic()
         if remaining <= 0:
+            if self.refused is not None:
+                raise _unreachable(self.config, self.refused) from self.refused
             raise PolicyTimeoutError(
                 f"no answer from {self.config.url} within the {self.config.deadline:g} s deadline "
                 f"({self.tries} tries)"
@@ -91,6 +95,7 @@ class _Attempts:
 
     def wait_busy(self, response: httpx.Response) -> float:
         """Seconds to wait before retrying a 503, or raise ServiceBusyError if that passes the deadline."""
+        self.refused = None
         retry_after = parse_retry_after(response.headers.get("retry-after"))
         wait = retry_after if retry_after is not None else self.backoff()
         if time.monotonic() + wait >= self.end:
@@ -102,6 +107,7 @@ class _Attempts:
         return wait
 
     def wait_refused(self, exc: Exception) -> float:
+        self.refused = exc
         wait = self.backoff()
         if time.monotonic() + wait >= self.end:
             raise _unreachable(self.config, exc) from exc

@@ -10,10 +10,13 @@ drain deadline (their count is printed).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import signal
 import socket
 import sys
+from typing import NoReturn
 
 SUBCOMMANDS = {"inspect": "check a model file against the contract and print its card and graph signature"}
 
@@ -247,12 +250,24 @@ def serve(argv: list[str]) -> int:
         return EXIT_START
     dropped = getattr(app.state, "dropped", 0)
     if dropped:
-        return _error(
+        _error(
             f"{dropped} accepted requests were answered 503 at the drain deadline "
             f"({settings.drain_timeout_s:g} s) instead of served",
             EXIT_DROPPED,
         )
-    return EXIT_OK
+    _exit_now(EXIT_DROPPED if dropped else EXIT_OK)
+
+
+def _exit_now(code: int) -> NoReturn:
+    """Exit once the drain has answered every accepted request, without the interpreter's teardown: the batcher's
+    worker may still be inside one Langevin step of a sampler call nobody waits for (a step of a large admitted
+    request can take many seconds), and tearing ONNX Runtime down under it waits for that step, then aborts.
+    Logs and standard streams are flushed first; nothing else is left to do."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe: nothing more can be said
+            stream.flush()
+    os._exit(code)
 
 
 # Flags of the serving parser that take a value (so a token after one is not a subcommand).
