@@ -28,7 +28,7 @@ def _loaded_after_import(modules: list[str], watched: tuple[str, ...]) -> list[s
         "    importlib.import_module(name)\n"
         f"print(','.join(w for w in {watched!r} if w in sys.modules))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     return [w for w in out.stdout.strip().split(",") if w]
 

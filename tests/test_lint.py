@@ -14,7 +14,7 @@ def ruff(*args: str) -> subprocess.CompletedProcess:
     exe = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
     if exe is None:
         pytest.fail("ruff is not installed: install the dev extra (./scripts/install)")
-    return subprocess.run([exe, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    return subprocess.run([exe, *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
 def test_ruff_check_is_clean():

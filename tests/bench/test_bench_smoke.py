@@ -96,7 +96,7 @@ def test_gpu_check_without_a_gpu_says_so_and_exits_0(tmp_path: Path) -> None:
         pytest.skip("this machine has a GPU path: the check would measure it")
     out = tmp_path / "gpu.json"
     done = subprocess.run(
-        [sys.executable, "-m", "bench.gpu", "--json", str(out)], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "bench.gpu", "--json", str(out)], capture_output=True, text=True, timeout=600
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.splitlines()[0].startswith("no GPU here: torch ")

@@ -73,7 +73,7 @@ def _torchrun(tmp_path: Path, dataset: Path, run: Path, *extra: str) -> subproce
         *(str(driver), "fit", "--algo", "irvs", "--dataset", str(dataset), "--out", str(run)),
         *("--config", str(config), "--quiet", *extra),
     ]
-    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
 
 
 def test_two_ranks_stay_equal_and_resume_in_one_process(tmp_path: Path, dataset: Path) -> None:

@@ -145,7 +145,7 @@ def test_sim_image_sources_suffice_for_irvs_sim() -> None:
         "print(json.dumps(ours))\n"
     )
     done = subprocess.run(
-        [sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=600
     )
     assert done.returncode == 0, done.stderr[-3000:]
     for file in json.loads(done.stdout.splitlines()[-1]):

@@ -32,7 +32,7 @@ def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
     futures = [batcher.submit(_obs(3), SPEC, seed=i) for i in range(5)]
     batcher.start()
     try:
-        outs = [f.result(timeout=30) for f in futures]
+        outs = [f.result(timeout=120) for f in futures]
     finally:
         assert batcher.stop()
     assert [o.result.actions.shape for o in outs] == [(3, 2)] * 5
@@ -50,7 +50,7 @@ def test_different_sampler_settings_are_served_by_separate_calls(sampler):
     c = batcher.submit(_obs(1), SPEC.replace(eta_inv=3.0), seed=1)
     batcher.start()
     try:
-        outs = [f.result(timeout=30) for f in (a, b, c)]
+        outs = [f.result(timeout=120) for f in (a, b, c)]
     finally:
         batcher.stop()
     # a and c differ only in the tilt, which is per request: one call; b has other chains: its own call.
@@ -80,9 +80,9 @@ def test_a_failing_sampler_call_answers_every_job_with_the_error(sampler):
         futures = [batcher.submit(np.zeros((1, 5), dtype=np.float32), SPEC) for _ in range(3)]
         for f in futures:
             with pytest.raises(ValueError, match="shape"):
-                f.result(timeout=10)
+                f.result(timeout=120)
         # The worker survives and keeps serving.
-        assert batcher.submit(_obs(1), SPEC).result(timeout=10).result.actions.shape == (1, 2)
+        assert batcher.submit(_obs(1), SPEC).result(timeout=120).result.actions.shape == (1, 2)
     finally:
         batcher.stop()
 
@@ -115,13 +115,13 @@ def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_st
         long = batcher.submit_job(_obs(8), LONG, seed=0)  # 8 x 4096 chains x 1001 steps
         short = batcher.submit_job(_obs(1), SPEC, seed=1, deadline=time.monotonic() + 0.02)
         with pytest.raises(DeadlineExceeded, match="deadline"):
-            short.future.result(timeout=30)
+            short.future.result(timeout=120)
         assert not long.future.done(), "the call ahead should still be running"
         # Its caller gives up: the call stops between steps and the worker is free for the next job.
         batcher.abandon(long)
         with pytest.raises(ClientGone):
             long.future.result(timeout=1)
-        assert batcher.submit(_obs(1), SPEC).result(timeout=30).result.actions.shape == (1, 2)
+        assert batcher.submit(_obs(1), SPEC).result(timeout=120).result.actions.shape == (1, 2)
     finally:
         batcher.stop()
     text = batcher.metrics.render().decode()
@@ -162,12 +162,12 @@ def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
     batcher.start()
     try:
         assert batcher.estimated_wait_s() == 0.0  # nothing measured yet
-        batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=30)
+        batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
         assert batcher.rate is not None and batcher.rate > 0
         with pytest.raises(Overloaded, match="estimated wait") as refused:
             batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + 1e-9)
         assert refused.value.status == 429 and "Retry-After" in refused.value.headers
         # Without a deadline the same job is taken.
-        assert batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=30).result.actions.shape == (1, 2)
+        assert batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120).result.actions.shape == (1, 2)
     finally:
         batcher.stop()

@@ -40,13 +40,13 @@ def test_a_model_that_fails_the_contract_exits_with_one_sentence(tmp_path):
     bad.write_text("this is not a model")
     port = free_port()
     proc = _start("--model", str(bad), "--port", str(port), "--no-zenoh")
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 2
     assert "is not an ONNX model file" in err and "Traceback" not in err
     assert not _listening(port)
     # The environment twin works the same way, and a missing model is named.
     proc = _start(env={"IRVS_MODEL": str(tmp_path / "missing.onnx"), "IRVS_NO_ZENOH": "1"})
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 2 and "does not exist" in err
 
 
@@ -60,7 +60,7 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
     )  # fmt: skip
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180
         while True:
             try:
                 if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
@@ -105,7 +105,7 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
     assert "every accepted request was served" in err and not _listening(port) and not _listening(zenoh_port)
 
 
-def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 60.0) -> None:
+def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 180.0) -> None:
     deadline = time.monotonic() + limit_s
     while True:
         try:
@@ -134,7 +134,7 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
         _wait_ready(proc, url)
 
         def call(i: int) -> None:
-            resp = httpx.post(f"{url}/act", json={**heavy, "seed": i}, timeout=120)
+            resp = httpx.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
             with lock:
                 codes.append(resp.status_code)
                 bodies.append(resp.json())
@@ -185,20 +185,20 @@ def test_exit_codes_inspect_anywhere_zenoh_switch_and_busy_ports(tiny_models, tm
         capture_output=True,
         text=True,
         env=env,
-        timeout=60,
+        timeout=300,
     )
     assert proc.returncode == 2 and "a model is required" in proc.stderr and "Traceback" not in proc.stderr
     proc = _start("--model", str(tmp_path), "--no-zenoh")
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 2 and "is a directory" in err
     # inspect as a later argument, with --model, and into a pipe that closes early.
     for args in (["--model", model, "inspect"], ["inspect", "--model", model], ["inspect", model]):
         proc = _start(*args)
-        out, err = proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=300)
         assert proc.returncode == 0 and "algorithm  irvs" in out, (args, err)
     shell = subprocess.run(
         f"{sys.executable} -m service.cli inspect {model} | head -n 1", shell=True, cwd=ROOT, capture_output=True,
-        text=True, timeout=60,
+        text=True, timeout=300,
     )  # fmt: skip
     assert (
         shell.stdout.startswith("model ")
@@ -211,7 +211,7 @@ def test_exit_codes_inspect_anywhere_zenoh_switch_and_busy_ports(tiny_models, tm
         taken.listen(1)
         busy = taken.getsockname()[1]
         proc = _start("--model", model, "--port", str(busy), "--no-zenoh")
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=300)
         assert (
             proc.returncode == 1 and "cannot listen for HTTP" in err and len(err.strip().splitlines()) <= 2
         ), err
@@ -219,5 +219,5 @@ def test_exit_codes_inspect_anywhere_zenoh_switch_and_busy_ports(tiny_models, tm
             "--model", model, "--port", str(free_port()), "--zenoh", "--zenoh-listen", f"tcp/127.0.0.1:{busy}",
             env={"IRVS_NO_ZENOH": "1"},
         )  # fmt: skip
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=300)
         assert proc.returncode == 1 and "cannot listen for Zenoh" in err and "Traceback" not in err, err

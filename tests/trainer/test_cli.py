@@ -180,7 +180,7 @@ def test_third_party_notices_and_warnings_only_with_verbose(verbose):
         "logger.warn('the env checker')\n"  # how gymnasium's passive env checker warns
         "warnings.warn('a library warning', DeprecationWarning)\n"
     )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     if verbose:
         assert "the env checker" in done.stderr

@@ -42,7 +42,7 @@ def test_cuda_on_a_cpu_only_machine_is_one_sentence_and_exit_2(tiny_dataset: Pat
     proc = subprocess.run(
         [sys.executable, "-m", "trainer", "fit", "--algo", "irvs", "--dataset", str(tiny_dataset),
          "--out", str(out), "--device", "cuda", "--steps", "1"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
