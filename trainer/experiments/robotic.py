@@ -28,7 +28,15 @@ import numpy as np
 import torch
 
 from service.protocol.sampler import SamplerSpec
-from trainer.config import DataConfig, EBMConfig, NetworkConfig, OptimConfig, RvSConfig, TrainConfig
+from trainer.config import (
+    DataConfig,
+    EBMConfig,
+    NetworkConfig,
+    OptimConfig,
+    RvSConfig,
+    TrainConfig,
+    without_placement,
+)
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +127,8 @@ class RoboticConfig:
             log_every=50,
             checkpoint_every=10_000_000,
             threads=1,
+            # The budget is CPU seconds on one thread: a GPU would make the comparison meaningless.
+            device="cpu",
         )
     )
 
@@ -279,7 +289,8 @@ def fit_cached(
     """Train (or find) one run; its folder is keyed by everything the fit depends on."""
     fractions = sorted(set(cfg.curve_fractions) | {1.0})
     if algo in PROJECT_ALGOS:
-        payload = {"train": cfg.train_config(algo, dataset, seed).to_dict()}
+        # Keyed without the placement keys, so runs cached before devices existed are found again.
+        payload = {"train": without_placement(cfg.train_config(algo, dataset, seed).to_dict())}
     elif algo in D3RLPY_ALGOS:
         payload = {"algo": algo, "dataset": str(dataset), "seed": seed, "batch": cfg.d3rlpy_batch_size}
     else:
