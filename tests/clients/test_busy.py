@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.errors import ServiceBusyError, ServiceError
+from clients.errors import PolicyTimeoutError, ServiceBusyError, ServiceError
 from clients.http import AsyncHttpPolicy, HttpPolicy
 from tests.clients.conftest import API_KEY, RunningService
 
@@ -27,55 +27,62 @@ def test_the_api_key_is_sent_and_a_missing_one_is_a_typed_error(busy_service: Ru
         assert policy.card()["obs_dim"] == 2
 
 
-# The longest request the service takes: it holds the one sampler slot far longer than a probe takes.
-LONG = {"steps": 1000, "num_samples": 4096}
+# A request that holds the one sampler slot far longer than a probe takes.
+HOLD = {"steps": 1000, "num_samples": 2048}
 HEADERS = {"Authorization": f"Bearer {API_KEY}"}
+# Hang guards: on a loaded machine one held request can take minutes.
+LIMIT_S = 600.0
 
 
 def _refused(service: RunningService) -> float:
     """503s for a full queue so far (a counter: the tests below read it before and after a call)."""
-    text = httpx.get(f"{service.url}/metrics", headers=HEADERS, timeout=60).text
+    text = httpx.get(f"{service.url}/metrics", headers=HEADERS, timeout=LIMIT_S).text
     match = re.search(r'^irvs_rejected_total\{reason="queue_full"\} ([0-9.e+]+)$', text, re.MULTILINE)
     return float(match.group(1)) if match else 0.0
 
 
+def _hold(service: RunningService, seed: int) -> threading.Thread:
+    body = {"observations": OBS.tolist(), "seed": seed, **HOLD}
+    kwargs = {"json": body, "headers": HEADERS, "timeout": LIMIT_S}
+    thread = threading.Thread(target=httpx.post, args=(f"{service.url}/act",), kwargs=kwargs)
+    thread.start()
+    return thread
+
+
 def _fill_queue(service: RunningService) -> list[threading.Thread]:
-    """Two long requests: one in the sampler, one waiting, so the queue (limit 1) is full until the first one is
-    answered. Sent once each (no retries), so the only 503s while they run are the ones a test asks for."""
-    threads = []
-    for seed in range(2):
-        body = {"observations": OBS.tolist(), "seed": seed, **LONG}
-        thread = threading.Thread(
-            target=httpx.post,
-            args=(f"{service.url}/act",),
-            kwargs={"json": body, "headers": HEADERS, "timeout": 600},
-        )
-        thread.start()
-        threads.append(thread)
+    """Two held requests, one in the sampler and one waiting: the queue (limit 1) is full until the first one is
+    answered. Each is sent once (no retries), and the probes carry a 1 ms deadline, so a probe is refused (503
+    when full, 429 while a held request runs) and never takes the waiting slot: once a probe sees 503, both held
+    requests are in, and the only 503s from then on are the ones a test asks for."""
+    end = time.monotonic() + LIMIT_S
+    probe = {"observations": OBS.tolist(), "deadline_ms": 1}
+    while time.monotonic() < end:
+        threads = [_hold(service, 0)]
         time.sleep(0.1)
-    end = time.monotonic() + 120.0
-    while time.monotonic() < end:  # until the service itself says it is full
-        probe = httpx.post(
-            f"{service.url}/act", json={"observations": OBS.tolist()}, headers=HEADERS, timeout=60
-        )
-        if probe.status_code == 503:
-            assert probe.headers["retry-after"] == "1"
-            return threads
-        time.sleep(0.02)
+        threads.append(_hold(service, 1))
+        while any(t.is_alive() for t in threads):
+            resp = httpx.post(f"{service.url}/act", json=probe, headers=HEADERS, timeout=LIMIT_S)
+            if resp.status_code == 503:
+                assert resp.headers["retry-after"] == "1"
+                return threads
+            time.sleep(0.02)
+        # Both held requests were answered before a probe found the queue full (one arrived while a probe was
+        # being served, or they ran one after the other): hold it again.
     raise AssertionError("the queue never filled")
 
 
 def _join(threads: list[threading.Thread]) -> None:
     for thread in threads:
-        thread.join(timeout=600)
+        thread.join(timeout=LIMIT_S)
 
 
 # A full queue lasts as long as the request in the sampler: on a loaded machine it may end before a check has
-# made its call. A check whose call was served (the queue had room again) says nothing: it is made again on a
-# freshly filled queue, a few times at most.
+# made its call. A check whose call was served (the queue had room again), or not answered within its 0.9 s (the
+# machine was slower than that), says nothing: it is made again on a freshly filled queue, a few times at most.
 ATTEMPTS = 5
 
 
+@pytest.mark.timeout(3600)  # a hang guard: each try holds the sampler twice, minutes on a loaded machine
 def test_a_full_queue_raises_busy_at_a_short_deadline(busy_service: RunningService) -> None:
     # Retry-After (1 s) is past the 0.9 s deadline: give up after the first try instead of sleeping through it.
     for _ in range(ATTEMPTS):
@@ -86,6 +93,8 @@ def test_a_full_queue_raises_busy_at_a_short_deadline(busy_service: RunningServi
         except ServiceBusyError as caught:
             assert caught.retry_after == 1.0 and "after 1 tries" in str(caught)
             break
+        except PolicyTimeoutError:
+            pass
         finally:
             _join(threads)
     else:
@@ -102,14 +111,17 @@ def test_a_full_queue_raises_busy_at_a_short_deadline(busy_service: RunningServi
         except ServiceBusyError as caught:
             assert caught.retry_after == 1.0
             break
+        except PolicyTimeoutError:
+            pass
         finally:
             _join(threads)
     else:
         raise AssertionError(f"never busy in {ATTEMPTS} tries")
 
 
+@pytest.mark.timeout(3600)
 def test_a_full_queue_is_waited_out_at_a_long_deadline(busy_service: RunningService) -> None:
-    with HttpPolicy(busy_service.url, api_key=API_KEY, timeout=600.0, deadline=600.0) as patient:
+    with HttpPolicy(busy_service.url, api_key=API_KEY, timeout=LIMIT_S, deadline=LIMIT_S) as patient:
         for _ in range(ATTEMPTS):
             threads = _fill_queue(busy_service)
             before = _refused(busy_service)
