@@ -2,7 +2,9 @@
 
 Each tick reads `get_observation()`, asks the policy in a worker thread and waits until the tick's deadline. An
 answer in time is applied with `apply_action(a)`; otherwise the fallback is applied (hold the last action, or
-zero) and the miss is counted. An answer that arrives after its deadline is dropped, never applied: every applied
+zero) and the miss is counted. With `ood_fallback`, an answer that flags its state out of distribution (the
+service's `ood`: the chosen action's energy beyond the training data's quantile) is not applied either: the
+fallback is, and the tick counts in `ood` as well as `misses`. An answer that arrives after its deadline is dropped, never applied: every applied
 action belongs to the tick that asked for it, so actions are never applied out of order. At most
 `max_in_flight` requests are outstanding; a tick that finds them all busy misses without asking.
 """
@@ -43,6 +45,8 @@ class ControllerConfig:
     max_in_flight: int = 2
     # Key order for dict observations (the model card's obs_keys); None: get_observation gives a flat vector.
     obs_keys: tuple[str, ...] | None = None
+    # Apply the fallback instead of an answer flagged out of distribution (needs a service with the flag on).
+    ood_fallback: bool = False
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0:
@@ -77,6 +81,8 @@ class ControllerStats:
     late_dropped: int = 0
     # Requests that failed with a policy error.
     errors: int = 0
+    # Answers in time that flagged their state out of distribution (the fallback applied with ood_fallback).
+    ood: int = 0
     # Ticks that started late because the previous tick overran its period.
     overruns: int = 0
     # Wall time of the loop, seconds, and the achieved tick rate.
@@ -98,6 +104,7 @@ class _Answer:
     action: np.ndarray
     finished: float
     latency_ms: float
+    ood: bool = False
 
 
 class FixedRateController:
@@ -140,7 +147,8 @@ class FixedRateController:
             finished = time.monotonic()
             with self._lock:
                 self._in_flight -= 1
-        answer = _Answer(result.actions[0], finished, (finished - start) * 1e3)
+        ood = bool(result.ood[0]) if result.ood is not None else False
+        answer = _Answer(result.actions[0], finished, (finished - start) * 1e3, ood)
         with self._lock:
             self.stats.latencies_ms.append(answer.latency_ms)
             if finished > deadline:
@@ -157,7 +165,13 @@ class FixedRateController:
             self.stats.errors += 1
             return None
         # result() can return a hair after the deadline; the answer's own finish time decides.
-        return answer.action if answer.finished <= deadline else None
+        if answer.finished > deadline:
+            return None
+        if answer.ood:
+            self.stats.ood += 1
+            if self.config.ood_fallback:
+                return None
+        return answer.action
 
     def step(self, tick_start: float | None = None) -> bool:
         """One tick: returns True when the policy's answer was applied, False when the fallback was."""

@@ -6,9 +6,14 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from clients.policy import ActResult, SamplerSettings, as_observation_batch
+
+if TYPE_CHECKING:
+    from service.sessions import SessionConfig
 
 
 class LocalPolicy:
@@ -19,33 +24,61 @@ class LocalPolicy:
         settings: SamplerSettings | None = None,
         threads: int | None = None,
         precision: str = "fp32",
+        sessions: SessionConfig | None = None,
+        ood_quantile: float | None = None,
     ) -> None:
+        """`sessions`: warm starts for requests with a session id, kept as the service keeps them (default
+        settings; a request's session is honoured either way). `ood_quantile`: flag rows out of distribution as
+        `irvs-service --ood-quantile` does (None: no flag)."""
         from service.model import load_model
         from service.sampler import Sampler
+        from service.sessions import SessionConfig, SessionStore
 
         self.model_path = Path(model)
         self._sampler = Sampler(load_model(self.model_path, threads=threads, precision=precision))
         self.settings = settings or SamplerSettings()
         self.name = self.model_path.stem
+        self._sessions = SessionStore(sessions or SessionConfig())
+        quantiles = self._sampler.card.energy_quantiles
+        if ood_quantile is not None and quantiles is None:
+            raise ValueError(f"{self.model_path} records no energy quantiles: re-export it to flag states")
+        self.ood_quantile = ood_quantile
 
     def card(self) -> dict[str, Any]:
         """The model card as a dict (the same document GET /v1/model serves)."""
         return self._sampler.card.model_dump(mode="json")
 
     def infer(self, observations: Any, **settings: Any) -> ActResult:
+        from service.sampler import segment_for
+
         start = time.monotonic()
         merged = self.settings.merged(**settings)
         spec = merged.apply(self._sampler.default_spec)
-        out = self._sampler.sample(as_observation_batch(observations), spec, seed=merged.seed)
+        obs = as_observation_batch(observations)
+        sampler = self._sampler
+        segment = segment_for(len(obs), spec.eta_inv, merged.seed)
+        if sampler.is_energy:
+            self._sessions.prepare(segment, merged.session, spec.num_samples, sampler.y_dim)
+        out = sampler.sample_segments(obs, spec, [segment])
+        if out.kept is not None:
+            self._sessions.record(merged.session, out.kept[0])
         elapsed = (time.monotonic() - start) * 1e3
         return ActResult(
             actions=out.actions,
             returns=out.returns,
             energies=out.energies,
             model=self.name,
-            timing={"queue_ms": 0.0, "sampler_ms": elapsed},
+            timing={
+                "queue_ms": 0.0,
+                "sampler_ms": elapsed,
+                "steps": out.steps,
+                **({"warm_rows": out.warm_rows[0]} if merged.session and out.warm_rows else {}),
+            },
             latency_ms=elapsed,
+            ood=None
+            if self.ood_quantile is None or out.energies is None
+            else np.asarray(self._sampler.card.energy_quantiles.flags(out.energies, self.ood_quantile)),
         )
 
     def reset(self) -> None:
-        """Nothing to forget: sampling is stateless per call."""
+        """Nothing to forget: warm starts are per session id, and the ids are the caller's."""

@@ -43,6 +43,8 @@ class ActResult:
     latency_ms: float = 0.0
     # The request id the service echoed (Zenoh stream mode sets one).
     id: str | None = None
+    # [B] out-of-distribution flags (the chosen energy past the service's --ood-quantile); None without the flag.
+    ood: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -98,6 +100,7 @@ def parse_response(raw: Any, latency_ms: float = 0.0) -> ActResult:
         timing=answer.timing.model_dump(),
         latency_ms=latency_ms,
         id=answer.id,
+        ood=None if answer.ood is None else np.asarray(answer.ood, dtype=bool),
     )
 
 

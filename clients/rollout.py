@@ -13,7 +13,9 @@ import json
 import logging
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -138,11 +140,18 @@ def run_episodes(
     record_paths: bool = False,
     progress: bool = True,
     on_episode: Callable[[EpisodeStats], None] | None = None,
+    sessions: str | None = None,
+    first_steps: int | None = None,
     **settings: Any,
 ) -> RolloutReport:
     """Roll out `episodes` episodes (env seeds seed, seed+1, ...). `parallel` environments step in lockstep, one
     policy call for all live ones per step (1: one request per step, as a robot asks). `card` is the model card
-    (or any dict with its `obs_dim`, `obs_keys`, `env_id`, `env_kwargs`, `ref_min_score`, `ref_max_score`)."""
+    (or any dict with its `obs_dim`, `obs_keys`, `env_id`, `env_kwargs`, `ref_min_score`, `ref_max_score`).
+    `sessions`: warm starts, each episode its own session `{sessions}/{episode}`, so every step after an
+    episode's first starts from the chains its last step kept; the live episodes then ask one request each per
+    step (a session's chains are one block of rows), concurrently (a service merges them into one sampler call),
+    with the per-row seeds of `parallel=1`. `first_steps`: the Langevin steps of an episode's first request (its
+    session has no chains yet), where the other requests ask for `steps`."""
     from clients.console import progress as progress_bar
     from clients.envs import make_env
 
@@ -197,6 +206,12 @@ def run_episodes(
         unit="step",
         disable=not progress,
     )
+    # Threads for the live episodes' concurrent requests in session mode.
+    askers = (
+        ThreadPoolExecutor(len(envs), thread_name_prefix="irvs-rollout")
+        if sessions and len(envs) > 1
+        else None
+    )
     try:
         policy.reset()
         for slot in range(len(envs)):
@@ -205,12 +220,32 @@ def run_episodes(
         while live:
             slots = sorted(live)
             batch = np.stack([live[s].obs for s in slots])
-            call_seed = request_seed(seed, *((live[s].index, live[s].steps) for s in slots))
-            result = policy.infer(batch, seed=call_seed, **settings)
-            model = result.model or model
-            all_latencies.append(result.latency_ms)
+            if sessions is None:
+                call_seed = request_seed(seed, *((live[s].index, live[s].steps) for s in slots))
+                result = policy.infer(batch, seed=call_seed, **settings)
+                answers, latency = result.actions, result.latency_ms
+                model = result.model or model
+            else:
+                calls = [
+                    partial(
+                        policy.infer,
+                        batch[i : i + 1],
+                        seed=request_seed(seed, (live[s].index, live[s].steps)),
+                        session=f"{sessions}/{live[s].index}",
+                        **{
+                            **settings,
+                            **({"steps": first_steps} if first_steps and not live[s].steps else {}),
+                        },
+                    )
+                    for i, s in enumerate(slots)
+                ]
+                replies = list(askers.map(lambda call: call(), calls)) if askers else [calls[0]()]
+                answers = np.concatenate([r.actions for r in replies])
+                latency = float(np.mean([r.latency_ms for r in replies]))
+                model = replies[0].model or model
+            all_latencies.append(latency)
             bar.update(len(slots))
-            for slot, action in zip(slots, result.actions, strict=True):
+            for slot, action in zip(slots, answers, strict=True):
                 episode = live[slot]
                 if low is not None and high is not None:
                     action = np.clip(action, low, high)
@@ -218,7 +253,7 @@ def run_episodes(
                 episode.obs = flat_obs(obs)
                 episode.total += float(reward)
                 episode.steps += 1
-                episode.latencies.append(result.latency_ms)
+                episode.latencies.append(latency)
                 if episode.path is not None:
                     episode.path.append(episode.obs[:2].tolist())
                 if not (terminated or truncated):
@@ -250,6 +285,8 @@ def run_episodes(
                 time.sleep(max(0.0, next_tick - time.monotonic()))
     finally:
         bar.close()
+        if askers is not None:
+            askers.shutdown()
         for env in envs:
             env.close()
     wall = time.monotonic() - start_time
@@ -262,7 +299,11 @@ def run_episodes(
         model=model,
         episodes=episodes,
         seed=seed,
-        settings={k: v for k, v in settings.items() if v is not None},
+        settings={
+            **{k: v for k, v in settings.items() if v is not None},
+            **({"sessions": sessions} if sessions is not None else {}),
+            **({"first_steps": first_steps} if first_steps and sessions is not None else {}),
+        },
         success_rate=float(np.mean([r.success for r in done])),
         mean_return=float(returns.mean()),
         std_return=float(returns.std()),

@@ -53,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="first episode seed; also seeds the sampler")
     add_sampler_arguments(parser, "the model card's")
     parser.add_argument(
+        "--session",
+        metavar="PREFIX",
+        help="warm starts: each episode is a session PREFIX/EPISODE, so every step after its first starts "
+        "from the chains the service kept from its last step (then fewer --steps do)",
+    )
+    parser.add_argument(
         "--max-hz", type=float, help="cap the environment step rate (default: as fast as answers)"
     )
     parser.add_argument(
@@ -205,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
             record_paths=args.plot is not None,
             progress=not args.quiet,
             on_episode=None if args.quiet else lambda stats: tqdm.write(_row(stats)),
+            sessions=args.session,
             **settings.to_payload(),
         )
     except PolicyError as exc:

@@ -16,6 +16,9 @@ stops its chains by the call's earliest deadline and answers with the best so fa
 (`close_intake(deadline)`), every job still unanswered at that moment (`Overloaded`, 503, counted in `dropped`).
 A job whose caller has gone (`abandon`: the HTTP client disconnected) is skipped before it runs; a sampler call
 whose jobs are all gone or answered stops between Langevin steps.
+
+Warm starts: a job with a session id starts from the chains its session's last answer kept (`service.sessions`),
+looked up when its call starts, and its answer keeps its own best final chains for the next one.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ import numpy as np
 from service.errors import Overloaded, ServiceError
 from service.metrics import ServiceMetrics
 from service.protocol.sampler import SamplerSpec
-from service.sampler import Sampler, SampleResult, SamplingStopped, segment_for
+from service.sampler import Sampler, SampleResult, SamplingStopped, Segment, segment_for
+from service.sessions import SessionStore
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +79,8 @@ class BatchOutput:
     queue_s: float
     sampler_s: float
     batch_rows: int
+    # Rows of the job that started from its session's chains (None: the job named no session).
+    warm_rows: int | None = None
 
 
 @dataclass(eq=False)
@@ -92,6 +98,8 @@ class Job:
     gone: bool = False
     # Taken into a sampler call: from then on the sampler honours the deadline (best chains so far).
     running: bool = False
+    # Warm-start session id (`service.sessions`).
+    session: str | None = None
 
     @property
     def rows(self) -> int:
@@ -116,6 +124,7 @@ class Batcher:
         queue_limit: int,
         metrics: ServiceMetrics | None = None,
         retry_after_s: int = 1,
+        sessions: SessionStore | None = None,
     ) -> None:
         if max_batch < 1 or queue_limit < 1 or max_delay_s < 0:
             raise ValueError(
@@ -128,6 +137,8 @@ class Batcher:
         self.queue_limit = queue_limit
         self.metrics = metrics
         self.retry_after_s = retry_after_s
+        # Kept chains of client sessions (None: sessions are ignored, every request starts cold).
+        self.sessions = sessions
         # One extra slot so the stop marker always fits behind a full queue.
         self._queue: queue.Queue = queue.Queue(maxsize=queue_limit + 1)
         self._carry: deque[Job] = deque()
@@ -247,9 +258,10 @@ class Batcher:
         *,
         work: float = 0.0,
         deadline: float | None = None,
+        session: str | None = None,
     ) -> Future:
         """Enqueue one request; its future resolves to a `BatchOutput`. Raises Overloaded without waiting."""
-        return self.submit_job(obs, spec, seed, work=work, deadline=deadline).future
+        return self.submit_job(obs, spec, seed, work=work, deadline=deadline, session=session).future
 
     def submit_job(
         self,
@@ -259,9 +271,10 @@ class Batcher:
         *,
         work: float = 0.0,
         deadline: float | None = None,
+        session: str | None = None,
     ) -> Job:
         """As `submit`, returning the job (for `abandon`)."""
-        job = Job(obs=obs, spec=spec, seed=seed, work=work, deadline=deadline)
+        job = Job(obs=obs, spec=spec, seed=seed, work=work, deadline=deadline, session=session)
         with self._intake:
             if not self._accepting:
                 self._reject("draining")
@@ -457,7 +470,7 @@ class Batcher:
 
         try:
             obs = jobs[0].obs if len(jobs) == 1 else np.concatenate([job.obs for job in jobs])
-            segments = [segment_for(job.rows, job.spec.eta_inv, job.seed) for job in jobs]
+            segments = [self._segment(job) for job in jobs]
             # The sampler stops its chains at the last step that fits the earliest deadline of the call.
             deadlines = [job.deadline for job in jobs if job.deadline is not None]
             result = self.sampler.sample_segments(
@@ -494,15 +507,33 @@ class Batcher:
             self.metrics.batch_requests.observe(len(jobs))
             self.metrics.sampler_seconds.observe(elapsed)
         offset = 0
-        for job in jobs:
+        for i, job in enumerate(jobs):
             part = slice(offset, offset + job.rows)
             offset += job.rows
             share = SampleResult(
                 actions=result.actions[part],
                 returns=None if result.returns is None else result.returns[part],
                 energies=None if result.energies is None else result.energies[part],
+                steps=result.steps,
             )
-            self._finish(job, BatchOutput(share, start - job.arrived, elapsed, rows))
+            warm = self._keep(job, result, i)
+            self._finish(job, BatchOutput(share, start - job.arrived, elapsed, rows, warm))
+
+    def _segment(self, job: Job) -> Segment:
+        """The job's rows in the sampler call: its seed, and for a session its kept chains and how many to keep."""
+        segment = segment_for(job.rows, job.spec.eta_inv, job.seed)
+        if self.sessions is None or not self.sampler.is_energy:
+            return segment
+        return self.sessions.prepare(segment, job.session, job.spec.num_samples, self.sampler.y_dim)
+
+    def _keep(self, job: Job, result: SampleResult, index: int) -> int | None:
+        """Store the job's best final chains under its session id; its rows that started warm."""
+        if job.session is None:
+            return None
+        if self.sessions is None or result.kept is None or result.warm_rows is None:
+            return 0
+        self.sessions.record(job.session, result.kept[index])
+        return result.warm_rows[index]
 
 
 def _resolve(

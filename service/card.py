@@ -9,6 +9,7 @@ import json
 from datetime import UTC, datetime
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.normalization import Normalization
@@ -75,6 +76,39 @@ class PrecisionCheck(BaseModel):
     checked_at: str = Field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
 
 
+# Quantile levels of the training energies a card records (`--ood-quantile` is one of them).
+ENERGY_QUANTILE_LEVELS = (0.5, 0.75, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999)
+
+
+class EnergyQuantiles(BaseModel):
+    """Quantiles of the chosen action's energy on the training data's states, from the exported graph through the
+    service's own sampler at the card's sampler defaults (`trainer export`): an answer whose energy lies beyond
+    one of them is flagged out of distribution (`irvs-service --ood-quantile`). Energies depend on the sampler
+    settings (fewer steps or chains leave higher energies), so the flag compares like with like at the defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Dataset states sampled, the seed of their draw and of the sampler.
+    states: int = Field(ge=1)
+    seed: int = 0
+    # Level (as text, e.g. "0.99") -> energy at that quantile.
+    quantiles: dict[str, float]
+
+    def threshold(self, level: float) -> float:
+        """The energy at `level`; ValueError naming the recorded levels when it is not one of them."""
+        for key, value in self.quantiles.items():
+            if abs(float(key) - level) < 1e-9:
+                return value
+        raise ValueError(
+            f"the model card records energy quantiles at {', '.join(self.quantiles)}, not at {level:g}; pick one "
+            "of those"
+        )
+
+    def flags(self, energies: Any, level: float) -> list[bool]:
+        """Per row: the energy lies beyond the quantile at `level` (out of distribution)."""
+        return (np.asarray(energies, dtype=np.float64) > self.threshold(level)).tolist()
+
+
 class ModelCard(BaseModel):
     """Everything the service needs to serve the graph, and what a user needs to know where it came from."""
 
@@ -105,6 +139,9 @@ class ModelCard(BaseModel):
     training: TrainingInfo
     # Reduced precisions checked at export (`trainer export --precision`), by name; fp32 is the reference.
     precisions: dict[str, PrecisionCheck] = Field(default_factory=dict)
+    # Energies of the chosen action on training states, for the out-of-distribution flag (energy models; None
+    # when the export could not read the dataset).
+    energy_quantiles: EnergyQuantiles | None = None
     # How the model was chosen and what it scored, where that was measured (e.g. `trainer reproduce robotic`:
     # dataset, budget, selected eta_inv, selection and test scores); None when the file records no evaluation.
     evaluation: dict[str, Any] | None = None

@@ -139,6 +139,34 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="/readyz answers 503 while the queue's estimated wait exceeds this (default 10)",
     )
+    add(
+        "--session-mb",
+        type=float,
+        metavar="MB",
+        help="memory for warm-start chains of client sessions (requests with a session id); past it the least "
+        "recently used sessions are forgotten; 0 turns warm starts off (default 64)",
+    )
+    add(
+        "--session-ttl-s",
+        type=float,
+        metavar="S",
+        help="a session's chains are forgotten this long after its last request (default 60)",
+    )
+    add(
+        "--session-keep",
+        type=float,
+        metavar="FRACTION",
+        help="fraction of a warm request's chains that start from its session's best chains; the rest start "
+        "uniform (default 0.5)",
+    )
+    add(
+        "--ood-quantile",
+        type=float,
+        metavar="LEVEL",
+        help="flag an answer's row out of distribution (`ood`) when its chosen action's energy lies beyond this "
+        "quantile of the training energies the model card records (0.9, 0.95, 0.975, 0.99, 0.995, 0.999, ...; "
+        "0: off; default 0.99)",
+    )
     add("--header-timeout-s", type=float, metavar="S", help="time to send the request head (default 10)")
     add("--body-timeout-s", type=float, metavar="S", help="time to send the request body (default 30)")
     add(

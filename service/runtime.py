@@ -23,6 +23,7 @@ from service.protocol.errors import validation_message
 from service.protocol.sampler import SamplerSettings, SamplerSpec
 from service.protocol.schemas import ActRequest, ActResponse, Timing
 from service.sampler import Sampler, SampleResult
+from service.sessions import SessionConfig, SessionStore
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
@@ -42,6 +43,18 @@ class Runtime:
         self.metrics = ServiceMetrics()
         self.sampler = Sampler(model)
         self.defaults = self.sampler.default_spec
+        # Kept chains of client sessions (energy models, --session-mb > 0); without it a session id starts cold.
+        self.sessions = (
+            SessionStore(
+                SessionConfig(
+                    max_bytes=int(settings.session_mb * 1024 * 1024),
+                    ttl_s=settings.session_ttl_s,
+                    keep=settings.session_keep,
+                )
+            )
+            if settings.session_mb > 0 and model.card.is_energy_model
+            else None
+        )
         self.batcher = Batcher(
             self.sampler,
             max_batch=settings.max_batch,
@@ -49,12 +62,16 @@ class Runtime:
             queue_limit=settings.queue_limit,
             metrics=self.metrics,
             retry_after_s=settings.retry_after_s,
+            sessions=self.sessions,
         )
         self.ready = False
         # FLOPs of one chain for one Langevin step (energy models with a recorded net size), else None.
         self.flops_per_chain_step = (
             self.sampler.flops_per_chain_step() if model.card.is_energy_model else None
         )
+        # The out-of-distribution flag: the card's training energies and the level (None: no quantiles in the card,
+        # or --ood-quantile 0).
+        self.ood_quantiles = model.card.energy_quantiles if settings.ood_quantile else None
         # Set once by begin_drain (SIGTERM): time.monotonic() by which everything accepted is answered.
         self.drain_deadline: float | None = None
 
@@ -173,7 +190,9 @@ class Runtime:
                     f"the deadline must be between 0 and {MAX_DEADLINE_MS:.0f} ms (one hour), got {deadline_ms} ms"
                 )
             deadline = time.monotonic() + deadline_ms / 1000.0
-        return self.batcher.submit_job(obs, spec, overrides.seed, work=work, deadline=deadline)
+        return self.batcher.submit_job(
+            obs, spec, overrides.seed, work=work, deadline=deadline, session=overrides.session
+        )
 
     def submit(self, obs: np.ndarray, overrides: SamplerSettings) -> Future:
         """Check and enqueue; the future resolves to a BatchOutput. Raises BadRequest or Overloaded at once."""
@@ -217,18 +236,26 @@ class Runtime:
                 )
         return result
 
+    def ood(self, energies: np.ndarray | None) -> list[bool] | None:
+        """Per row: the chosen action's energy beyond the training data's --ood-quantile (None: no flag)."""
+        if energies is None or self.ood_quantiles is None:
+            return None
+        return self.ood_quantiles.flags(energies, self.settings.ood_quantile)
+
     def act_response(self, out: BatchOutput, request_id: str | None = None) -> ActResponse:
         result = self.checked(out.result)
         return ActResponse(
             actions=result.actions.tolist(),
             returns=None if result.returns is None else result.returns.tolist(),
             energies=None if result.energies is None else result.energies.tolist(),
+            ood=self.ood(result.energies),
             model=self.name,
             timing=Timing(
                 queue_ms=round(1000 * out.queue_s, 3),
                 sampler_ms=round(1000 * out.sampler_s, 3),
                 batch_rows=out.batch_rows,
                 steps=result.steps if result.energies is not None else None,
+                warm_rows=out.warm_rows,
             ),
             id=request_id,
         )

@@ -104,15 +104,26 @@ class SampleResult:
     energies: np.ndarray | None
     # Langevin steps run: the spec's steps, fewer when a deadline stopped the chains early (0 for explicit models).
     steps: int = 0
+    # Per segment: its best `Segment.keep` final chains [rows, keep, D] (normalised, lowest tilted energy first),
+    # None where it asked for none; None for explicit models.
+    kept: list[np.ndarray | None] | None = None
+    # Per segment: its rows that started from warm chains (all or none).
+    warm_rows: list[int] | None = None
 
 
 @dataclass
 class Segment:
-    """Consecutive rows of a batch that belong to one request: its tilt and its own random generator."""
+    """Consecutive rows of a batch that belong to one request: its tilt and its own random generator, and for a
+    warm-started request the chains it starts from and how many of its final chains to hand back."""
 
     rows: int
     eta_inv: float
     rng: np.random.Generator = field(default_factory=np.random.default_rng)
+    # [rows, m, D] normalised chains that replace the first m uniform chains of each row (None: all uniform). The
+    # uniform draw is made in full all the same, so the generator's sequence does not depend on them.
+    warm: np.ndarray | None = None
+    # Best final chains to hand back in `SampleResult.kept` (0: none).
+    keep: int = 0
 
 
 def segment_for(rows: int, eta_inv: float, seed: int | None) -> Segment:
@@ -380,6 +391,7 @@ class Sampler:
                 buf.action[r0:r1] = low + (high - low) * draw[..., :act]
                 if self.chain_has_return:
                     buf.ret[r0:r1] = ret_low + (ret_high - ret_low) * draw[..., act:]
+        warm_rows = [self._place_warm(buf, r0, seg) for (r0, _), seg in zip(bounds, segments, strict=True)]
         if self.chain_has_return:
             for (r0, r1), seg in zip(bounds, segments, strict=True):
                 # d/dG of -eta_inv * G: the tilt sits on the return coordinate only.
@@ -467,7 +479,23 @@ class Sampler:
             self._evaluate(buf, reference=True)
         result = self._select(buf, segments, bounds, spec.select, start_score)
         result.steps = steps_run
+        result.warm_rows = warm_rows
         return result
+
+    def _place_warm(self, buf: _Buffers, r0: int, seg: Segment) -> int:
+        """Put a segment's warm chains over its first uniform ones; the rows that got them."""
+        if seg.warm is None:
+            return 0
+        chains, rows = seg.warm, seg.rows
+        if chains.ndim != 3 or chains.shape[0] != rows or chains.shape[2] != self.y_dim:
+            raise ValueError(
+                f"warm chains must have shape [{rows}, m, {self.y_dim}], got {list(chains.shape)}"
+            )
+        m = min(chains.shape[1], buf.action.shape[1])
+        buf.action[r0 : r0 + rows, :m] = chains[:, :m, : self.act_dim]
+        if self.chain_has_return:
+            buf.ret[r0 : r0 + rows, :m] = chains[:, :m, self.act_dim :]
+        return rows
 
     def _evaluate(self, buf: _Buffers, reference: bool = False) -> None:
         """Energy and gradients of every chain, into the buffers: one call, or the tiles concurrently."""
@@ -556,7 +584,22 @@ class Sampler:
         rows = np.arange(len(score))
         actions = self._raw_actions(buf.action[rows, index])
         returns = self._raw_returns(buf.ret[rows, index, 0]) if self.chain_has_return else None
-        return SampleResult(actions=actions, returns=returns, energies=energy[rows, index].copy())
+        kept = [
+            self._best_chains(buf, score, r0, r1, seg.keep)
+            for (r0, r1), seg in zip(bounds, segments, strict=True)
+        ]
+        return SampleResult(actions=actions, returns=returns, energies=energy[rows, index].copy(), kept=kept)
+
+    def _best_chains(
+        self, buf: _Buffers, score: np.ndarray, r0: int, r1: int, keep: int
+    ) -> np.ndarray | None:
+        """A segment's `keep` final chains of lowest tilted energy per state, best first, as new [rows, keep, D]."""
+        if keep <= 0:
+            return None
+        keep = min(keep, score.shape[1])
+        order = np.argsort(score[r0:r1], axis=1, kind="stable")[:, :keep, None]
+        parts = [buf.action[r0:r1]] + ([buf.ret[r0:r1]] if self.chain_has_return else [])
+        return np.take_along_axis(np.concatenate(parts, axis=2), order, axis=1)
 
     # ----------------------------------------------------------------------------------------------- units
 

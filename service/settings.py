@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.card import ENERGY_QUANTILE_LEVELS
 from service.protocol.keys import check_name
 
 
@@ -68,6 +69,14 @@ class ServiceSettings(BaseSettings):
     max_work_gflop: float = Field(default=5000.0, gt=0)
     # /readyz answers 503 while the queue's estimated wait (queued work / measured sampler throughput) exceeds this.
     max_queue_wait_s: float = Field(default=10.0, gt=0)
+    # Warm starts (service.sessions): memory for the kept chains of client sessions (0: off), their time to live
+    # after a session's last request, and the fraction of a warm request's chains that start from them.
+    session_mb: float = Field(default=64.0, ge=0)
+    session_ttl_s: float = Field(default=60.0, gt=0)
+    session_keep: float = Field(default=0.5, gt=0, le=1)
+    # Out-of-distribution flag: an answer's row is flagged (`ood`) when its chosen action's energy lies beyond this
+    # quantile of the training energies the card records (one of service.card.ENERGY_QUANTILE_LEVELS); 0: off.
+    ood_quantile: float = Field(default=0.99, ge=0, lt=1)
     # Connection hygiene (HTTP): seconds to send the request line and headers, to send the body, and to stay idle
     # on a keep-alive connection; the most open connections (past it the oldest one still sending headers is
     # closed, or the new one is refused with 503); the largest request head.
@@ -84,6 +93,15 @@ class ServiceSettings(BaseSettings):
             self.name = self.model.stem
         check_name(self.name, hint="pass --name with a name that does; ")
         return self
+
+    @field_validator("ood_quantile")
+    @classmethod
+    def _recorded_level(cls, value: float) -> float:
+        if value and not any(abs(value - level) < 1e-9 for level in ENERGY_QUANTILE_LEVELS):
+            raise ValueError(
+                f"must be 0 (off) or a level model cards record: {', '.join(f'{x:g}' for x in ENERGY_QUANTILE_LEVELS)}"
+            )
+        return value
 
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")
     @classmethod

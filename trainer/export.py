@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -231,6 +232,10 @@ def export_policy(
         tmp.unlink(missing_ok=True)
         raise
     tmp.replace(out)
+    if policy.config.is_energy_model:
+        from trainer.ood import record_energy_quantiles
+
+        record_energy_quantiles(policy, out)
     log.debug(
         "exported %s (%d steps) to %s, %.2f MB",
         policy.config.algo,
@@ -406,12 +411,17 @@ def _runtime_version(runtime: str) -> str:
 
 def record_precisions(path: Path | str, checks: list[PrecisionCheck]) -> ModelCard:
     """Write the passing checks into the file's card (failing ones are not recorded); return the new card."""
+    return update_card(
+        path, lambda card: {"precisions": {**card.precisions, **{c.precision: c for c in checks if c.passed}}}
+    )
+
+
+def update_card(path: Path | str, changes: Callable[[ModelCard], dict[str, Any]]) -> ModelCard:
+    """Rewrite the card of an exported file with `changes(card)` applied (checked servable); return the new card."""
     path = Path(path)
     proto = onnx.load(str(path))
     card = read_card(proto, path)
-    card = card.model_copy(
-        update={"precisions": {**card.precisions, **{c.precision: c for c in checks if c.passed}}}
-    )
+    card = ModelCard.model_validate({**card.model_dump(), **changes(card)})
     for entry in proto.metadata_props:
         if entry.key == CARD_KEY:
             entry.value = card.to_json()

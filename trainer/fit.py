@@ -38,6 +38,7 @@ from trainer.config import TrainConfig, without_placement
 from trainer.data.loaders import OfflineDataset, load_offline_dataset
 from trainer.data.transitions import Transitions, build_transitions
 from trainer.device import Device, DeviceUnavailable, resolve_device
+from trainer.precision import TrainPrecision, autocast, resolve_precision
 from trainer.run import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -134,9 +135,12 @@ def _cpu_state(value: Any) -> Any:
 class Trainer:
     """Holds the state of one run: data, algorithm, optimiser, schedule, generator, step."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path) -> None:
+    def __init__(self, config: TrainConfig, run_dir: Path, precision: TrainPrecision = "fp32") -> None:
         self.config = config
         self.run_dir = Path(run_dir)
+        # fp32, or bf16 autocast of the forward and loss (trainer.precision; not part of the config: the same
+        # run at another precision is the same experiment).
+        self.precision = precision
         self.dist = DistributedContext.from_env()
         self.device = run_device(config, self.dist)
         if self.device.type == "cuda":
@@ -288,7 +292,8 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         self.algorithm.train()
         obs, action, ret = self.data.sample(self.batch_size, self.generator)
-        with self.device.autocast_context():
+        # The CPU runs --precision (trainer.precision); a CUDA device its own bf16 autocast where supported.
+        with autocast(self.precision) if self.device.type == "cpu" else self.device.autocast_context():
             loss, metrics = self._loss(obs, action, ret, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -309,16 +314,30 @@ class Trainer:
             yield self.step, metrics
 
 
-def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: bool = True) -> Trainer:
+def fit(
+    config: TrainConfig,
+    run_dir: Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    precision: str = "fp32",
+) -> Trainer:
     """Train `config` into `run_dir` (created), with a progress bar, metric lines, checkpoints and, at the end,
-    the learning check's summary (RUN/summary.json, RUN/learning-curve.png; see trainer/summary.py)."""
+    the learning check's summary (RUN/summary.json, RUN/learning-curve.png; see trainer/summary.py).
+    `precision`: fp32, bf16 (refused on a CPU without bf16 instructions) or auto (`trainer.precision`)."""
     from clients.console import progress as progress_bar
     from trainer.summary import Check, read_metrics, summarize
 
+    if run_device(config, DistributedContext.from_env()).type == "cpu":
+        chosen, why = resolve_precision(precision)
+    else:  # a CUDA device trains at its own precision (bf16 autocast where supported: trainer.device)
+        chosen, why = "fp32", "the CPU precision does not apply: a CUDA device chooses its own"
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config, run_dir)
+    trainer = Trainer(config, run_dir, chosen)
     main = trainer.dist.is_main
+    if main:
+        log.info("precision %s (%s)", chosen, why)
     check = Check(
         trainer.heldout if trainer.heldout is not None else trainer.data,
         trainer.algorithm,
@@ -376,4 +395,6 @@ def fit(config: TrainConfig, run_dir: Path, *, resume: bool = False, progress: b
         )
         trainer.summary = summary
         log.info("%s into %s", summary.lines()[0], run_dir)
+        rate = (trainer.step - first_step) / seconds if seconds > 0 else 0.0
+        log.info("precision %s: %.2f steps/s", chosen, rate)
     return trainer

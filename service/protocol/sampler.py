@@ -23,10 +23,11 @@ while the start weights give each basin the mass the density puts in it (docs/re
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+import re
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema, create_model
 from pydantic.dataclasses import dataclass
 from pydantic.fields import FieldInfo
 
@@ -121,6 +122,28 @@ class _Settings(BaseModel):
         return spec.replace(**{name: getattr(self, name) for name in REQUEST_LIMITS})
 
 
+_SESSION_ID = re.compile(r"^[!-~]{1,256}$")
+
+
+def _check_session_id(value: str) -> str:
+    if not _SESSION_ID.fullmatch(value):
+        raise ValueError(
+            f"a session id is 1 to 256 printable ASCII characters without spaces, got {value[:40]!r}"
+        )
+    return value
+
+
+# The JSON schema of an id (the validator says the same in one sentence).
+SESSION_ID_SCHEMA: dict[str, Any] = {
+    "type": "string",
+    "minLength": 1,
+    "maxLength": 256,
+    "pattern": _SESSION_ID.pattern,
+}
+# A session id: one chunk of printable text (a key of the service's session store, never a path).
+SessionId = Annotated[str, AfterValidator(_check_session_id), WithJsonSchema(SESSION_ID_SCHEMA)]
+
+
 def _optional(name: str) -> tuple[Any, FieldInfo]:
     spec_field = SamplerSpec.__pydantic_fields__[name]
     return spec_field.annotation | None, FieldInfo.merge_field_infos(
@@ -130,7 +153,7 @@ def _optional(name: str) -> tuple[Any, FieldInfo]:
 
 # Per-request sampler settings: the fields of REQUEST_LIMITS taken from SamplerSpec (None keeps the model card's
 # default), plus the seed of the chains' start and noise (same seed, same observations and settings: same
-# actions, also when merged with other requests) and the request's deadline. Subclassed by ActRequest; clients
+# actions, also when merged with other requests), the request's deadline and its warm-start session. Subclassed by ActRequest; clients
 # send it as it is.
 SamplerSettings = create_model(
     "SamplerSettings",
@@ -150,6 +173,16 @@ SamplerSettings = create_model(
             allow_inf_nan=False,
             description="Milliseconds from arrival by which the answer is needed: refused at once (429) when the "
             "queue's estimated wait exceeds it, answered 504 if it passes while the request waits.",
+        ),
+    ),
+    session=(
+        SessionId | None,
+        Field(
+            None,
+            description="Warm start: the service keeps the best of this request's final chains under this id "
+            "and starts the id's next request (with as many rows) from them plus fresh uniform chains, so it "
+            "needs fewer steps. One id per robot or episode; ids are forgotten after a time and when memory is "
+            "short, and an unknown id starts cold.",
         ),
     ),
 )

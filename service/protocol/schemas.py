@@ -53,6 +53,8 @@ class Timing(BaseModel):
     batch_rows: int = 1
     # Langevin steps that call ran: fewer than asked when a deadline stopped the chains early (None: explicit).
     steps: int | None = None
+    # Rows that started from their session's kept chains (0: cold); None when the request named no session.
+    warm_rows: int | None = None
 
 
 class ActResponse(BaseModel):
@@ -62,6 +64,9 @@ class ActResponse(BaseModel):
     returns: list[float] | None = None
     # [B] energies of the selected chains (energy models), else None.
     energies: list[float] | None = None
+    # [B] out of distribution: the energy lies beyond the training energies' quantile the service is set to
+    # (irvs-service --ood-quantile); None when the model card records no quantiles or the flag is off.
+    ood: list[bool] | None = None
     model: str
     timing: Timing
     id: str | None = None

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Header, Request, Response
 
+from service.protocol.sampler import SESSION_ID_SCHEMA
 from service.protocol.schemas import ActRequest, ActResponse, ErrorResponse
 from service.routes.deps import RuntimeDep
+
+# The header a client may name its warm-start session with instead of the body's `session` (the body wins).
+SESSION_HEADER = "X-Session-Id"
 
 router = APIRouter()
 
@@ -32,7 +36,20 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     tags=["inference"],
     summary="Actions for a batch of raw observations (tilted Langevin sampling for energy models)",
 )
-async def act(body: ActRequest, request: Request) -> Response:
+async def act(
+    body: ActRequest,
+    request: Request,
+    session_header: str | None = Header(
+        None,
+        alias=SESSION_HEADER,
+        min_length=SESSION_ID_SCHEMA["minLength"],
+        max_length=SESSION_ID_SCHEMA["maxLength"],
+        pattern=SESSION_ID_SCHEMA["pattern"],
+        description="Warm-start session id for the whole batch, as the body's `session` (the body wins).",
+    ),
+) -> Response:
+    if session_header is not None and body.session is None:
+        body.session = session_header
     # The runtime straight from app.state: the hot path skips dependency resolution.
     # With the ASGI receive, a client that disconnects abandons its job (dropped before it runs).
     answer = await request.app.state.runtime.act(body, request.receive)

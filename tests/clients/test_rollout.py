@@ -135,3 +135,37 @@ def test_kitchen_with_a_task_left_is_no_success(microwave_actions: np.ndarray) -
     report = run_episodes(Replay(microwave_actions), card["env_id"], card, episodes=1, seed=0, progress=False)
     (episode,) = report.results
     assert episode.total_return == 1.0 and not episode.success and report.success_rate == 0.0
+
+
+class Sessions:
+    """A real local policy (the service's sampler and session store) that records what each request asked."""
+
+    def __init__(self, model) -> None:
+        from clients.local import LocalPolicy
+
+        self.policy = LocalPolicy(model, threads=1)
+        self.asked: list[tuple[str, int, float]] = []
+
+    def infer(self, observations: Any, **settings: Any) -> ActResult:
+        result = self.policy.infer(observations, **settings)
+        self.asked.append((settings["session"], settings["steps"], result.timing["warm_rows"]))
+        return result
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+
+def test_sessions_give_each_episode_its_own_warm_started_requests(tiny_models) -> None:
+    policy = Sessions(tiny_models["irvs"])
+    report = run_episodes(
+        policy, FOUR_GOAL_ROOM, ROOM_CARD, episodes=3, parallel=2, progress=False, sessions="run",
+        first_steps=7, steps=2, num_samples=4,
+    )  # fmt: skip
+    assert report.settings["sessions"] == "run" and report.settings["first_steps"] == 7
+    for episode in report.results:
+        asked = [
+            (steps, warm) for session, steps, warm in policy.asked if session == f"run/{episode.episode}"
+        ]
+        # One one-row request per step: the first cold at first_steps, every later one warm at steps.
+        assert len(asked) == episode.steps
+        assert asked[0] == (7, 0) and all(item == (2, 1) for item in asked[1:])

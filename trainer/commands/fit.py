@@ -113,6 +113,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="start afresh in an --out that holds an earlier run (its run files are removed first)",
     )
+    parser.add_argument(
+        "--precision",
+        choices=["fp32", "bf16", "auto"],
+        default="fp32",
+        help="fp32 (default), bf16 (torch.autocast on a CPU with amx_bf16 or avx512_bf16; refused elsewhere) or "
+        "auto (bf16 where the CPU has it, else fp32); the log records the precision and steps/s",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
@@ -160,15 +167,17 @@ def check_run_folder(out: Path, *, resume: bool, force: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from trainer.precision import resolve_precision
+
     config = resolve_config(args)
     from trainer.fit import DistributedContext, fit, run_device
 
-    run_device(
-        config, DistributedContext.from_env()
-    )  # a device this machine lacks: one sentence, no run folder
+    device = run_device(config, DistributedContext.from_env())  # a device this machine lacks: one sentence
+    if device.type == "cpu":
+        resolve_precision(args.precision)  # bf16 on a CPU without it: one sentence, no run folder
     check_run_folder(args.out, resume=args.resume, force=args.force)
 
-    trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet)
+    trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet, precision=args.precision)
     from trainer.summary import CURVE_FILE
 
     if trainer.summary is not None:  # under torchrun, rank 0 alone
