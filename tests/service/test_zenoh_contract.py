@@ -42,8 +42,10 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
             assert str(reply.ok.encoding).startswith("application/json")
             assert len(answer["actions"]) == 1 and len(answer["actions"][0]) == card["act_dim"]
             assert answer["model"] == "m"
-            assert set(answer["timing"]) == {"queue_ms", "sampler_ms", "batch_rows", "steps"}
+            assert set(answer["timing"]) == {"queue_ms", "sampler_ms", "batch_rows", "steps", "warm_rows"}
+            assert answer["timing"]["warm_rows"] is None  # no session in the payload
             assert all(isinstance(e, float) for e in answer["energies"])
+            assert len(answer["ood"]) == 1 and isinstance(answer["ood"][0], bool)
             reply = list(
                 session.get("irvs/m/act", payload=json.dumps({"observations": [row + [1.0]]}), timeout=60)
             )[0]
