@@ -104,6 +104,18 @@ def cpu_features(cpuinfo: Path = Path("/proc/cpuinfo")) -> CpuFeatures:
     return "none"
 
 
+def has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """Whether the CPU has int8 dot-product instructions (VNNI or AMX int8)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return False
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return bool(set(line.split(":", 1)[1].split()) & {"avx512_vnni", "avx_vnni", "amx_int8"})
+    return False
+
+
 def openvino_version() -> str | None:
     """The installed OpenVINO version, or None where the `openvino` extra is not installed."""
     try:
@@ -426,7 +438,7 @@ def calibration_feeds(card, *, batches: int = CALIBRATION_BATCHES, seed: int = C
 
 
 def quantize_int8(data: bytes, card) -> bytes:
-    """Static int8 quantisation (QDQ, symmetric) of every MatMul and Gemm, calibrated on `calibration_feeds`."""
+    """Static int8 quantisation (QDQ) of every MatMul and Gemm, calibrated on `calibration_feeds`."""
     import tempfile
 
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
@@ -440,6 +452,12 @@ def quantize_int8(data: bytes, card) -> bytes:
         def get_next(self) -> dict[str, np.ndarray] | None:
             return next(self._it, None)
 
+    # Symmetric s8 x s8 where the CPU has int8 dot products (VNNI, AMX). Without them ONNX Runtime's s8 GEMM
+    # adds pairs of u8 x s8 products in 16 bits, which saturates: on an AVX2-only CPU the tiny test models'
+    # median action error was 1.07% of the range with s8 (1.39% with 7-bit weights), within 1% with
+    # asymmetric u8 x u8, which takes another kernel (tests/service/test_backends.py).
+    signed = has_int8_dot()
+    qtype = QuantType.QInt8 if signed else QuantType.QUInt8
     with tempfile.TemporaryDirectory(prefix="irvs-int8-") as tmp:
         src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         src.write_bytes(untie_weights(data))
@@ -454,9 +472,9 @@ def quantize_int8(data: bytes, card) -> bytes:
                 Reader(),
                 quant_format=QuantFormat.QDQ,
                 op_types_to_quantize=["MatMul", "Gemm"],
-                activation_type=QuantType.QInt8,
-                weight_type=QuantType.QInt8,
-                extra_options={"ActivationSymmetric": True, "WeightSymmetric": True},
+                activation_type=qtype,
+                weight_type=qtype,
+                extra_options={"ActivationSymmetric": signed, "WeightSymmetric": signed},
             )
         finally:
             root.setLevel(level)
@@ -478,6 +496,7 @@ __all__ = [
     "choose_device",
     "choose_precision",
     "cpu_features",
+    "has_int8_dot",
     "open_engine",
     "ort_session",
     "openvino_version",

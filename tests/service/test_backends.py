@@ -13,6 +13,7 @@ from service.backends import (
     OrtEngine,
     choose_precision,
     cpu_features,
+    has_int8_dot,
     openvino_version,
     ort_session,
 )
@@ -46,6 +47,22 @@ def test_cpu_features_read_the_flags(tmp_path, flags, want):
     info.write_text(f"processor\t: 0\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: {flags}\n")
     assert cpu_features(info) == want
     assert cpu_features(tmp_path / "missing") == "none"
+
+
+@pytest.mark.parametrize(
+    ("flags", "want"),
+    [
+        ("fpu avx512f avx512_vnni", True),
+        ("fpu avx2 avx_vnni", True),
+        ("fpu amx_int8", True),
+        ("fpu avx2", False),
+    ],
+)
+def test_int8_dot_products_read_the_flags(tmp_path, flags, want):
+    info = tmp_path / "cpuinfo"
+    info.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+    assert has_int8_dot(info) is want
+    assert has_int8_dot(tmp_path / "missing") is False
 
 
 def test_precision_choice_falls_back_and_says_why():
