@@ -29,6 +29,9 @@ def test_schemathesis_checks_all_finds_nothing(tiny_models, tmp_path):
             [
                 st, "run", f"{server.url}/openapi.json", "--checks", "all", "--max-examples", "10",
                 "--generation-deterministic", "--header", "Authorization: Bearer s3cret", "--no-color",
+                # A hang guard, not a speed bar: schemathesis' 10 s default failed heavy (2,000+ chain) requests
+                # on a loaded 2-core machine.
+                "--request-timeout", "120",
             ],
             capture_output=True, text=True, timeout=900, cwd=tmp_path,
         )  # fmt: skip
