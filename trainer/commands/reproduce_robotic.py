@@ -80,6 +80,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="rewrite the page from docs/results/robotic/results.json (no data, training or rollouts)",
     )
+    parser.add_argument(
+        "--ablation",
+        action="store_true",
+        help="instead of the comparison: IRvS with one setting changed per row, trained on the selection seed "
+        "for the budget and scored on the selection episodes (--datasets default: pointmaze-umaze-mixed); "
+        "writes docs/results/robotic/ablation.json and the page's ablation section",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
@@ -100,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         if not results_file.is_file():
             raise FileNotFoundError(f"{results_file} does not exist; run `trainer reproduce robotic` first")
         results = json.loads(results_file.read_text())
-        print(f"wrote {write_doc(results, page, command=results['command'])}")
+        written = write_doc(results, page, command=results["command"], ablation=_ablation(folder))
+        print(f"wrote {written}")
         _export(results, args.export_kitchen, args.work)
         return 0
     config = RoboticConfig(seeds=tuple(args.seeds), test_episodes=args.episodes)
@@ -128,6 +136,10 @@ def run(args: argparse.Namespace) -> int:
                 f"--curve-fractions must lie strictly between 0 and 1, got {' '.join(map(str, fractions))}"
             )
         config.curve_fractions = fractions
+    if args.ablation and not args.datasets:
+        from trainer.experiments.robotic_ablation import ABLATION_DATASETS
+
+        args.datasets = list(ABLATION_DATASETS)
     if args.datasets:
         wanted = list(args.datasets)
         unknown = sorted(set(wanted) - {d.name for d in config.datasets})
@@ -143,11 +155,13 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(config.algos)}")
         config.algos = algos
     command = _command(args)
+    if args.ablation:
+        return _run_ablation(args, config, command, page, folder)
 
     def write(results: dict) -> None:
         results["config"]["reduced"] = args.reduced
         write_results_json(results, folder)
-        write_doc(results, page, command=command)
+        write_doc(results, page, command=command, ablation=_ablation(folder))
 
     results = run_robotic(
         args.work,
@@ -160,6 +174,40 @@ def run(args: argparse.Namespace) -> int:
     write(results)
     print(f"wrote {page} and {folder / 'results.json'}")
     _export(results, args.export_kitchen, args.work)
+    return 0
+
+
+def _ablation(folder: Path) -> dict | None:
+    from trainer.experiments.robotic_ablation import ABLATION_FILE
+
+    file = folder / ABLATION_FILE
+    return json.loads(file.read_text()) if file.is_file() else None
+
+
+def _run_ablation(args: argparse.Namespace, config, command: str, page: Path, folder: Path) -> int:
+    """The ablation on the chosen datasets; its JSON after every row, then the page (when the comparison's
+    results are there to render it from)."""
+    from trainer.experiments.robotic import generate, write_doc
+    from trainer.experiments.robotic_ablation import ABLATION_FILE, run_ablation
+
+    datasets = [
+        (spec, generate(spec, args.work / "data", progress=not args.quiet, cached_only=config.cached_only)[0])
+        for spec in config.datasets
+    ]
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def write(ablation: dict) -> None:
+        (folder / ABLATION_FILE).write_text(json.dumps(ablation, indent=1) + "\n")
+
+    ablation = run_ablation(config, datasets, args.work, command=command, on_row=write)
+    write(ablation)
+    results_file = folder / "results.json"
+    if results_file.is_file():
+        results = json.loads(results_file.read_text())
+        write_doc(results, page, command=results["command"], ablation=ablation)
+        print(f"wrote {page} and {folder / ABLATION_FILE}")
+    else:
+        print(f"wrote {folder / ABLATION_FILE} (no results.json to render {page} from yet)")
     return 0
 
 
@@ -190,4 +238,6 @@ def _command(args: argparse.Namespace) -> str:
         parts.append("--algos " + " ".join(args.algos))
     if args.skip_controller:
         parts.append("--skip-controller")
+    if args.ablation:
+        parts.append("--ablation")
     return " ".join(parts)

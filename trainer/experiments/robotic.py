@@ -132,10 +132,20 @@ class RoboticConfig:
         )
     )
 
-    def train_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
+    # Per-method overrides of `train` (nested dicts, as `trainer.config.merge` takes them): settings one method
+    # was measured to need (docs/results/robotic.md, ablation), which the other methods keep at `train`'s.
+    method_train: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def shared_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
+        """`train` for one run, without the method's own overrides."""
         from trainer.config import merge
 
         return merge(self.train, {"algo": algo, "dataset": str(dataset), "seed": seed})
+
+    def train_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
+        from trainer.config import merge
+
+        return merge(self.shared_config(algo, dataset, seed), self.method_train.get(algo, {}))
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -231,6 +241,10 @@ def _point_name(fraction: float) -> str:
     return f"at-{fraction:g}"
 
 
+# Steps whose training metrics are averaged into a fit's `final_metrics`.
+FINAL_METRIC_STEPS = 50
+
+
 def _train_project(config: TrainConfig, run_dir: Path, cpu_seconds: float, fractions: list[float]) -> dict:
     """Train one of the project's methods until `cpu_seconds` of process time; a run folder per fraction."""
     from trainer.fit import Trainer
@@ -241,8 +255,9 @@ def _train_project(config: TrainConfig, run_dir: Path, cpu_seconds: float, fract
     points = []
     started = time.process_time()
     marks = list(fractions)
+    last: list[dict[str, float]] = []
     while marks:
-        trainer.train_step()
+        last = [*last[-(FINAL_METRIC_STEPS - 1) :], trainer.train_step()]
         spent = time.process_time() - started
         while marks and spent >= marks[0] * cpu_seconds:
             fraction = marks.pop(0)
@@ -255,7 +270,15 @@ def _train_project(config: TrainConfig, run_dir: Path, cpu_seconds: float, fract
             torch.save(trainer.state_dict(), point / CHECKPOINT_FILE)
             points.append({"fraction": fraction, "steps": trainer.step, "cpu_seconds": spent})
     batch = config.optim.batch_size
-    return {"steps": trainer.step, "batch_size": batch, "samples": trainer.step * batch, "points": points}
+    # The training metrics (InfoNCE, how often the positive has the lowest energy, ...) of the last steps.
+    final = {k: float(np.mean([m[k] for m in last])) for k in last[-1] if k != "lr"} if last else {}
+    return {
+        "steps": trainer.step,
+        "batch_size": batch,
+        "samples": trainer.step * batch,
+        "points": points,
+        "final_metrics": final,
+    }
 
 
 def _train_d3rlpy(
@@ -284,13 +307,21 @@ def _train_d3rlpy(
 
 
 def fit_cached(
-    cfg: RoboticConfig, name: str, dataset: Path, algo: str, seed: int, work: Path
+    cfg: RoboticConfig,
+    name: str,
+    dataset: Path,
+    algo: str,
+    seed: int,
+    work: Path,
+    train: TrainConfig | None = None,
 ) -> dict[str, Any]:
-    """Train (or find) one run; its folder is keyed by everything the fit depends on."""
+    """Train (or find) one run; its folder is keyed by everything the fit depends on. `train`: the project
+    method's config when not the protocol's (`cfg.train_config`), as the ablation's rows."""
     fractions = sorted(set(cfg.curve_fractions) | {1.0})
     if algo in PROJECT_ALGOS:
+        train = train or cfg.train_config(algo, dataset, seed)
         # Keyed without the placement keys, so runs cached before devices existed are found again.
-        payload = {"train": without_placement(cfg.train_config(algo, dataset, seed).to_dict())}
+        payload = {"train": without_placement(train.to_dict())}
     elif algo in D3RLPY_ALGOS:
         payload = {"algo": algo, "dataset": str(dataset), "seed": seed, "batch": cfg.d3rlpy_batch_size}
     else:
@@ -304,7 +335,7 @@ def fit_cached(
         raise NotCached(f"{name} {algo} seed {seed}")
     run_dir.mkdir(parents=True, exist_ok=True)
     if algo in PROJECT_ALGOS:
-        info = _train_project(cfg.train_config(algo, dataset, seed), run_dir, cfg.cpu_seconds, fractions)
+        info = _train_project(train, run_dir, cfg.cpu_seconds, fractions)
     else:
         info = _train_d3rlpy(algo, dataset, seed, run_dir, cfg, fractions)
     info.update({"algo": algo, "seed": seed, "run_dir": str(run_dir), "budget_cpu_seconds": cfg.cpu_seconds})
@@ -333,17 +364,22 @@ def evaluate_cached(
     eta_inv: float | None,
     work: Path,
     cached_only: bool = False,
+    sampler: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Roll out one saved model on env seeds seed .. seed + episodes - 1 (cached)."""
+    """Roll out one saved model on env seeds seed .. seed + episodes - 1 (cached). `sampler`: inference
+    settings other than the run's own (SamplerSpec fields, e.g. steps, num_samples)."""
     from trainer.evaluate import evaluate
 
-    payload = {
+    payload: dict[str, Any] = {
         "run": fit["run_dir"],
         "fraction": fraction,
         "seed": seed,
         "episodes": episodes,
         "eta": eta_inv,
     }
+    if sampler:
+        # Only when set, so the evaluations of the runs' own settings keep their keys.
+        payload["sampler"] = dict(sorted(sampler.items()))
     file = work / "evals" / f"{_key(payload)}.json"
     if file.is_file():
         return json.loads(file.read_text())
@@ -351,7 +387,7 @@ def evaluate_cached(
         raise NotCached(f"evaluation of {fit['run_dir']} at {fraction:g} on env seeds {seed}+")
     torch.set_num_threads(1)
     policy = _load(fit, fraction)
-    overrides = {} if eta_inv is None else {"eta_inv": eta_inv}
+    overrides = {**(sampler or {}), **({} if eta_inv is None else {"eta_inv": eta_inv})}
     started = time.process_time()
     report = evaluate(policy, episodes=episodes, seed=seed, parallel=episodes, progress=False, **overrides)
     returns = [r.total_return for r in report.results]
@@ -726,7 +762,9 @@ def write_results_json(results: dict[str, Any], folder: Path) -> Path:
     return file
 
 
-def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
+def write_doc(
+    results: dict[str, Any], path: Path, *, command: str, ablation: dict[str, Any] | None = None
+) -> Path:
     cfg = results["config"]
     train = cfg["train"]
     folder = path.parent / "robotic"
@@ -838,6 +876,9 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
             f"(longest {c['max_steps']}).",
             "",
         ]
+    from trainer.experiments.robotic_ablation import ablation_section
+
+    lines += ablation_section(ablation)
     lines += [
         "## Datasets",
         "",
@@ -875,6 +916,12 @@ def write_doc(results: dict[str, Any], path: Path, *, command: str) -> Path:
         f"gradient penalty weight {train['ebm']['grad_penalty_weight']}; "
         f"{train['ebm']['num_counter_examples']} counter-examples from {train['ebm']['train_sampler']['steps']}-step "
         f"Langevin; inference {train['inference']['num_samples']} chains × {train['inference']['steps']} steps",
+        *(
+            f"- {LABELS.get(algo, algo)}'s own settings (over the shared ones above, chosen by the ablation): "
+            f"`{json.dumps(over, sort_keys=True)}`"
+            for algo, over in cfg.get("method_train", {}).items()
+            if over
+        ),
         f"- RvS: {train['rvs']['num_atoms']}-atom p(G|s), {train['rvs']['width']}×{train['rvs']['depth']} MLPs",
         f"- d3rlpy 2.7.0 IQL, TD3+BC, CQL: library defaults, batch {cfg['d3rlpy_batch_size']}",
         "",

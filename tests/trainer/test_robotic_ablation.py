@@ -1,0 +1,77 @@
+"""The robotic ablation on tiny data: rows on the selection seed and episodes at the protocol's budget, the shared
+row is the protocol's own selection fit, inference rows reuse their fit, per-method overrides mark which row is
+the protocol's IRvS, and the page's section comes from the JSON."""
+
+from __future__ import annotations
+
+import json
+
+from trainer.experiments.robotic import (
+    SELECTION_SEED_BASE,
+    DatasetSpec,
+    RoboticConfig,
+    fit_cached,
+    generate,
+    write_doc,
+)
+from trainer.experiments.robotic_ablation import AblationRow, ablation_section, run_ablation
+
+ROWS = (
+    AblationRow("shared settings", "the shared settings", etas=(0.0, 1.0)),
+    AblationRow("2-step chains", "2-step chains", train={"ebm": {"train_sampler": {"steps": 2}}}),
+    AblationRow("inference 3 steps", "3 inference steps", sampler={"steps": 3}),
+)
+
+
+def _config(**changes) -> RoboticConfig:
+    spec = DatasetSpec("pm-tiny", "pointmaze", "mixed", 3)
+    return RoboticConfig(
+        datasets=[spec], algos=("irvs",), cpu_seconds=0.3, curve_fractions=(), selection_episodes=2, **changes
+    )
+
+
+def test_rows_selection_episodes_shared_fit_and_section(tmp_path) -> None:
+    work = tmp_path / "work"
+    config = _config()
+    spec = config.datasets[0]
+    path, _ = generate(spec, work / "data", progress=False)
+    saved = []
+    out = run_ablation(
+        config, [(spec, path)], work, rows=ROWS, command="c", on_row=lambda r: saved.append(len(r["rows"]))
+    )
+    assert saved == [1, 2, 3]
+    shared, chains, inference = out["rows"]
+    # The shared row is the protocol's selection fit itself (same folder), and the protocol's IRvS.
+    protocol = fit_cached(config, spec.name, path, "irvs", config.selection_seed, work)
+    assert (work / shared["run_dir"]).resolve() == type(work)(protocol["run_dir"]).resolve()
+    assert [r["is_protocol"] for r in out["rows"]] == [True, False, False]
+    # An inference row scores the same fit with other sampler settings; a training row has a fit of its own.
+    assert inference["run_dir"] == shared["run_dir"] and inference["steps"] == shared["steps"]
+    assert chains["run_dir"] != shared["run_dir"]
+    assert list(shared["selection_returns"]) == ["0", "1"] and list(chains["selection_returns"]) == ["1", "3"]
+    for row in out["rows"]:
+        assert row["budget_cpu_seconds"] == 0.3 and row["steps"] > 0
+        assert row["best_return"] == max(row["selection_returns"].values())
+        assert "infonce" in row["final_metrics"]
+    assert out["selection_env_seeds"] == [SELECTION_SEED_BASE, SELECTION_SEED_BASE + 1]
+    evals = sorted((work / "evals").iterdir())
+    # Cached: again, nothing is trained or rolled out and the rows are the same.
+    again = run_ablation(config, [(spec, path)], work, rows=ROWS, command="c")
+    assert again["rows"] == out["rows"] and sorted((work / "evals").iterdir()) == evals
+    text = "\n".join(ablation_section(json.loads(json.dumps(out))))
+    assert "**shared settings** (protocol)" in text and "| - |" in text  # eta_inv 0 only on the shared row
+    assert "Not run yet" in "\n".join(ablation_section(None))
+
+
+def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path) -> None:
+    work = tmp_path / "work"
+    config = _config(method_train={"irvs": ROWS[1].train})
+    spec = config.datasets[0]
+    path, _ = generate(spec, work / "data", progress=False)
+    assert config.train_config("irvs", path, 0).ebm.train_sampler.steps == 2
+    assert config.train_config("ibc", path, 0).ebm.train_sampler.steps == 10
+    out = run_ablation(config, [(spec, path)], work, rows=ROWS[:2], command="c")
+    assert [r["is_protocol"] for r in out["rows"]] == [False, True]
+    results = {"config": config.to_dict(), "machine": "m", "rows": [], "datasets": {}, "command": "c"}
+    page = write_doc(results, tmp_path / "robotic.md", command="c", ablation=out).read_text()
+    assert "**2-step chains** (protocol)" in page and "IRvS's own settings" in page

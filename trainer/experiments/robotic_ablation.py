@@ -1,0 +1,217 @@
+"""The ablation of IRvS's settings in the robotic protocol: which setting holds IRvS back at the protocol's CPU
+budget.
+
+Every row is IRvS on the protocol's selection seed with one change to the settings every project method shares
+(`RoboticConfig.train`), trained for the protocol's CPU seconds (so a costlier setting gets fewer steps) and scored
+by mean return on the protocol's selection episodes (never the test ones) at each eta_inv of the row. Rows with
+only inference changes reuse the fit of the row with the same training settings. `trainer reproduce robotic
+--ablation` writes `docs/results/robotic/ablation.json`; the robotic page renders it (`ablation_section`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trainer.config import TrainConfig, merge
+from trainer.experiments.robotic import (
+    SELECTION_SEED_BASE,
+    DatasetSpec,
+    RoboticConfig,
+    _relative_to,
+    evaluate_cached,
+    fit_cached,
+    machine,
+)
+
+log = logging.getLogger(__name__)
+
+ABLATION_FILE = "ablation.json"
+# The datasets the ablation runs on unless told otherwise.
+ABLATION_DATASETS = ("pointmaze-umaze-mixed",)
+# The tilts a row is scored at (a row may name its own): 1 and 3, where the protocol's selection has picked
+# IRvS's eta_inv so far (its selection scores at 1, 3 and 10 lay within 7 of each other, at 0 less than half).
+ABLATION_ETAS = (1.0, 3.0)
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    # The table's name for the row and what it changes, in words.
+    name: str
+    what: str
+    # Overrides of the shared settings (nested, as `trainer.config.merge` takes them); empty: the shared ones.
+    train: dict[str, Any] = field(default_factory=dict)
+    # Inference settings at evaluation only (SamplerSpec fields).
+    sampler: dict[str, Any] = field(default_factory=dict)
+    # The eta_inv values the row is scored at.
+    etas: tuple[float, ...] = ABLATION_ETAS
+
+
+# In the order they run (the cheapest and most telling first), so a stopped run has the important rows.
+ABLATION_ROWS: tuple[AblationRow, ...] = (
+    AblationRow(
+        "shared settings",
+        "the settings every project method shares (128x2 net, batch 128, 8 counter-examples from 10-step "
+        "chains, inference 32 chains x 20 steps)",
+    ),
+    AblationRow(
+        "3-step counter-example chains",
+        "counter-examples from 3-step Langevin chains (cheaper steps: more of them in the budget)",
+        train={"ebm": {"train_sampler": {"steps": 3}}},
+    ),
+    AblationRow(
+        "inference 50 steps",
+        "inference chains of 50 Langevin steps (same fit as the shared settings)",
+        sampler={"steps": 50},
+    ),
+    AblationRow(
+        "uniform counter-examples",
+        "32 counter-examples drawn uniformly in the box, no Langevin (IBC's derivative-free counter-examples)",
+        train={"ebm": {"num_counter_examples": 32, "train_sampler": {"steps": 0}}},
+    ),
+    AblationRow("lr 3e-3", "Adam learning rate 0.003 (decay as shared)", train={"optim": {"lr": 3e-3}}),
+    AblationRow("256x2 net", "a 256-wide energy net (costlier steps)", train={"network": {"width": 256}}),
+    AblationRow(
+        "cumulative return",
+        "G = the return-to-go summed, not averaged over the remaining steps",
+        train={"data": {"return_definition": "cumulative"}},
+    ),
+    AblationRow(
+        "inference 128 chains",
+        "128 inference chains (same fit as the shared settings)",
+        sampler={"num_samples": 128},
+    ),
+)
+
+
+def row_config(cfg: RoboticConfig, row: AblationRow, dataset: Path) -> TrainConfig:
+    """IRvS on the selection seed: the shared settings with the row's change."""
+    return merge(cfg.shared_config("irvs", dataset, cfg.selection_seed), row.train)
+
+
+def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationRow, work: Path) -> dict:
+    """Fit (or find) one row's run and score it on the selection episodes at each of its eta_inv values."""
+    train = row_config(cfg, row, dataset)
+    fit = fit_cached(cfg, spec.name, dataset, "irvs", cfg.selection_seed, work, train=train)
+    scores, errors, cpu = {}, {}, 0.0
+    for eta in row.etas:
+        got = evaluate_cached(
+            fit,
+            1.0,
+            seed=SELECTION_SEED_BASE,
+            episodes=cfg.selection_episodes,
+            eta_inv=eta,
+            work=work,
+            cached_only=cfg.cached_only,
+            sampler=row.sampler,
+        )
+        returns = np.asarray(got["returns"], dtype=float)
+        scores[f"{eta:g}"] = float(returns.mean())
+        # Standard error over the selection episodes (one training seed: seed-to-seed spread is not in it).
+        errors[f"{eta:g}"] = float(returns.std(ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0
+        cpu += got["eval_cpu_seconds"]
+    best = max(scores, key=lambda k: scores[k])  # ties: the first listed
+    return {
+        "dataset": spec.name,
+        "name": row.name,
+        "what": row.what,
+        "train": row.train,
+        "sampler": row.sampler,
+        # The row whose training settings are the protocol's IRvS settings (RoboticConfig.method_train).
+        "is_protocol": train.to_dict() == cfg.train_config("irvs", dataset, cfg.selection_seed).to_dict()
+        and not row.sampler,
+        "steps": fit["steps"],
+        "samples": fit["samples"],
+        "budget_cpu_seconds": cfg.cpu_seconds,
+        "final_metrics": fit.get("final_metrics", {}),
+        "selection_returns": scores,
+        "selection_se": errors,
+        "best_eta_inv": float(best),
+        "best_return": scores[best],
+        "best_se": errors[best],
+        "eval_cpu_seconds": cpu,
+        "run_dir": _relative_to(fit["run_dir"], work),
+    }
+
+
+def run_ablation(
+    cfg: RoboticConfig,
+    datasets: list[tuple[DatasetSpec, Path]],
+    work: Path,
+    *,
+    rows: tuple[AblationRow, ...] = ABLATION_ROWS,
+    command: str = "",
+    on_row: Any = None,
+) -> dict[str, Any]:
+    """Every row on every dataset, in order; `on_row(results)` after each (so a stopped run keeps its rows)."""
+    started = time.perf_counter()
+    out: dict[str, Any] = {
+        "command": command,
+        "machine": machine(),
+        "load_average": [],
+        "selection_seed": cfg.selection_seed,
+        "selection_episodes": cfg.selection_episodes,
+        "selection_env_seeds": [SELECTION_SEED_BASE, SELECTION_SEED_BASE + cfg.selection_episodes - 1],
+        "budget_cpu_seconds": cfg.cpu_seconds,
+        "rows": [],
+    }
+    for spec, path in datasets:
+        for row in rows:
+            out["rows"].append(run_row(cfg, spec, path, row, work))
+            out["load_average"].append([round(x, 2) for x in _load()])
+            out["wall_seconds"] = time.perf_counter() - started
+            done = out["rows"][-1]
+            log.info("ablation %s %s: %.2f at eta_inv %g", spec.name, row.name, done["best_return"],
+                     done["best_eta_inv"])  # fmt: skip
+            if on_row is not None:
+                on_row(out)
+    return out
+
+
+def _load() -> tuple[float, float, float]:
+    import os
+
+    return os.getloadavg()
+
+
+def ablation_section(ablation: dict[str, Any] | None) -> list[str]:
+    """The robotic page's ablation section (markdown lines); a pointer to the command when not run yet."""
+    lines = ["## Ablation of the IRvS settings (selection seed, selection episodes)", ""]
+    if ablation is None or not ablation["rows"]:
+        return [*lines, "Not run yet (`trainer reproduce robotic --ablation`).", ""]
+    etas = sorted({float(k) for r in ablation["rows"] for k in r["selection_returns"]})
+    header = ["dataset", "row", "what it changes", "steps", *[f"eta_inv={e:g}" for e in etas]]
+    header += ["best (± SE over episodes)", "InfoNCE / positive lowest (last 50 steps)"]
+    from trainer.experiments.core import markdown_table
+
+    table = []
+    for r in ablation["rows"]:
+        m = r["final_metrics"]
+        cells = [r["selection_returns"].get(f"{e:g}") for e in etas]
+        name = f"**{r['name']}** (protocol)" if r["is_protocol"] else r["name"]
+        table.append(
+            [r["dataset"], name, r["what"], r["steps"]]
+            + ["-" if c is None else f"{c:.1f}" for c in cells]
+            + [f"{r['best_return']:.1f} ± {r['best_se']:.1f} (eta_inv {r['best_eta_inv']:g})"]
+            + [f"{m['infonce']:.3f} / {m['pos_is_lowest']:.2f}" if "infonce" in m else "-"]
+        )
+    loads = ablation["load_average"]
+    lines += [
+        f"Produced by `{ablation['command']}` (machine: {ablation['machine']}; 1-minute load average "
+        f"{min(x[0] for x in loads):.1f} to {max(x[0] for x in loads):.1f} while it ran). Each row is IRvS on the "
+        f"selection seed ({ablation['selection_seed']}) with one change to the shared settings, trained for "
+        f"{ablation['budget_cpu_seconds']:g} CPU seconds (the protocol's budget: a costlier setting gets fewer "
+        f"steps) and scored by mean return over the {ablation['selection_episodes']} selection episodes (env "
+        f"seeds {ablation['selection_env_seeds'][0]}+, never the test episodes) at each eta_inv; - is a tilt the "
+        "row was not scored at. The standard error is over episodes of one training run, so it leaves out the "
+        "seed-to-seed spread. The inference rows score the shared settings' fit (the same steps).",
+        "",
+        *markdown_table(header, table),
+        "",
+    ]
+    return lines
