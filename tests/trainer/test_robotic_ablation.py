@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from trainer.experiments.robotic import (
     SELECTION_SEED_BASE,
     DatasetSpec,
@@ -17,7 +19,7 @@ from trainer.experiments.robotic import (
 from trainer.experiments.robotic_ablation import AblationRow, ablation_section, run_ablation
 
 ROWS = (
-    AblationRow("shared settings", "the shared settings", etas=(0.0, 1.0)),
+    AblationRow("shared settings", "the shared settings", etas=(0.0, 3.0)),
     AblationRow("2-step chains", "2-step chains", train={"ebm": {"train_sampler": {"steps": 2}}}),
     AblationRow("inference 3 steps", "3 inference steps", sampler={"steps": 3}),
 )
@@ -30,11 +32,17 @@ def _config(**changes) -> RoboticConfig:
     )
 
 
-def test_rows_selection_episodes_shared_fit_and_section(tmp_path) -> None:
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """The tiny dataset, made once for both tests (each has its own work folder for fits and evaluations)."""
+    spec = _config().datasets[0]
+    return spec, generate(spec, tmp_path_factory.mktemp("data"), progress=False)[0]
+
+
+def test_rows_selection_episodes_shared_fit_and_section(tmp_path, data) -> None:
     work = tmp_path / "work"
     config = _config()
-    spec = config.datasets[0]
-    path, _ = generate(spec, work / "data", progress=False)
+    spec, path = data
     saved = []
     out = run_ablation(
         config, [(spec, path)], work, rows=ROWS, command="c", on_row=lambda r: saved.append(len(r["rows"]))
@@ -48,7 +56,7 @@ def test_rows_selection_episodes_shared_fit_and_section(tmp_path) -> None:
     # An inference row scores the same fit with other sampler settings; a training row has a fit of its own.
     assert inference["run_dir"] == shared["run_dir"] and inference["steps"] == shared["steps"]
     assert chains["run_dir"] != shared["run_dir"]
-    assert list(shared["selection_returns"]) == ["0", "1"] and list(chains["selection_returns"]) == ["1", "3"]
+    assert list(shared["selection_returns"]) == ["0", "3"] and list(chains["selection_returns"]) == ["3"]
     for row in out["rows"]:
         assert row["budget_cpu_seconds"] == 0.3 and row["steps"] > 0
         assert row["best_return"] == max(row["selection_returns"].values())
@@ -59,19 +67,27 @@ def test_rows_selection_episodes_shared_fit_and_section(tmp_path) -> None:
     again = run_ablation(config, [(spec, path)], work, rows=ROWS, command="c")
     assert again["rows"] == out["rows"] and sorted((work / "evals").iterdir()) == evals
     text = "\n".join(ablation_section(json.loads(json.dumps(out))))
-    assert "**shared settings** (protocol)" in text and "| - |" in text  # eta_inv 0 only on the shared row
+    assert (
+        "**shared settings** (the protocol's IRvS settings)" in text and "| - |" in text
+    )  # eta_inv 0 only on the shared row
     assert "Not run yet" in "\n".join(ablation_section(None))
+    # A stopped run: the rows it did not reach are named; a smaller budget than the comparison's is said.
+    stopped = "\n".join(ablation_section({**out, "rows": out["rows"][:1]}, protocol_cpu_seconds=1.2))
+    assert (
+        "Rows not run yet (the same command runs them, reusing the rows above): 2-step chains, inference"
+        in stopped
+    )
+    assert "0.25 of the comparison's 1.2 CPU seconds" in stopped
 
 
-def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path) -> None:
+def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path, data) -> None:
     work = tmp_path / "work"
     config = _config(method_train={"irvs": ROWS[1].train})
-    spec = config.datasets[0]
-    path, _ = generate(spec, work / "data", progress=False)
+    spec, path = data
     assert config.train_config("irvs", path, 0).ebm.train_sampler.steps == 2
     assert config.train_config("ibc", path, 0).ebm.train_sampler.steps == 10
     out = run_ablation(config, [(spec, path)], work, rows=ROWS[:2], command="c")
     assert [r["is_protocol"] for r in out["rows"]] == [False, True]
     results = {"config": config.to_dict(), "machine": "m", "rows": [], "datasets": {}, "command": "c"}
     page = write_doc(results, tmp_path / "robotic.md", command="c", ablation=out).read_text()
-    assert "**2-step chains** (protocol)" in page and "IRvS's own settings" in page
+    assert "**2-step chains** (the protocol's IRvS settings)" in page and "IRvS's own settings" in page

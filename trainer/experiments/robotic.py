@@ -878,7 +878,7 @@ def write_doc(
         ]
     from trainer.experiments.robotic_ablation import ablation_section
 
-    lines += ablation_section(ablation)
+    lines += ablation_section(ablation, cfg["cpu_seconds"])
     lines += [
         "## Datasets",
         "",

@@ -34,9 +34,10 @@ log = logging.getLogger(__name__)
 ABLATION_FILE = "ablation.json"
 # The datasets the ablation runs on unless told otherwise.
 ABLATION_DATASETS = ("pointmaze-umaze-mixed",)
-# The tilts a row is scored at (a row may name its own): 1 and 3, where the protocol's selection has picked
-# IRvS's eta_inv so far (its selection scores at 1, 3 and 10 lay within 7 of each other, at 0 less than half).
-ABLATION_ETAS = (1.0, 3.0)
+# The tilt a row is scored at (a row may name others): 3, the protocol's pick for IRvS on PointMaze so far (its
+# selection scores at 1, 3 and 10 lay within 7 of each other, at 0 less than half). One tilt keeps a row's
+# rollouts (each costs about half of a training budget) affordable on a shared CPU.
+ABLATION_ETAS = (3.0,)
 
 
 @dataclass(frozen=True)
@@ -65,16 +66,16 @@ ABLATION_ROWS: tuple[AblationRow, ...] = (
         train={"ebm": {"train_sampler": {"steps": 3}}},
     ),
     AblationRow(
-        "inference 50 steps",
-        "inference chains of 50 Langevin steps (same fit as the shared settings)",
-        sampler={"steps": 50},
-    ),
-    AblationRow(
         "uniform counter-examples",
         "32 counter-examples drawn uniformly in the box, no Langevin (IBC's derivative-free counter-examples)",
         train={"ebm": {"num_counter_examples": 32, "train_sampler": {"steps": 0}}},
     ),
     AblationRow("lr 3e-3", "Adam learning rate 0.003 (decay as shared)", train={"optim": {"lr": 3e-3}}),
+    AblationRow(
+        "inference 50 steps",
+        "inference chains of 50 Langevin steps (same fit as the shared settings)",
+        sampler={"steps": 50},
+    ),
     AblationRow("256x2 net", "a 256-wide energy net (costlier steps)", train={"network": {"width": 256}}),
     AblationRow(
         "cumulative return",
@@ -158,6 +159,7 @@ def run_ablation(
         "selection_episodes": cfg.selection_episodes,
         "selection_env_seeds": [SELECTION_SEED_BASE, SELECTION_SEED_BASE + cfg.selection_episodes - 1],
         "budget_cpu_seconds": cfg.cpu_seconds,
+        "planned": [row.name for row in rows],
         "rows": [],
     }
     for spec, path in datasets:
@@ -179,8 +181,9 @@ def _load() -> tuple[float, float, float]:
     return os.getloadavg()
 
 
-def ablation_section(ablation: dict[str, Any] | None) -> list[str]:
-    """The robotic page's ablation section (markdown lines); a pointer to the command when not run yet."""
+def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: float | None = None) -> list[str]:
+    """The robotic page's ablation section (markdown lines); a pointer to the command when not run yet.
+    `protocol_cpu_seconds`: the budget of the page's comparison, which the ablation's is said against."""
     lines = ["## Ablation of the IRvS settings (selection seed, selection episodes)", ""]
     if ablation is None or not ablation["rows"]:
         return [*lines, "Not run yet (`trainer reproduce robotic --ablation`).", ""]
@@ -193,7 +196,7 @@ def ablation_section(ablation: dict[str, Any] | None) -> list[str]:
     for r in ablation["rows"]:
         m = r["final_metrics"]
         cells = [r["selection_returns"].get(f"{e:g}") for e in etas]
-        name = f"**{r['name']}** (protocol)" if r["is_protocol"] else r["name"]
+        name = f"**{r['name']}** (the protocol's IRvS settings)" if r["is_protocol"] else r["name"]
         table.append(
             [r["dataset"], name, r["what"], r["steps"]]
             + ["-" if c is None else f"{c:.1f}" for c in cells]
@@ -201,12 +204,21 @@ def ablation_section(ablation: dict[str, Any] | None) -> list[str]:
             + [f"{m['infonce']:.3f} / {m['pos_is_lowest']:.2f}" if "infonce" in m else "-"]
         )
     loads = ablation["load_average"]
+    budget = ablation["budget_cpu_seconds"]
+    if protocol_cpu_seconds is None or budget == protocol_cpu_seconds:
+        against = "the protocol's budget: a costlier setting gets fewer steps"
+    else:
+        against = (
+            f"{budget / protocol_cpu_seconds:.2g} of the comparison's {protocol_cpu_seconds:g} CPU seconds, to fit "
+            "a shared CPU; a costlier setting gets fewer steps"
+        )
+    done = {r["name"] for r in ablation["rows"]}
+    missing = [name for name in ablation.get("planned", []) if name not in done]
     lines += [
         f"Produced by `{ablation['command']}` (machine: {ablation['machine']}; 1-minute load average "
         f"{min(x[0] for x in loads):.1f} to {max(x[0] for x in loads):.1f} while it ran). Each row is IRvS on the "
         f"selection seed ({ablation['selection_seed']}) with one change to the shared settings, trained for "
-        f"{ablation['budget_cpu_seconds']:g} CPU seconds (the protocol's budget: a costlier setting gets fewer "
-        f"steps) and scored by mean return over the {ablation['selection_episodes']} selection episodes (env "
+        f"{budget:g} CPU seconds ({against}) and scored by mean return over the {ablation['selection_episodes']} selection episodes (env "
         f"seeds {ablation['selection_env_seeds'][0]}+, never the test episodes) at each eta_inv; - is a tilt the "
         "row was not scored at. The standard error is over episodes of one training run, so it leaves out the "
         "seed-to-seed spread. The inference rows score the shared settings' fit (the same steps).",
@@ -214,4 +226,9 @@ def ablation_section(ablation: dict[str, Any] | None) -> list[str]:
         *markdown_table(header, table),
         "",
     ]
+    if missing:
+        lines += [
+            f"Rows not run yet (the same command runs them, reusing the rows above): {', '.join(missing)}.",
+            "",
+        ]
     return lines
