@@ -38,6 +38,7 @@ from trainer.config import TrainConfig, without_placement
 from trainer.data.loaders import OfflineDataset, load_offline_dataset
 from trainer.data.transitions import Transitions, build_transitions
 from trainer.device import Device, DeviceUnavailable, resolve_device
+from trainer.memory import keep_freed_memory
 from trainer.precision import TrainPrecision, autocast, resolve_precision
 from trainer.run import (
     CHECKPOINT_FILE,
@@ -147,6 +148,7 @@ class Trainer:
             torch.cuda.set_device(self.device.torch)  # NCCL and the default stream of this rank's GPU
         self.threads, why = threads_for(config.threads, net_width(config), processes=self.dist.world_size)
         torch.set_num_threads(self.threads)
+        keep_freed_memory()  # a step's activations reuse freed memory instead of faulting fresh pages in
         torch.manual_seed(config.seed)
         dataset = load_offline_dataset(config.dataset)
         train_set, heldout_set = split_episodes(dataset, config.data.validation_fraction, config.seed)

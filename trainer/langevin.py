@@ -17,6 +17,7 @@ from service.protocol.sampler import SamplerSpec
 from trainer.device import to_device
 
 EnergyGrad = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+OneOutput = Callable[[torch.Tensor], torch.Tensor]
 
 
 def box_bounds(dim: int, spec: SamplerSpec, has_return: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -68,12 +69,17 @@ def langevin(
     eta_inv: float | None = None,
     noise: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    grad_only: OneOutput | None = None,
+    energy_only: OneOutput | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Run K steps from chains `y` [B, N, D]; return the final chains and their (untilted) energy [B, N].
 
     `noise`, when given, is the whole sequence eps [K, B, N, D] (for parity tests); otherwise it is drawn from
-    `generator`.
+    `generator`. `grad_only` and `energy_only`, when given, return bit for bit the gradient and the energy that
+    `energy_grad` does, for less work: the steps need only the gradient, the last evaluation only the energy.
     """
+    grad_of = grad_only or (lambda v: energy_grad(v)[1])
+    energy_of = energy_only or (lambda v: energy_grad(v)[0])
     eta = spec.eta_inv if eta_inv is None else eta_inv
     low, high = (b.to(y.device, y.dtype) for b in box_bounds(y.shape[-1], spec, has_return))
     tilt = tilt_vector(y.shape[-1], eta, has_return).to(y.device, y.dtype)
@@ -81,15 +87,14 @@ def langevin(
     if noise is not None and noise.shape != (len(sizes), *y.shape):
         raise ValueError(f"noise must have shape {(len(sizes), *y.shape)}, got {tuple(noise.shape)}")
     for k, alpha in enumerate(sizes):
-        _, grad = energy_grad(y)
+        grad = grad_of(y)
         if noise is not None:
             eps = noise[k].to(y.device)
         else:
             eps = to_device(torch.randn(y.shape, generator=generator, dtype=y.dtype), y.device)
         u = torch.clamp(0.5 * (grad + tilt) + spec.noise_scale * eps, -spec.delta_clip, spec.delta_clip)
         y = torch.minimum(torch.maximum(y - float(alpha) * u, low), high)
-    energy, _ = energy_grad(y)
-    return y, energy
+    return y, energy_of(y)
 
 
 def select_chains(

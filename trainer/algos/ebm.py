@@ -12,6 +12,8 @@ eta_inv = 0 is IBC-style).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch.nn.utils import parametrize
@@ -48,6 +50,13 @@ class EnergyPolicy(Algorithm):
             if parametrize.is_parametrized(module, "weight"):
                 _ = module.weight
 
+    def _chain_parts(self, feat: torch.Tensor) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
+        """The halves of energy_and_grad a Langevin chain needs (its steps the gradient, its end the energy)."""
+        return {
+            "grad_only": lambda y: self.net.input_grad(feat, y),
+            "energy_only": lambda y: self.net.trunk_energy(feat, y),
+        }
+
     def loss(
         self, obs: torch.Tensor, action: torch.Tensor, ret: torch.Tensor, generator: torch.Generator
     ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -75,6 +84,7 @@ class EnergyPolicy(Algorithm):
                     has_return=self.uses_return,
                     eta_inv=0.0,
                     generator=generator,
+                    **self._chain_parts(feat_const),
                 )
             y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
             energy, grad = self.net.energy_and_grad(feat, y_all)
@@ -142,6 +152,7 @@ class EnergyPolicy(Algorithm):
             spec,
             has_return=self.uses_return,
             generator=generator,
+            **self._chain_parts(feat),
         )
 
     @torch.no_grad()

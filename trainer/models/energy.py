@@ -44,23 +44,49 @@ class EnergyNet(nn.Module):
         """[B, obs_dim] raw observations -> [B, width] projection, computed once per state."""
         return self.proj_obs(self.standardize(obs))
 
-    def energy_and_grad(self, obs_feat: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs_feat [B, width], y [B, N, y_dim] -> energy [B, N], dE/dy [B, N, y_dim]."""
+    def _trunk(
+        self, obs_feat: torch.Tensor, y: torch.Tensor
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """The residual trunk: relu(h) after the last block [B, N, width], and each block's (relu(h_in), relu(t)),
+        the activations the hand-written backward masks with."""
         h = obs_feat.unsqueeze(1) + torch.matmul(y, self.proj_y.weight.t())
         trace: list[tuple[torch.Tensor, torch.Tensor]] = []
         for first, second in self.blocks:
-            t = torch.matmul(torch.relu(h), first.weight.t()) + first.bias
-            trace.append((h, t))
-            h = h + torch.matmul(torch.relu(t), second.weight.t()) + second.bias
-        w_out = self.head.weight[0]
-        energy = torch.matmul(torch.relu(h), w_out) + self.head.bias[0]
+            relu_h = torch.relu(h)
+            relu_t = torch.relu(torch.matmul(relu_h, first.weight.t()) + first.bias)
+            trace.append((relu_h, relu_t))
+            h = h + torch.matmul(relu_t, second.weight.t()) + second.bias
+        return torch.relu(h), trace
 
-        grad_h = (h > 0).to(h.dtype) * w_out
-        for (h_in, t), (first, second) in zip(reversed(trace), reversed(self.blocks), strict=True):
-            grad_t = torch.matmul(grad_h, second.weight) * (t > 0).to(t.dtype)
-            grad_h = grad_h + torch.matmul(grad_t, first.weight) * (h_in > 0).to(h_in.dtype)
-        grad_y = torch.matmul(grad_h, self.proj_y.weight)
-        return energy, grad_y
+    def _head(self, relu_h: torch.Tensor) -> torch.Tensor:
+        return torch.matmul(relu_h, self.head.weight[0]) + self.head.bias[0]
+
+    def energy_and_grad(self, obs_feat: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs_feat [B, width], y [B, N, y_dim] -> energy [B, N], dE/dy [B, N, y_dim]."""
+        relu_h, trace = self._trunk(obs_feat, y)
+        return self._head(relu_h), self._input_grad(relu_h, trace)
+
+    def trunk_energy(self, obs_feat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The first output of `energy_and_grad`, bit for bit, without the input gradient (a Langevin chain's
+        last evaluation needs only the energy)."""
+        return self._head(self._trunk(obs_feat, y)[0])
+
+    def input_grad(self, obs_feat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The second output of `energy_and_grad`, bit for bit, without the energy (a Langevin step needs only
+        the gradient)."""
+        relu_h, trace = self._trunk(obs_feat, y)
+        return self._input_grad(relu_h, trace)
+
+    def _input_grad(self, relu_h: torch.Tensor, trace: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        # The ReLU masks 1[x > 0] as sign(relu(x)) of the activations the forward pass already has: one pass
+        # instead of a compare and a cast, and exactly 1.0 / 0.0 (sign gives +0 at +-0, relu(NaN) gives 0).
+        # Detached: the masks are constants to the gradient penalty's backward.
+        mask = lambda active: torch.sign(active.detach())  # noqa: E731
+        grad_h = mask(relu_h) * self.head.weight[0]
+        for (relu_in, relu_t), (first, second) in zip(reversed(trace), reversed(self.blocks), strict=True):
+            grad_t = torch.matmul(grad_h, second.weight) * mask(relu_t)
+            grad_h = grad_h + torch.matmul(grad_t, first.weight) * mask(relu_in)
+        return torch.matmul(grad_h, self.proj_y.weight)
 
     def energy(self, obs_feat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Energy alone, no input gradient: the autograd reference for the hand-written backward (tests, the export
