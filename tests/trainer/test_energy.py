@@ -29,3 +29,22 @@ def test_gradient_stays_differentiable_in_the_parameters():
 def test_odd_depth_is_refused():
     with pytest.raises(ValueError, match="even"):
         EnergyNet(2, 2, 8, 3)
+
+
+def test_relu_masks_are_exactly_the_compare_and_cast():
+    # sign(relu(x)) stands in for (x > 0).float() in the hand-written backward: the same float bits everywhere.
+    special = [0.0, -0.0, float("nan"), float("inf"), -float("inf"), 1e-40, -1e-40, 1.0, -1.0]
+    x = torch.cat([torch.tensor(special * 3), torch.randn(1000)])
+    assert torch.equal(torch.sign(torch.relu(x)).view(torch.int32), (x > 0).float().view(torch.int32))
+
+
+@pytest.mark.parametrize("spectral_norm", [False, True])
+def test_gradient_only_and_energy_only_are_bit_equal_to_energy_and_grad(spectral_norm):
+    torch.manual_seed(1)
+    net = EnergyNet(obs_dim=4, y_dim=3, width=32, depth=4, spectral_norm=spectral_norm)
+    feat = net.encode_obs(torch.randn(6, 4))
+    y = torch.rand(6, 9, 3) * 2 - 1
+    with torch.no_grad():
+        energy, grad = net.energy_and_grad(feat, y)
+        assert torch.equal(net.trunk_energy(feat, y).view(torch.int32), energy.view(torch.int32))
+        assert torch.equal(net.input_grad(feat, y).view(torch.int32), grad.view(torch.int32))

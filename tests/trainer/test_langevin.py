@@ -128,3 +128,35 @@ def test_sample_selection_weighs_the_chains_at_their_starts():
     assert abs(np.mean(np.array(draws) == 1.0) - 0.75) < 0.04
     with pytest.raises(ValueError, match="starts"):
         select_chains(y, energy, has_return=True, eta_inv=0.0, rule="sample")
+
+
+def test_gradient_only_and_energy_only_parts_change_no_chain():
+    from trainer.models.energy import EnergyNet
+
+    torch.manual_seed(2)
+    net = EnergyNet(obs_dim=3, y_dim=2, width=16, depth=2)
+    feat = net.encode_obs(torch.randn(4, 3))
+    spec = SamplerSpec(steps=6)
+    y0 = torch.rand(4, 5, 2) * 2 - 1
+    runs = []
+    with torch.no_grad():
+        for parts in (
+            {},
+            {
+                "grad_only": lambda y: net.input_grad(feat, y),
+                "energy_only": lambda y: net.trunk_energy(feat, y),
+            },
+        ):
+            generator = torch.Generator().manual_seed(7)
+            runs.append(
+                langevin(
+                    lambda y: net.energy_and_grad(feat, y),
+                    y0,
+                    spec,
+                    has_return=True,
+                    generator=generator,
+                    **parts,
+                )
+            )
+    (y_a, e_a), (y_b, e_b) = runs
+    assert torch.equal(y_a, y_b) and torch.equal(e_a, e_b)

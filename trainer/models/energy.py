@@ -77,9 +77,11 @@ class EnergyNet(nn.Module):
         relu_h, trace = self._trunk(obs_feat, y)
         return self._input_grad(relu_h, trace)
 
-    def _input_grad(self, relu_h: torch.Tensor, trace: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    def _input_grad(
+        self, relu_h: torch.Tensor, trace: list[tuple[torch.Tensor, torch.Tensor]]
+    ) -> torch.Tensor:
         # The ReLU masks 1[x > 0] as sign(relu(x)) of the activations the forward pass already has: one pass
-        # instead of a compare and a cast, and exactly 1.0 / 0.0 (sign gives +0 at +-0, relu(NaN) gives 0).
+        # instead of a compare and a cast, and exactly the floats 1[x > 0] gives (sign is +0 at +-0 and at NaN).
         # Detached: the masks are constants to the gradient penalty's backward.
         mask = lambda active: torch.sign(active.detach())  # noqa: E731
         grad_h = mask(relu_h) * self.head.weight[0]
