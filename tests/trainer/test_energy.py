@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from torch.nn.utils import parametrize
 
 from trainer.models.energy import EnergyNet
 
@@ -44,7 +45,9 @@ def test_gradient_only_and_energy_only_are_bit_equal_to_energy_and_grad(spectral
     net = EnergyNet(obs_dim=4, y_dim=3, width=32, depth=4, spectral_norm=spectral_norm)
     feat = net.encode_obs(torch.randn(6, 4))
     y = torch.rand(6, 9, 3) * 2 - 1
-    with torch.no_grad():
+    # Spectral norm's weights fixed while reading them (as in the training loss): in training mode each read
+    # of a parametrised weight outside parametrize.cached() runs one more power iteration.
+    with torch.no_grad(), parametrize.cached():
         energy, grad = net.energy_and_grad(feat, y)
         assert torch.equal(net.trunk_energy(feat, y).view(torch.int32), energy.view(torch.int32))
         assert torch.equal(net.input_grad(feat, y).view(torch.int32), grad.view(torch.int32))

@@ -134,7 +134,7 @@ def test_gradient_only_and_energy_only_parts_change_no_chain():
     from trainer.models.energy import EnergyNet
 
     torch.manual_seed(2)
-    net = EnergyNet(obs_dim=3, y_dim=2, width=16, depth=2)
+    net = EnergyNet(obs_dim=3, y_dim=2, width=16, depth=2, spectral_norm=True).eval()
     feat = net.encode_obs(torch.randn(4, 3))
     spec = SamplerSpec(steps=6)
     y0 = torch.rand(4, 5, 2) * 2 - 1

@@ -36,6 +36,7 @@ class EnergyPolicy(Algorithm):
         self.act_dim = act_dim
         self.y_dim = act_dim + (1 if self.uses_return else 0)
         self.ebm_config = config.ebm
+        self.spectral_norm = config.network.spectral_norm
         self.net = EnergyNet(
             obs_dim, self.y_dim, config.network.width, config.network.depth, config.network.spectral_norm
         )
@@ -50,8 +51,14 @@ class EnergyPolicy(Algorithm):
             if parametrize.is_parametrized(module, "weight"):
                 _ = module.weight
 
-    def _chain_parts(self, feat: torch.Tensor) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
-        """The halves of energy_and_grad a Langevin chain needs (its steps the gradient, its end the energy)."""
+    def _chain_parts(
+        self, feat: torch.Tensor, *, weights_fixed: bool
+    ) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
+        """The halves of energy_and_grad a Langevin chain needs (its steps the gradient, its end the energy).
+        Empty where a spectral-norm weight moves with each read (training mode outside parametrize.cached()):
+        the energy-only half reads fewer times, which would move the power iteration differently."""
+        if not weights_fixed and self.net.training and self.spectral_norm:
+            return {}
         return {
             "grad_only": lambda y: self.net.input_grad(feat, y),
             "energy_only": lambda y: self.net.trunk_energy(feat, y),
@@ -84,7 +91,7 @@ class EnergyPolicy(Algorithm):
                     has_return=self.uses_return,
                     eta_inv=0.0,
                     generator=generator,
-                    **self._chain_parts(feat_const),
+                    **self._chain_parts(feat_const, weights_fixed=True),  # inside parametrize.cached()
                 )
             y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
             energy, grad = self.net.energy_and_grad(feat, y_all)
@@ -152,7 +159,7 @@ class EnergyPolicy(Algorithm):
             spec,
             has_return=self.uses_return,
             generator=generator,
-            **self._chain_parts(feat),
+            **self._chain_parts(feat, weights_fixed=False),
         )
 
     @torch.no_grad()

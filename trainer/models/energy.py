@@ -58,33 +58,37 @@ class EnergyNet(nn.Module):
             h = h + torch.matmul(relu_t, second.weight.t()) + second.bias
         return torch.relu(h), trace
 
-    def _head(self, relu_h: torch.Tensor) -> torch.Tensor:
-        return torch.matmul(relu_h, self.head.weight[0]) + self.head.bias[0]
+    def _head(self, relu_h: torch.Tensor, w_out: torch.Tensor) -> torch.Tensor:
+        return torch.matmul(relu_h, w_out) + self.head.bias[0]
 
     def energy_and_grad(self, obs_feat: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs_feat [B, width], y [B, N, y_dim] -> energy [B, N], dE/dy [B, N, y_dim]."""
+        # Each weight is read as often as before the split (a spectral-norm weight read in training mode outside
+        # parametrize.cached() runs a power iteration).
         relu_h, trace = self._trunk(obs_feat, y)
-        return self._head(relu_h), self._input_grad(relu_h, trace)
+        w_out = self.head.weight[0]
+        return self._head(relu_h, w_out), self._input_grad(relu_h, trace, w_out)
 
     def trunk_energy(self, obs_feat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The first output of `energy_and_grad`, bit for bit, without the input gradient (a Langevin chain's
-        last evaluation needs only the energy)."""
-        return self._head(self._trunk(obs_feat, y)[0])
+        last evaluation needs only the energy). It reads each weight once where `energy_and_grad` reads the
+        trunk's twice: the same values only where spectral norm does not iterate (eval mode, cached weights)."""
+        return self._head(self._trunk(obs_feat, y)[0], self.head.weight[0])
 
     def input_grad(self, obs_feat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The second output of `energy_and_grad`, bit for bit, without the energy (a Langevin step needs only
         the gradient)."""
         relu_h, trace = self._trunk(obs_feat, y)
-        return self._input_grad(relu_h, trace)
+        return self._input_grad(relu_h, trace, self.head.weight[0])
 
     def _input_grad(
-        self, relu_h: torch.Tensor, trace: list[tuple[torch.Tensor, torch.Tensor]]
+        self, relu_h: torch.Tensor, trace: list[tuple[torch.Tensor, torch.Tensor]], w_out: torch.Tensor
     ) -> torch.Tensor:
         # The ReLU masks 1[x > 0] as sign(relu(x)) of the activations the forward pass already has: one pass
         # instead of a compare and a cast, and exactly the floats 1[x > 0] gives (sign is +0 at +-0 and at NaN).
         # Detached: the masks are constants to the gradient penalty's backward.
         mask = lambda active: torch.sign(active.detach())  # noqa: E731
-        grad_h = mask(relu_h) * self.head.weight[0]
+        grad_h = mask(relu_h) * w_out
         for (relu_in, relu_t), (first, second) in zip(reversed(trace), reversed(self.blocks), strict=True):
             grad_t = torch.matmul(grad_h, second.weight) * mask(relu_t)
             grad_h = grad_h + torch.matmul(grad_t, first.weight) * mask(relu_in)
