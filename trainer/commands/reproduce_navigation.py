@@ -89,9 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _command(args: argparse.Namespace) -> str:
+    # --work is left out: where the cache lives changes no result, and the page names a command anyone can run.
     parts = ["trainer reproduce navigation"]
-    if args.work != Path("runs/navigation"):
-        parts.append(f"--work {args.work}")
     if args.quick:
         parts.append("--quick")
     if args.experiments:
