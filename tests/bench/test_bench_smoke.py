@@ -104,3 +104,17 @@ def test_gpu_check_without_a_gpu_says_so_and_exits_0(tmp_path: Path) -> None:
     assert report["gpu"] is None and report["training"] == [] and report["serving"] == []
     assert report["reason"] == done.stdout.splitlines()[0]
     assert report["found"]["onnxruntime_cuda"] is False and report["command"].endswith(str(out))
+
+
+def test_fit_speed_benchmark_times_each_algorithm(tmp_path: Path) -> None:
+    from bench import fit_speed as bench_fit_speed
+
+    out = tmp_path / "fit_speed.json"
+    argv = ["--algos", "irvs,bc", "--steps", "2", "--warmup", "0", "--repeats", "2", "--episodes", "20",
+            "--json", str(out)]  # fmt: skip
+    assert bench_fit_speed.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert [r["algo"] for r in report["results"]] == ["irvs", "bc"]
+    for row in report["results"]:
+        assert len(row["cpu_s_per_step_all"]) == 2 and row["cpu_s_per_step"] > 0 and row["steps_per_s"] > 0
+    assert "vector_flags" in report["machine"] and "load_average" in report
