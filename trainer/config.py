@@ -334,12 +334,13 @@ def preset(name: str) -> TrainConfig:
                 # range, so the tilt has nothing to act on (navigation ablation: spectral norm loses).
                 spectral_norm=False,
             ),
-            # Batch 128 and 3000 steps: the README's didactic fit finishes in a few minutes on one core, and the
-            # navigation runs (3200 steps) spread < 0.05 over seeds where 800 steps spread 0.4.
+            # Batch 128 and 3000 steps: the README's didactic fit finishes in a few minutes on one core; the
+            # navigation runs train 3200 (success spread 0.1-0.53 over seeds at 800 steps, 0.63-0.86 at 3200 on
+            # the hardest setting, D = 2). A faster decay (x0.95) scored 0.787 against 0.807 (navigation ablation).
             optim=OptimConfig(lr=1e-3, lr_decay=0.99, lr_decay_steps=100, batch_size=128, steps=3000),
             ebm=EBMConfig(
-                # 8 counter-examples from 10-step chains: the chains are the cost of a step; the navigation
-                # ablation found no gain from longer ones at this size.
+                # 8 counter-examples from 10-step chains: the chains are the cost of a step, and 20-step chains
+                # scored 0.353 against 0.507 at 1.7x the CPU seconds (navigation ablation).
                 num_counter_examples=8,
                 train_sampler=SamplerSpec(steps=10),
                 # No gradient penalty: the sampler clips its update direction, so it is stable without one, and
