@@ -404,8 +404,10 @@ def evaluate_cached(
     return out
 
 
-def _selection_return(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> float:
-    """Mean return of a fit on the selection episodes (never the test ones) at one tilt."""
+def selection_evaluation(
+    fit: dict, eta: float, cfg: RoboticConfig, work: Path, sampler: dict | None = None
+) -> dict:
+    """A fit's (cached) evaluation on the selection episodes (never the test ones) at one tilt."""
     return evaluate_cached(
         fit,
         1.0,
@@ -414,7 +416,13 @@ def _selection_return(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> 
         eta_inv=eta,
         work=work,
         cached_only=cfg.cached_only,
-    )["mean_return"]
+        sampler=sampler,
+    )
+
+
+def _selection_return(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> float:
+    """Mean return of a fit on the selection episodes at one tilt."""
+    return selection_evaluation(fit, eta, cfg, work)["mean_return"]
 
 
 def select_eta(

@@ -24,9 +24,9 @@ from trainer.experiments.robotic import (
     DatasetSpec,
     RoboticConfig,
     _relative_to,
-    evaluate_cached,
     fit_cached,
     machine,
+    selection_evaluation,
 )
 
 log = logging.getLogger(__name__)
@@ -101,16 +101,7 @@ def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationR
     fit = fit_cached(cfg, spec.name, dataset, "irvs", cfg.selection_seed, work, train=train)
     scores, errors, cpu = {}, {}, 0.0
     for eta in row.etas:
-        got = evaluate_cached(
-            fit,
-            1.0,
-            seed=SELECTION_SEED_BASE,
-            episodes=cfg.selection_episodes,
-            eta_inv=eta,
-            work=work,
-            cached_only=cfg.cached_only,
-            sampler=row.sampler,
-        )
+        got = selection_evaluation(fit, eta, cfg, work, sampler=row.sampler)
         returns = np.asarray(got["returns"], dtype=float)
         scores[f"{eta:g}"] = float(returns.mean())
         # Standard error over the selection episodes (one training seed: seed-to-seed spread is not in it).
