@@ -60,6 +60,9 @@ MIN_TILED_ROWS = 1024
 # 5.3% of the box from fp32's (p90 over dataset states, same chains and noise) with bf16 selection, 1.8% with fp32
 # selection, less than two fp32 runs with different noise differ (2.6%). Running the last steps in fp32 as well
 # changed nothing measurable (1.9% with the last 10% of steps) at 3 fp32 calls in 21 (K = 20), so they do not.
+# Observations further than this many standard deviations from the training data's mean are held at that distance
+# (see Sampler.__init__): 1e12 keeps the activations of the paper's 512x8 net far below float32's range.
+OBS_STD_LIMIT = 1e12
 # A deadline leaves room for the final energies and the selection: this many steps' worth.
 _FINAL_COST = 1.0
 
@@ -219,6 +222,14 @@ class Sampler:
         self._action_low = np.asarray(self.card.action_low, dtype=np.float32)
         self._action_high = np.asarray(self.card.action_high, dtype=np.float32)
         self._explicit_inputs = set(model.inputs)
+        # Observations are held within OBS_STD_LIMIT standard deviations of the training data's mean: far beyond
+        # it (near float32's largest values) the network's activations overflow and the chains turn NaN; within
+        # it every answer is finite, and its energy says how far out the state is (the answer's `ood` flag).
+        mean = np.asarray(self.card.obs_mean, dtype=np.float64)
+        std = np.asarray(self.card.obs_std, dtype=np.float64)
+        finite_max = float(np.finfo(np.float32).max)
+        self._obs_low = np.clip(mean - OBS_STD_LIMIT * std, -finite_max, finite_max).astype(np.float32)
+        self._obs_high = np.clip(mean + OBS_STD_LIMIT * std, -finite_max, finite_max).astype(np.float32)
         # Tile workers besides the caller (started on the first tiled block): one per further thread.
         self._pool: ThreadPoolExecutor | None = None
 
@@ -296,7 +307,7 @@ class Sampler:
             raise ValueError("observations must hold at least one row")
         if not np.isfinite(arr).all():
             raise ValueError("observations must be finite (found NaN or Inf)")
-        return np.ascontiguousarray(arr)
+        return np.ascontiguousarray(np.clip(arr, self._obs_low, self._obs_high))
 
     def _buffers_for(self, batch: int, chains: int) -> _Buffers:
         key = (batch, chains)

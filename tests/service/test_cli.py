@@ -117,6 +117,9 @@ def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 180.0) -> Non
         time.sleep(0.1)
 
 
+REFUSED = -1  # a connection refused after SIGTERM (the request was never accepted)
+
+
 def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_counts_what_it_dropped(
     tiny_models,
 ):
@@ -134,7 +137,14 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
         _wait_ready(proc, url)
 
         def call(i: int) -> None:
-            resp = httpx.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
+            try:
+                resp = httpx.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
+            except httpx.ConnectError:
+                # Still on its way when the service stopped listening: refused, never accepted (counted below).
+                with lock:
+                    codes.append(REFUSED)
+                    bodies.append({})
+                return
             with lock:
                 codes.append(resp.status_code)
                 bodies.append(resp.json())
@@ -161,7 +171,9 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert len(codes) == 64 and set(codes) <= {200, 503}, (sorted(set(codes)), err[-2000:])
+    assert len(codes) == 64 and set(codes) <= {200, 503, REFUSED}, (sorted(set(codes)), err[-2000:])
+    # Only requests the service had not accepted before the signal may find the port closed.
+    assert codes.count(REFUSED) <= 64 - accepted, (codes.count(REFUSED), accepted)
     assert "Traceback" not in err
     refusals = [b["error"] for b, c in zip(bodies, codes, strict=True) if c == 503]
     assert all("shutting down" in e for e in refusals), refusals

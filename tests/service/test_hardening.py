@@ -4,6 +4,7 @@ slow and silent connections, malformed heads, readiness under load, metrics labe
 from __future__ import annotations
 
 import json
+import math
 import re
 import socket
 import time
@@ -223,11 +224,11 @@ def test_a_directory_or_a_missing_file_as_model_says_which(tmp_path, kind):
         load_model(path)
 
 
-def test_observations_that_overflow_the_energy_get_an_error_or_finite_numbers_never_null(irvs_server):
+def test_observations_near_float32s_limit_get_finite_numbers_never_null(irvs_server):
+    # Held at OBS_STD_LIMIT standard deviations from the data's mean, they no longer overflow the network.
     with irvs_server.client() as client:
         resp = client.post("/act", json={"observations": [[3.4e38, -3.4e38]], "seed": 0})
-    if resp.status_code == 200:
-        body = resp.json()
-        assert None not in body["energies"] and None not in body["returns"]
-    else:
-        assert resp.status_code == 422 and "overflowed float32" in resp.json()["error"]
+    assert resp.status_code == 200, resp.text
+    body = resp.json()
+    values = [*body["energies"], *body["returns"], *body["actions"][0]]
+    assert all(isinstance(v, float) and math.isfinite(v) for v in values), body
