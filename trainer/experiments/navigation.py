@@ -630,7 +630,8 @@ def _protocol(res: dict[str, Any]) -> str:
         + (
             f", {res['timings']['train'] / 60:.1f} of them training"
             if res["timings"]["train"]
-            else " (evaluation only: the trained runs were reused from an earlier run with the same configs)"
+            else " (evaluation only: every run is trained, or found in the cache, before the experiments; its "
+            "CPU seconds are under Models and budgets)"
         )
     )
 
