@@ -150,16 +150,19 @@ class EnergyPolicy(Algorithm):
             has_return=self.uses_return,
             device=obs.device,
         )
+        parts = self._chain_parts(feat, weights_fixed=False)
         if start is not None:
-            # The same energies the numpy sampler has at its first step (its first evaluation is at y0).
-            start.append((y0, self.net.energy_and_grad(feat, y0)[0]))
+            # The same energies the numpy sampler has at its first step (its first evaluation is at y0); the
+            # energy-only half where the chain uses one (no gradient is needed here).
+            energy_at = parts.get("energy_only", lambda y: self.net.energy_and_grad(feat, y)[0])
+            start.append((y0, energy_at(y0)))
         return langevin(
             lambda y: self.net.energy_and_grad(feat, y),
             y0,
             spec,
             has_return=self.uses_return,
             generator=generator,
-            **self._chain_parts(feat, weights_fixed=False),
+            **parts,
         )
 
     @torch.no_grad()
