@@ -81,7 +81,8 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
             seen = {}
             while len(seen) < len(hostile):
                 try:
-                    kind, text = got.get(timeout=60)
+                    # A hang guard: the 5 MB payload's answer can take long on a loaded machine.
+                    kind, text = got.get(timeout=300)
                 except queue.Empty:
                     raise AssertionError(f"only {len(seen)} answers: {seen}") from None
                 body = json.loads(text)
