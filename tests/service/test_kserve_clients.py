@@ -1,18 +1,27 @@
 """Stock KServe v2 clients with their default settings against a real uvicorn: tritonclient's HTTP client (sync,
-geventhttpclient) and its asyncio client (aiohttp) get the actions /act gives for the same seed; the binary
-tensor extension and the protocol's standard parameters are understood."""
+geventhttpclient), its asyncio client (aiohttp) and the kserve Python client's InferenceRESTClient (httpx) get the
+actions /act gives for the same seed; the binary tensor extension and the protocol's standard parameters are
+understood.
+
+The kserve client lives in a folder of its own (tests/service/kserve_client.py), filled once per machine: the test
+skips only when pip cannot reach the package index to fill it; any other install failure is an error."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
+from tests.service import kserve_client
+
 tritonhttp = pytest.importorskip("tritonclient.http")
 tritonaio = pytest.importorskip("tritonclient.http.aio")
+
+KSERVE_PROBE = Path(__file__).with_name("kserve_rest_probe.py")
 
 
 def _obs(card, rows: int = 3) -> np.ndarray:
@@ -90,6 +99,46 @@ def test_tritonclient_aio_with_defaults_gets_the_actions_of_act(irvs_server):
             await client.close()
 
     np.testing.assert_array_equal(asyncio.run(ask()), np.asarray(want["actions"], dtype=np.float32))
+
+
+@pytest.fixture(scope="module")
+def kserve_folder() -> Path:
+    try:
+        return kserve_client.install()
+    except kserve_client.IndexUnreachable as exc:
+        pytest.skip(f"the kserve client is not installed and the package index is out of reach: {exc}")
+
+
+def test_kserve_rest_client_with_defaults_gets_the_actions_of_act(irvs_server, kserve_folder):
+    obs = _obs(irvs_server.runtime.model.card, rows=3)
+    want = _act(irvs_server, obs, seed=7)
+    args = [str(KSERVE_PROBE), irvs_server.url, "irvs", "7", json.dumps(obs.tolist())]
+    # A hang guard, not a speed bar: the probe's own client times out after 60 s per call.
+    done = kserve_client.run_with_client(kserve_folder, args, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = json.loads(done.stdout.splitlines()[-1])
+    assert got["live"] and got["ready"] and got["model_ready"]
+    assert got["model_name"] == "irvs"
+    for output, field in (("action", "actions"), ("return", "returns"), ("energy", "energies")):
+        np.testing.assert_array_equal(
+            np.asarray(got["outputs"][output], dtype=np.float32), np.asarray(want[field], dtype=np.float32)
+        )
+    # The output asked for by name as binary data: the same actions, out of the answer's binary half.
+    assert list(got["binary_outputs"]) == ["action"]
+    np.testing.assert_array_equal(
+        np.asarray(got["binary_outputs"]["action"], dtype=np.float32),
+        np.asarray(want["actions"], dtype=np.float32),
+    )
+    # What the default client sent: the binary tensor extension (JSON header + raw float32 rows) with its header.
+    first = got["sent"][0]
+    assert first["content_type"] == "application/octet-stream"
+    assert int(first["header_length"]) + obs.nbytes == first["body_bytes"]
+    assert got["id"] == first["id"]  # the request id the client generated comes back
+    assert [r["status"] for r in got["received"]] == [200, 200, 404]
+    assert got["received"][0]["header_length"] is None  # JSON outputs unless binary ones were asked for
+    assert got["received"][1]["content_type"] == "application/octet-stream"
+    assert int(got["received"][1]["header_length"]) > 0
+    assert "not served here" in got["wrong_name"]
 
 
 def test_kserve_errors_are_one_json_sentence(irvs_server):
