@@ -1,15 +1,20 @@
 """The service under hostile and heavy traffic, measured against a real `irvs-service` process on loopback:
 
-1. the small request that asks for half an hour of sampling (64 rows, 4096 chains, 1000 steps): time to its 422;
-2. a 1-row request with `deadline_ms` behind an admitted heavy request: its status and time to answer;
-3. a slow-connection flood (partial heads from one process) while /healthz is asked: answers and latency;
-4. SIGTERM with 64 heavy requests in flight: statuses, exit code and exit time against --drain-timeout-s + 2 s;
+1. the small request that asks for half an hour of sampling (64 rows, 4096 chains, 1000 steps; 567 bytes with
+   2-D observations): time to its 422;
+2. a 1-row request with `deadline_ms` behind an admitted heavy request: its status and time to answer; behind
+   many short steps (128x2 net) and behind the largest request the default budget admits on the 512x8 net, whose
+   single Langevin step takes longer than the drain timeout;
+3. a slow-connection flood (idle sockets and partial heads from one process) while /healthz is asked: answers
+   and latency;
+4. SIGTERM with 64 heavy requests in flight, and SIGTERM during that one long step: statuses, exit code and exit
+   time against --drain-timeout-s + 2 s;
 5. tritonclient (HTTP, defaults) against /act for the same seed: equal actions.
 
     python -m bench.hardening [--out bench/results/hardening.json] [--quick]
 
-Prints a table and writes JSON (with the CPU flags). The suite's tests assert the behaviour (ordering,
-counting); the timings live here.
+Prints a table and writes JSON (with the CPU flags and load averages). The suite's tests assert the behaviour
+(ordering, counting); the timings live here.
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def refusal(model: Path, obs_dim: int, repeats: int) -> dict:
     svc = ServiceProcess(model, "--no-zenoh", capture=True)
     try:
-        body = json.dumps({"observations": [[0.5] * obs_dim] * 64, "num_samples": 4096, "steps": 1000})
+        # As a user types it (spaces after separators, a final newline): 567 bytes with 2-D observations.
+        body = json.dumps({"observations": [[0] * obs_dim] * 64, "num_samples": 4096, "steps": 1000}) + "\n"
         times, status, message = [], None, ""
         # The whole request in one write on a keep-alive connection: the server's time to refuse, without the
         # client's own head/body split (Nagle and delayed ACKs add ~40 ms to that).
@@ -102,8 +108,50 @@ def behind_heavy(model: Path, obs_dim: int, deadline_ms: float) -> dict:
         svc.stop()
 
 
+def _drain_line(err: str) -> str:
+    return next((x.strip() for x in err.splitlines() if "answered 503 at the drain deadline" in x), "")
+
+
+def long_step(model: Path, obs_dim: int, deadline_ms: float, drain_s: float) -> tuple[dict, dict]:
+    """The largest request the default work budget admits on the 512x8 net (32 rows x 4096 chains x 2 steps,
+    about a TFLOP per Langevin step: tens of seconds on a small CPU) in the sampler; a 1-row request with a
+    deadline behind it; then SIGTERM while that step still runs (the exit must not wait for it)."""
+    svc = ServiceProcess(model, "--no-zenoh", "--drain-timeout-s", str(drain_s), capture=True)
+    heavy = {"observations": [[0.5] * obs_dim] * 32, "num_samples": 4096, "steps": 2}
+    done: dict = {}
+
+    def send_heavy() -> None:
+        start = time.perf_counter()
+        resp = httpx.post(f"{svc.url}/act", json=heavy, timeout=900)
+        done["heavy"] = (resp.status_code, resp.json().get("error"), 1000 * (time.perf_counter() - start))
+
+    client = httpx.Client(base_url=svc.url, timeout=60)  # connected before the heavy request starts
+    client.get("/healthz")
+    worker = threading.Thread(target=send_heavy)
+    worker.start()
+    time.sleep(2.0)  # the heavy request is admitted and in its first step
+    heavy_running = "heavy" not in done
+    start = time.perf_counter()
+    resp = client.post("/act", json={"observations": [[0.5] * obs_dim], "deadline_ms": deadline_ms})
+    small_ms = 1000 * (time.perf_counter() - start)
+    client.close()
+    heavy_running = heavy_running and "heavy" not in done
+    start = time.monotonic()
+    svc.proc.send_signal(signal.SIGTERM)
+    _, err = svc.proc.communicate(timeout=900)
+    exit_s = time.monotonic() - start
+    worker.join()
+    behind = {"heavy": "32 x 4096 x 2", "deadline_ms": deadline_ms, "heavy_running_throughout": heavy_running,
+              "small_status": resp.status_code, "small_ms": small_ms, "small_error": resp.json().get("error")}  # fmt: skip
+    stop = {"drain_timeout_s": drain_s, "heavy_status": done["heavy"][0], "heavy_error": done["heavy"][1],
+            "heavy_ms": done["heavy"][2], "exit_code": svc.proc.returncode, "exit_after_sigterm_s": exit_s,
+            "bound_s": drain_s + 2, "log_line": _drain_line(err)}  # fmt: skip
+    return behind, stop
+
+
 def flood(model: Path, sockets: int, probes: int) -> dict:
-    svc = ServiceProcess(model, "--no-zenoh", "--max-connections", "64", capture=True)
+    # The default connection limit (1000): past it, the oldest connection still sending its head is closed.
+    svc = ServiceProcess(model, "--no-zenoh", capture=True)
     held: list[socket.socket] = []
     try:
         for i in range(sockets):
@@ -130,38 +178,41 @@ def drain(model: Path, obs_dim: int, requests: int, drain_s: float) -> dict:
     svc = ServiceProcess(
         model, "--no-zenoh", "--max-batch", "1", "--drain-timeout-s", str(drain_s), capture=True
     )
-    codes: list[int] = []
+    codes: list[int | str] = []
     lock = threading.Lock()
     heavy = {"observations": [[0.5] * obs_dim], "num_samples": 512, "steps": 200}
 
     def call(i: int) -> None:
-        resp = httpx.post(f"{svc.url}/act", json={**heavy, "seed": i}, timeout=600)
+        try:
+            code: int | str = httpx.post(f"{svc.url}/act", json={**heavy, "seed": i}, timeout=600).status_code
+        except httpx.TransportError as exc:  # no answer at all: counted, never lost
+            code = f"no answer ({type(exc).__name__})"
         with lock:
-            codes.append(resp.status_code)
+            codes.append(code)
 
     threads = [threading.Thread(target=call, args=(i,)) for i in range(requests)]
     for t in threads:
         t.start()
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        text = httpx.get(f"{svc.url}/metrics", timeout=5).text
-        depth = float(
-            next(line.split()[1] for line in text.splitlines() if line.startswith("irvs_queue_depth "))
-        )
-        with lock:
-            if depth + len(codes) >= requests - 1:
-                break
-        time.sleep(0.05)
+    with httpx.Client(base_url=svc.url, timeout=5) as client:
+        while time.monotonic() < deadline:  # every request queued (or answered) but the one in the sampler
+            text = client.get("/metrics").text
+            depth = float(
+                next(line.split()[1] for line in text.splitlines() if line.startswith("irvs_queue_depth "))
+            )
+            with lock:
+                if depth + len(codes) >= requests - 1:
+                    break
+            time.sleep(0.05)
     start = time.monotonic()
     svc.proc.send_signal(signal.SIGTERM)
     _, err = svc.proc.communicate(timeout=120)
     exit_s = time.monotonic() - start
     for t in threads:
         t.join()
-    counts = {str(c): codes.count(c) for c in sorted(set(codes))}
-    line = next((x for x in err.splitlines() if "answered 503 at the drain deadline" in x), "")
+    counts = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
     return {"requests": requests, "drain_timeout_s": drain_s, "statuses": counts, "exit_code": svc.proc.returncode,
-            "exit_after_sigterm_s": exit_s, "bound_s": drain_s + 2, "log_line": line.strip()}  # fmt: skip
+            "exit_after_sigterm_s": exit_s, "bound_s": drain_s + 2, "log_line": _drain_line(err)}  # fmt: skip
 
 
 def triton_equal(model: Path, obs_dim: int) -> dict:
@@ -198,25 +249,30 @@ def main(argv: list[str] | None = None) -> int:
             "refusal_512x8_obs2": refusal(paper2, 2, 5 if args.quick else 20),
             "refusal_512x8": refusal(paper, obs_dim, 5 if args.quick else 20),
             "behind_heavy_128x2": behind_heavy(small, obs_dim, 500.0),
-            "flood": flood(small, 100 if args.quick else 300, 10 if args.quick else 50),
-            "drain_128x2": drain(small, obs_dim, 16 if args.quick else 64, 3.0),
+            "flood": flood(small, 300 if args.quick else 2000, 10 if args.quick else 50),
+            "drain_512x8": drain(paper, obs_dim, 16 if args.quick else 64, 3.0),
             "tritonclient_128x2": triton_equal(small, obs_dim),
         }
+        results["behind_long_step_512x8"], results["drain_long_step_512x8"] = long_step(paper2, 2, 500.0, 1.0)
     r = results
+    behind, step = r["behind_long_step_512x8"], r["drain_long_step_512x8"]
+    drained = r["drain_512x8"]
     rows = [
         *[
             [f"64x4096x1000 request ({r[k]['body_bytes']} B) refused", f"{r[k]['status']}",
              f"{r[k]['median_ms']:.2f} ms median, {r[k]['max_ms']:.2f} max ({r[k]['ratio_to_healthz']:.2f}x /healthz)", "< 100 ms"]
             for k in ("refusal_512x8_obs2", "refusal_512x8")
         ],
-        ["1 row, deadline 500 ms, behind heavy", f"{r['behind_heavy_128x2']['small_status']}", f"{r['behind_heavy_128x2']['small_ms']:.1f} ms (heavy {r['behind_heavy_128x2']['heavy_ms']:.0f} ms)", "within deadline"],
+        ["1 row, deadline 500 ms, behind 16x1024x200 (128x2)", f"{r['behind_heavy_128x2']['small_status']}", f"{r['behind_heavy_128x2']['small_ms']:.1f} ms (heavy {r['behind_heavy_128x2']['heavy_ms']:.0f} ms)", "within deadline"],
+        ["1 row, deadline 500 ms, behind 32x4096x2 (512x8)", f"{behind['small_status']}", f"{behind['small_ms']:.1f} ms (heavy in its step throughout: {behind['heavy_running_throughout']})", "within deadline"],
         [f"/healthz during {r['flood']['slow_sockets']} slow sockets", f"{r['flood']['healthz_200']}/{r['flood']['probes']} x 200", f"{r['flood']['median_ms']:.1f} ms median, {r['flood']['max_ms']:.1f} max", "keeps answering"],
-        [f"SIGTERM, {r['drain_128x2']['requests']} heavy in flight", json.dumps(r["drain_128x2"]["statuses"]) + f" exit {r['drain_128x2']['exit_code']}", f"exit after {r['drain_128x2']['exit_after_sigterm_s']:.2f} s", f"<= {r['drain_128x2']['bound_s']:.0f} s, no 500"],
+        [f"SIGTERM, {drained['requests']} heavy in flight (512x8)", json.dumps(drained["statuses"]) + f" exit {drained['exit_code']}", f"exit after {drained['exit_after_sigterm_s']:.2f} s", f"<= {drained['bound_s']:.0f} s, no 500"],
+        ["SIGTERM inside one long step (512x8)", f"{step['heavy_status']} exit {step['exit_code']}", f"exit after {step['exit_after_sigterm_s']:.2f} s", f"<= {step['bound_s']:.0f} s, no 500"],
         ["tritonclient defaults vs /act", str(r["tritonclient_128x2"]["equal"]), "same seed", "equal"],
     ]  # fmt: skip
     print_table(["case", "status", "measured", "bar"], rows)
     print(
-        f"cpu flags: {', '.join(results['machine']['cpu_flags']) or 'none of amx_bf16/amx_int8/avx512_bf16'}"
+        f"cpu flags: {', '.join(results['machine']['cpu_flags']) or 'none of the AMX, AVX512 and VNNI flags'}"
     )
     results["machine"]["load_average_at_end"] = os.getloadavg()
     print(

@@ -60,6 +60,7 @@ def install() -> Path:
         "--no-deps",
         "--no-compile",
         "--only-binary=:all:",
+        "--retries=5",  # pip's default, named: with none, pip does not print the connection errors read below
     ]
     try:
         done = subprocess.run(
