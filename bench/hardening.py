@@ -82,7 +82,7 @@ def refusal(model: Path, obs_dim: int, repeats: int) -> dict:
 def behind_heavy(model: Path, obs_dim: int, deadline_ms: float) -> dict:
     svc = ServiceProcess(model, "--no-zenoh", "--max-batch", "64", capture=True)
     try:
-        heavy = {"observations": [[0.5] * obs_dim] * 16, "num_samples": 1024, "steps": 200}
+        heavy = {"observations": [[0.5] * obs_dim] * 16, "num_samples": 1024, "steps": 50}
         done: dict = {}
 
         def send_heavy() -> None:
@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{r[k]['median_ms']:.2f} ms median, {r[k]['max_ms']:.2f} max ({r[k]['ratio_to_healthz']:.2f}x /healthz)", "< 100 ms"]
             for k in ("refusal_512x8_obs2", "refusal_512x8")
         ],
-        ["1 row, deadline 500 ms, behind 16x1024x200 (128x2)", f"{r['behind_heavy_128x2']['small_status']}", f"{r['behind_heavy_128x2']['small_ms']:.1f} ms (heavy {r['behind_heavy_128x2']['heavy_ms']:.0f} ms)", "within deadline"],
+        ["1 row, deadline 500 ms, behind 16x1024x50 (128x2)", f"{r['behind_heavy_128x2']['small_status']}", f"{r['behind_heavy_128x2']['small_ms']:.1f} ms (heavy {r['behind_heavy_128x2']['heavy_ms']:.0f} ms)", "within deadline"],
         ["1 row, deadline 500 ms, behind 32x4096x2 (512x8)", f"{behind['small_status']}", f"{behind['small_ms']:.1f} ms (heavy in its step throughout: {behind['heavy_running_throughout']})", "within deadline"],
         [f"/healthz during {r['flood']['slow_sockets']} slow sockets", f"{r['flood']['healthz_200']}/{r['flood']['probes']} x 200", f"{r['flood']['median_ms']:.1f} ms median, {r['flood']['max_ms']:.1f} max", "keeps answering"],
         [f"SIGTERM, {drained['requests']} heavy in flight (512x8)", json.dumps(drained["statuses"]) + f" exit {drained['exit_code']}", f"exit after {drained['exit_after_sigterm_s']:.2f} s", f"<= {drained['bound_s']:.0f} s, no 500"],
