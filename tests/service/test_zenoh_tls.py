@@ -86,3 +86,29 @@ def test_zenoh_over_tls_answers_only_peers_that_trust_the_certificate(tiny_model
             finally:
                 session.close()
             assert replies == [], (endpoint, trusted)
+
+
+def test_the_service_reaches_a_tls_router_through_zenoh_tls_ca(tiny_models, tmp_path):
+    ca, cert, key = _ca_and_certificate(tmp_path, "router")
+    endpoint = f"tls/localhost:{free_port()}"
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("router"))
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(cert)))
+    config.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(key)))
+    router = zenoh.open(config)
+    request = {"observations": [[0.3, -0.2]], "seed": 9}
+    try:
+        with live_server(
+            tiny_models["irvs"], no_zenoh=False, zenoh_connect=[endpoint], name="m", zenoh_tls_ca=ca,
+            zenoh_listen=[f"tcp/127.0.0.1:{free_port()}"],
+        ) as server:  # fmt: skip
+            with server.client() as client:
+                want = client.post("/act", json=request).json()["actions"]
+            # The router's own session asks: the query travels the service's TLS link to the router.
+            replies = zenoh_get(router, "irvs/m/act", json.dumps(request))
+            assert len(replies) == 1 and replies[0].ok is not None
+            assert json.loads(replies[0].ok.payload.to_string())["actions"] == want
+    finally:
+        router.close()
