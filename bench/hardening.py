@@ -9,7 +9,8 @@
    and latency;
 4. SIGTERM with 64 heavy requests in flight, and SIGTERM during that one long step: statuses, exit code and exit
    time against --drain-timeout-s + 2 s;
-5. tritonclient (HTTP, defaults) against /act for the same seed: equal actions.
+5. tritonclient (HTTP, defaults) and the kserve Python client (InferenceRESTClient, v2) against /act for the
+   same seed: equal actions.
 
     python -m bench.hardening [--out bench/results/hardening.json] [--quick]
 
@@ -232,6 +233,34 @@ def triton_equal(model: Path, obs_dim: int) -> dict:
         svc.stop()
 
 
+def kserve_equal(model: Path, obs_dim: int) -> dict:
+    """The kserve Python client (InferenceRESTClient, v2, default binary tensors) against /act, same seed; the
+    client runs in its own folder's interpreter path (tests/service/kserve_client.py)."""
+    from tests.service import kserve_client
+
+    try:
+        folder = kserve_client.install()
+    except kserve_client.IndexUnreachable as exc:
+        return {"rows": 4, "equal": None, "why": str(exc)[:300]}
+    svc = ServiceProcess(model, "--no-zenoh", capture=True)
+    try:
+        obs = np.random.default_rng(1).standard_normal((4, obs_dim)).astype(np.float32)
+        want = httpx.post(f"{svc.url}/act", json={"observations": obs.tolist(), "seed": 6}, timeout=60).json()
+        probe = ROOT / "tests" / "service" / "kserve_rest_probe.py"
+        done = kserve_client.run_with_client(
+            folder, [str(probe), svc.url, "bench", "6", json.dumps(obs.tolist())], timeout=600
+        )
+        if done.returncode != 0:
+            return {"rows": 4, "equal": False, "why": done.stderr[-300:]}
+        got = json.loads(done.stdout.splitlines()[-1])["outputs"]["action"]
+        equal = np.array_equal(
+            np.asarray(got, dtype=np.float32), np.asarray(want["actions"], dtype=np.float32)
+        )
+        return {"rows": 4, "equal": bool(equal)}
+    finally:
+        svc.stop()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.hardening", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "hardening.json")
@@ -252,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             "flood": flood(small, 300 if args.quick else 2000, 10 if args.quick else 50),
             "drain_512x8": drain(paper, obs_dim, 16 if args.quick else 64, 3.0),
             "tritonclient_128x2": triton_equal(small, obs_dim),
+            "kserve_client_128x2": kserve_equal(small, obs_dim),
         }
         results["behind_long_step_512x8"], results["drain_long_step_512x8"] = long_step(paper2, 2, 500.0, 1.0)
     r = results
@@ -269,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         [f"SIGTERM, {drained['requests']} heavy in flight (512x8)", json.dumps(drained["statuses"]) + f" exit {drained['exit_code']}", f"exit after {drained['exit_after_sigterm_s']:.2f} s", f"<= {drained['bound_s']:.0f} s, no 500"],
         ["SIGTERM inside one long step (512x8)", f"{step['heavy_status']} exit {step['exit_code']}", f"exit after {step['exit_after_sigterm_s']:.2f} s", f"<= {step['bound_s']:.0f} s, no 500"],
         ["tritonclient defaults vs /act", str(r["tritonclient_128x2"]["equal"]), "same seed", "equal"],
+        ["kserve InferenceRESTClient defaults vs /act", str(r["kserve_client_128x2"]["equal"]), "same seed", "equal"],
     ]  # fmt: skip
     print_table(["case", "status", "measured", "bar"], rows)
     print(
