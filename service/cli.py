@@ -218,7 +218,10 @@ def _error(message: str, code: int) -> int:
 def _bind(host: str, port: int) -> socket.socket:
     """The HTTP listening socket, bound before anything else starts, so a busy port is one line."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # The protocol named: asyncio turns Nagle off (TCP_NODELAY) only on connections whose socket says IPPROTO_TCP,
+    # and without it a keep-alive answer's body (a second write after the head) waits ~40 ms for the client's
+    # delayed ACK.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import re
 import signal
@@ -233,3 +234,29 @@ def test_exit_codes_inspect_anywhere_zenoh_switch_and_busy_ports(tiny_models, tm
         )  # fmt: skip
         _, err = proc.communicate(timeout=300)
         assert proc.returncode == 1 and "cannot listen for Zenoh" in err and "Traceback" not in err, err
+
+
+def test_the_listening_socket_gives_connections_with_nagle_off():
+    """The CLI binds its own socket (a busy port is one line); asyncio turns Nagle off only on connections whose
+    socket names IPPROTO_TCP, and with Nagle on a keep-alive answer's body waits for the client's delayed ACK."""
+    from service.cli import _bind
+
+    sock = _bind("127.0.0.1", 0)
+    seen: list[int] = []
+
+    class Probe(asyncio.Protocol):
+        def connection_made(self, transport: asyncio.BaseTransport) -> None:
+            accepted = transport.get_extra_info("socket")
+            seen.append(accepted.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+            transport.close()
+
+    async def connect_once() -> None:
+        server = await asyncio.get_running_loop().create_server(Probe, sock=sock)  # as uvicorn serves it
+        reader, writer = await asyncio.open_connection(*sock.getsockname()[:2])
+        await reader.read()  # until the server side closes
+        writer.close()
+        server.close()
+        await server.wait_closed()
+
+    asyncio.run(asyncio.wait_for(connect_once(), 300))  # a hang guard
+    assert len(seen) == 1 and seen[0] != 0
