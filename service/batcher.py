@@ -147,9 +147,11 @@ class Batcher:
         self._intake = threading.Lock()
         self._wake = threading.Condition(self._intake)
         self._pending = 0
+        self._pending_rows = 0
         self._live: set[Job] = set()
         self._pending_work = 0.0
-        self._running: tuple[float, float] | None = None  # (work, started) of the call in progress
+        # (work, started, earliest deadline or None) of the call in progress: it ends by that deadline at the latest.
+        self._running: tuple[float, float, float | None] | None = None
         self._rate: float | None = None  # work per second of sampler call, measured
         self._deadlines: list[tuple[float, int, Job]] = []
         self._seq = itertools.count()
@@ -242,11 +244,29 @@ class Batcher:
     def _estimated_wait_locked(self, now: float) -> float:
         if not self._rate:
             return 0.0
-        wait = self._pending_work / self._rate
-        if self._running is not None:
-            work, started = self._running
-            wait += max(work / self._rate - (now - started), 0.0)
-        return wait
+        return self._pending_work / self._rate + self._running_left_locked(now)
+
+    def _running_left_locked(self, now: float) -> float:
+        """Seconds left of the call in progress: its work at the measured rate, or until its earliest deadline
+        when that comes first (the sampler stops its chains there)."""
+        if self._running is None or not self._rate:
+            return 0.0
+        work, started, stop_by = self._running
+        left = work / self._rate - (now - started)
+        if stop_by is not None:
+            left = min(left, stop_by - now)
+        return max(left, 0.0)
+
+    def _wait_for_deadline_job_locked(self, job: Job) -> float:
+        """Seconds before a job with a deadline can start: the call in progress, plus the queue's work when the
+        job cannot join the next call (no room in max_batch). Its own work does not count: the sampler stops
+        its chains at the deadline, so what it needs up front is a step and the final selection."""
+        assert self._rate
+        wait = self._running_left_locked(job.arrived)
+        if self._pending_rows + job.rows > self.max_batch:
+            wait += self._pending_work / self._rate
+        steps = max(job.spec.steps, 0) + 1
+        return wait + min(job.work, 2 * job.work / steps) / self._rate
 
     # ------------------------------------------------------------------------------------------- intake
 
@@ -288,16 +308,17 @@ class Batcher:
                     retry_after_s=self.retry_after_s,
                 )
             if deadline is not None:
-                wait = self._estimated_wait_locked(job.arrived) + (work / self._rate if self._rate else 0.0)
+                wait = self._wait_for_deadline_job_locked(job) if self._rate else 0.0
                 # Room for the estimate's error (x1.5) and the worker's hand-off (1 ms).
                 if job.arrived + 1.5 * wait + 0.001 > deadline:
                     self._reject("deadline")
                     raise DeadlineTooShort(
-                        f"the queue's estimated wait ({wait:.3f} s with this request) exceeds the request's "
+                        f"the queue's estimated wait ({wait:.3f} s to this request's first step) exceeds the request's "
                         f"deadline ({deadline - job.arrived:.3f} s); retry later or on another replica",
                         retry_after_s=self.retry_after_s,
                     )
             self._pending += 1
+            self._pending_rows += job.rows
             self._pending_work += work
             self._live.add(job)
             self._queue.put_nowait(job)
@@ -439,12 +460,14 @@ class Batcher:
     def _serve(self, batch: list[Job]) -> None:
         with self._intake:
             self._pending -= len(batch)
+            self._pending_rows -= sum(job.rows for job in batch)
             self._pending_work = max(self._pending_work - sum(job.work for job in batch), 0.0)
             # Jobs already answered (deadline, drain) or whose caller gave up are skipped; so is a cancelled future.
             live = [job for job in batch if job in self._live and not job.future.cancelled()]
             for job in live:
                 job.running = True
-            self._running = (sum(job.work for job in live), time.monotonic())
+            stops = [job.deadline for job in live if job.deadline is not None]
+            self._running = (sum(job.work for job in live), time.monotonic(), min(stops, default=None))
         for job in batch:
             if job.future.cancelled():
                 self._finish(
@@ -496,6 +519,9 @@ class Batcher:
         elapsed = self._idle_since - start
         rows = len(obs)
         work = sum(job.work for job in jobs)
+        if self.sampler.is_energy and jobs[0].spec.steps > 0:
+            # A deadline stopped the chains early: the rate is of the steps run (work counts steps + 1 evaluations).
+            work *= (result.steps + 1) / (jobs[0].spec.steps + 1)
         if work > 0 and elapsed > 0:
             rate = work / elapsed
             with self._intake:

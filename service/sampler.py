@@ -176,6 +176,8 @@ class _Buffers:
         self.run: Runner = engine.bind(inputs, outputs)
         # Seconds of one Langevin step at this shape (slowest recent), for deadlines; 0 until measured.
         self.step_seconds = 0.0
+        # Their running mean: where the slowest-recent guard goes back to when it stops a call before any step.
+        self.typical_step_seconds = 0.0
         # Chains in device memory (a model served on a GPU): the step graph's buffers for this shape.
         self.device: DeviceChains | None = None
         # The fp32 engine over the same arrays, for the selecting energies of a reduced precision.
@@ -431,6 +433,10 @@ class Sampler:
                 raise SamplingStopped(k)
             if deadline is not None and last + buf.step_seconds * (1 + _FINAL_COST) > deadline:
                 steps_run = k
+                if k == 0:
+                    # Only steps re-measure the guard: after one stall, every later call at this shape and
+                    # deadline would stop here for good. Halve it toward the typical step instead.
+                    buf.step_seconds = max(buf.typical_step_seconds, 0.5 * buf.step_seconds)
                 break
             if device is None:
                 self._evaluate(buf)
@@ -482,6 +488,8 @@ class Sampler:
             now = clock()
             # The slowest recent step of this shape, decaying: a stall counts at once, a recovery slowly.
             buf.step_seconds = max(now - last, 0.9 * buf.step_seconds)
+            typical = buf.typical_step_seconds
+            buf.typical_step_seconds = now - last if typical == 0.0 else 0.9 * typical + 0.1 * (now - last)
             last = now
         # The selecting energies: fp32's when a reduced precision moved the chains; the device's chains come back.
         if device is not None:

@@ -157,6 +157,42 @@ def test_the_drain_deadline_answers_every_accepted_job_503_and_counts_it(sampler
     assert 'irvs_dropped_total{reason="drain"} 4.0' in batcher.metrics.render().decode()
 
 
+def test_a_deadline_job_is_admitted_on_its_first_step_and_the_rate_counts_the_steps_run(sampler):
+    """The sampler stops a job's chains at its deadline, so admission asks whether its first step fits, not its
+    whole work; and the measured rate is of the steps a stopped call ran, not of the steps it was asked."""
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
+    batcher.start()
+    try:
+        first = batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        rate = batcher.rate
+        assert rate == pytest.approx(1000.0 / first.sampler_s)
+        # A thousand times that call's work: over any deadline below, yet its first step fits easily.
+        deadline = time.monotonic() + max(200 * first.sampler_s, 0.5)
+        out = batcher.submit(_obs(1), LONG, work=1e6, deadline=deadline).result(timeout=120)
+        assert 0 < out.result.steps < LONG.steps
+        ran = 1e6 * (out.result.steps + 1) / (LONG.steps + 1)
+        assert batcher.rate == pytest.approx(0.7 * rate + 0.3 * ran / out.sampler_s)
+    finally:
+        batcher.stop()
+
+
+def test_a_call_with_a_deadline_counts_in_the_wait_only_until_that_deadline(sampler):
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
+    batcher.start()
+    try:
+        first = batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        budget = max(200 * first.sampler_s, 0.5)
+        job = batcher.submit_job(_obs(1), LONG, work=1e6, deadline=time.monotonic() + budget)
+        while not job.running and not job.future.done():
+            time.sleep(0.001)
+        # Its work would be a thousand times the first call's; the sampler stops it at the deadline.
+        assert 1e6 / batcher.rate > budget
+        assert batcher.estimated_wait_s() <= budget
+        job.future.result(timeout=120)
+    finally:
+        batcher.stop()
+
+
 def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
     batcher.start()

@@ -84,6 +84,38 @@ def test_a_stopped_call_keeps_the_same_chains_as_the_full_call_up_to_its_last_st
     np.testing.assert_array_equal(repeat.actions, stopped.actions)
 
 
+class StallingClock(CountingClock):
+    """A counting clock whose `stall_at`-th read jumps `stall` units: one step that took far longer."""
+
+    def __init__(self, stall_at: int, stall: float) -> None:
+        super().__init__()
+        self.reads, self.stall_at, self.stall, self.offset = 0, stall_at, stall, 0.0
+
+    def __call__(self) -> float:
+        self.reads += 1
+        if self.reads == self.stall_at:
+            self.offset += self.stall
+        return super().__call__() + self.offset
+
+
+def test_one_stalled_step_does_not_stop_every_later_call_before_its_first_step(sampler):
+    """The deadline guard is the slowest recent step, and only steps re-measure it: a call it stops before any
+    step halves it toward the typical step, so after one stall the calls at that shape step again, and still
+    only as many steps as fit."""
+    spec = SamplerSpec(steps=STEPS, num_samples=8)
+    obs = _obs(sampler)
+    sampler.clock = StallingClock(stall_at=STEPS // 2, stall=200.0)
+    sampler.sample(obs, spec, seed=0)  # one step of the full call takes 201 units, the others 1
+    runs = []
+    for i in range(8):
+        clock = CountingClock()
+        sampler.clock = clock
+        runs.append(sampler.sample(obs, spec, seed=i, deadline=20.0).steps)
+    assert runs[0] == 0  # right after the stall nothing seems to fit
+    assert max(runs) > 0 and runs[-1] > 0  # and the guard comes back within a few calls
+    assert all(steps <= 19 for steps in runs)  # never more steps than fit (one unit each, one left to select)
+
+
 def test_deadlines_under_concurrent_load_answer_every_request(sampler):
     """16 threads at once, each with a budget of a quarter of one full call measured here: every request is
     answered (none lost), none runs more steps than asked, and the ones that waited for the sampler stopped
