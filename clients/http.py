@@ -149,10 +149,18 @@ class HttpPolicy:
         timeout: float = 10.0,
         deadline: float = 30.0,
         settings: SamplerSettings | None = None,
+        max_connections: int = 100,
     ) -> None:
         self.config = HttpConfig(url.rstrip("/"), api_key, timeout, deadline)
         self.settings = settings or SamplerSettings()
-        self._client = httpx.Client(base_url=self.config.url, headers=self.config.headers())
+        # Every connection kept alive, as in AsyncHttpPolicy: with httpx's default (20 kept) a rollout's 100
+        # threads closed and reopened connections on every step, and such runs failed reading a closed socket
+        # ("Bad file descriptor").
+        self._client = httpx.Client(
+            base_url=self.config.url,
+            headers=self.config.headers(),
+            limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
+        )
 
     def infer(self, observations: Any, **settings: Any) -> ActResult:
         payload = build_request(observations, self.settings.merged(**settings))
