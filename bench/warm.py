@@ -8,7 +8,8 @@ on. Cold: no session, one request per env step for all live episodes, each row s
 Warm: each episode is its own session and sends its own one-row request per step, concurrently (the service
 merges them into one sampler call), so every step after an episode's first starts from the best chains its
 last step kept plus fresh uniform ones; an episode's first request has no chains to start from and runs cold,
-at --first-steps (default: the same steps). Each configuration is one (start, steps) at --chains chains. Success is the environment's own rule, its
+at --first-steps (default: the same steps; a comma-separated list runs every first-steps with every
+--warm-steps). Each configuration is one (start, first steps, steps) at --chains chains. Success is the environment's own rule, its
 standard error sqrt(p (1 - p) / n). The steps and warm rows per action are the service's own counts
 (`timing.steps`, `timing.warm_rows`), the sampler milliseconds its `timing.sampler_ms` per request.
 
@@ -95,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--warm-steps", default="1,2,4", help="comma-separated Langevin steps, warm starts")
     parser.add_argument(
-        "--first-steps", type=int, default=None, help="steps of an episode's first request, warm runs"
+        "--first-steps",
+        default=None,
+        help="comma-separated steps of an episode's first request, warm runs (default: the row's steps)",
     )
     parser.add_argument("--chains", type=int, default=8, help="chains per state (num_samples)")
     parser.add_argument("--keep", type=float, default=0.5, help="irvs-service --session-keep")
@@ -111,7 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     from clients.http import HttpPolicy
     from clients.rollout import run_episodes
 
-    configs = [("cold", k) for k in _ints(args.cold_steps)] + [("warm", k) for k in _ints(args.warm_steps)]
+    firsts: list[int | None] = list(_ints(args.first_steps)) if args.first_steps else [None]
+    configs = [("cold", None, k) for k in _ints(args.cold_steps)] + [
+        ("warm", first, k) for first in firsts for k in _ints(args.warm_steps)
+    ]
     load_start = os.getloadavg()
     service = ServiceProcess(
         args.model, "--no-zenoh", "--threads", str(args.threads), "--session-keep", str(args.keep),
@@ -124,12 +130,12 @@ def main(argv: list[str] | None = None) -> int:
             env_id = args.env or card.get("env_id")
             if not env_id:
                 raise SystemExit(f"{args.model} records no env_id: pass --env")
-            for start, steps in configs:
+            for start, first, steps in configs:
                 policy = CountingPolicy(http)
                 report = run_episodes(
                     policy, env_id, card, episodes=args.episodes, seed=args.seed, parallel=min(args.parallel, args.episodes),
-                    progress=False, transport="http", sessions=f"bench-{steps}" if start == "warm" else None,
-                    first_steps=args.first_steps if start == "warm" else None, steps=steps, num_samples=args.chains, eta_inv=args.eta_inv,
+                    progress=False, transport="http", sessions=f"bench-{first}-{steps}" if start == "warm" else None,
+                    first_steps=first, steps=steps, num_samples=args.chains, eta_inv=args.eta_inv,
                 )  # fmt: skip
                 counts = policy.counts
                 success = report.success_rate
@@ -137,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                     {
                         "start": start,
                         "steps": steps,
+                        "first_steps": first if first is not None else steps,
                         "success": success,
                         "success_se": math.sqrt(max(success * (1 - success), 0.0) / args.episodes),
                         "mean_return": report.mean_return,
@@ -149,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                     }
                 )
                 print(
-                    f"{start} {steps} steps: success {success:.3f}, {report.mean_steps:.1f} env steps per "
+                    f"{start} {steps} steps (first {first or steps}): success {success:.3f}, {report.mean_steps:.1f} env steps per "
                     f"episode, warm rows {results[-1]['warm_fraction']:.2f}",
                     flush=True,
                 )
@@ -170,9 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{' '.join(flags) or 'none of amx/avx512/avx_vnni'}"
     )
     print_table(
-        ["start", "steps", "steps/action", "success", "se", "return", "env steps", "warm rows", "sampler ms/action"],
+        ["start", "first", "steps", "steps/action", "success", "se", "return", "env steps", "warm rows", "sampler ms/action"],
         [
-            [r["start"], r["steps"], r["steps_per_action"], r["success"], r["success_se"], r["mean_return"],
+            [r["start"], r["first_steps"], r["steps"], r["steps_per_action"], r["success"], r["success_se"], r["mean_return"],
              r["mean_episode_steps"], r["warm_fraction"], r["sampler_ms_per_action"]]
             for r in results
         ],
@@ -193,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             "seed": args.seed,
             "chains": args.chains,
             "keep": args.keep,
-            "first_steps": args.first_steps,
+            "first_steps": firsts,
             "eta_inv": args.eta_inv,
             "threads": args.threads,
             "results": results,
