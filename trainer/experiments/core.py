@@ -7,7 +7,8 @@ rendered from results by templates.
   `optim.steps`, its saved config equal to the requested one) is reused; an interrupted one resumes from its last
   checkpoint. Nothing is keyed by position in a sweep, so adding a seed or a setting never retrains the others.
 * **Sweeps.** `Sweep.train(configs)` fits every missing run, `jobs` processes at a time (each with the config's
-  own torch thread count), and records each run's wall and CPU seconds beside it (`fit_seconds.json`).
+  own torch thread count; energy models first, as they take longest), and records each run's wall and CPU
+  seconds beside it (`fit_seconds.json`); `Sweep.map(job, items)` spreads other work (evaluations) the same way.
 * **--quick.** One meaning everywhere: the experiment's full training configs (so the full protocol reuses the
   quick runs) on one training seed, with eta_inv chosen on separate episodes of that run, and fewer episodes.
   Its results go to `<results>/quick/`, beside and never over the full protocol's.
@@ -27,7 +28,7 @@ import os
 import resource
 import string
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -153,6 +154,9 @@ class Sweep:
                 todo.append((config.to_dict(), str(run_dir)))
         if not todo:
             return out
+        # Longest first: the energy models' runs (Langevin counter-examples) cost several times an explicit
+        # model's, and a long run started last would leave the other processes idle at the end.
+        todo.sort(key=lambda job: not TrainConfig.from_dict(job[0]).is_energy_model)
         log.info("training %d run(s), %d at a time", len(todo), self.jobs)
         if self.jobs <= 1 or len(todo) == 1:
             for raw, run_dir in todo:
@@ -165,6 +169,14 @@ class Sweep:
             for run_dir, seconds in pool.imap_unordered(_fit_job, todo):
                 out[Path(run_dir)] = seconds
         return out
+
+    def map(self, job: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+        """`job(item)` for every item, `jobs` spawned processes at a time (in this process when jobs is 1), in the
+        items' order; `job` must be a module-level function. Callers put the costliest items first."""
+        if self.jobs <= 1 or len(items) <= 1:
+            return [job(item) for item in items]
+        with multiprocessing.get_context("spawn").Pool(min(self.jobs, len(items))) as pool:
+            return list(pool.imap(job, items, chunksize=1))
 
 
 def fit_seconds(run_dir: Path) -> dict[str, float]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import resource
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -147,6 +148,45 @@ def train_config(algo: str, dataset: str, seed: int, config: NavigationConfig) -
 
 
 # ------------------------------------------------------------------------------------------------ pipeline
+@dataclass
+class EvaluationTask:
+    """Every roll-out one run needs, done by one process (so each run's evaluations.json has one writer)."""
+
+    spec: LeftmostSpec
+    algo: str
+    seed: int
+    # (episodes, episode seed, goal radius, eta_inv) rolled out as given.
+    fixed: list[tuple[int, int, float, float | None]] = field(default_factory=list)
+    # (episodes, episode seed, goal radius) rolled out at the dataset's chosen eta_inv (`Navigation.choose_eta`).
+    chosen: list[tuple[int, int, float]] = field(default_factory=list)
+    # The model's G against the data's G (`Navigation.return_agreement`).
+    agreement: bool = False
+
+    def episodes(self) -> int:
+        return sum(e[0] for e in self.fixed) + sum(e[0] for e in self.chosen)
+
+
+def _evaluation_job(job: tuple[Path, NavigationConfig, EvaluationTask]) -> float:
+    """Run one task in a worker process; returns the CPU seconds it spent."""
+    work, config, task = job
+    started = _process_seconds()
+    nav = Navigation(work, config)
+    policy = nav.policy(task.spec, task.algo, task.seed)
+    for episodes, seed, radius, eta in task.fixed:
+        nav.success(policy, episodes=episodes, seed=seed, radius=radius, eta_inv=eta)
+    if task.chosen:
+        eta = nav.choose_eta(task.spec)["eta_inv"]
+        for episodes, seed, radius in task.chosen:
+            nav.success(policy, episodes=episodes, seed=seed, radius=radius, eta_inv=eta)
+    if task.agreement:
+        nav.return_agreement(policy)
+    return _process_seconds() - started
+
+
+def _process_seconds() -> float:
+    return time.process_time()
+
+
 class Navigation:
     """Datasets, runs and evaluations of one reproduction, cached under `work` (`trainer.experiments.core`)."""
 
@@ -266,6 +306,54 @@ class Navigation:
         self._etas[spec.dataset_id()] = chosen
         return chosen
 
+    def evaluation_waves(self, settings: list[tuple[LeftmostSpec, float]]) -> list[list[EvaluationTask]]:
+        """The roll-outs `setting` reads for every (dataset, test radius), as one task per run, in two waves: the
+        eta_inv selections and every run whose tests need no chosen eta_inv (or that is the selection run itself)
+        first, then the other IRvS runs' tests. Costliest first within a wave (IRvS chains, then episodes)."""
+        config = self.config
+        selection_seed = config.selection_seed if config.selection_seed is not None else config.seeds[0]
+        tasks: dict[tuple[str, str, int], EvaluationTask] = {}
+
+        def task(spec: LeftmostSpec, algo: str, seed: int) -> EvaluationTask:
+            return tasks.setdefault((spec.dataset_id(), algo, seed), EvaluationTask(spec, algo, seed))
+
+        for spec, radius in settings:
+            if "irvs" in config.algos:
+                selection = task(spec, "irvs", selection_seed)
+                for eta in config.eta_grid:
+                    entry = (config.selection_episodes, SELECTION_EPISODE_SEED, spec.goal_radius, eta)
+                    if entry not in selection.fixed:
+                        selection.fixed.append(entry)
+            for algo in config.algos:
+                for seed in config.seeds:
+                    t = task(spec, algo, seed)
+                    if algo == "irvs":
+                        if (config.test_episodes, TEST_EPISODE_SEED, radius) not in t.chosen:
+                            t.chosen.append((config.test_episodes, TEST_EPISODE_SEED, radius))
+                    elif (config.test_episodes, TEST_EPISODE_SEED, radius, None) not in t.fixed:
+                        t.fixed.append((config.test_episodes, TEST_EPISODE_SEED, radius, None))
+                if algo in ("irvs", "rvs"):
+                    task(spec, algo, config.seeds[0]).agreement = True
+        first = [t for t in tasks.values() if not t.chosen or (t.algo == "irvs" and t.seed == selection_seed)]
+        then = [t for t in tasks.values() if t not in first]
+        cost = lambda t: (t.algo != "irvs", -t.episodes())  # noqa: E731
+        return [sorted(first, key=cost), sorted(then, key=cost)]
+
+    def evaluate_all(self, settings: list[tuple[LeftmostSpec, float]]) -> None:
+        """Fill every evaluation cache the experiments read, `config.jobs` processes at a time; the experiments'
+        own pass then reads them (and rolls out, in this process, only what a worker could not)."""
+        with self.clock.phase("evaluate"):
+            worker_seconds = 0.0
+            for wave in self.evaluation_waves(settings):
+                if self.config.jobs > 1 and len(wave) > 1:
+                    jobs = [(self.work, self.config, t) for t in wave]
+                    worker_seconds += sum(self.sweep.map(_evaluation_job, jobs))
+                else:
+                    for t in wave:
+                        _evaluation_job((self.work, self.config, t))
+        # The workers' CPU seconds belong to this phase too.
+        self.clock.add("evaluate", 0.0, worker_seconds)
+
     def setting(self, spec: LeftmostSpec, radius: float) -> dict[str, Any]:
         """Every algorithm on every seed for one (dataset, test radius) setting."""
         out: dict[str, Any] = {"spec": asdict(spec), "radius": radius, "algos": {}}
@@ -329,7 +417,13 @@ def run_navigation(
                 for algo in config.algos:
                     if algo == "irvs" or seed in config.seeds:
                         needed.append((spec, algo, seed))
+    marks = [("start", *_usage())]
     nav.train(list(dict.fromkeys(needed)))
+    marks.append(("train", *_usage()))
+    nav.evaluate_all(
+        [(spec, radius) for exp in config.experiments if exp in EXPERIMENTS for _, spec, radius in settings[exp]]
+    )
+    marks.append(("evaluate", *_usage()))
     results: dict[str, Any] = {}
     for exp in [e for e in config.experiments if e in EXPERIMENTS]:
         started = time.perf_counter()
@@ -354,11 +448,32 @@ def run_navigation(
         out["machine"] = machine()
         save_results(docs_dir / f"{exp}.json", out)
         results[exp] = out
+    marks.append(("experiments", *_usage()))
+    # The whole command's wall time and CPU seconds of every process (training and evaluation workers included),
+    # phase by phase, in every results file it wrote.
+    command_timings = {
+        kind: {
+            name: after[k] - before[k]
+            for (_, *before), (name, *after) in zip(marks, marks[1:], strict=False)
+        }
+        for k, kind in ((0, "wall"), (1, "cpu"))
+    }
+    for part in command_timings.values():
+        part["total"] = sum(part.values())
+    for exp, out in results.items():
+        out["command_timings"] = command_timings
+        save_results(docs_dir / f"{exp}.json", out)
     if ABLATION in config.experiments:
         results[ABLATION] = run_ablation(work, docs_dir, config, command=command, progress=progress)
     if any(e in EXPERIMENTS for e in config.experiments):
         plot_success(load_results(docs_dir), docs_dir / "success.png")
     return results
+
+
+def _usage() -> tuple[float, float]:
+    """Wall seconds and the CPU seconds of this process and its finished children (the sweep's workers)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.perf_counter(), own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def load_results(docs_dir: Path) -> dict[str, dict[str, Any]]:
@@ -617,10 +732,24 @@ def _protocol(res: dict[str, Any]) -> str:
         if cfg["selection_seed"] is not None
         else "the seed-0 run itself"
     )
-    return (
+    head = (
         f"`{res['command']}`: training seed(s) {list(cfg['seeds'])}, {cfg['test_episodes']} test episodes per "
         f"(setting, algorithm, seed); IRvS eta_inv chosen on {selection} with {cfg['selection_episodes']} "
-        f"selection episodes per candidate; {res['timings']['total'] / 60:.1f} min wall time here"
+        f"selection episodes per candidate; "
+    )
+    timed = res.get("command_timings")
+    if timed:
+        wall, cpu = timed["wall"], timed["cpu"]
+        cores = res.get("machine", {}).get("cpu_count")
+        return head + (
+            f"the whole command (every experiment it ran, from data to page) took {wall['total'] / 60:.1f} min "
+            f"wall time here{f' on {cores} cores' if cores else ''}: {wall['train'] / 60:.1f} training (data "
+            f"included), {wall['evaluate'] / 60:.1f} evaluation, {cpu['total'] / 60:.1f} CPU-minutes over all its "
+            "processes"
+        )
+    return (
+        head
+        + f"{res['timings']['total'] / 60:.1f} min wall time here"
         + (
             f" ({sum(res['cpu_timings'].values()) / 60:.1f} CPU-minutes in this process, training processes not "
             "counted)"
