@@ -421,7 +421,12 @@ def run_navigation(
     nav.train(list(dict.fromkeys(needed)))
     marks.append(("train", *_usage()))
     nav.evaluate_all(
-        [(spec, radius) for exp in config.experiments if exp in EXPERIMENTS for _, spec, radius in settings[exp]]
+        [
+            (spec, radius)
+            for exp in config.experiments
+            if exp in EXPERIMENTS
+            for _, spec, radius in settings[exp]
+        ]
     )
     marks.append(("evaluate", *_usage()))
     results: dict[str, Any] = {}
@@ -453,8 +458,7 @@ def run_navigation(
     # phase by phase, in every results file it wrote.
     command_timings = {
         kind: {
-            name: after[k] - before[k]
-            for (_, *before), (name, *after) in zip(marks, marks[1:], strict=False)
+            name: after[k] - before[k] for (_, *before), (name, *after) in zip(marks, marks[1:], strict=False)
         }
         for k, kind in ((0, "wall"), (1, "cpu"))
     }
