@@ -24,7 +24,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help=QUICK_HELP + " (here: 300 test episodes)",
+        help=QUICK_HELP
+        + " (here: 300 test episodes, 200 selection episodes per eta_inv, delta 1e-1 1e-2 1e-4, D 1 2 4 8)",
     )
     add_list(
         parser,
@@ -34,8 +35,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="experiments to run (default delta dim radius; 'ablation' measures each IRvS default on held-out "
         "seeds and selection episodes); the doc keeps the others' latest results",
     )
-    add_list(parser, "--deltas", convert=float, help="delta values (default 1e-1 1e-2 1e-3 1e-4)")
-    add_list(parser, "--dims", convert=int, help="dimensions (default 1 2 4 8 16)")
+    add_list(
+        parser,
+        "--deltas",
+        convert=float,
+        help="delta values (default 1e-1 1e-2 1e-3 1e-4; --quick: 1e-1 1e-2 1e-4)",
+    )
+    add_list(parser, "--dims", convert=int, help="dimensions (default 1 2 4 8 16; --quick: 1 2 4 8)")
     add_list(
         parser,
         "--radii",

@@ -109,11 +109,24 @@ class NavigationConfig:
 
 
 def quick_config() -> NavigationConfig:
-    """The --quick variant: one seed (eta_inv chosen on separate episodes of that run) and 300 test episodes. Its
-    runs are the full protocol's seed-0 runs (same training configs), so a full run after it reuses them. The
-    selection keeps the full protocol's 300 episodes per candidate: with 100, two standard errors (0.1) are wider
-    than the differences between candidates."""
-    return NavigationConfig(seeds=(0,), selection_seed=None, test_episodes=300, selection_episodes=300)
+    """The --quick variant: one seed (eta_inv chosen on separate episodes of that run), 300 test episodes, and the
+    settings that show each experiment's shape within 15 minutes on two cores. Its runs are the full protocol's
+    seed-0 runs (same training configs), so a full run after it reuses them.
+
+    * delta 1e-3 is left out: like 1e-4 the goals cannot be told apart from the state there (both are the
+      near-discontinuity regime the paper's 35-65% claim is about), and each setting costs one IRvS training.
+    * D = 16 is left out: at 3,200 steps of a 128x2 net every method is near 0 there (IRvS 0.07, RvS and BC 0.00
+      on one seed), so it decides nothing and costs as much as any other setting.
+    * 200 selection episodes per candidate (the full protocol's 300): one standard error is at most 0.035, half
+      the smallest difference between candidates that decided a choice on the full protocol (0.11 at D = 2)."""
+    return NavigationConfig(
+        seeds=(0,),
+        selection_seed=None,
+        test_episodes=300,
+        selection_episodes=200,
+        deltas=(1e-1, 1e-2, 1e-4),
+        dims=(1, 2, 4, 8),
+    )
 
 
 def train_config(algo: str, dataset: str, seed: int, config: NavigationConfig) -> TrainConfig:
