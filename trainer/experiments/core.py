@@ -168,6 +168,7 @@ class Sweep:
         with multiprocessing.get_context("spawn").Pool(min(self.jobs, len(todo))) as pool:
             for run_dir, seconds in pool.imap_unordered(_fit_job, todo):
                 out[Path(run_dir)] = seconds
+            _finish(pool)
         return out
 
     def map(self, job: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
@@ -176,7 +177,16 @@ class Sweep:
         if self.jobs <= 1 or len(items) <= 1:
             return [job(item) for item in items]
         with multiprocessing.get_context("spawn").Pool(min(self.jobs, len(items))) as pool:
-            return list(pool.imap(job, items, chunksize=1))
+            results = list(pool.imap(job, items, chunksize=1))
+            _finish(pool)
+        return results
+
+
+def _finish(pool: Any) -> None:
+    """Let the workers exit on their own (leaving the pool's `with` would kill them, and their semaphores would
+    be reported as leaked at shutdown)."""
+    pool.close()
+    pool.join()
 
 
 def fit_seconds(run_dir: Path) -> dict[str, float]:

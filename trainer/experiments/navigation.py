@@ -115,7 +115,7 @@ def quick_config() -> NavigationConfig:
 
     * delta 1e-3 is left out: like 1e-4 the goals cannot be told apart from the state there (both are the
       near-discontinuity regime the paper's 35-65% claim is about), and each setting costs one IRvS training.
-    * D = 16 is left out: at 3,200 steps of a 128x2 net every method is near 0 there (IRvS 0.07, RvS and BC 0.00
+    * D = 16 is left out: at 3,200 steps of a 128x2 net every method is near 0 there (IRvS 0.08, RvS and BC 0.00
       on one seed), so it decides nothing and costs as much as any other setting.
     * 200 selection episodes per candidate (the full protocol's 300): one standard error is at most 0.035, half
       the smallest difference between candidates that decided a choice on the full protocol (0.11 at D = 2)."""
@@ -758,11 +758,13 @@ def _protocol(res: dict[str, Any]) -> str:
     if timed:
         wall, cpu = timed["wall"], timed["cpu"]
         cores = res.get("machine", {}).get("cpu_count")
+        loads = res.get("machine", {}).get("load_average")
+        load = f" (load average {loads[0]:.1f} at the end)" if loads else ""
         return head + (
             f"the whole command (every experiment it ran, from data to page) took {wall['total'] / 60:.1f} min "
-            f"wall time here{f' on {cores} cores' if cores else ''}: {wall['train'] / 60:.1f} training (data "
-            f"included), {wall['evaluate'] / 60:.1f} evaluation, {cpu['total'] / 60:.1f} CPU-minutes over all its "
-            "processes"
+            f"wall time here{f' on {cores} cores' if cores else ''}{load}: {wall['train'] / 60:.1f} min training "
+            f"(data included), {wall['evaluate'] / 60:.1f} min evaluation, {cpu['total'] / 60:.1f} CPU-minutes over "
+            "all its processes"
         )
     return (
         head
