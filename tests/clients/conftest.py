@@ -17,6 +17,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.loopback import loopback_client
+
 # Limits that only guard against a hang (a loaded machine starts and drains slowly).
 START_TIMEOUT_S = 180.0
 STOP_TIMEOUT_S = 180.0
@@ -73,20 +75,23 @@ def start_service(
         process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
     url = f"http://127.0.0.1:{port}"
     end = time.monotonic() + START_TIMEOUT_S
+    poll = loopback_client(timeout=1.0)  # one for the whole wait
     try:
         while True:
             if process.poll() is not None:
                 raise RuntimeError(f"irvs-service exited with {process.returncode}:\n{log.read_text()}")
             with contextlib.suppress(httpx.TransportError):
-                if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
+                if poll.get(f"{url}/readyz").status_code == 200:
                     break
             if time.monotonic() > end:
                 raise RuntimeError(
                     f"irvs-service was not ready within {START_TIMEOUT_S} s:\n{log.read_text()}"
                 )
             time.sleep(0.1)
+        poll.close()
         yield RunningService(url, f"tcp/127.0.0.1:{zport}", name, process, log)
     finally:
+        poll.close()
         if process.poll() is None:
             process.send_signal(signal.SIGTERM)
             try:

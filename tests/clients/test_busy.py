@@ -7,13 +7,13 @@ import re
 import threading
 import time
 
-import httpx
 import numpy as np
 import pytest
 
 from clients.errors import PolicyTimeoutError, ServiceBusyError, ServiceError
 from clients.http import AsyncHttpPolicy, HttpPolicy
 from tests.clients.conftest import API_KEY, RunningService
+from tests.loopback import loopback_client
 
 OBS = np.zeros((1, 2), dtype=np.float32)
 
@@ -36,15 +36,20 @@ LIMIT_S = 600.0
 
 def _refused(service: RunningService) -> float:
     """503s for a full queue so far (a counter: the tests below read it before and after a call)."""
-    text = httpx.get(f"{service.url}/metrics", headers=HEADERS, timeout=LIMIT_S).text
+    with loopback_client(headers=HEADERS, timeout=LIMIT_S) as client:
+        text = client.get(f"{service.url}/metrics").text
     match = re.search(r'^irvs_rejected_total\{reason="queue_full"\} ([0-9.e+]+)$', text, re.MULTILINE)
     return float(match.group(1)) if match else 0.0
 
 
 def _hold(service: RunningService, seed: int) -> threading.Thread:
     body = {"observations": OBS.tolist(), "seed": seed, **HOLD}
-    kwargs = {"json": body, "headers": HEADERS, "timeout": LIMIT_S}
-    thread = threading.Thread(target=httpx.post, args=(f"{service.url}/act",), kwargs=kwargs)
+
+    def send() -> None:
+        with loopback_client(headers=HEADERS, timeout=LIMIT_S) as client:
+            client.post(f"{service.url}/act", json=body)
+
+    thread = threading.Thread(target=send)
     thread.start()
     return thread
 
@@ -56,18 +61,19 @@ def _fill_queue(service: RunningService) -> list[threading.Thread]:
     requests are in, and the only 503s from then on are the ones a test asks for."""
     end = time.monotonic() + LIMIT_S
     probe = {"observations": OBS.tolist(), "deadline_ms": 1}
-    while time.monotonic() < end:
-        threads = [_hold(service, 0)]
-        time.sleep(0.1)
-        threads.append(_hold(service, 1))
-        while any(t.is_alive() for t in threads):
-            resp = httpx.post(f"{service.url}/act", json=probe, headers=HEADERS, timeout=LIMIT_S)
-            if resp.status_code == 503:
-                assert resp.headers["retry-after"] == "1"
-                return threads
-            time.sleep(0.02)
-        # Both held requests were answered before a probe found the queue full (one arrived while a probe was
-        # being served, or they ran one after the other): hold it again.
+    with loopback_client(headers=HEADERS, timeout=LIMIT_S) as prober:
+        while time.monotonic() < end:
+            threads = [_hold(service, 0)]
+            time.sleep(0.1)
+            threads.append(_hold(service, 1))
+            while any(t.is_alive() for t in threads):
+                resp = prober.post(f"{service.url}/act", json=probe)
+                if resp.status_code == 503:
+                    assert resp.headers["retry-after"] == "1"
+                    return threads
+                time.sleep(0.02)
+            # Both held requests were answered before a probe found the queue full (one arrived while a probe
+            # was being served, or they ran one after the other): hold it again.
     raise AssertionError("the queue never filled")
 
 

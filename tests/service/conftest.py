@@ -16,6 +16,7 @@ import pytest
 from service.app import create_app
 from service.server import Server, server_config
 from service.settings import ServiceSettings
+from tests.loopback import loopback_client
 
 # Limits that only guard against a hang (a loaded machine may take a while to answer).
 LIMIT_S = 60.0
@@ -65,7 +66,7 @@ class LiveServer:
         return self.app.state.runtime
 
     def client(self, **kwargs: Any) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=120, **kwargs)
+        return loopback_client(base_url=self.url, timeout=120, **kwargs)
 
 
 @contextmanager

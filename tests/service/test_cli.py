@@ -15,6 +15,7 @@ from pathlib import Path
 
 import httpx
 
+from tests.loopback import loopback_client
 from tests.service.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,6 +52,26 @@ def test_a_model_that_fails_the_contract_exits_with_one_sentence(tmp_path):
     assert proc.returncode == 2 and "does not exist" in err
 
 
+def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 180.0) -> None:
+    deadline = time.monotonic() + limit_s
+    with loopback_client() as poll:
+        while True:
+            try:
+                if poll.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None and time.monotonic() < deadline, (
+                proc.stderr.read() if proc.poll() else ""
+            )
+            time.sleep(0.1)
+
+
+def _queue_depth(client: httpx.Client, url: str) -> float:
+    text = client.get(f"{url}/metrics").text
+    return float(re.search(r"^irvs_queue_depth ([0-9.]+)$", text, re.MULTILINE).group(1))
+
+
 def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
     port = free_port()
     zenoh_port = free_port()
@@ -61,22 +82,13 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
     )  # fmt: skip
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 180
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None and time.monotonic() < deadline, (
-                proc.stderr.read() if proc.poll() else ""
-            )
-            time.sleep(0.1)
+        _wait_ready(proc, url)
         slow = {"observations": [[0.0, 0.0]], "num_samples": 2048, "steps": 300}
         codes: list[int] = []
 
         def call() -> None:
-            codes.append(httpx.post(f"{url}/act", json=slow, timeout=600).status_code)
+            with loopback_client() as client:
+                codes.append(client.post(f"{url}/act", json=slow, timeout=600).status_code)
 
         threads = [threading.Thread(target=call) for _ in range(5)]
         for t in threads:
@@ -84,12 +96,12 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
         # Wait until some requests are accepted and still waiting (queued behind the one being sampled), then
         # ask the process to stop. How many got in first is the machine's doing: the test counts them.
         deadline = time.monotonic() + 120
-        while True:
-            text = httpx.get(f"{url}/metrics", timeout=30).text
-            depth = float(re.search(r"^irvs_queue_depth ([0-9.]+)$", text, re.MULTILINE).group(1))
-            if depth >= 2 or time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
+        with loopback_client() as poll:
+            while True:
+                depth = _queue_depth(poll, url)
+                if depth >= 2 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.02)
         # Two waiting: the worker has taken (or answered) another one, or is about to take one of these.
         assert depth >= 2, "the slow requests never queued up"
         proc.send_signal(signal.SIGTERM)
@@ -104,18 +116,6 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
     assert len(codes) == 5 and codes.count(200) >= 2 and set(codes) <= {200, 503}, (codes, err[-2000:])
     assert proc.returncode == 0, err[-2000:]
     assert "every accepted request was served" in err and not _listening(port) and not _listening(zenoh_port)
-
-
-def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 180.0) -> None:
-    deadline = time.monotonic() + limit_s
-    while True:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() else ""
-        time.sleep(0.1)
 
 
 REFUSED = -1  # a connection refused after SIGTERM (the request was never accepted)
@@ -139,7 +139,8 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
 
         def call(i: int) -> None:
             try:
-                resp = httpx.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
+                with loopback_client() as client:
+                    resp = client.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
             except httpx.ConnectError:
                 # Still on its way when the service stopped listening: refused, never accepted (counted below).
                 with lock:
@@ -156,14 +157,14 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
         # Most of them accepted (queued or already answered) before the signal; a request still on its way gets
         # the refusal of a service that is shutting down, which the counts below tell apart from a drop.
         deadline = time.monotonic() + 120
-        while True:
-            text = httpx.get(f"{url}/metrics", timeout=30).text
-            depth = float(re.search(r"^irvs_queue_depth ([0-9.]+)$", text, re.MULTILINE).group(1))
-            with lock:
-                accepted = depth + len(codes)
-            if accepted >= 48 or time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
+        with loopback_client() as poll:
+            while True:
+                depth = _queue_depth(poll, url)
+                with lock:
+                    accepted = depth + len(codes)
+                if accepted >= 48 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.02)
         assert accepted >= 48, "the heavy requests never queued up"
         proc.send_signal(signal.SIGTERM)
         for t in threads:
