@@ -51,14 +51,9 @@ raise SystemExit(code)
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("didactic") / "data"
-    subprocess.run(
-        [sys.executable, "-m", "trainer", "datagen", "didactic", "--out", str(out), "--episodes", "40"],
-        check=True,
-        capture_output=True,
-    )
-    return out
+def dataset(tiny_dataset: Path) -> Path:
+    """The session's tiny didactic dataset (the suite generates it once; `trainer datagen` runs in test_readme)."""
+    return tiny_dataset
 
 
 def _torchrun(tmp_path: Path, dataset: Path, run: Path, *extra: str) -> subprocess.CompletedProcess[str]:
