@@ -163,10 +163,13 @@ def test_router_config_routes_a_query_between_two_peers() -> None:
         queryable = served.declare_queryable(
             "irvs/probe/act", lambda query: query.reply(query.key_expr, b"ok")
         )
-        deadline = time.monotonic() + 10
+        # A hang guard, not a speed bar: on a loaded machine the peers may take a while to meet through the router.
+        deadline = time.monotonic() + 180
         replies: list[bytes] = []
         while not replies and time.monotonic() < deadline:
-            replies = [r.ok.payload.to_bytes() for r in asking.get("irvs/probe/act", timeout=1.0) if r.ok]
+            replies = [r.ok.payload.to_bytes() for r in asking.get("irvs/probe/act", timeout=60.0) if r.ok]
+            if not replies:
+                time.sleep(0.1)  # no route to the queryable yet
         queryable.undeclare()
         assert replies == [b"ok"]
         assert len(list(router.info.peers_zid())) == 2

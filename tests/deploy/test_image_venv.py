@@ -31,12 +31,15 @@ import pytest
 import zenoh
 
 from tests.deploy.dockerfile import DOCKERFILE, ROOT, stages
+from tests.loopback import loopback_client
 
 pytestmark = pytest.mark.slow
 
 PINS = ROOT / "deploy" / "requirements-service.txt"
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
 IMAGE_VENV = "/opt/venv"
+# Hang guards, not speed bars (a bare service start took over two minutes at load 20 on 2 cores).
+LIMIT_S = 300.0
 
 
 def _free_port() -> int:
@@ -233,12 +236,13 @@ def test_entrypoint_serves_a_real_model_until_ready(
         command, cwd=models, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     base = f"http://127.0.0.1:{port}"
+    client = loopback_client(base_url=base, timeout=LIMIT_S)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + LIMIT_S
         ready = None
         while time.monotonic() < deadline and server.poll() is None:
             try:
-                ready = httpx.get(f"{base}/readyz", timeout=2)
+                ready = client.get("/readyz", timeout=2)
                 if ready.status_code == 200:
                     break
             except httpx.TransportError:
@@ -249,13 +253,13 @@ def test_entrypoint_serves_a_real_model_until_ready(
         )
 
         # The image's HEALTHCHECK command, run by the image's python, passes.
-        check = subprocess.run(health.exec_form(), env=env, capture_output=True, text=True, timeout=10)
+        check = subprocess.run(health.exec_form(), env=env, capture_output=True, text=True, timeout=LIMIT_S)
         assert check.returncode == 0, check.stderr
 
-        card = httpx.get(f"{base}/v1/model", timeout=5).json()
+        card = client.get("/v1/model").json()
         obs_dim = card["card"]["obs_dim"] if "card" in card else card["obs_dim"]
         request = {"observations": [[0.0] * obs_dim], "seed": 1}
-        act = httpx.post(f"{base}/act", json=request, timeout=30)
+        act = client.post("/act", json=request)
         assert act.status_code == 200, act.text
         assert act.json()["model"] == "kitchen"
 
@@ -264,9 +268,9 @@ def test_entrypoint_serves_a_real_model_until_ready(
 
         with zenoh.open(zenoh_config(connect=[router], listen=["tcp/127.0.0.1:0"])) as session:
             answer = None
-            deadline = time.monotonic() + 15
+            deadline = time.monotonic() + LIMIT_S
             while answer is None and time.monotonic() < deadline:
-                for reply in session.get("irvs/kitchen/act", payload=json.dumps(request), timeout=5.0):
+                for reply in session.get("irvs/kitchen/act", payload=json.dumps(request), timeout=LIMIT_S):
                     if reply.ok:
                         answer = json.loads(reply.ok.payload.to_bytes())
                 if answer is None:
@@ -275,8 +279,9 @@ def test_entrypoint_serves_a_real_model_until_ready(
         assert answer["actions"] == act.json()["actions"]
 
         server.send_signal(signal.SIGTERM)
-        assert server.wait(timeout=30) == 0, _output(server)
+        assert server.wait(timeout=LIMIT_S) == 0, _output(server)
     finally:
+        client.close()
         if server.poll() is None:
             server.kill()
             server.wait()
@@ -285,7 +290,7 @@ def test_entrypoint_serves_a_real_model_until_ready(
 def _output(server: subprocess.Popen[str]) -> str:
     if server.poll() is None:
         server.kill()
-    out, _ = server.communicate(timeout=10)
+    out, _ = server.communicate(timeout=LIMIT_S)
     return out[-3000:]
 
 

@@ -19,7 +19,7 @@ from service.settings import ServiceSettings
 from tests.loopback import loopback_client
 
 # Limits that only guard against a hang (a loaded machine may take a while to answer).
-LIMIT_S = 60.0
+LIMIT_S = 180.0
 
 
 def zenoh_get(session: Any, key: str, payload: str | bytes | None = None) -> list:

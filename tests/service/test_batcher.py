@@ -120,7 +120,7 @@ def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_st
         # Its caller gives up: the call stops between steps and the worker is free for the next job.
         batcher.abandon(long)
         with pytest.raises(ClientGone):
-            long.future.result(timeout=1)
+            long.future.result(timeout=120)
         assert batcher.submit(_obs(1), SPEC).result(timeout=120).result.actions.shape == (1, 2)
     finally:
         batcher.stop()
@@ -152,7 +152,7 @@ def test_the_drain_deadline_answers_every_accepted_job_503_and_counts_it(sampler
     assert not batcher.stop(timeout_s=0.01)
     for job in jobs:
         with pytest.raises(Overloaded, match="shutting down"):
-            job.future.result(timeout=1)
+            job.future.result(timeout=120)
     assert batcher.dropped == 4
     assert 'irvs_dropped_total{reason="drain"} 4.0' in batcher.metrics.render().decode()
 

@@ -45,7 +45,7 @@ def test_cuda_without_the_provider_is_one_sentence_and_exit_2(tiny_models: dict[
     proc = subprocess.run(
         [sys.executable, "-m", "service.cli", "--model", str(tiny_models["irvs"]), "--device", "cuda",
          "--port", "0", "--no-zenoh"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

@@ -20,7 +20,7 @@ HEAVY = {"observations": [[0.0, 0.0]] * 64, "num_samples": 4096, "steps": 1000}
 LONG = {"observations": [[0.0, 0.0]], "num_samples": 4096, "steps": 1000}
 
 
-def _recv_all(sock: socket.socket, limit_s: float = 30.0) -> bytes:
+def _recv_all(sock: socket.socket, limit_s: float = 120.0) -> bytes:
     sock.settimeout(limit_s)
     chunks = []
     while True:
@@ -46,7 +46,7 @@ def _metric(text: str, name: str, **labels: str) -> float:
     return float(match.group(1)) if match else 0.0
 
 
-def _wait_until(predicate, limit_s: float = 30.0, every_s: float = 0.02) -> bool:
+def _wait_until(predicate, limit_s: float = 180.0, every_s: float = 0.02) -> bool:
     deadline = time.monotonic() + limit_s
     while time.monotonic() < deadline:
         if predicate():

@@ -208,14 +208,14 @@ def test_queue_limit_answers_503_with_retry_after_at_once(tiny_models):
             t.start()
         # /healthz answers while the sampler works (it runs off the event loop): asked once the queue is full,
         # two sampler calls of work behind the one in progress, it is answered before they all finish.
-        end = time.monotonic() + 60
+        end = time.monotonic() + 180
         while server.runtime.batcher.depth < 2 and time.monotonic() < end:
             time.sleep(0.005)
         with server.client() as client:
             assert client.get("/healthz").status_code == 200
             assert len(results) < 8
         for t in threads:
-            t.join(60)
+            t.join(600)  # a hang guard: three slow calls take minutes on a loaded machine
         codes = sorted(r.status_code for r in results)
         assert len(codes) == 8 and 503 in codes and 200 in codes and set(codes) <= {200, 503}, codes
         refused = next(r for r in results if r.status_code == 503)

@@ -66,7 +66,7 @@ def test_a_cancelled_request_is_skipped_and_the_others_are_served(tiny_models):
     assert cancelled.cancel()
     batcher.start()
     try:
-        outs = [first.result(timeout=30), last.result(timeout=30)]
+        outs = [first.result(timeout=120), last.result(timeout=120)]
     finally:
         assert batcher.stop()
     assert cancelled.cancelled()

@@ -9,7 +9,7 @@ import queue
 import zenoh
 from pydantic import SecretStr
 
-from tests.service.conftest import free_port, live_server
+from tests.service.conftest import free_port, live_server, zenoh_get
 
 
 def _session(endpoint: str) -> zenoh.Session:
@@ -25,13 +25,10 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
         session = _session(endpoint)
         try:
             # Wait until the service is reachable: a get on irvs/<name>/model answers with the card.
-            card = None
-            for _ in range(50):
-                replies = list(session.get("irvs/m/model", timeout=2))
-                if replies and replies[0].ok is not None:
-                    card = json.loads(replies[0].ok.payload.to_string())
-                    break
-            assert card is not None and card["obs_dim"] == 2
+            replies = zenoh_get(session, "irvs/m/model")
+            assert replies and replies[0].ok is not None
+            card = json.loads(replies[0].ok.payload.to_string())
+            assert card["obs_dim"] == 2
             row = [0.0] * card["obs_dim"]
 
             # Query mode: the reply is the answer, or an error reply carrying the error.
@@ -124,16 +121,14 @@ def test_with_an_api_key_zenoh_peers_must_log_in_with_it(tiny_models):
                 config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
             session = zenoh.open(config)
             try:
-                got = []
-                for _ in range(
-                    60
-                ):  # the logged-in peer may need a moment to meet the service (more when loaded)
-                    got = [
-                        r for r in session.get("irvs/m/act", payload=request, timeout=1) if r.ok is not None
-                    ]
-                    if got or who != "irvs":
-                        break
-                answers[who] = len(got)
+                # The logged-in peer may need a moment to meet the service (more when loaded): asked again
+                # while no reply comes; the others are asked once.
+                replies = (
+                    zenoh_get(session, "irvs/m/act", request)
+                    if who == "irvs"
+                    else list(session.get("irvs/m/act", payload=request, timeout=1))
+                )
+                answers[who] = sum(r.ok is not None for r in replies)
             finally:
                 session.close()
         assert answers == {"anonymous": 0, "wrong": 0, "irvs": 1}
