@@ -33,7 +33,8 @@ import zenoh
 from tests.deploy.dockerfile import DOCKERFILE, ROOT, stages
 from tests.loopback import loopback_client
 
-pytestmark = pytest.mark.slow
+# The first test also builds the session's image venv (two pip installs): minutes on a loaded machine.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 PINS = ROOT / "deploy" / "requirements-service.txt"
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
@@ -147,7 +148,7 @@ def _replay_build_stage(venv: Path, src: Path, wheelhouse: Path) -> list[str]:
                 else:
                     raise AssertionError(f"the replay does not know this build command: {part.strip()}")
                 done = subprocess.run(
-                    command, cwd=workdir or venv.parent, env=env, capture_output=True, text=True, timeout=300
+                    command, cwd=workdir or venv.parent, env=env, capture_output=True, text=True, timeout=900
                 )
                 assert done.returncode == 0, (
                     f"{shlex.join(words)} failed:\n{done.stdout[-2000:]}{done.stderr[-3000:]}"
