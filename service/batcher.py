@@ -12,7 +12,9 @@ Bounded work and time. Each job carries its `work` (FLOPs for energy models, row
 absolute `deadline` (time.monotonic()). The worker measures its throughput (work per second of sampler call), so
 the queue's estimated wait is known (`estimated_wait_s`; readiness goes 503 past a bound). A reaper thread answers
 a job whose deadline passes while it waits in the queue (`DeadlineExceeded`, 504; once in a call, the sampler
-stops its chains by the call's earliest deadline and answers with the best so far) and, once a drain deadline is set
+stops its chains by the call's earliest deadline, less the time answers take to reach their callers, and answers
+with the best so far; a job with a deadline is admitted when its first step fits, since its full work is never
+owed) and, once a drain deadline is set
 (`close_intake(deadline)`), every job still unanswered at that moment (`Overloaded`, 503, counted in `dropped`).
 A job whose caller has gone (`abandon`: the HTTP client disconnected) is skipped before it runs; a sampler call
 whose jobs are all gone or answered stops between Langevin steps.
@@ -45,6 +47,8 @@ logger = logging.getLogger(__name__)
 
 # Weight of the newest call in the throughput estimate (exponential moving average).
 _RATE_WEIGHT = 0.3
+# Per answer, the decay of the slowest-recent answer time (`Batcher.observe_answer`).
+_RESERVE_DECAY = 0.99
 # An accepted request answered 503 at the drain deadline (a request refused after SIGTERM is told only that the
 # service is shutting down): a client, and a count of what the drain dropped, can tell the two apart.
 DRAIN_MESSAGE = (
@@ -81,6 +85,8 @@ class BatchOutput:
     batch_rows: int
     # Rows of the job that started from its session's chains (None: the job named no session).
     warm_rows: int | None = None
+    # time.monotonic() when the worker handed the answer over (the start of its way back to the caller).
+    finished: float = 0.0
 
 
 @dataclass(eq=False)
@@ -139,6 +145,9 @@ class Batcher:
         self.retry_after_s = retry_after_s
         # Kept chains of client sessions (None: sessions are ignored, every request starts cold).
         self.sessions = sessions
+        # Seconds an answer takes from the worker to its caller (the HTTP side measures it: `observe_answer`):
+        # a call with a deadline stops its chains this much earlier, so the answer, not the sampler, meets it.
+        self.answer_reserve_s = 0.0
         # One extra slot so the stop marker always fits behind a full queue.
         self._queue: queue.Queue = queue.Queue(maxsize=queue_limit + 1)
         self._carry: deque[Job] = deque()
@@ -150,8 +159,11 @@ class Batcher:
         self._pending_rows = 0
         self._live: set[Job] = set()
         self._pending_work = 0.0
-        # (work, started, earliest deadline or None) of the call in progress: it ends by that deadline at the latest.
-        self._running: tuple[float, float, float | None] | None = None
+        # (work, started) of the call in progress.
+        self._running: tuple[float, float] | None = None
+        # When the call in progress stops its chains (its earliest deadline less the answer reserve; brought
+        # forward for a job admitted behind it); None: it has no deadline and runs every step.
+        self._due: float | None = None
         self._rate: float | None = None  # work per second of sampler call, measured
         self._deadlines: list[tuple[float, int, Job]] = []
         self._seq = itertools.count()
@@ -241,32 +253,52 @@ class Batcher:
         with self._intake:
             return self._estimated_wait_locked(time.monotonic() if now is None else now)
 
+    def observe_answer(self, seconds: float) -> None:
+        """One answer's way back to its caller, measured there: the reserve is the slowest recent, decaying
+        (a spike counts at once and fades over ~70 answers). One writer (the event loop); a float store."""
+        self.answer_reserve_s = max(seconds, _RESERVE_DECAY * self.answer_reserve_s)
+
+    def _reserve(self, now: float, deadline: float) -> float:
+        """The answer reserve for a call due at `deadline`, at most half the time left (a stall in the answer
+        path must not leave later calls no time to sample)."""
+        return min(self.answer_reserve_s, 0.5 * max(deadline - now, 0.0))
+
     def _estimated_wait_locked(self, now: float) -> float:
         if not self._rate:
             return 0.0
         return self._pending_work / self._rate + self._running_left_locked(now)
 
-    def _running_left_locked(self, now: float) -> float:
-        """Seconds left of the call in progress: its work at the measured rate, or until its earliest deadline
-        when that comes first (the sampler stops its chains there)."""
+    def _running_left_locked(self, now: float, margin: float = 1.0) -> float:
+        """Seconds left of the call in progress: its work at the measured rate (times `margin`), or until its
+        earliest deadline when that comes first (the sampler stops its chains there)."""
         if self._running is None or not self._rate:
             return 0.0
-        work, started, stop_by = self._running
-        left = work / self._rate - (now - started)
-        if stop_by is not None:
-            left = min(left, stop_by - now)
+        work, started = self._running
+        left = margin * work / self._rate - (now - started)
+        if self._due is not None:
+            left = min(left, self._due - now)
         return max(left, 0.0)
 
-    def _wait_for_deadline_job_locked(self, job: Job) -> float:
-        """Seconds before a job with a deadline can start: the call in progress, plus the queue's work when the
-        job cannot join the next call (no room in max_batch). Its own work does not count: the sampler stops
-        its chains at the deadline, so what it needs up front is a step and the final selection."""
-        assert self._rate
-        wait = self._running_left_locked(job.arrived)
-        if self._pending_rows + job.rows > self.max_batch:
-            wait += self._pending_work / self._rate
+    def _admit_deadline_job_locked(self, job: Job) -> float:
+        """Seconds before a job with a deadline could have its first step and answer: the call in progress, the
+        queue's work when the job cannot join the next call (no room in max_batch), a step and the final
+        selection, the answer reserve. Its full work does not count: the sampler stops its chains at the
+        deadline. When the call in progress has a deadline and would end too late for this job, it is brought
+        forward so that this job fits (its own jobs get fewer steps, still answered in time)."""
+        assert self._rate and job.deadline is not None
+        now = job.arrived
+        # Estimates get room for their error (x1.5); a running call's due time is a bound.
+        ahead = (
+            1.5 * self._pending_work / self._rate if self._pending_rows + job.rows > self.max_batch else 0.0
+        )
         steps = max(job.spec.steps, 0) + 1
-        return wait + min(job.work, 2 * job.work / steps) / self._rate
+        need = 1.5 * min(job.work, 2 * job.work / steps) / self._rate + self._reserve(now, job.deadline)
+        wait = self._running_left_locked(now, margin=1.5) + ahead + need
+        latest_start = job.deadline - 0.001 - ahead - need
+        if now + wait + 0.001 > job.deadline and self._due is not None and latest_start > now:
+            self._due = min(self._due, latest_start)
+            wait = self._running_left_locked(now, margin=1.5) + ahead + need
+        return wait
 
     # ------------------------------------------------------------------------------------------- intake
 
@@ -308,9 +340,9 @@ class Batcher:
                     retry_after_s=self.retry_after_s,
                 )
             if deadline is not None:
-                wait = self._wait_for_deadline_job_locked(job) if self._rate else 0.0
-                # Room for the estimate's error (x1.5) and the worker's hand-off (1 ms).
-                if job.arrived + 1.5 * wait + 0.001 > deadline:
+                wait = self._admit_deadline_job_locked(job) if self._rate else 0.0
+                # Room for the worker's hand-off (1 ms).
+                if job.arrived + wait + 0.001 > deadline:
                     self._reject("deadline")
                     raise DeadlineTooShort(
                         f"the queue's estimated wait ({wait:.3f} s to this request's first step) exceeds the request's "
@@ -466,8 +498,7 @@ class Batcher:
             live = [job for job in batch if job in self._live and not job.future.cancelled()]
             for job in live:
                 job.running = True
-            stops = [job.deadline for job in live if job.deadline is not None]
-            self._running = (sum(job.work for job in live), time.monotonic(), min(stops, default=None))
+            self._running = (sum(job.work for job in live), time.monotonic())
         for job in batch:
             if job.future.cancelled():
                 self._finish(
@@ -483,6 +514,7 @@ class Batcher:
         finally:
             with self._intake:
                 self._running = None
+                self._due = None
 
     def _serve_group(self, jobs: list[Job]) -> None:
         start = time.monotonic()
@@ -494,10 +526,18 @@ class Batcher:
         try:
             obs = jobs[0].obs if len(jobs) == 1 else np.concatenate([job.obs for job in jobs])
             segments = [self._segment(job) for job in jobs]
-            # The sampler stops its chains at the last step that fits the earliest deadline of the call.
+            # The sampler stops its chains at the last step that fits the earliest deadline of the call,
+            # less the answer reserve; a job admitted behind the call may bring that forward (`_due`).
             deadlines = [job.deadline for job in jobs if job.deadline is not None]
+            due = min(deadlines, default=None)
+            with self._intake:
+                self._due = None if due is None else due - self._reserve(start, due)
             result = self.sampler.sample_segments(
-                obs, jobs[0].spec, segments, should_stop=should_stop, deadline=min(deadlines, default=None)
+                obs,
+                jobs[0].spec,
+                segments,
+                should_stop=should_stop,
+                deadline=None if due is None else (lambda: self._due),
             )
         except SamplingStopped as stopped:
             # Every job of the call was answered (deadline, drain) or abandoned: nothing more to say.
@@ -543,7 +583,8 @@ class Batcher:
                 steps=result.steps,
             )
             warm = self._keep(job, result, i)
-            self._finish(job, BatchOutput(share, start - job.arrived, elapsed, rows, warm))
+            out = BatchOutput(share, start - job.arrived, elapsed, rows, warm, time.monotonic())
+            self._finish(job, out)
 
     def _segment(self, job: Job) -> Segment:
         """The job's rows in the sampler call: its seed, and for a session its kept chains and how many to keep."""

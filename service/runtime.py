@@ -176,9 +176,14 @@ class Runtime:
         return work
 
     def submit_job(
-        self, obs: np.ndarray, overrides: SamplerSettings, deadline_ms: float | None = None
+        self,
+        obs: np.ndarray,
+        overrides: SamplerSettings,
+        deadline_ms: float | None = None,
+        received: float | None = None,
     ) -> Job:
-        """Check and enqueue. Raises BadRequest (settings, work budget) or Overloaded at once."""
+        """Check and enqueue. Raises BadRequest (settings, work budget) or Overloaded at once. The deadline
+        counts from `received` (time.monotonic() when the request's first bytes were read), else from now."""
         spec = self.spec_for(overrides)
         work = self.check_budget(len(obs), spec)
         if deadline_ms is None:
@@ -189,7 +194,7 @@ class Runtime:
                 raise BadRequest(
                     f"the deadline must be between 0 and {MAX_DEADLINE_MS:.0f} ms (one hour), got {deadline_ms} ms"
                 )
-            deadline = time.monotonic() + deadline_ms / 1000.0
+            deadline = (time.monotonic() if received is None else received) + deadline_ms / 1000.0
         return self.batcher.submit_job(
             obs, spec, overrides.seed, work=work, deadline=deadline, session=overrides.session
         )
@@ -261,12 +266,21 @@ class Runtime:
         )
 
     async def act(
-        self, request: ActRequest, receive: Callable[[], Awaitable[dict[str, Any]]] | None = None
+        self,
+        request: ActRequest,
+        receive: Callable[[], Awaitable[dict[str, Any]]] | None = None,
+        received: float | None = None,
     ) -> ActResponse:
-        """The HTTP path: await the batcher without blocking the event loop."""
-        job = self.submit_job(self.observations(request.observations), request)
+        """The HTTP path: await the batcher without blocking the event loop. `received`: when the request's
+        first bytes were read (its deadline counts from there)."""
+        job = self.submit_job(self.observations(request.observations), request, received=received)
         out = await self.wait(job, receive)
-        return self.act_response(out, request.id)
+        answer = self.act_response(out, request.id)
+        if job.deadline is not None:
+            # The answer's way from the worker to here (the event loop's turn, the response built): the
+            # batcher stops later calls' chains that much before their deadlines.
+            self.batcher.observe_answer(time.monotonic() - out.finished)
+        return answer
 
 
 async def _disconnected(receive: Callable[[], Awaitable[dict[str, Any]]]) -> None:

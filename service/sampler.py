@@ -257,7 +257,7 @@ class Sampler:
         seed: int | None = None,
         init: np.ndarray | None = None,
         noise: np.ndarray | None = None,
-        deadline: float | None = None,
+        deadline: float | Callable[[], float | None] | None = None,
     ) -> SampleResult:
         """Actions for observations [B, obs_dim] (raw units).
 
@@ -279,7 +279,7 @@ class Sampler:
         init: np.ndarray | None = None,
         noise: np.ndarray | None = None,
         should_stop: Callable[[], bool] | None = None,
-        deadline: float | None = None,
+        deadline: float | Callable[[], float | None] | None = None,
     ) -> SampleResult:
         """One call for a merged batch: `segments` partition the rows of `obs` (in order), each with its own tilt
         and generator. `spec.eta_inv` is ignored in favour of the segments'. `should_stop`, asked between
@@ -288,7 +288,8 @@ class Sampler:
         `deadline` (absolute, on the sampler's clock, `time.monotonic()` by default): before each step the
         sampler checks that the step, the final energies and the selection still fit before it, from the times
         of this shape's earlier steps; when they do not, it stops the chains there, selects the best chain so far
-        and reports the steps it ran in `SampleResult.steps` (0 when even the first does not fit)."""
+        and reports the steps it ran in `SampleResult.steps` (0 when even the first does not fit). A callable
+        is read before every step (a caller may bring the deadline forward while the chains run)."""
         obs = self._check_obs(obs)
         if sum(seg.rows for seg in segments) != len(obs):
             raise ValueError(
@@ -332,12 +333,33 @@ class Sampler:
             )
             if self.model.step_engine is not None:
                 buf.device = self.model.step_engine.chains(batch, chains, self.obs_dim, self.act_dim)
+            buf.step_seconds = self._step_guess(batch, chains)
             self._buffers[key] = buf
             if len(self._buffers) > _MAX_CACHED_SHAPES:
                 self._buffers.popitem(last=False)
         else:
             self._buffers.move_to_end(key)
         return buf
+
+    def _step_guess(self, batch: int, chains: int) -> float:
+        """A new shape's step time before it is measured, from the typical step of a cached shape with as many
+        chains: the nearest with more states (an upper bound), else the largest with fewer, scaled by the
+        states. Merged batches take every row count up to --max-batch, so a deadline call often meets a shape it
+        has not timed, and without a guess it would run its first step blind. (Too high a guess costs only calls
+        that stop before their first step, and each of those halves it.)"""
+        timed = [
+            (b, buf.typical_step_seconds)
+            for (b, n), buf in self._buffers.items()
+            if n == chains and buf.typical_step_seconds
+        ]
+        above = [(b, t) for b, t in timed if b >= batch]
+        if above:
+            return min(above)[1]
+        below = [(b, t) for b, t in timed if b < batch]
+        if below:
+            b, t = max(below)
+            return t * batch / b
+        return 0.0
 
     # ------------------------------------------------------------------------------------------ explicit
 
@@ -372,9 +394,10 @@ class Sampler:
         init: np.ndarray | None,
         noise: np.ndarray | None,
         should_stop: Callable[[], bool] | None = None,
-        deadline: float | None = None,
+        deadline: float | Callable[[], float | None] | None = None,
     ) -> SampleResult:
         batch, chains, dim, act = len(obs), spec.num_samples, self.y_dim, self.act_dim
+        due: Callable[[], float | None] = deadline if callable(deadline) else (lambda: deadline)
         sizes = spec.step_sizes()
         if init is not None and init.shape != (batch, chains, dim):
             raise ValueError(f"init must have shape {(batch, chains, dim)}, got {tuple(init.shape)}")
@@ -431,7 +454,8 @@ class Sampler:
         for k, alpha in enumerate(sizes):
             if should_stop is not None and should_stop():
                 raise SamplingStopped(k)
-            if deadline is not None and last + buf.step_seconds * (1 + _FINAL_COST) > deadline:
+            limit = due()
+            if limit is not None and last + buf.step_seconds * (1 + _FINAL_COST) > limit:
                 steps_run = k
                 if k == 0:
                     # Only steps re-measure the guard: after one stall, every later call at this shape and

@@ -37,6 +37,9 @@ logger = logging.getLogger(__name__)
 
 # At most one line per this many seconds for each kind of noisy event.
 LOG_EVERY_S = 10.0
+# ASGI scope key: time.monotonic() when the event loop read the request's first bytes (a deadline counts from
+# there, not from when the handler got to it after parsing and validation).
+RECEIVED_KEY = "irvs.received"
 # File descriptors kept for everything that is not an HTTP connection (model, Zenoh, logs, the listener).
 _FD_RESERVE = 64
 
@@ -98,6 +101,8 @@ class GuardedH11Protocol(H11Protocol):
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._head_timer: asyncio.TimerHandle | None = None
         self._head_bytes = 0
+        # When the first bytes of the request now arriving were read (None between requests).
+        self._received: float | None = None
         self._refused = False
         # When this connection started waiting for a request (None while one is in progress).
         self.waiting_since: float | None = time.monotonic()
@@ -158,9 +163,17 @@ class GuardedH11Protocol(H11Protocol):
     def data_received(self, data: bytes) -> None:
         if self._refused:
             return
+        now = time.monotonic()
         if self.waiting_since is not None:
+            if self._head_bytes == 0:
+                self._received = now
             self._head_bytes += len(data)
+        cycle = self.cycle
         super().data_received(data)
+        if self.cycle is not None and self.cycle is not cycle:
+            # A new request: its handler runs as a task later, so the scope has the mark before it reads it.
+            self.cycle.scope[RECEIVED_KEY] = self._received or now  # type: ignore[index]
+            self._received = None
         if self.cycle is not None and not self.cycle.response_complete:
             # A request is in progress: its body has its own deadline (BodyLimitMiddleware).
             self.waiting_since = None

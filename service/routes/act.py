@@ -9,6 +9,7 @@ from fastapi import APIRouter, Header, Request, Response
 from service.protocol.sampler import SESSION_ID_SCHEMA
 from service.protocol.schemas import ActRequest, ActResponse, ErrorResponse
 from service.routes.deps import RuntimeDep
+from service.server import RECEIVED_KEY
 
 # The header a client may name its warm-start session with instead of the body's `session` (the body wins).
 SESSION_HEADER = "X-Session-Id"
@@ -52,7 +53,8 @@ async def act(
         body.session = session_header
     # The runtime straight from app.state: the hot path skips dependency resolution.
     # With the ASGI receive, a client that disconnects abandons its job (dropped before it runs).
-    answer = await request.app.state.runtime.act(body, request.receive)
+    received = request.scope.get(RECEIVED_KEY)
+    answer = await request.app.state.runtime.act(body, request.receive, received)
     # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
     return Response(answer.model_dump_json(), media_type="application/json")
 

@@ -193,6 +193,35 @@ def test_a_call_with_a_deadline_counts_in_the_wait_only_until_that_deadline(samp
         batcher.stop()
 
 
+def test_a_running_call_is_brought_forward_for_a_deadline_job_admitted_behind_it(sampler):
+    """A job whose deadline the call in progress would outlast is not refused while that call has a deadline of
+    its own: the call stops its chains early enough for the job, and both are answered."""
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
+    batcher.start()
+    try:
+        first = batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        budget = max(400 * first.sampler_s, 2.0)
+        ahead = batcher.submit_job(_obs(1), LONG, work=1e6, deadline=time.monotonic() + budget)
+        while not ahead.running and not ahead.future.done():
+            time.sleep(0.001)
+        behind = batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + budget / 2)
+        out = ahead.future.result(timeout=120)
+        assert out.result.steps < LONG.steps
+        assert behind.result(timeout=120).result.actions.shape == (1, 2)
+    finally:
+        batcher.stop()
+
+
+def test_the_answer_reserve_is_the_slowest_recent_answer_at_most_half_the_time_left(sampler):
+    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
+    batcher.observe_answer(0.02)
+    batcher.observe_answer(0.001)  # a faster answer: the spike fades, it does not vanish
+    assert 0.019 < batcher.answer_reserve_s < 0.02
+    assert batcher._reserve(10.0, 10.1) == batcher.answer_reserve_s
+    assert batcher._reserve(10.0, 10.01) == pytest.approx(0.005)  # half of what is left
+    assert batcher._reserve(10.0, 9.0) == 0.0
+
+
 def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
     batcher.start()

@@ -116,6 +116,21 @@ def test_one_stalled_step_does_not_stop_every_later_call_before_its_first_step(s
     assert all(steps <= 19 for steps in runs)  # never more steps than fit (one unit each, one left to select)
 
 
+def test_a_deadline_brought_forward_while_the_chains_run_stops_them_there(sampler):
+    spec = SamplerSpec(steps=STEPS, num_samples=8)
+    obs = _obs(sampler)
+    sampler.clock = CountingClock()
+    sampler.sample(obs, spec, seed=0)
+    clock = CountingClock()
+    sampler.clock = clock
+    # Far off until the clock reads 5, then moved to 8: the chains stop as if 8 had been the deadline.
+    result = sampler.sample(obs, spec, seed=0, deadline=lambda: 1e9 if clock.now < 5 else 8.0)
+    assert 0 < result.steps <= 7
+    again = CountingClock()
+    sampler.clock = again
+    assert sampler.sample(obs, spec, seed=0, deadline=8.0).steps == result.steps
+
+
 def test_deadlines_under_concurrent_load_answer_every_request(sampler):
     """16 threads at once, each with a budget of a quarter of one full call measured here: every request is
     answered (none lost), none runs more steps than asked, and the ones that waited for the sampler stopped
