@@ -3,6 +3,7 @@ the fp32 GEMM roofline, table printing."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import platform
@@ -156,6 +157,18 @@ def cpu_flags() -> list[str]:
     except OSError:
         pass
     return []
+
+
+async def read_http_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
+    """One HTTP/1.1 answer off an asyncio stream: (status, body); the body by content-length."""
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split(" ", 2)[1])
+    headers = dict(line.split(":", 1) for line in lines[1:] if ":" in line)
+    length = next((v for k, v in headers.items() if k.strip().lower() == "content-length"), None)
+    if length is None:
+        raise RuntimeError("the server answered without content-length (chunked answers are not expected)")
+    return status, await reader.readexactly(int(length))
 
 
 def free_port() -> int:

@@ -25,7 +25,15 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.common import ServiceProcess, export_bench_model, free_port, machine, print_table, write_json
+from bench.common import (
+    ServiceProcess,
+    export_bench_model,
+    free_port,
+    machine,
+    print_table,
+    read_http_response,
+    write_json,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -92,7 +100,7 @@ async def _http_load(url: httpx.URL, body: bytes, concurrency: int, total: int) 
     async def one(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> tuple[float, dict]:
         start = time.perf_counter()
         writer.write(request)
-        status, payload = await _read_response(reader)
+        status, payload = await read_http_response(reader)
         latency = time.perf_counter() - start
         if status != 200:
             raise RuntimeError(f"/act answered {status}: {payload[:300]!r}")
@@ -118,17 +126,6 @@ async def _http_load(url: httpx.URL, body: bytes, concurrency: int, total: int) 
     return summarise(
         latencies, elapsed, [t["sampler_ms"] for t in timings], [t["batch_rows"] for t in timings]
     )
-
-
-async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
-    head = await reader.readuntil(b"\r\n\r\n")
-    lines = head.decode("latin-1").split("\r\n")
-    status = int(lines[0].split(" ", 2)[1])
-    headers = dict(line.split(":", 1) for line in lines[1:] if ":" in line)
-    length = next((v for k, v in headers.items() if k.strip().lower() == "content-length"), None)
-    if length is None:
-        raise RuntimeError("the server answered without content-length (chunked answers are not expected)")
-    return status, await reader.readexactly(int(length))
 
 
 def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: int) -> dict[str, float]:

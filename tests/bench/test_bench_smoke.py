@@ -118,3 +118,23 @@ def test_fit_speed_benchmark_times_each_algorithm(tmp_path: Path) -> None:
     for row in report["results"]:
         assert len(row["cpu_s_per_step_all"]) == 2 and row["cpu_s_per_step"] > 0 and row["steps_per_s"] > 0
     assert "vector_flags" in report["machine"] and "load_average" in report
+
+
+def test_deadline_benchmark_answers_every_request_and_counts_steps(tmp_path: Path) -> None:
+    from bench import deadline as bench_deadline
+
+    out = tmp_path / "deadline.json"
+    argv = ["--width", "16", "--depth", "2", "--steps", "50", "--num-samples", "4", "--threads", "1",
+            "--deadlines", "200,1000", "--concurrency", "3", "--requests", "12", "--json", str(out)]  # fmt: skip
+    assert bench_deadline.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert [r["deadline_ms"] for r in report["results"]] == [200.0, 1000.0]
+    for row in report["results"]:
+        # Every request is accounted for: answered (with the steps its call ran) or lost, by status.
+        assert row["requests"] == 12 and row["answered"] + row["lost"] == 12
+        assert row["lost"] == sum(row["lost_by_status"].values())
+        if row["answered"]:
+            assert 0 <= row["steps_min"] <= row["steps_p50"] <= row["steps_max"] <= 50
+            assert row["p50_ms"] <= row["p99_ms"] <= row["max_ms"]
+    assert report["concurrency"] == 3 and report["slack_ms"] == 5.0
+    assert "cpu_flags" in report["machine"] and len(report["machine"]["load_start"]) == 3
