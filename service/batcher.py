@@ -284,7 +284,7 @@ class Batcher:
         queue's work when the job cannot join the next call (no room in max_batch), a step and the final
         selection, the answer reserve. Its full work does not count: the sampler stops its chains at the
         deadline. When the call in progress has a deadline and would end too late for this job, it is brought
-        forward so that this job fits (its own jobs get fewer steps, still answered in time)."""
+        forward so that the two share the time left (its own jobs get fewer steps, still answered in time)."""
         assert self._rate and job.deadline is not None
         now = job.arrived
         # Estimates get room for their error (x1.5); a running call's due time is a bound.
@@ -296,7 +296,9 @@ class Batcher:
         wait = self._running_left_locked(now, margin=1.5) + ahead + need
         latest_start = job.deadline - 0.001 - ahead - need
         if now + wait + 0.001 > job.deadline and self._due is not None and latest_start > now:
-            self._due = min(self._due, latest_start)
+            # Halfway to the job's latest start: the call in progress and this job share the time left (with
+            # the latest start itself, calls behind one another would alternate between long and one step).
+            self._due = min(self._due, now + 0.5 * (latest_start - now))
             wait = self._running_left_locked(now, margin=1.5) + ahead + need
         return wait
 
