@@ -77,7 +77,7 @@ def test_rows_selection_episodes_shared_fit_and_section(tmp_path, data) -> None:
         "Rows not run yet (the same command runs them, reusing the rows above): 2-step chains, inference"
         in stopped
     )
-    assert "0.25 of the comparison's 1.2 CPU seconds" in stopped
+    assert "0.25x the budget of this page's comparison, 1.2 CPU seconds" in stopped
 
 
 def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path, data) -> None:

@@ -200,8 +200,8 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
         against = "the protocol's budget: a costlier setting gets fewer steps"
     else:
         against = (
-            f"{budget / protocol_cpu_seconds:.2g} of the comparison's {protocol_cpu_seconds:g} CPU seconds, to fit "
-            "a shared CPU; a costlier setting gets fewer steps"
+            f"{budget / protocol_cpu_seconds:.2g}x the budget of this page's comparison, {protocol_cpu_seconds:g} "
+            "CPU seconds; a costlier setting gets fewer steps"
         )
     done = {r["name"] for r in ablation["rows"]}
     missing = [name for name in ablation.get("planned", []) if name not in done]
