@@ -167,8 +167,14 @@ def main(argv: list[str] | None = None) -> int:
         default=3.0,
         help="more rounds for quick sizes, up to this much run time each",
     )
+    parser.add_argument(
+        "--gemm",
+        default="4096x2048x2048",
+        help="MxKxN of the fp32 GEMM that measures the roofline (default 4096x2048x2048)",
+    )
     parser.add_argument("--json", type=Path, default=Path("bench/results/sampler.json"))
     args = parser.parse_args(argv)
+    m, k, n = (int(x) for x in args.gemm.lower().split("x"))
 
     import torch
 
@@ -191,9 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     del sampler
     assert y_dim == ACT_DIM + 1
 
-    roof_start = gemm_roofline(args.threads)
+    roof_start = gemm_roofline(args.threads, m, k, n)
     print(
-        f"fp32 GEMM 4096x2048x2048: numpy {roof_start['numpy']:.0f}, onnxruntime "
+        f"fp32 GEMM {m}x{k}x{n}: numpy {roof_start['numpy']:.0f}, onnxruntime "
         f"{roof_start['onnxruntime']:.0f} GFLOP/s"
     )
     contenders = {
@@ -219,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     for contender in contenders.values():
         contender.close()
     shutil.rmtree(tmp, ignore_errors=True)
-    roof_end = gemm_roofline(args.threads)
+    roof_end = gemm_roofline(args.threads, m, k, n)
     roofline = max(*roof_start.values(), *roof_end.values())
     for r in results:
         r["service_fraction_of_roofline"] = r["service_gflops"] / roofline
@@ -264,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
             "threads": args.threads,
             "flops_per_chain_step": flops_chain_step,
             "roofline_gflops": roofline,
+            "gemm_shape": [m, k, n],
             "gemm_start": roof_start,
             "gemm_end": roof_end,
             "machine": machine() | {"load_avg": __import__("os").getloadavg()},

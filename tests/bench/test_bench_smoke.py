@@ -13,13 +13,14 @@ from bench import sampler as bench_sampler
 def test_sampler_benchmark_writes_every_size(tmp_path: Path) -> None:
     out = tmp_path / "sampler.json"
     argv = ["--width", "32", "--depth", "2", "--steps", "3", "--sizes", "1x4,3x8", "--repeats", "1", "--min-seconds", "0.2",
-            "--threads", "1", "--json", str(out)]  # fmt: skip
+            "--threads", "1", "--gemm", "256x256x256", "--json", str(out)]  # fmt: skip
     assert bench_sampler.main(argv) == 0
     report = json.loads(out.read_text())
     assert [r["size"] for r in report["results"]] == ["1x4", "3x8"]
     for row in report["results"]:
         assert row["torch_eager_s"] > 0 and row["service_s"] > 0 and row["speedup"] > 0
     assert report["roofline_gflops"] > 0 and report["flops_per_chain_step"] > 0
+    assert report["gemm_shape"] == [256, 256, 256]
 
 
 def test_http_benchmark_measures_both_modes_and_zenoh(tmp_path: Path) -> None:
