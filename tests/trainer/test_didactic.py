@@ -11,7 +11,9 @@ from trainer.experiments.didactic import DidacticConfig, run_didactic
 
 
 def test_didactic_pipeline_caches_its_run_and_renders_from_results(tmp_path):
-    config = DidacticConfig(episodes=40, rollouts=6, train_overrides={"optim": {"steps": 12}})
+    # A small net and short chains: the pipeline (cache, JSON, pages) is under test here, not the figures.
+    small = {"optim": {"steps": 12}, "network": {"width": 32}, "inference": {"steps": 5, "num_samples": 8}}
+    config = DidacticConfig(episodes=40, rollouts=6, train_overrides=small)
     before = config.train_config("x").to_dict()
     docs = tmp_path / "docs" / "didactic"
     results = run_didactic(

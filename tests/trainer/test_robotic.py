@@ -3,10 +3,13 @@ per (dataset, method, seed), curves, cached fits and evaluations, and a page rew
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
+
+from service.protocol.sampler import SamplerSpec
 
 pytest.importorskip("d3rlpy")
 
@@ -21,9 +24,13 @@ from trainer.experiments.robotic import (  # noqa: E402
     write_results_json,
 )
 
+# The protocol's shared settings with short inference chains: what the rollouts find is not under test here.
+SMALL_TRAIN = dataclasses.replace(RoboticConfig().train, inference=SamplerSpec(steps=5, num_samples=8))
+
 
 def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     config = RoboticConfig(
+        train=SMALL_TRAIN,
         datasets=[DatasetSpec("pm-tiny", "pointmaze", "mixed", 4)],
         algos=("irvs", "bc", "iql"),
         seeds=(0, 1),
@@ -97,6 +104,7 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     from trainer.experiments.robotic import best_kitchen_irvs, export_kitchen
 
     config = RoboticConfig(
+        train=SMALL_TRAIN,
         datasets=[DatasetSpec("kitchen-tiny", "kitchen", "mixed", 2)],
         algos=("irvs",),
         seeds=(0, 1),
