@@ -25,7 +25,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--quick",
         action="store_true",
         help=QUICK_HELP
-        + " (here: 300 test episodes, 200 selection episodes per eta_inv, delta 1e-1 1e-2 1e-4, D 1 2 4 8)",
+        + " (here: 300 test episodes, 120 selection episodes per eta_inv, delta 1e-1 1e-2 1e-4, D 1 2 4 8)",
     )
     add_list(
         parser,

@@ -117,13 +117,14 @@ def quick_config() -> NavigationConfig:
       near-discontinuity regime the paper's 35-65% claim is about), and each setting costs one IRvS training.
     * D = 16 is left out: at 3,200 steps of a 128x2 net every method is near 0 there (IRvS 0.08, RvS and BC 0.00
       on one seed), so it decides nothing and costs as much as any other setting.
-    * 200 selection episodes per candidate (the full protocol's 300): one standard error is at most 0.035, half
-      the smallest difference between candidates that decided a choice on the full protocol (0.11 at D = 2)."""
+    * 120 selection episodes per candidate (the full protocol's 300): one standard error is at most 0.046, so the
+      smallest difference between candidates that decided a choice on the full protocol (0.11 at D = 2) is 2.4
+      of them; at 200 the protocol took 15.4 minutes on two idle cores, selection most of its evaluation."""
     return NavigationConfig(
         seeds=(0,),
         selection_seed=None,
         test_episodes=300,
-        selection_episodes=200,
+        selection_episodes=120,
         deltas=(1e-1, 1e-2, 1e-4),
         dims=(1, 2, 4, 8),
     )
