@@ -183,8 +183,13 @@ class EvaluationTask:
 def _evaluation_job(job: tuple[Path, NavigationConfig, EvaluationTask]) -> float:
     """Run one task in a worker process; returns the CPU seconds it spent."""
     work, config, task = job
-    started = _process_seconds()
-    nav = Navigation(work, config)
+    started = time.process_time()
+    _evaluate(Navigation(work, config), task)
+    return time.process_time() - started
+
+
+def _evaluate(nav: Navigation, task: EvaluationTask) -> None:
+    """Every roll-out of `task`, each cached in its run's evaluations.json."""
     policy = nav.policy(task.spec, task.algo, task.seed)
     for episodes, seed, radius, eta in task.fixed:
         nav.success(policy, episodes=episodes, seed=seed, radius=radius, eta_inv=eta)
@@ -194,11 +199,6 @@ def _evaluation_job(job: tuple[Path, NavigationConfig, EvaluationTask]) -> float
             nav.success(policy, episodes=episodes, seed=seed, radius=radius, eta_inv=eta)
     if task.agreement:
         nav.return_agreement(policy)
-    return _process_seconds() - started
-
-
-def _process_seconds() -> float:
-    return time.process_time()
 
 
 class Navigation:
@@ -364,7 +364,7 @@ class Navigation:
                     worker_seconds += sum(self.sweep.map(_evaluation_job, jobs))
                 else:
                     for t in wave:
-                        _evaluation_job((self.work, self.config, t))
+                        _evaluate(self, t)
         # The workers' CPU seconds belong to this phase too.
         self.clock.add("evaluate", 0.0, worker_seconds)
 
