@@ -32,6 +32,7 @@ every call sets its tensors first, and the engine keeps the arrays of the last c
 
 from __future__ import annotations
 
+import importlib.metadata
 import logging
 import threading
 from dataclasses import dataclass
@@ -118,11 +119,12 @@ def has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
 
 def openvino_version() -> str | None:
     """The installed OpenVINO version, or None where the `openvino` extra is not installed."""
+    # From the installed distribution's metadata: importing openvino costs ~0.35 CPU s and starts its telemetry
+    # threads in the serving process, whatever precision is served.
     try:
-        import openvino
-    except ImportError:
+        return importlib.metadata.version("openvino").split("-")[0]
+    except importlib.metadata.PackageNotFoundError:
         return None
-    return str(openvino.__version__).split("-")[0]
 
 
 @dataclass(frozen=True)
