@@ -20,7 +20,7 @@ from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import ApiKeyMiddleware
-from service.errors import ServiceError
+from service.errors import ServiceError, error_json
 from service.model import ServedModel, load_model
 from service.protocol.errors import validation_message
 from service.routes import act, docs, health, kserve
@@ -106,6 +106,8 @@ def create_app(
     _install_openapi(app, settings, model)
     # Added last = outermost: the metrics see every answer, 401s and 413s included; the key is checked before
     # a body is read.
+    # Innermost of ours: POST /act's hot path sees the body once the limit has read it and the key was checked.
+    app.add_middleware(act.ActFastPath)
     app.add_middleware(
         BodyLimitMiddleware, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s
     )
@@ -127,10 +129,6 @@ def request_stop(app: FastAPI) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ errors
-
-
-def error_json(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"error": message, "status": status}, status_code=status, headers=headers)
 
 
 def _install_error_handlers(app: FastAPI) -> None:

@@ -4,6 +4,8 @@ ValueError; the request edge (`service.runtime`) turns it into these, and HTTP a
 
 from __future__ import annotations
 
+from starlette.responses import JSONResponse
+
 
 class ServiceError(Exception):
     status = 500
@@ -32,3 +34,8 @@ class Overloaded(ServiceError):
     def __init__(self, message: str, *, retry_after_s: int = 1) -> None:
         super().__init__(message, headers={"Retry-After": str(retry_after_s)})
         self.retry_after_s = retry_after_s
+
+
+def error_json(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    """An error as HTTP answers it: `{"error": message, "status": status}`."""
+    return JSONResponse({"error": message, "status": status}, status_code=status, headers=headers)

@@ -5,10 +5,14 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Header, Request, Response
+from pydantic import TypeAdapter, ValidationError
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.protocol.sampler import SESSION_ID_SCHEMA
+from service.errors import ServiceError, error_json
+from service.protocol.sampler import SESSION_ID_SCHEMA, SessionId
 from service.protocol.schemas import ActRequest, ActResponse, ErrorResponse
 from service.routes.deps import RuntimeDep
+from service.runtime import Runtime
 from service.server import RECEIVED_KEY
 
 # The header a client may name its warm-start session with instead of the body's `session` (the body wins).
@@ -49,14 +53,69 @@ async def act(
         description="Warm-start session id for the whole batch, as the body's `session` (the body wins).",
     ),
 ) -> Response:
-    if session_header is not None and body.session is None:
-        body.session = session_header
-    # The runtime straight from app.state: the hot path skips dependency resolution.
+    return await _answer(request.app.state.runtime, body, session_header, request.scope, request.receive)
+
+
+async def _answer(
+    runtime: Runtime, body: ActRequest, session: str | None, scope: Scope, receive: Receive
+) -> Response:
+    """The answer to a validated request (both paths: the route and `ActFastPath`)."""
+    if session is not None and body.session is None:
+        body.session = session
     # With the ASGI receive, a client that disconnects abandons its job (dropped before it runs).
-    received = request.scope.get(RECEIVED_KEY)
-    answer = await request.app.state.runtime.act(body, request.receive, received)
+    answer = await runtime.act(body, receive, scope.get(RECEIVED_KEY))
     # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
     return Response(answer.model_dump_json(), media_type="application/json")
+
+
+_session_id: TypeAdapter[str] = TypeAdapter(SessionId)
+
+
+class ActFastPath:
+    """`POST /act` without FastAPI's routing, dependency resolution and second JSON parse: the body is validated
+    once (pydantic, from the JSON bytes) and answered by the route's own `_answer`. At concurrency 16 the
+    framework's share of each request kept the event loop busy long enough to push answers past their
+    `deadline_ms` (docs/benchmarks.md, "Deadline sampling"). A request this path does not take as sent (another
+    content type, a body or session header that does not validate) goes on to the FastAPI route unchanged, so
+    every error is still answered there, in one place. Sits inside the body limit and the API key check."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "POST" or scope["path"] != "/act":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope["headers"])
+        message = await receive()  # the whole body: `BodyLimitMiddleware` read it and replays it in one
+        body = message.get("body", b"")
+
+        async def replay() -> Message:
+            nonlocal message
+            if message is not None:
+                first, message = message, None
+                return first
+            return await receive()
+
+        request = None
+        session = headers.get(SESSION_HEADER.lower().encode())
+        if (
+            not message.get("more_body", False)
+            and headers.get(b"content-type", b"").split(b";")[0].strip() == b"application/json"
+        ):
+            try:
+                request = ActRequest.model_validate_json(body)
+                session = None if session is None else _session_id.validate_python(session.decode("latin-1"))
+            except ValidationError:
+                request = None
+        if request is None:
+            await self.app(scope, replay, send)
+            return
+        try:
+            response = await _answer(scope["app"].state.runtime, request, session, scope, receive)
+        except ServiceError as exc:
+            response = error_json(exc.status, exc.message, exc.headers)
+        await response(scope, receive, send)
 
 
 @router.get("/v1/model", tags=["model"], summary="The served model's card", responses={401: ERRORS[401]})
