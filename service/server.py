@@ -91,6 +91,44 @@ class _RateLimitFilter(logging.Filter):
         return True
 
 
+class _HeadWithBody:
+    """The transport a request's cycle writes its answer through. uvicorn writes a response's head and its body
+    separately and the service's sockets have TCP_NODELAY, so each would be a send and a TCP segment of its
+    own; this holds the cycle's first write (the head) and sends it with the next one (the body) as one. A head
+    with nothing after it in the same turn of the event loop (an empty body, 100 Continue, a streamed answer)
+    goes out at the end of that turn. Everything else is the real transport's."""
+
+    def __init__(self, transport: asyncio.Transport, loop: asyncio.AbstractEventLoop) -> None:
+        self._transport = transport
+        self._loop = loop
+        self._held: bytes | None = None
+        self._first = True
+
+    def write(self, data: bytes) -> None:
+        if self._first and data:
+            self._first = False
+            self._held = bytes(data)
+            self._loop.call_soon(self.flush)
+            return
+        if self._held is not None:
+            data, self._held = self._held + data, None
+        if data:
+            self._transport.write(data)
+
+    def flush(self) -> None:
+        if self._held is not None:
+            data, self._held = self._held, None
+            if not self._transport.is_closing():
+                self._transport.write(data)
+
+    def close(self) -> None:
+        self.flush()
+        self._transport.close()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+
 class GuardedH11Protocol(H11Protocol):
     """uvicorn's h11 protocol with a head timeout, a connection bound and JSON protocol errors."""
 
@@ -180,6 +218,19 @@ class GuardedH11Protocol(H11Protocol):
             self._cancel_head_timer()
         elif self._head_timer is None and not self.transport.is_closing():
             self._arm_head_timer()
+
+    def handle_events(self) -> None:
+        cycle = self.cycle
+        super().handle_events()
+        if self.cycle is not None and self.cycle is not cycle:
+            # A new request (from data_received, or pipelined behind the last answer): its answer's head goes
+            # out with its body.
+            self.cycle.transport = _HeadWithBody(self.transport, self.loop)  # type: ignore[assignment]
+
+    def shutdown(self) -> None:
+        if self.cycle is not None and isinstance(self.cycle.transport, _HeadWithBody):
+            self.cycle.transport.flush()  # an answer completed in this turn is sent before the close
+        super().shutdown()
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
