@@ -3,7 +3,8 @@
 Producers (HTTP handlers on the event loop, Zenoh callbacks on Zenoh's threads) call `submit`, which never blocks:
 it either enqueues the job and returns a `concurrent.futures.Future`, or raises `Overloaded` at once (queue full,
 draining, or an estimated wait past the request's deadline). One worker thread takes the first waiting job, gathers
-more for up to `max_delay` (when recent traffic suggests company; a lone client is not made to wait) or until
+more for up to `max_delay` (for a job with a deadline, up to `deadline_window` of its time left; only when recent
+traffic suggests company: a lone client is not made to wait) or until
 `max_batch` rows, and runs the sampler once per group of jobs that share sampler settings (the tilt and the seed
 may differ within a group: they are per-request). The event loop never runs the sampler, so health probes
 answer while it works. Every accepted job's future is completed exactly once, with a result or the exception.
@@ -128,6 +129,7 @@ class Batcher:
         max_batch: int,
         max_delay_s: float,
         queue_limit: int,
+        deadline_window: float = 0.0,
         metrics: ServiceMetrics | None = None,
         retry_after_s: int = 1,
         sessions: SessionStore | None = None,
@@ -140,6 +142,7 @@ class Batcher:
         self.sampler = sampler
         self.max_batch = max_batch
         self.max_delay_s = max_delay_s
+        self.deadline_window = deadline_window
         self.queue_limit = queue_limit
         self.metrics = metrics
         self.retry_after_s = retry_after_s
@@ -466,7 +469,7 @@ class Batcher:
                 continue
             assert isinstance(first, Job)
             batch, rows = [first], first.rows
-            deadline = first.arrived + (self.max_delay_s if self._expect_company(first) else 0.0)
+            deadline = first.arrived + (self._window(first) if self._expect_company(first) else 0.0)
             while rows < self.max_batch:
                 try:
                     nxt = self._next(deadline - time.monotonic())
@@ -483,6 +486,16 @@ class Batcher:
                 rows += nxt.rows
             self._last_jobs = len(batch)
             self._serve(batch)
+
+    def _window(self, first: Job) -> float:
+        """How long a call's first job waits for company: max_delay, or for a job with a deadline a fraction of
+        its time left. Merged, 16 one-row clients with 100 ms deadlines are answered by one call that samples
+        for most of the deadline; without the wait, each call held the few that had arrived, was cut short for
+        the next arrivals (`_admit_deadline_job_locked`), and every request waited behind several calls with a
+        few steps each (docs/benchmarks.md, "Deadline sampling")."""
+        if first.deadline is None:
+            return self.max_delay_s
+        return max(self.max_delay_s, self.deadline_window * (first.deadline - first.arrived))
 
     def _expect_company(self, first: Job) -> bool:
         """Wait the batching window only when traffic suggests others will join: the last call merged several

@@ -94,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="how long a batch waits for more requests (default 2)",
     )
     add(
+        "--deadline-window",
+        type=float,
+        metavar="FRACTION",
+        help="a request with deadline_ms waits up to this fraction of its time left for others to join its "
+        "sampler call, when traffic suggests company (default 0.25; 0: --max-delay-ms only)",
+    )
+    add(
         "--queue-limit", type=int, metavar="N", help="waiting requests before 503 + Retry-After (default 256)"
     )
     add("--api-key", metavar="KEY", help="require `Authorization: Bearer KEY` (health probes excepted)")

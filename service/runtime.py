@@ -59,6 +59,7 @@ class Runtime:
             self.sampler,
             max_batch=settings.max_batch,
             max_delay_s=settings.max_delay_ms / 1000.0,
+            deadline_window=settings.deadline_window,
             queue_limit=settings.queue_limit,
             metrics=self.metrics,
             retry_after_s=settings.retry_after_s,

@@ -45,6 +45,9 @@ class ServiceSettings(BaseSettings):
     max_batch: int = Field(default=64, ge=1)
     # How long the first request of a batch waits for others to join it.
     max_delay_ms: float = Field(default=2.0, ge=0)
+    # A request with deadline_ms waits up to this fraction of its time left (at least max_delay_ms) for others to
+    # share its sampler call: merged answers leave together, instead of calls cut short one after another.
+    deadline_window: float = Field(default=0.25, ge=0, lt=1)
     # Requests waiting for the sampler; past this, answers are 503 with Retry-After at once.
     queue_limit: int = Field(default=256, ge=1)
     # With a key, every endpoint but the health probes needs `Authorization: Bearer KEY`.

@@ -100,6 +100,25 @@ def test_a_lone_client_is_not_made_to_wait_the_batching_window(sampler):
         batcher.stop()
 
 
+def test_a_deadline_job_waits_a_fraction_of_its_time_left_for_company_and_no_longer_than_max_batch(sampler):
+    # No fixed window at all; a job with a deadline a minute away may wait up to half of it for company.
+    batcher = Batcher(sampler, max_batch=2, max_delay_s=0.0, queue_limit=10, deadline_window=0.5)
+    batcher.accept()
+    warm = [batcher.submit(_obs(1), SPEC, seed=i) for i in range(2)]  # one merged call: company is expected
+    batcher.start()
+    try:
+        assert [f.result(timeout=120).batch_rows for f in warm] == [2, 2]
+        first = batcher.submit(_obs(1), SPEC, seed=3, deadline=time.monotonic() + 60)
+        time.sleep(0.2)  # far past max_delay_s
+        second = batcher.submit(_obs(1), SPEC, seed=4, deadline=time.monotonic() + 60)
+        # Both in one call, answered once max_batch rows were there (not after the 30 s the window allows).
+        outs = [f.result(timeout=25) for f in (first, second)]
+    finally:
+        batcher.stop()
+    assert [o.batch_rows for o in outs] == [2, 2]
+    assert outs[0].queue_s > outs[1].queue_s
+
+
 # ----------------------------------------------------------------------------- deadlines, abandon, drain
 
 # Much longer than the reaper's reaction on any machine: 1 row x 4096 chains x 1001 steps of the tiny net.
