@@ -157,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--requests", type=int, default=400, help="measured requests per deadline")
     parser.add_argument("--threads", type=int, default=2, help="irvs-service --threads")
     parser.add_argument("--max-delay-ms", type=float, default=2.0, help="irvs-service --max-delay-ms")
+    parser.add_argument(
+        "--deadline-window", type=float, default=0.25, help="irvs-service --deadline-window (0: off)"
+    )
     parser.add_argument("--json", type=Path, default=Path("bench/results/deadline.json"))
     args = parser.parse_args(argv)
 
@@ -166,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     load_start = os.getloadavg()
     service = ServiceProcess(
         model, "--no-zenoh", "--threads", str(args.threads), "--max-batch", str(max(args.concurrency, 1)),
-        "--max-delay-ms", str(args.max_delay_ms), "--max-work-gflop", "1e9",
+        "--max-delay-ms", str(args.max_delay_ms), "--deadline-window", str(args.deadline_window),
+        "--max-work-gflop", "1e9",
     )  # fmt: skip
     results = []
     try:
@@ -185,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"\n{args.width}x{args.depth} energy net, {args.num_samples} chains, card steps {args.steps}, one-row "
         f"requests at concurrency {args.concurrency}, service threads {args.threads}, --max-delay-ms "
-        f"{args.max_delay_ms:g}; load average {load_start[0]:.2f} -> {load_end[0]:.2f}; CPU flags: "
+        f"{args.max_delay_ms:g}, --deadline-window {args.deadline_window:g}; load average {load_start[0]:.2f} -> {load_end[0]:.2f}; CPU flags: "
         f"{' '.join(flags) or 'none of amx/avx512/avx_vnni'}"
     )
     print_table(
@@ -210,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             "requests": args.requests,
             "threads": args.threads,
             "max_delay_ms": args.max_delay_ms,
+            "deadline_window": args.deadline_window,
             "slack_ms": SLACK_MS,
             "results": results,
         },
