@@ -141,8 +141,11 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
             try:
                 with loopback_client() as client:
                     resp = client.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
-            except httpx.ConnectError:
+            except (httpx.ConnectError, httpx.ReadError, httpx.RemoteProtocolError):
                 # Still on its way when the service stopped listening: refused, never accepted (counted below).
+                # Refused, not only at connect: a connection still in the listen backlog is reset by the kernel
+                # when the listener closes, and one whose request the service had not read yet is closed
+                # without an answer; neither had a job in the service.
                 with lock:
                     codes.append(REFUSED)
                     bodies.append({})
