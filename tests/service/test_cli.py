@@ -72,6 +72,21 @@ def _queue_depth(client: httpx.Client, url: str) -> float:
     return float(re.search(r"^irvs_queue_depth ([0-9.]+)$", text, re.MULTILINE).group(1))
 
 
+REFUSED = -1  # a connection refused after SIGTERM (the request was never accepted)
+
+
+def _post_or_refused(url: str, body: dict) -> tuple[int, dict]:
+    """POST /act once: (status, answer), or (REFUSED, {}) when the request never reached the service: refused at
+    connect once the service stopped listening, reset while still in the listen backlog when the listener
+    closed, or closed unread with its connection; none of these had a job in the service."""
+    try:
+        with loopback_client() as client:
+            resp = client.post(f"{url}/act", json=body, timeout=600)
+    except (httpx.ConnectError, httpx.ReadError, httpx.RemoteProtocolError):
+        return REFUSED, {}
+    return resp.status_code, resp.json()
+
+
 def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
     port = free_port()
     zenoh_port = free_port()
@@ -87,8 +102,7 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
         codes: list[int] = []
 
         def call() -> None:
-            with loopback_client() as client:
-                codes.append(client.post(f"{url}/act", json=slow, timeout=600).status_code)
+            codes.append(_post_or_refused(url, slow)[0])
 
         threads = [threading.Thread(target=call) for _ in range(5)]
         for t in threads:
@@ -112,13 +126,13 @@ def test_sigterm_answers_what_is_queued_and_exits_zero(tiny_models):
         if proc.poll() is None:
             proc.kill()
     # Everything accepted before the signal is served (a request that arrives after it rightly gets 503, and is
-    # told the service is shutting down): at least the two seen waiting.
-    assert len(codes) == 5 and codes.count(200) >= 2 and set(codes) <= {200, 503}, (codes, err[-2000:])
+    # told the service is shutting down, or finds it no longer listening): at least the two seen waiting.
+    assert len(codes) == 5 and codes.count(200) >= 2 and set(codes) <= {200, 503, REFUSED}, (
+        codes,
+        err[-2000:],
+    )
     assert proc.returncode == 0, err[-2000:]
     assert "every accepted request was served" in err and not _listening(port) and not _listening(zenoh_port)
-
-
-REFUSED = -1  # a connection refused after SIGTERM (the request was never accepted)
 
 
 def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_counts_what_it_dropped(
@@ -138,21 +152,11 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
         _wait_ready(proc, url)
 
         def call(i: int) -> None:
-            try:
-                with loopback_client() as client:
-                    resp = client.post(f"{url}/act", json={**heavy, "seed": i}, timeout=600)
-            except (httpx.ConnectError, httpx.ReadError, httpx.RemoteProtocolError):
-                # Still on its way when the service stopped listening: refused, never accepted (counted below).
-                # Refused, not only at connect: a connection still in the listen backlog is reset by the kernel
-                # when the listener closes, and one whose request the service had not read yet is closed
-                # without an answer; neither had a job in the service.
-                with lock:
-                    codes.append(REFUSED)
-                    bodies.append({})
-                return
+            # A request still on its way when the service stopped listening is refused (counted below).
+            code, answer = _post_or_refused(url, {**heavy, "seed": i})
             with lock:
-                codes.append(resp.status_code)
-                bodies.append(resp.json())
+                codes.append(code)
+                bodies.append(answer)
 
         threads = [threading.Thread(target=call, args=(i,)) for i in range(64)]
         for t in threads:
