@@ -182,11 +182,14 @@ def test_a_deadline_job_is_admitted_on_its_first_step_and_the_rate_counts_the_st
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
     batcher.start()
     try:
-        first = batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        # Two steps of the long job's chains (3 of its 1001 evaluations), at the work they stand for.
+        short = LONG.replace(steps=2)
+        first = batcher.submit(_obs(1), short, work=3e6 / 1001).result(timeout=120)
         rate = batcher.rate
-        assert rate == pytest.approx(1000.0 / first.sampler_s)
-        # A thousand times that call's work: over any deadline below, yet its first step fits easily.
-        deadline = time.monotonic() + max(200 * first.sampler_s, 0.5)
+        assert rate == pytest.approx(3e6 / 1001 / first.sampler_s)
+        # 20 times those 3 evaluations: room for its first step 60 times over, while its 1001 evaluations take
+        # ~330 times as long (a stall in the measurement above would have to be 16-fold to reach them).
+        deadline = time.monotonic() + 20 * first.sampler_s
         out = batcher.submit(_obs(1), LONG, work=1e6, deadline=deadline).result(timeout=120)
         assert 0 < out.result.steps < LONG.steps
         ran = 1e6 * (out.result.steps + 1) / (LONG.steps + 1)
