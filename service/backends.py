@@ -119,8 +119,8 @@ def has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
 
 def openvino_version() -> str | None:
     """The installed OpenVINO version, or None where the `openvino` extra is not installed."""
-    # From the installed distribution's metadata: importing openvino costs ~0.35 CPU s and starts its telemetry
-    # threads in the serving process, whatever precision is served.
+    # From the installed distribution's metadata: importing openvino is slow and starts its telemetry threads in
+    # the serving process, whatever precision is served.
     try:
         return importlib.metadata.version("openvino").split("-")[0]
     except importlib.metadata.PackageNotFoundError:
