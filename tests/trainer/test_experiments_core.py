@@ -4,16 +4,22 @@ sweep, results beside (never over) the full protocol's for --quick.."""
 from __future__ import annotations
 
 import json
+import math
+import operator
+
+import pytest
 
 from trainer.config import merge, preset
 from trainer.experiments.core import (
     Sweep,
+    Task,
     cached_fit,
     config_key,
     is_finished,
     load_results,
     results_dir,
     run_dir_for,
+    run_graph,
     save_results,
 )
 
@@ -85,3 +91,42 @@ def test_the_same_dataset_by_another_path_is_the_same_run(tiny_dataset, tmp_path
     cached_fit(_config(link, optim={"batch_size": 16, "steps": 9}), run_dir)
     steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert steps.count(5) == 1 and steps[-2:] == [6, 9]
+
+
+def _graph(log: list) -> list[Task]:
+    """a -> (b, c); b -> d: what a task's `then` returns starts once that task is done."""
+
+    def then(name: str, follow: list[Task]):
+        def after(result):
+            log.append((name, result))
+            return follow
+
+        return after
+
+    d = Task(operator.mul, (4, 5), then("d", []))
+    b = Task(operator.add, (2, 3), then("b", [d]))
+    c = Task(operator.sub, (9, 1), then("c", []))
+    return [Task(operator.pow, (2, 3), then("a", [b, c]))]
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_task_graph_runs_follow_ups_after_what_they_need(jobs):
+    log: list = []
+    run_graph(_graph(log), jobs)
+    assert sorted(log) == [("a", 8), ("b", 5), ("c", 8), ("d", 20)]
+    # Every follow-up comes after the task that released it.
+    order = [name for name, _ in log]
+    assert order[0] == "a" and order.index("b") < order.index("d")
+
+
+def test_a_failing_task_stops_the_graph_and_raises():
+    log: list = []
+
+    def never(result):
+        log.append(result)
+        return []
+
+    tasks = [Task(math.sqrt, (-1.0,), never)]
+    with pytest.raises(ValueError, match="math domain error"):
+        run_graph(tasks, 2)
+    assert log == []

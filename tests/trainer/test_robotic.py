@@ -43,10 +43,18 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
         jobs=2,
     )
     work = tmp_path / "work"
+    seen: list[dict] = []
     results = run_robotic(
-        work, config, progress=False, skip_controller=True, command="trainer reproduce robotic --x"
+        work,
+        config,
+        progress=False,
+        skip_controller=True,
+        command="trainer reproduce robotic --x",
+        on_dataset=seen.append,
     )
     rows = results["rows"]
+    # The dataset is reported once, when all of it is in.
+    assert [s["rows"] for s in seen] == [rows] and list(seen[0]["datasets"]) == ["pm-tiny"]
     assert sorted((r["algo"], r["seed"]) for r in rows) == [
         ("bc", 0), ("bc", 1), ("iql", 0), ("iql", 1), ("irvs", 0), ("irvs", 1)
     ]  # fmt: skip
@@ -79,15 +87,21 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     assert again["rows"] == rows
     assert [f.stat().st_mtime_ns for f in fits + evals] == stamps
     assert sorted((work / "evals").iterdir()) == evals
+    # Each invocation's wall and CPU seconds: the first from an empty work folder, the cached rerun not.
+    timings = again["timings"]
+    assert [t["from_empty_work"] for t in timings] == [True, False]
+    assert [t["jobs"] for t in timings] == [2, 1]
+    assert all(t["wall_seconds"] > 0 and t["cpu_seconds"] > 0 for t in timings)
     # The page and the JSON: the page comes back from the JSON alone.
     docs = tmp_path / "docs"
-    write_results_json(results, docs / "robotic")
+    write_results_json(again, docs / "robotic")
     page = write_doc(
         json.loads((docs / "robotic" / "results.json").read_text()), docs / "robotic.md", command="c"
     )
     text = page.read_text()
     assert "**0 CPU seconds**" in text  # the budget as the page rounds it
     assert "## Which claims hold" in text and "pm-tiny: IRvS" in text
+    assert "## How long it takes" in text
     assert (docs / "robotic" / "pm-tiny-curve.png").stat().st_size > 0
     assert len(claims(results)) == 1
     # A cached-only run with a third seed reports the cached cells and names the missing ones, training nothing.

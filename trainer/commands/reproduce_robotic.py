@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from trainer.commands.common import add_list
@@ -57,7 +58,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="ALGO",
         help=f"subset of the methods (default: all of {' '.join(METHODS)})",
     )
-    parser.add_argument("--jobs", type=int, default=1, help="runs at once, one process each (default 1)")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=len(os.sched_getaffinity(0)),
+        help="tasks at once, one process each (default: one per CPU core this process may use, "
+        f"{len(os.sched_getaffinity(0))} here); every run's budget is CPU seconds on one thread, so this changes "
+        "the wall time only",
+    )
     parser.add_argument(
         "--reduced",
         help="a sentence the page prints to say how this run is smaller than the full protocol",

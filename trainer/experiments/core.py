@@ -12,6 +12,9 @@ rendered from results by templates.
 * **--quick.** One meaning everywhere: the experiment's full training configs (so the full protocol reuses the
   quick runs) on one training seed, with eta_inv chosen on separate episodes of that run, and fewer episodes.
   Its results go to `<results>/quick/`, beside and never over the full protocol's.
+* **Task graphs.** `run_graph(tasks, jobs)`: tasks whose follow-ups start as soon as what they need is done
+  (a dataset's fits while the next dataset is still being generated), so a long experiment's processes idle
+  only at its very end, not at the end of every phase.
 * **Results.** `save_results` / `load_results`: one JSON file per experiment part, with the command, the config,
   the timings and the CPU flags of the machine; pages are rendered from these files only (`--doc-only`).
 * **Templates.** `render(template, **values)`: `string.Template` pages (`$name` placeholders) in
@@ -28,6 +31,7 @@ import os
 import resource
 import string
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -192,6 +196,49 @@ def _finish(pool: Any) -> None:
 def fit_seconds(run_dir: Path) -> dict[str, float]:
     path = Path(run_dir) / FIT_SECONDS_FILE
     return json.loads(path.read_text()) if path.is_file() else {}
+
+
+# ------------------------------------------------------------------------------------------------ task graphs
+@dataclass
+class Task:
+    """`fn(*args)` in a worker process (a module-level function, its arguments picklable); `then(result)` runs in
+    the calling process and returns the tasks that can start now that this one is done."""
+
+    fn: Callable[..., Any]
+    args: tuple[Any, ...]
+    then: Callable[[Any], list[Task]]
+
+
+def run_graph(tasks: Iterable[Task], jobs: int = 1) -> None:
+    """Run `tasks` and every task their `then` returns, `jobs` spawned processes at a time (in this process when
+    jobs is 1), in the order they became ready. An exception in a task cancels the tasks not yet started and is
+    raised here once the running ones end."""
+    ready = deque(tasks)
+    if jobs <= 1:
+        while ready:
+            task = ready.popleft()
+            ready.extend(task.then(task.fn(*task.args)))
+        return
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    # Spawned workers: a clean interpreter each (no inherited torch thread pools).
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        running: dict[Any, tuple[int, Task]] = {}
+        submitted = 0
+        try:
+            while ready or running:
+                while ready:
+                    task = ready.popleft()
+                    running[pool.submit(task.fn, *task.args)] = (submitted, task)
+                    submitted += 1
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                # In submission order, so what becomes ready next does not depend on which finished first.
+                for future in sorted(done, key=lambda f: running[f][0]):
+                    _, task = running.pop(future)
+                    ready.extend(task.then(future.result()))
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 # ------------------------------------------------------------------------------------------------ --quick

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import platform
 import time
 from dataclasses import asdict, dataclass, field
@@ -37,6 +38,7 @@ from trainer.config import (
     TrainConfig,
     without_placement,
 )
+from trainer.experiments.core import Task, run_graph
 
 log = logging.getLogger(__name__)
 
@@ -504,17 +506,6 @@ def _relative_to(path: str, root: Path) -> str:
         return path
 
 
-def _pool_map(jobs: int, fn: Any, calls: list[tuple]) -> list[Any]:
-    """fn(*call) for every call, in `jobs` spawned processes (in this one when jobs is 1), results in order."""
-    if jobs <= 1 or len(calls) <= 1:
-        return [fn(*call) for call in calls]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return list(pool.map(fn, *zip(*calls, strict=True)))
-
-
 def _or_missing(fn: Any, *args: Any) -> Any:
     """fn(*args), or the NotCached sentence of a cached-only run."""
     try:
@@ -523,33 +514,123 @@ def _or_missing(fn: Any, *args: Any) -> Any:
         return missing
 
 
-def run_dataset(cfg: RoboticConfig, spec: DatasetSpec, path: Path, work: Path) -> dict[str, Any]:
-    """Selection, then the test runs and curves of every method on one dataset (`cfg.jobs` processes at a time);
-    rows for the results JSON (and, in a cached-only run, what was missing)."""
-    tuned = [algo for algo in cfg.algos if cfg.eta_grid.get(algo)]
-    picked = _pool_map(cfg.jobs, _or_missing, [(select_eta, cfg, spec.name, path, a, work) for a in tuned])
-    missing = [
-        f"{spec.name} {algo} selection"
-        for algo, got in zip(tuned, picked, strict=True)
-        if isinstance(got, NotCached)
-    ]
-    chosen = {algo: got for algo, got in zip(tuned, picked, strict=True) if not isinstance(got, NotCached)}
-    selection = {
-        algo: {"eta_inv": eta, "selection_returns": scores} for algo, (eta, scores) in chosen.items()
-    }
-    calls = [
-        (test_row, cfg, spec, path, algo, seed, chosen[algo][0] if algo in chosen else None, work)
-        for algo in cfg.algos
-        if algo in chosen or algo not in tuned
-        for seed in cfg.seeds
-    ]
-    rows = []
-    for call, got in zip(calls, _pool_map(cfg.jobs, _or_missing, calls), strict=True):
+def _generate(spec: DatasetSpec, root: Path, cached_only: bool) -> tuple[Path, float]:
+    """`generate` as a task (no progress bar in a worker process: the run's own bar counts tasks)."""
+    return generate(spec, root, progress=False, cached_only=cached_only)
+
+
+def _check_controller(episodes: int) -> dict[str, Any]:
+    return check_kitchen_controller(episodes, progress=False)
+
+
+class _DatasetRun:
+    """One dataset's part of the run as tasks: its data; then the selection of each tuned method and the test
+    rows of the untuned ones; then the tuned methods' test rows once their eta_inv is chosen. `on_finished` is
+    called once everything of the dataset is in."""
+
+    def __init__(
+        self, cfg: RoboticConfig, spec: DatasetSpec, work: Path, on_task: Any, on_finished: Any
+    ) -> None:
+        self.cfg, self.spec, self.work = cfg, spec, work
+        self.on_task, self.on_finished = on_task, on_finished
+        self.tuned = [algo for algo in cfg.algos if cfg.eta_grid.get(algo)]
+        self.path: Path | None = None
+        self.info: dict[str, Any] | None = None
+        self.selection: dict[str, dict[str, Any]] = {}
+        self.rows: dict[tuple[str, int], dict[str, Any]] = {}
+        self.missing: dict[tuple[str, int], str] = {}
+        self.pending = 0
+        self.finished = False
+
+    @property
+    def tasks(self) -> int:
+        """How many tasks the dataset has in all (the progress bar's share)."""
+        return 1 + len(self.tuned) + len(self.cfg.algos) * len(self.cfg.seeds)
+
+    def start(self) -> Task:
+        return self._task(
+            _generate, self.spec, self.work / "data", self.cfg.cached_only, then=self._generated
+        )
+
+    def _task(self, fn: Any, *args: Any, then: Any) -> Task:
+        self.pending += 1
+
+        def after(got: Any) -> list[Task]:
+            follow = then(got)
+            self.pending -= 1
+            self.on_task(1)
+            if self.pending == 0:
+                self.finished = True
+                self.on_finished()
+            return follow
+
+        return Task(_or_missing, (fn, *args), after)
+
+    def _generated(self, got: Any) -> list[Task]:
         if isinstance(got, NotCached):
-            missing.append(f"{spec.name} {call[4]} seed {call[5]}")
-        else:
-            rows.append(got)
-    return {"rows": rows, "selection": selection, "missing": missing}
+            self.missing[("", -1)] = str(got)
+            self.on_task(self.tasks - 1)
+            return []
+        self.path, cpu = got
+        self.info = {**asdict(self.spec), "cpu_seconds": cpu, **dataset_stats(self.path)}
+        name, cfg = self.spec.name, self.cfg
+        selections = [
+            self._task(select_eta, cfg, name, self.path, algo, self.work, then=self._selected(algo))
+            for algo in self.tuned
+        ]
+        untuned = [t for algo in cfg.algos if algo not in self.tuned for t in self._tests(algo, None)]
+        return selections + untuned
+
+    def _selected(self, algo: str) -> Any:
+        def then(got: Any) -> list[Task]:
+            if isinstance(got, NotCached):
+                self.missing[(algo, -1)] = f"{self.spec.name} {algo} selection"
+                self.on_task(len(self.cfg.seeds))
+                return []
+            eta, scores = got
+            self.selection[algo] = {"eta_inv": eta, "selection_returns": scores}
+            return self._tests(algo, eta)
+
+        return then
+
+    def _tests(self, algo: str, eta: float | None) -> list[Task]:
+        return [
+            self._task(
+                test_row,
+                self.cfg,
+                self.spec,
+                self.path,
+                algo,
+                seed,
+                eta,
+                self.work,
+                then=self._tested(algo, seed),
+            )
+            for seed in self.cfg.seeds
+        ]
+
+    def _tested(self, algo: str, seed: int) -> Any:
+        def then(got: Any) -> list[Task]:
+            if isinstance(got, NotCached):
+                self.missing[(algo, seed)] = f"{self.spec.name} {algo} seed {seed}"
+            else:
+                self.rows[(algo, seed)] = got
+            return []
+
+        return then
+
+    def results(self) -> dict[str, Any]:
+        """rows, selection and missing cells in the protocol's order (methods, then seeds), whatever order the
+        tasks ended in."""
+        order = [(algo, seed) for algo in self.cfg.algos for seed in self.cfg.seeds]
+        missing = [
+            self.missing[k] for k in [("", -1)] + [(a, -1) for a in self.tuned] + order if k in self.missing
+        ]
+        return {
+            "rows": [self.rows[k] for k in order if k in self.rows],
+            "selection": {a: self.selection[a] for a in self.tuned if a in self.selection},
+            "missing": missing,
+        }
 
 
 def run_robotic(
@@ -561,7 +642,14 @@ def run_robotic(
     command: str = "trainer reproduce robotic",
     on_dataset: Any = None,
 ) -> dict[str, Any]:
+    """The whole protocol as one task graph (`config.jobs` processes): the controller check, every dataset's
+    data, selections and test rows, each started as soon as what it needs is there; `on_dataset(results)` after
+    each dataset is complete (results holds the complete ones, in the config's order). Each invocation's wall
+    and CPU seconds are appended to WORK/timings.jsonl and given in results["timings"]."""
+    from clients.console import progress as progress_bar
+
     work.mkdir(parents=True, exist_ok=True)
+    timing = _Timing(work, config)
     results: dict[str, Any] = {
         "command": command,
         "config": config.to_dict(),
@@ -572,30 +660,88 @@ def run_robotic(
         "rows": [],
         "missing": [],
     }
+    tasks: list[Task] = []
+    controller_file = work / f"controller-{config.controller_episodes}-v{DATA_VERSION}.json"
     if not skip_controller:
-        file = work / f"controller-{config.controller_episodes}-v{DATA_VERSION}.json"
-        if not file.is_file() and config.cached_only:
+        if controller_file.is_file():
+            results["controller"] = json.loads(controller_file.read_text())
+        elif config.cached_only:
             results["missing"].append("kitchen controller check")
-        elif not file.is_file():
-            file.write_text(
-                json.dumps(check_kitchen_controller(config.controller_episodes, progress=progress))
-            )
-        if file.is_file():
-            results["controller"] = json.loads(file.read_text())
-    for spec in config.datasets:
-        try:
-            path, cpu = generate(spec, work / "data", progress=progress, cached_only=config.cached_only)
-        except NotCached as missing:
-            results["missing"].append(str(missing))
-            continue
-        results["datasets"][spec.name] = {**asdict(spec), "cpu_seconds": cpu, **dataset_stats(path)}
-        done = run_dataset(config, spec, path, work)
-        results["rows"] += done["rows"]
-        results["missing"] += done["missing"]
-        results["selection"][spec.name] = done["selection"]
+        else:
+
+            def checked(report: dict[str, Any]) -> list[Task]:
+                controller_file.write_text(json.dumps(report))
+                results["controller"] = report
+                bar.update(1)
+                return []
+
+            tasks.append(Task(_check_controller, (config.controller_episodes,), checked))
+    runs: list[_DatasetRun] = []
+
+    def assemble() -> dict[str, Any]:
+        out = {**results, "datasets": {}, "selection": {}, "rows": [], "missing": list(results["missing"])}
+        for run in runs:
+            if not run.finished:
+                continue
+            got = run.results()
+            if run.info is not None:
+                out["datasets"][run.spec.name] = run.info
+                out["selection"][run.spec.name] = got["selection"]
+            out["rows"] += got["rows"]
+            out["missing"] += got["missing"]
+        out["timings"] = timing.history()
+        return out
+
+    def finished() -> None:
         if on_dataset is not None:
-            on_dataset(results)
-    return results
+            on_dataset(assemble())
+
+    runs = [_DatasetRun(config, spec, work, lambda n: bar.update(n), finished) for spec in config.datasets]
+    tasks += [run.start() for run in runs]
+    total = len(tasks) - len(runs) + sum(run.tasks for run in runs)
+    with progress_bar(total=total, desc="robotic tasks", unit="task", disable=not progress) as bar:
+        run_graph(tasks, config.jobs)
+    timing.record()
+    return assemble()
+
+
+class _Timing:
+    """Wall and CPU seconds of one invocation, appended to WORK/timings.jsonl: the file's first line says how
+    long the run from an empty work folder took, the later ones how long each resumption or cached rerun did."""
+
+    FILE = "timings.jsonl"
+
+    def __init__(self, work: Path, config: RoboticConfig) -> None:
+        self.file = work / self.FILE
+        self.from_nothing = not any(p.name != self.FILE for p in work.iterdir())
+        self.config = config
+        self.started = time.time()
+        self.wall = time.perf_counter()
+        self.load = os.getloadavg()[0]
+
+    def record(self) -> None:
+        import resource
+
+        usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+        entry = {
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
+            "wall_seconds": round(time.perf_counter() - self.wall, 1),
+            "cpu_seconds": round(sum(u.ru_utime + u.ru_stime for u in usage), 1),
+            "from_empty_work": self.from_nothing,
+            "cached_only": self.config.cached_only,
+            "jobs": self.config.jobs,
+            "cpu_count": os.cpu_count(),
+            "datasets": [d.name for d in self.config.datasets],
+            "load_average_start": round(self.load, 2),
+            "load_average_end": round(os.getloadavg()[0], 2),
+        }
+        with self.file.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+
+    def history(self) -> list[dict[str, Any]]:
+        if not self.file.is_file():
+            return []
+        return [json.loads(line) for line in self.file.read_text().splitlines() if line.strip()]
 
 
 def machine() -> str:
@@ -763,6 +909,30 @@ def export_kitchen(results: dict[str, Any], out: Path, work: Path) -> Path | Non
     return export_policy(policy, out, evaluation=evaluation)
 
 
+def timings_section(timings: list[dict[str, Any]]) -> list[str]:
+    """How long the command took: every invocation on the work folder behind this page (the first one from an
+    empty folder, when it was), wall and CPU hours."""
+    if not timings:
+        return []
+    lines = [
+        "## How long it takes",
+        "",
+        "Every invocation on the work folder behind this page (`WORK/timings.jsonl`); a stopped run resumes from "
+        "its cache, so a run from nothing may span several lines. CPU hours count this process and its workers.",
+        "",
+        "| started (UTC) | from an empty work folder | cached only | datasets | jobs / cores | wall h | CPU h | "
+        "load average at start |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for t in timings:
+        lines.append(
+            f"| {t['started']} | {'yes' if t['from_empty_work'] else 'no'} | {'yes' if t['cached_only'] else 'no'} "
+            f"| {len(t['datasets'])} | {t['jobs']} / {t['cpu_count']} | {t['wall_seconds'] / 3600:.2f} | "
+            f"{t['cpu_seconds'] / 3600:.2f} | {t['load_average_start']:.1f} |"
+        )
+    return [*lines, ""]
+
+
 def write_results_json(results: dict[str, Any], folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     file = folder / "results.json"
@@ -887,6 +1057,7 @@ def write_doc(
     from trainer.experiments.robotic_ablation import ablation_section
 
     lines += ablation_section(ablation, cfg["cpu_seconds"])
+    lines += timings_section(results.get("timings") or [])
     lines += [
         "## Datasets",
         "",
