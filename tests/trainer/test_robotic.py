@@ -90,6 +90,8 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     # Each invocation's wall and CPU seconds: the first from an empty work folder, the cached rerun not.
     timings = again["timings"]
     assert [t["from_empty_work"] for t in timings] == [True, False]
+    assert [t["complete"] for t in timings] == [True, True]
+    assert timings[0]["tasks_done"] == 1 + 1 + 3 * 2  # data, the IRvS selection, 3 methods x 2 seeds
     assert [t["jobs"] for t in timings] == [2, 1]
     assert all(t["wall_seconds"] > 0 and t["cpu_seconds"] > 0 for t in timings)
     # The page and the JSON: the page comes back from the JSON alone.
@@ -140,3 +142,19 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     assert card.evaluation["dataset"] == "kitchen-tiny" and card.evaluation["budget_cpu_seconds"] == 0.3
     assert card.evaluation["test_normalized_score"] == best["normalized_score"]
     assert card.training.seed == best["seed"]
+
+
+def test_a_stopped_run_keeps_its_timing_line(tmp_path) -> None:
+    from trainer.experiments.robotic import _Timing
+
+    config = RoboticConfig(datasets=[DatasetSpec("pm-tiny", "pointmaze", "mixed", 4)])
+    first = _Timing(tmp_path, config)
+    first.tasks = 3
+    first.record(complete=False)  # the last rewrite of a run killed after its third task
+    resumed = _Timing(tmp_path, config)
+    resumed.record(complete=True)
+    lines = resumed.history()
+    assert [(t["from_empty_work"], t["complete"], t["tasks_done"]) for t in lines] == [
+        (True, False, 3),
+        (False, True, 0),
+    ]

@@ -672,7 +672,7 @@ def run_robotic(
             def checked(report: dict[str, Any]) -> list[Task]:
                 controller_file.write_text(json.dumps(report))
                 results["controller"] = report
-                bar.update(1)
+                advance(1)
                 return []
 
             tasks.append(Task(_check_controller, (config.controller_episodes,), checked))
@@ -696,30 +696,39 @@ def run_robotic(
         if on_dataset is not None:
             on_dataset(assemble())
 
-    runs = [_DatasetRun(config, spec, work, lambda n: bar.update(n), finished) for spec in config.datasets]
+    def advance(tasks: int) -> None:
+        bar.update(tasks)
+        timing.tasks += tasks
+        timing.record(complete=False)
+
+    runs = [_DatasetRun(config, spec, work, advance, finished) for spec in config.datasets]
     tasks += [run.start() for run in runs]
     total = len(tasks) - len(runs) + sum(run.tasks for run in runs)
     with progress_bar(total=total, desc="robotic tasks", unit="task", disable=not progress) as bar:
         run_graph(tasks, config.jobs)
-    timing.record()
+    timing.record(complete=True)
     return assemble()
 
 
 class _Timing:
-    """Wall and CPU seconds of one invocation, appended to WORK/timings.jsonl: the file's first line says how
-    long the run from an empty work folder took, the later ones how long each resumption or cached rerun did."""
+    """Wall and CPU seconds of each invocation on a work folder, one line each in WORK/timings.jsonl, rewritten
+    after every finished task: a run that is killed keeps its line (`complete` false, its wall up to its last
+    finished task; its workers' CPU seconds are counted only once they exit), so the time a run from an empty
+    folder took is the sum of its lines even when it was stopped and resumed."""
 
     FILE = "timings.jsonl"
 
     def __init__(self, work: Path, config: RoboticConfig) -> None:
         self.file = work / self.FILE
+        self.previous = self.history()
         self.from_nothing = not any(p.name != self.FILE for p in work.iterdir())
         self.config = config
         self.started = time.time()
         self.wall = time.perf_counter()
         self.load = os.getloadavg()[0]
+        self.tasks = 0
 
-    def record(self) -> None:
+    def record(self, complete: bool) -> None:
         import resource
 
         usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
@@ -727,6 +736,8 @@ class _Timing:
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
             "wall_seconds": round(time.perf_counter() - self.wall, 1),
             "cpu_seconds": round(sum(u.ru_utime + u.ru_stime for u in usage), 1),
+            "complete": complete,
+            "tasks_done": self.tasks,
             "from_empty_work": self.from_nothing,
             "cached_only": self.config.cached_only,
             "jobs": self.config.jobs,
@@ -735,8 +746,9 @@ class _Timing:
             "load_average_start": round(self.load, 2),
             "load_average_end": round(os.getloadavg()[0], 2),
         }
-        with self.file.open("a") as f:
-            f.write(json.dumps(entry) + "\n")
+        tmp = self.file.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(e) + "\n" for e in [*self.previous, entry]))
+        tmp.replace(self.file)
 
     def history(self) -> list[dict[str, Any]]:
         if not self.file.is_file():
@@ -918,15 +930,17 @@ def timings_section(timings: list[dict[str, Any]]) -> list[str]:
         "## How long it takes",
         "",
         "Every invocation on the work folder behind this page (`WORK/timings.jsonl`); a stopped run resumes from "
-        "its cache, so a run from nothing may span several lines. CPU hours count this process and its workers.",
+        "its cache, so a run from nothing may span several lines (a stopped line counts its wall up to its last "
+        "finished task). CPU hours count this process and its workers (of a stopped line, only this process).",
         "",
-        "| started (UTC) | from an empty work folder | cached only | datasets | jobs / cores | wall h | CPU h | "
-        "load average at start |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| started (UTC) | from an empty work folder | cached only | ended | datasets | jobs / cores | wall h | "
+        "CPU h | load average at start |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for t in timings:
         lines.append(
             f"| {t['started']} | {'yes' if t['from_empty_work'] else 'no'} | {'yes' if t['cached_only'] else 'no'} "
+            f"| {'done' if t.get('complete', True) else 'stopped'} ({t.get('tasks_done', '-')} tasks) "
             f"| {len(t['datasets'])} | {t['jobs']} / {t['cpu_count']} | {t['wall_seconds'] / 3600:.2f} | "
             f"{t['cpu_seconds'] / 3600:.2f} | {t['load_average_start']:.1f} |"
         )
