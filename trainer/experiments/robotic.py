@@ -721,7 +721,7 @@ class _Timing:
     def __init__(self, work: Path, config: RoboticConfig) -> None:
         self.file = work / self.FILE
         self.previous = self.history()
-        self.from_nothing = not any(p.name != self.FILE for p in work.iterdir())
+        self.from_nothing = not self.previous and not any(p.name != self.FILE for p in work.iterdir())
         self.config = config
         self.started = time.time()
         self.wall = time.perf_counter()
