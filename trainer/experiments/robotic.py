@@ -933,6 +933,14 @@ def timings_section(timings: list[dict[str, Any]]) -> list[str]:
         "its cache, so a run from nothing may span several lines (a stopped line counts its wall up to its last "
         "finished task). CPU hours count this process and its workers (of a stopped line, only this process).",
         "",
+        *(
+            []
+            if timings[0]["from_empty_work"]
+            else [
+                "The first line below did not start from an empty folder: what ran before it was not timed.",
+                "",
+            ]
+        ),
         "| started (UTC) | from an empty work folder | cached only | ended | datasets | jobs / cores | wall h | "
         "CPU h | load average at start |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
