@@ -152,9 +152,14 @@ def test_a_stopped_run_keeps_its_timing_line(tmp_path) -> None:
     first.tasks = 3
     first.record(complete=False)  # the last rewrite of a run killed after its third task
     resumed = _Timing(tmp_path, config)
+    beside = _Timing(tmp_path, config)  # another invocation on the same folder at the same time
+    resumed.record(complete=False)
+    beside.record(complete=True)
+    resumed.tasks = 2
     resumed.record(complete=True)
     lines = resumed.history()
     assert [(t["from_empty_work"], t["complete"], t["tasks_done"]) for t in lines] == [
         (True, False, 3),
         (False, True, 0),
+        (False, True, 2),
     ]

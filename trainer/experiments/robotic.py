@@ -21,6 +21,7 @@ import logging
 import os
 import platform
 import time
+import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -714,25 +715,29 @@ class _Timing:
     """Wall and CPU seconds of each invocation on a work folder, one line each in WORK/timings.jsonl, rewritten
     after every finished task: a run that is killed keeps its line (`complete` false, its wall up to its last
     finished task; its workers' CPU seconds are counted only once they exit), so the time a run from an empty
-    folder took is the sum of its lines even when it was stopped and resumed."""
+    folder took is the sum of its lines even when it was stopped and resumed. Invocations running side by side
+    on one folder each keep their own line."""
 
     FILE = "timings.jsonl"
 
     def __init__(self, work: Path, config: RoboticConfig) -> None:
         self.file = work / self.FILE
-        self.previous = self.history()
-        self.from_nothing = not self.previous and not any(p.name != self.FILE for p in work.iterdir())
+        own = {self.FILE, f"{self.FILE}.lock", self.file.with_suffix(".tmp").name}
+        self.from_nothing = not any(p.name not in own for p in work.iterdir()) and not self.history()
         self.config = config
         self.started = time.time()
+        self.id = uuid.uuid4().hex
         self.wall = time.perf_counter()
         self.load = os.getloadavg()[0]
         self.tasks = 0
 
     def record(self, complete: bool) -> None:
+        import fcntl
         import resource
 
         usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
         entry = {
+            "id": self.id,
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
             "wall_seconds": round(time.perf_counter() - self.wall, 1),
             "cpu_seconds": round(sum(u.ru_utime + u.ru_stime for u in usage), 1),
@@ -746,9 +751,13 @@ class _Timing:
             "load_average_start": round(self.load, 2),
             "load_average_end": round(os.getloadavg()[0], 2),
         }
-        tmp = self.file.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(e) + "\n" for e in [*self.previous, entry]))
-        tmp.replace(self.file)
+        # Another invocation on the same folder may be writing its own line: read, replace ours, write, locked.
+        with (self.file.parent / f"{self.FILE}.lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            lines = [e for e in self.history() if e.get("id") != self.id]
+            tmp = self.file.with_suffix(".tmp")
+            tmp.write_text("".join(json.dumps(e) + "\n" for e in [*lines, entry]))
+            tmp.replace(self.file)
 
     def history(self) -> list[dict[str, Any]]:
         if not self.file.is_file():
