@@ -93,7 +93,9 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     assert [t["complete"] for t in timings] == [True, True]
     assert timings[0]["tasks_done"] == 1 + 1 + 3 * 2  # data, the IRvS selection, 3 methods x 2 seeds
     assert [t["jobs"] for t in timings] == [2, 1]
-    assert all(t["wall_seconds"] > 0 and t["cpu_seconds"] > 0 for t in timings)
+    # The first trained and rolled out (its workers' CPU counted once they ended); the cached rerun only read.
+    assert timings[0]["wall_seconds"] > 0 and timings[0]["cpu_seconds"] > 0
+    assert all(t["wall_seconds"] >= 0 and t["cpu_seconds"] >= 0 for t in timings)
     # The page and the JSON: the page comes back from the JSON alone.
     docs = tmp_path / "docs"
     write_results_json(again, docs / "robotic")

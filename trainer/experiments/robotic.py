@@ -711,6 +711,14 @@ def run_robotic(
     return assemble()
 
 
+def _cpu_with_children() -> float:
+    """CPU seconds of this process and of its ended child processes (the workers, once they exit)."""
+    import resource
+
+    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in usage)
+
+
 class _Timing:
     """Wall and CPU seconds of each invocation on a work folder, one line each in WORK/timings.jsonl, rewritten
     after every finished task: a run that is killed keeps its line (`complete` false, its wall up to its last
@@ -728,19 +736,18 @@ class _Timing:
         self.started = time.time()
         self.id = uuid.uuid4().hex
         self.wall = time.perf_counter()
+        self.cpu = _cpu_with_children()
         self.load = os.getloadavg()[0]
         self.tasks = 0
 
     def record(self, complete: bool) -> None:
         import fcntl
-        import resource
 
-        usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
         entry = {
             "id": self.id,
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
-            "wall_seconds": round(time.perf_counter() - self.wall, 1),
-            "cpu_seconds": round(sum(u.ru_utime + u.ru_stime for u in usage), 1),
+            "wall_seconds": round(time.perf_counter() - self.wall, 3),
+            "cpu_seconds": round(_cpu_with_children() - self.cpu, 3),
             "complete": complete,
             "tasks_done": self.tasks,
             "from_empty_work": self.from_nothing,
