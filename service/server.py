@@ -1,8 +1,8 @@
-"""The HTTP server around the app: uvicorn on asyncio and h11, plus the connection hygiene uvicorn leaves out.
+"""The HTTP server around the app: uvicorn on asyncio and httptools, plus the connection hygiene uvicorn leaves out.
 
 uvicorn closes an idle keep-alive connection (`--keep-alive-s`) but has no deadline for a request's head and no
 bound on open connections, so slow or silent sockets pile up until the process runs out of file descriptors.
-`GuardedH11Protocol` adds:
+`GuardedProtocol` adds:
 
 - a head timeout (`--header-timeout-s`): a connection that has not sent a complete request line and headers in
   time is closed (with a JSON 408 if it sent part of one);
@@ -27,9 +27,10 @@ import time
 from types import FrameType
 from typing import Any
 
+import httptools
 import uvicorn
 from fastapi import FastAPI
-from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.settings import ServiceSettings
 
@@ -129,8 +130,11 @@ class _HeadWithBody:
         return getattr(self._transport, name)
 
 
-class GuardedH11Protocol(H11Protocol):
-    """uvicorn's h11 protocol with a head timeout, a connection bound and JSON protocol errors."""
+class GuardedProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol with a head timeout, a connection bound, a head size bound and JSON protocol
+    errors. httptools (llhttp, in C) rather than h11: at concurrency 16 h11's pure-Python parsing and response
+    writing were about half of the event loop's time per `/act` request (docs/benchmarks.md, "Deadline
+    sampling"), and every answer of a merged call waits for the loop."""
 
     header_timeout_s = 10.0
     max_connections = 1000
@@ -138,9 +142,12 @@ class GuardedH11Protocol(H11Protocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._head_timer: asyncio.TimerHandle | None = None
+        # Bytes of the head now arriving (0 between requests), and whether one has begun and not completed.
         self._head_bytes = 0
-        # When the first bytes of the request now arriving were read (None between requests).
-        self._received: float | None = None
+        self._in_head = False
+        # When the data now being parsed was read, and when the request now parsed began (its first bytes).
+        self._read_at = time.monotonic()
+        self._begun_at: float | None = None
         self._refused = False
         # When this connection started waiting for a request (None while one is in progress).
         self.waiting_since: float | None = time.monotonic()
@@ -165,9 +172,9 @@ class GuardedH11Protocol(H11Protocol):
         self._arm_head_timer()
 
     def _evict_one(self) -> bool:
-        oldest: GuardedH11Protocol | None = None
+        oldest: GuardedProtocol | None = None
         for conn in self.connections:
-            if conn is self or not isinstance(conn, GuardedH11Protocol) or conn.waiting_since is None:
+            if conn is self or not isinstance(conn, GuardedProtocol) or conn.waiting_since is None:
                 continue
             if conn.transport is None or conn.transport.is_closing():
                 continue
@@ -199,32 +206,53 @@ class GuardedH11Protocol(H11Protocol):
         self.transport.close()
 
     def data_received(self, data: bytes) -> None:
-        if self._refused:
+        if self._refused or self.parser is None:
             return
-        now = time.monotonic()
+        self._read_at = time.monotonic()
         if self.waiting_since is not None:
-            if self._head_bytes == 0:
-                self._received = now
             self._head_bytes += len(data)
-        cycle = self.cycle
         super().data_received(data)
-        if self.cycle is not None and self.cycle is not cycle:
-            # A new request: its handler runs as a task later, so the scope has the mark before it reads it.
-            self.cycle.scope[RECEIVED_KEY] = self._received or now  # type: ignore[index]
-            self._received = None
+        if self.transport.is_closing():
+            return
+        if self._in_head and self._head_bytes > self.max_header_bytes:
+            # Still no complete head, and already over the bound: every byte so far was head.
+            self.send_400_response("head too large")
+            return
         if self.cycle is not None and not self.cycle.response_complete:
             # A request is in progress: its body has its own deadline (BodyLimitMiddleware).
             self.waiting_since = None
             self._cancel_head_timer()
-        elif self._head_timer is None and not self.transport.is_closing():
+        elif self._head_timer is None:
             self._arm_head_timer()
 
-    def handle_events(self) -> None:
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        self._in_head = True
+        self._head_size = 0
+        self._begun_at = self._read_at
+
+    def on_url(self, url: bytes) -> None:
+        self._count_head(len(url))
+        super().on_url(url)
+
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self._count_head(len(name) + len(value) + 4)
+        super().on_header(name, value)
+
+    def _count_head(self, size: int) -> None:
+        # A complete head over the bound (with a body in the same read, the bytes read do not tell).
+        self._head_size += size
+        if self._head_size > self.max_header_bytes:
+            raise httptools.HttpParserError("head too large")
+
+    def on_headers_complete(self) -> None:
+        self._in_head = False
         cycle = self.cycle
-        super().handle_events()
+        super().on_headers_complete()
         if self.cycle is not None and self.cycle is not cycle:
-            # A new request (from data_received, or pipelined behind the last answer): its answer's head goes
-            # out with its body.
+            # The handler runs as a task later, so the scope has the mark before it reads it; the answer's head
+            # goes out with its body.
+            self.cycle.scope[RECEIVED_KEY] = self._begun_at or self._read_at  # type: ignore[index]
             self.cycle.transport = _HeadWithBody(self.transport, self.loop)  # type: ignore[assignment]
 
     def shutdown(self) -> None:
@@ -262,6 +290,7 @@ class GuardedH11Protocol(H11Protocol):
         self.close_waiting()
 
     def send_400_response(self, msg: str) -> None:
+        self._cancel_head_timer()
         self.transport.write(
             _raw_json_response(
                 400,
@@ -273,10 +302,10 @@ class GuardedH11Protocol(H11Protocol):
         self.transport.close()
 
 
-def _guarded_protocol(settings: ServiceSettings) -> type[GuardedH11Protocol]:
+def _guarded_protocol(settings: ServiceSettings) -> type[GuardedProtocol]:
     return type(
-        "ServiceH11Protocol",
-        (GuardedH11Protocol,),
+        "ServiceHttpProtocol",
+        (GuardedProtocol,),
         {
             "header_timeout_s": settings.header_timeout_s,
             "max_connections": settings.max_connections,
@@ -309,8 +338,8 @@ def connection_limit(wanted: int) -> int:
 
 
 def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
-    """uvicorn's settings for the service: asyncio and the guarded h11 protocol (the same with or without
-    uvloop/httptools installed), the keep-alive and head limits, and a graceful-shutdown timeout that never
+    """uvicorn's settings for the service: asyncio and the guarded httptools protocol (the same with or without
+    uvloop installed), the keep-alive and head limits, and a graceful-shutdown timeout that never
     cuts a request short before the drain deadline has answered it (the lifespan drain owns the deadline)."""
     settings = settings.model_copy(update={"max_connections": connection_limit(settings.max_connections)})
     values: dict[str, Any] = {
@@ -320,7 +349,6 @@ def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> 
         "loop": "asyncio",
         "http": _guarded_protocol(settings),
         "timeout_keep_alive": max(int(round(settings.keep_alive_s)), 1),
-        "h11_max_incomplete_event_size": settings.max_header_bytes,
         "timeout_graceful_shutdown": int(settings.drain_timeout_s) + 2,
         "server_header": False,
         **overrides,

@@ -232,3 +232,35 @@ def test_observations_near_float32s_limit_get_finite_numbers_never_null(irvs_ser
     body = resp.json()
     values = [*body["energies"], *body["returns"], *body["actions"][0]]
     assert all(isinstance(v, float) and math.isfinite(v) for v in values), body
+
+
+def test_a_head_over_the_bound_gets_a_json_400_whole_or_in_pieces_and_the_server_goes_on(irvs_server):
+    port = irvs_server.settings.port
+    limit = irvs_server.settings.max_header_bytes
+    big = b"x-pad: " + b"a" * (limit + 100) + b"\r\n"
+    body = b'{"observations": [[0.1, 0.2]]}'
+    complete = (
+        b"POST /act HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n" + big
+        + b"content-length: " + str(len(body)).encode() + b"\r\n\r\n" + body
+    )  # fmt: skip
+    # The whole request in one send (the head completes, its body in the same read) ...
+    with socket.create_connection(("127.0.0.1", port)) as sock:
+        sock.sendall(complete)
+        status, answer = _json_body(_recv_all(sock))
+        assert status == 400 and f"head over {limit} bytes" in answer["error"]
+    # ... and a head that never completes, sent in pieces past the bound.
+    with socket.create_connection(("127.0.0.1", port)) as sock:
+        sock.sendall(b"POST /act HTTP/1.1\r\nhost: x\r\n")
+        try:
+            for _ in range(4):
+                sock.sendall(b"x-pad: " + b"b" * (limit // 3) + b"\r\n")
+                time.sleep(0.05)  # separate reads, so no one read holds the whole head
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # closed once past the bound: the answer is already waiting to be read
+        status, answer = _json_body(_recv_all(sock))
+        assert status == 400 and f"head over {limit} bytes" in answer["error"]
+    # A head well under the bound is served.
+    with httpx.Client(base_url=irvs_server.url, timeout=30) as client:
+        headers = {"content-type": "application/json", "x-pad": "c" * (limit // 2)}
+        resp = client.post("/act", content=body, headers=headers)
+        assert resp.status_code == 200, resp.text
