@@ -39,7 +39,7 @@ class ActRequest(SamplerSettings):
                 raise ValueError(
                     f"observations rows differ in length (row 0 has {width}, row {i} has {len(row)})"
                 )
-            if not all(math.isfinite(x) for x in row):
+            if not all(map(math.isfinite, row)):
                 raise ValueError(f"observations row {i} holds NaN or Inf; send finite numbers only")
         return rows
 
