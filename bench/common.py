@@ -112,8 +112,6 @@ def gemm_roofline(
 
 
 def machine() -> dict[str, Any]:
-    import os
-
     import onnxruntime
 
     return {
@@ -144,6 +142,17 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2) + "\n")
     print(f"wrote {path}")
+
+
+def cpu_seconds(pid: int, thread: int | None = None) -> float | None:
+    """CPU seconds (user + system) a process, or one of its threads, has used so far, from /proc (Linux);
+    None where /proc does not tell. A process's main thread is `thread=pid` (the service's event loop)."""
+    path = Path(f"/proc/{pid}/task/{thread}/stat" if thread is not None else f"/proc/{pid}/stat")
+    try:
+        fields = path.read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def cpu_flags() -> list[str]:

@@ -10,7 +10,9 @@ each send their next request when the last is answered: --requests per deadline,
 row and seed, after a warm-up round. Latency is the client's, from writing the request to reading the whole
 answer. "answered" counts 200s with actions; "lost" everything else (429 refused, 504 expired, any other status,
 no answer within the deadline + 1 s), by status. "steps" is the service's own count (`timing.steps`) of the
-Langevin steps the answer's sampler call ran.
+Langevin steps the answer's sampler call ran. "loop CPU ms / request" is the CPU time of the service's event-loop
+thread (HTTP parsing, validation, answers) and "service CPU ms / request" that of the whole service process
+(the sampler included) over the deadline's requests, warm-up included (Linux: /proc).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from bench.common import (
     OBS_DIM,
     ServiceProcess,
     cpu_flags,
+    cpu_seconds,
     export_bench_model,
     machine,
     print_table,
@@ -109,6 +112,10 @@ async def _load(
     return records
 
 
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 def summarise(deadline_ms: float, records: list[dict[str, Any]], full_steps: int) -> dict[str, Any]:
     answered = [r for r in records if r["status"] == 200]
     lost = Counter(str(r["status"]) for r in records if r["status"] != 200)
@@ -175,11 +182,19 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     try:
         for i, deadline_ms in enumerate(_floats(args.deadlines)):
+            pid = service.proc.pid
+            loop_before, all_before = cpu_seconds(pid, pid), cpu_seconds(pid)
             records = asyncio.run(
                 _load("127.0.0.1", service.port, deadline_ms, args.concurrency, args.requests, 1000 * i)
             )
+            loop_after, all_after = cpu_seconds(pid, pid), cpu_seconds(pid)
             results.append(summarise(deadline_ms, records, args.steps))
             r = results[-1]
+            served = len(records) + args.concurrency  # the warm-up round too
+            for key, before, after in (("loop", loop_before, loop_after), ("service", all_before, all_after)):
+                r[f"{key}_cpu_ms_per_request"] = (
+                    None if before is None or after is None else 1000 * (after - before) / served
+                )
             print(f"deadline {deadline_ms:g} ms: p99 {r['p99_ms']:.1f} ms, {r['answered']} answered, "
                   f"{r['lost']} lost", flush=True)  # fmt: skip
     finally:
@@ -194,10 +209,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     print_table(
         ["deadline ms", "p50 ms", "p99 ms", "p99 - deadline", "max ms", "answered", "lost", "steps p50 [min-max]",
-         "rows/call p50", f"p99 <= deadline + {SLACK_MS:g}, 0 lost"],
+         "rows/call p50", "loop CPU ms / request", "service CPU ms / request",
+         f"p99 <= deadline + {SLACK_MS:g}, 0 lost"],
         [[r["deadline_ms"], r["p50_ms"], r["p99_ms"], r["p99_over_deadline_ms"], r["max_ms"], r["answered"],
           f"{r['lost']} {r['lost_by_status'] or ''}".strip(), f"{r['steps_p50']:g} [{r['steps_min']}-{r['steps_max']}]",
-          r["batch_rows_p50"], "yes" if r["bar_met"] else "no"] for r in results],
+          r["batch_rows_p50"], _ms(r["loop_cpu_ms_per_request"]), _ms(r["service_cpu_ms_per_request"]),
+          "yes" if r["bar_met"] else "no"] for r in results],
     )  # fmt: skip
     write_json(
         args.json,

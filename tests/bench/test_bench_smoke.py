@@ -137,5 +137,7 @@ def test_deadline_benchmark_answers_every_request_and_counts_steps(tmp_path: Pat
         if row["answered"]:
             assert 0 <= row["steps_min"] <= row["steps_p50"] <= row["steps_max"] <= 50
             assert row["p50_ms"] <= row["p99_ms"] <= row["max_ms"]
+        # The service's CPU per request: its event loop is part of the whole process.
+        assert 0 <= row["loop_cpu_ms_per_request"] <= row["service_cpu_ms_per_request"]
     assert report["concurrency"] == 3 and report["slack_ms"] == 5.0
     assert "cpu_flags" in report["machine"] and len(report["machine"]["load_start"]) == 3
