@@ -132,9 +132,9 @@ class _HeadWithBody:
 
 class GuardedProtocol(HttpToolsProtocol):
     """uvicorn's httptools protocol with a head timeout, a connection bound, a head size bound and JSON protocol
-    errors. httptools (llhttp, in C) rather than h11: at concurrency 16 h11's pure-Python parsing and response
-    writing were about half of the event loop's time per `/act` request (docs/benchmarks.md, "Deadline
-    sampling"), and every answer of a merged call waits for the loop."""
+    errors. httptools (llhttp, in C) rather than h11: every request and every answer of a merged call passes
+    through the one event loop, and h11 parses and writes in pure Python (`python -m bench.deadline` reports
+    the loop's CPU per request)."""
 
     header_timeout_s = 10.0
     max_connections = 1000
