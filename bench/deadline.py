@@ -180,9 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         "--max-work-gflop", "1e9",
     )  # fmt: skip
     results = []
+    pid = service.proc.pid
     try:
         for i, deadline_ms in enumerate(_floats(args.deadlines)):
-            pid = service.proc.pid
             loop_before, all_before = cpu_seconds(pid, pid), cpu_seconds(pid)
             records = asyncio.run(
                 _load("127.0.0.1", service.port, deadline_ms, args.concurrency, args.requests, 1000 * i)

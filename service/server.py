@@ -147,7 +147,7 @@ class GuardedProtocol(HttpToolsProtocol):
         self._in_head = False
         # When the data now being parsed was read, and when the request now parsed began (its first bytes).
         self._read_at = time.monotonic()
-        self._begun_at: float | None = None
+        self._begun_at = self._read_at
         self._refused = False
         # When this connection started waiting for a request (None while one is in progress).
         self.waiting_since: float | None = time.monotonic()
@@ -252,7 +252,7 @@ class GuardedProtocol(HttpToolsProtocol):
         if self.cycle is not None and self.cycle is not cycle:
             # The handler runs as a task later, so the scope has the mark before it reads it; the answer's head
             # goes out with its body.
-            self.cycle.scope[RECEIVED_KEY] = self._begun_at or self._read_at  # type: ignore[index]
+            self.cycle.scope[RECEIVED_KEY] = self._begun_at  # type: ignore[index]
             self.cycle.transport = _HeadWithBody(self.transport, self.loop)  # type: ignore[assignment]
 
     def shutdown(self) -> None:
