@@ -279,7 +279,7 @@ def serve(argv: list[str]) -> int:
             sock.close()
             return _error(str(exc), EXIT_START)
     app = create_app(settings, model, zenoh_session=session)
-    server = Server(server_config(app, settings))
+    server = Server(server_config(app, settings), freeze_gc=True)
     # uvicorn re-raises the signal it stopped on once it has shut down; the exit code is ours to give.
     signal.signal(signal.SIGTERM, lambda *_: None)
     signal.signal(signal.SIGINT, lambda *_: None)

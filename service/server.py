@@ -19,9 +19,11 @@ count of what was suppressed. `Server` also starts the drain on SIGTERM (`servic
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import resource
+import selectors
 import threading
 import time
 from types import FrameType
@@ -38,8 +40,8 @@ logger = logging.getLogger(__name__)
 
 # At most one line per this many seconds for each kind of noisy event.
 LOG_EVERY_S = 10.0
-# ASGI scope key: time.monotonic() when the event loop read the request's first bytes (a deadline counts from
-# there, not from when the handler got to it after parsing and validation).
+# ASGI scope key: time.monotonic() from when the request's first bytes were readable (`TurnClockSelector`; a
+# deadline counts from there, not from when the handler got to it after parsing and validation).
 RECEIVED_KEY = "irvs.received"
 # File descriptors kept for everything that is not an HTTP connection (model, Zenoh, logs, the listener).
 _FD_RESERVE = 64
@@ -90,6 +92,38 @@ class _RateLimitFilter(logging.Filter):
             _noisy(message, record.levelno, f"uvicorn: {message}")
             return False
         return True
+
+
+class TurnClockSelector(selectors.DefaultSelector):
+    """The event loop's selector, timing its turns for the deadline clock. While the loop is busy (16 answers
+    leaving one after another), a request that arrives sits unread until the next turn: time its client counts
+    and the service would not. `ready_since` is when what the turn now running reads became readable, at the
+    earliest. A select first looks without waiting: what is ready then came after the previous turn's select
+    returned (that select would have reported it). Only when nothing is ready does it wait, and what wakes it
+    comes as the wait ends."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._returned = time.monotonic()
+        self.ready_since = self._returned
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        events = super().select(0)
+        if events or timeout == 0:
+            self.ready_since = self._returned
+        else:
+            events = super().select(timeout)
+            self.ready_since = time.monotonic()
+        self._returned = time.monotonic()
+        return events
+
+
+class TurnClockLoop(asyncio.SelectorEventLoop):
+    """asyncio's event loop on a `TurnClockSelector` (`turns`), the loop uvicorn runs the service on."""
+
+    def __init__(self) -> None:
+        self.turns = TurnClockSelector()
+        super().__init__(self.turns)
 
 
 class _HeadWithBody:
@@ -146,7 +180,8 @@ class GuardedProtocol(HttpToolsProtocol):
         self._head_bytes = 0
         self._in_head = False
         # When the data now being parsed was read, and when the request now parsed began (its first bytes).
-        self._read_at = time.monotonic()
+        self._turns: TurnClockSelector | None = getattr(self.loop, "turns", None)
+        self._read_at = self._readable_since()
         self._begun_at = self._read_at
         self._refused = False
         # When this connection started waiting for a request (None while one is in progress).
@@ -208,7 +243,7 @@ class GuardedProtocol(HttpToolsProtocol):
     def data_received(self, data: bytes) -> None:
         if self._refused or self.parser is None:
             return
-        self._read_at = time.monotonic()
+        self._read_at = self._readable_since()
         if self.waiting_since is not None:
             self._head_bytes += len(data)
         super().data_received(data)
@@ -224,6 +259,9 @@ class GuardedProtocol(HttpToolsProtocol):
             self._cancel_head_timer()
         elif self._head_timer is None:
             self._arm_head_timer()
+
+    def _readable_since(self) -> float:
+        return time.monotonic() if self._turns is None else self._turns.ready_since
 
     def on_message_begin(self) -> None:
         super().on_message_begin()
@@ -338,15 +376,15 @@ def connection_limit(wanted: int) -> int:
 
 
 def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
-    """uvicorn's settings for the service: asyncio and the guarded httptools protocol (the same with or without
-    uvloop installed), the keep-alive and head limits, and a graceful-shutdown timeout that never
+    """uvicorn's settings for the service: asyncio on the turn-timing loop and the guarded httptools protocol
+    (the same with or without uvloop installed), the keep-alive and head limits, and a graceful-shutdown timeout that never
     cuts a request short before the drain deadline has answered it (the lifespan drain owns the deadline)."""
     settings = settings.model_copy(update={"max_connections": connection_limit(settings.max_connections)})
     values: dict[str, Any] = {
         "host": settings.host,
         "port": settings.port,
         "log_level": settings.log_level,
-        "loop": "asyncio",
+        "loop": "service.server:TurnClockLoop",
         "http": _guarded_protocol(settings),
         "timeout_keep_alive": max(int(round(settings.keep_alive_s)), 1),
         "timeout_graceful_shutdown": int(settings.drain_timeout_s) + 2,
@@ -373,13 +411,21 @@ class Server(uvicorn.Server):
     """uvicorn's server; SIGTERM/SIGINT also closes intake at once (readiness, Zenoh, the batcher's drain
     deadline), off the signal handler, which must not take locks."""
 
-    def __init__(self, config: uvicorn.Config) -> None:
+    def __init__(self, config: uvicorn.Config, freeze_gc: bool = False) -> None:
         super().__init__(config)
+        self.freeze_gc = freeze_gc
         logging.getLogger("uvicorn.error").addFilter(_RateLimitFilter())
 
     async def startup(self, sockets: list | None = None) -> None:
         asyncio.get_running_loop().set_exception_handler(_loop_exception_handler)
         await super().startup(sockets)
+        if self.freeze_gc:
+            # What startup built (the model, the app, the imported libraries: ~5x10^4 objects) lives as long as
+            # the process. Left tracked, every full collection walks it holding the GIL: 15-50 ms pauses of the
+            # event loop and the sampler mid-request. Frozen, a full collection walks only what came later. Only
+            # for a process that is the service alone (`irvs-service`): frozen cycles are never collected.
+            gc.collect()
+            gc.freeze()
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         if not self.should_exit:
