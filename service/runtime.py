@@ -271,17 +271,20 @@ class Runtime:
         request: ActRequest,
         receive: Callable[[], Awaitable[dict[str, Any]]] | None = None,
         received: float | None = None,
-    ) -> ActResponse:
+    ) -> tuple[ActResponse, float | None]:
         """The HTTP path: await the batcher without blocking the event loop. `received`: when the request's
-        first bytes were read (its deadline counts from there)."""
+        first bytes were readable (its deadline counts from there). Returns the answer and, for a request with
+        a deadline, when its sampler call finished: the caller reports `answer_sent(finished)` once the answer
+        has been handed to the socket."""
         job = self.submit_job(self.observations(request.observations), request, received=received)
         out = await self.wait(job, receive)
-        answer = self.act_response(out, request.id)
-        if job.deadline is not None:
-            # The answer's way from the worker to here (the event loop's turn, the response built): the
-            # batcher stops later calls' chains that much before their deadlines.
-            self.batcher.observe_answer(time.monotonic() - out.finished)
-        return answer
+        return self.act_response(out, request.id), (None if job.deadline is None else out.finished)
+
+    def answer_sent(self, finished: float) -> None:
+        """A deadline answer has been handed to the socket: its way from the worker (the event loop's turns
+        behind the other answers of its call, the response built and sent) is what the batcher stops later
+        calls' chains that much before their deadlines for."""
+        self.batcher.observe_answer(time.monotonic() - finished)
 
 
 async def _disconnected(receive: Callable[[], Awaitable[dict[str, Any]]]) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from fastapi import APIRouter, Header, Request, Response
@@ -63,9 +65,27 @@ async def _answer(
     if session is not None and body.session is None:
         body.session = session
     # With the ASGI receive, a client that disconnects abandons its job (dropped before it runs).
-    answer = await runtime.act(body, receive, scope.get(RECEIVED_KEY))
+    answer, finished = await runtime.act(body, receive, scope.get(RECEIVED_KEY))
     # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
-    return Response(answer.model_dump_json(), media_type="application/json")
+    return _SentAnswer(
+        answer.model_dump_json(), None if finished is None else partial(runtime.answer_sent, finished)
+    )
+
+
+class _SentAnswer(Response):
+    """A JSON answer that calls `on_sent` once it has been handed to the socket (the deadline's answer reserve
+    counts the whole way out, the send included)."""
+
+    media_type = "application/json"
+
+    def __init__(self, content: str, on_sent: Callable[[], None] | None) -> None:
+        super().__init__(content)
+        self._on_sent = on_sent
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await super().__call__(scope, receive, send)
+        if self._on_sent is not None:
+            self._on_sent()
 
 
 _session_id: TypeAdapter[str] = TypeAdapter(SessionId)
