@@ -12,13 +12,15 @@ answer. "answered" counts 200s with actions; "lost" everything else (429 refused
 no answer within the deadline + 1 s), by status. "steps" is the service's own count (`timing.steps`) of the
 Langevin steps the answer's sampler call ran. "loop CPU ms / request" is the CPU time of the service's event-loop
 thread (HTTP parsing, validation, answers) and "service CPU ms / request" that of the whole service process
-(the sampler included) over the deadline's requests, warm-up included (Linux: /proc).
+(the sampler included) over the deadline's requests, warm-up included; "CPU steal %" the share of the machine's
+CPU time the hypervisor gave to others meanwhile (Linux: /proc).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import tempfile
@@ -33,11 +35,13 @@ from bench.common import (
     OBS_DIM,
     ServiceProcess,
     cpu_flags,
+    cpu_jiffies,
     cpu_seconds,
     export_bench_model,
     machine,
     print_table,
     read_http_response,
+    steal_percent,
     write_json,
 )
 
@@ -181,15 +185,21 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     results = []
     pid = service.proc.pid
+    # This process imported torch for the export (~2x10^5 objects): a full collection of them mid-round pauses
+    # every client for ~100 ms, which would read as the service's latency. Frozen, collections walk only the
+    # rounds' own objects (unfrozen at the end: a caller's process goes on as it was).
+    gc.collect()
+    gc.freeze()
     try:
         for i, deadline_ms in enumerate(_floats(args.deadlines)):
-            loop_before, all_before = cpu_seconds(pid, pid), cpu_seconds(pid)
+            loop_before, all_before, jiffies_before = cpu_seconds(pid, pid), cpu_seconds(pid), cpu_jiffies()
             records = asyncio.run(
                 _load("127.0.0.1", service.port, deadline_ms, args.concurrency, args.requests, 1000 * i)
             )
-            loop_after, all_after = cpu_seconds(pid, pid), cpu_seconds(pid)
+            loop_after, all_after, jiffies_after = cpu_seconds(pid, pid), cpu_seconds(pid), cpu_jiffies()
             results.append(summarise(deadline_ms, records, args.steps))
             r = results[-1]
+            r["steal_percent"] = steal_percent(jiffies_before, jiffies_after)
             served = len(records) + args.concurrency  # the warm-up round too
             for key, before, after in (("loop", loop_before, loop_after), ("service", all_before, all_after)):
                 r[f"{key}_cpu_ms_per_request"] = (
@@ -198,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"deadline {deadline_ms:g} ms: p99 {r['p99_ms']:.1f} ms, {r['answered']} answered, "
                   f"{r['lost']} lost", flush=True)  # fmt: skip
     finally:
+        gc.unfreeze()
         service.stop()
     load_end = os.getloadavg()
     flags = cpu_flags()
@@ -209,11 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     print_table(
         ["deadline ms", "p50 ms", "p99 ms", "p99 - deadline", "max ms", "answered", "lost", "steps p50 [min-max]",
-         "rows/call p50", "loop CPU ms / request", "service CPU ms / request",
+         "rows/call p50", "loop CPU ms / request", "service CPU ms / request", "CPU steal %",
          f"p99 <= deadline + {SLACK_MS:g}, 0 lost"],
         [[r["deadline_ms"], r["p50_ms"], r["p99_ms"], r["p99_over_deadline_ms"], r["max_ms"], r["answered"],
           f"{r['lost']} {r['lost_by_status'] or ''}".strip(), f"{r['steps_p50']:g} [{r['steps_min']}-{r['steps_max']}]",
           r["batch_rows_p50"], _ms(r["loop_cpu_ms_per_request"]), _ms(r["service_cpu_ms_per_request"]),
+          "-" if r["steal_percent"] is None else f"{r['steal_percent']:.1f}",
           "yes" if r["bar_met"] else "no"] for r in results],
     )  # fmt: skip
     write_json(

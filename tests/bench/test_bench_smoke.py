@@ -139,5 +139,6 @@ def test_deadline_benchmark_answers_every_request_and_counts_steps(tmp_path: Pat
             assert row["p50_ms"] <= row["p99_ms"] <= row["max_ms"]
         # The service's CPU per request: its event loop is part of the whole process.
         assert 0 <= row["loop_cpu_ms_per_request"] <= row["service_cpu_ms_per_request"]
+        assert row["steal_percent"] is None or 0 <= row["steal_percent"] <= 100
     assert report["concurrency"] == 3 and report["slack_ms"] == 5.0
     assert "cpu_flags" in report["machine"] and len(report["machine"]["load_start"]) == 3
