@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 
 import pytest
 
@@ -91,3 +92,20 @@ def test_valid_requests_skip_the_route_and_the_rest_reach_it_with_their_body(irv
     ]:
         seen, sent = _call(app, body, content_type, path)
         assert seen == [body] and sent[0]["status"] == 299
+
+
+def test_only_a_deadline_answer_sets_the_answer_reserve_once_it_is_sent(tiny_models):
+    from tests.service.conftest import live_server
+
+    with live_server(tiny_models["irvs"]) as server, server.client() as client:
+        batcher = server.runtime.batcher
+        row = [0.0] * server.runtime.model.card.obs_dim
+        assert client.post("/act", json={"observations": [row], "seed": 0}).status_code == 200
+        assert batcher.answer_reserve_s == 0.0  # no deadline: nothing to reserve for
+        answer = client.post("/act", json={"observations": [row], "seed": 0, "deadline_ms": 60_000})
+        assert answer.status_code == 200, answer.text
+        # The service measures right after handing the answer to the socket, which the client may read first.
+        waited = time.monotonic() + 30
+        while batcher.answer_reserve_s == 0.0 and time.monotonic() < waited:
+            time.sleep(0.01)
+        assert batcher.answer_reserve_s > 0.0
