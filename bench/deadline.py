@@ -116,8 +116,8 @@ async def _load(
     return records
 
 
-def _ms(value: float | None) -> str:
-    return "-" if value is None else f"{value:.2f}"
+def _cell(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def summarise(deadline_ms: float, records: list[dict[str, Any]], full_steps: int) -> dict[str, Any]:
@@ -224,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
          f"p99 <= deadline + {SLACK_MS:g}, 0 lost"],
         [[r["deadline_ms"], r["p50_ms"], r["p99_ms"], r["p99_over_deadline_ms"], r["max_ms"], r["answered"],
           f"{r['lost']} {r['lost_by_status'] or ''}".strip(), f"{r['steps_p50']:g} [{r['steps_min']}-{r['steps_max']}]",
-          r["batch_rows_p50"], _ms(r["loop_cpu_ms_per_request"]), _ms(r["service_cpu_ms_per_request"]),
-          "-" if r["steal_percent"] is None else f"{r['steal_percent']:.1f}",
+          r["batch_rows_p50"], _cell(r["loop_cpu_ms_per_request"]), _cell(r["service_cpu_ms_per_request"]),
+          _cell(r["steal_percent"], 1),
           "yes" if r["bar_met"] else "no"] for r in results],
     )  # fmt: skip
     write_json(

@@ -377,8 +377,8 @@ def connection_limit(wanted: int) -> int:
 
 def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
     """uvicorn's settings for the service: asyncio on the turn-timing loop and the guarded httptools protocol
-    (the same with or without uvloop installed), the keep-alive and head limits, and a graceful-shutdown timeout that never
-    cuts a request short before the drain deadline has answered it (the lifespan drain owns the deadline)."""
+    (the same with or without uvloop installed), the keep-alive and head limits, and a graceful-shutdown timeout
+    that never cuts a request short before the drain deadline has answered it (the lifespan drain owns it)."""
     settings = settings.model_copy(update={"max_connections": connection_limit(settings.max_connections)})
     values: dict[str, Any] = {
         "host": settings.host,
