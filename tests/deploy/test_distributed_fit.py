@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -68,7 +69,15 @@ def _torchrun(tmp_path: Path, dataset: Path, run: Path, *extra: str) -> subproce
         *(str(driver), "fit", "--algo", "irvs", "--dataset", str(dataset), "--out", str(run)),
         *("--config", str(config), "--quiet", *extra),
     ]
-    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    if done.returncode and "terminate called" in done.stderr and "--resume" not in extra:
+        # Rarely (twice in many launches on 2-core machines), a rank dies in C++ ("terminate called without an
+        # active exception", SIGABRT) right after joining the gloo process group, before the first step; not
+        # understood, and gloo has aborts of this kind of its own (pytorch/gloo#514). A fresh run is launched
+        # once more; a second failure, or any other, fails the test.
+        shutil.rmtree(run, ignore_errors=True)
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    return done
 
 
 def test_two_ranks_stay_equal_and_resume_in_one_process(tmp_path: Path, dataset: Path) -> None:
