@@ -18,7 +18,11 @@ the sampler keeps the chains in device memory and runs the update inside a step 
 
 `choose_precision` turns a request (`fp32`, `bf16`, `int8`, `auto`) into the precision served, from what the CPU
 offers (`cpu_features`: amx, avx512_bf16 or none), whether OpenVINO is installed and what the model card says was
-validated; it always says why in a sentence the service logs.
+validated; it always says why in a sentence the service logs. For `auto` it names the candidates: fp32 and every
+reduced precision the card validated that the machine can run. `service.model.load_model` opens each, times them
+here (`step_times`) and serves the fastest measured (`fastest_choice`, which words the reason with every timing):
+which precision wins depends on the CPU (AVX512_BF16 without AMX runs int8 faster than bf16) and on the net (a
+small net's GEMMs are too small for any of them to beat fp32).
 
 Every weight the exporter shares between the forward pass (W^T) and the hand-written backward (W) is given its
 own copy before OpenVINO reads the graph: OpenVINO 2026.5 repacks a constant for the first MatMul that reads it
@@ -127,11 +131,27 @@ def openvino_version() -> str | None:
         return None
 
 
+# States per timed call when `auto` measures its candidates (the chains are the card's).
+TIMING_BATCH = 16
+
+
 @dataclass(frozen=True)
 class Choice:
     precision: Precision
     # One sentence: what was asked, what the machine offers, what is served.
     reason: str
+    # The precisions to open: `precision` alone, or for `auto` fp32 and every reduced precision the card validated
+    # that this machine can run, to be timed against each other here (`step_times`, `fastest_choice`).
+    candidates: tuple[Precision, ...] = ()
+    # What the machine offers, as the reason words it ("CPU avx512_bf16, OpenVINO 2026.5.0").
+    machine: str = ""
+    # auto: why a precision the card validated is not a candidate ("; the card validated bf16 but ..."), or "".
+    note: str = ""
+
+    @property
+    def measured(self) -> bool:
+        """Whether the precision served is decided by timing the candidates on this machine."""
+        return len(self.candidates) > 1
 
 
 def choose_precision(
@@ -141,13 +161,15 @@ def choose_precision(
     features: CpuFeatures | None = None,
     openvino: str | None | bool = True,
 ) -> Choice:
-    """The precision to serve. `validated` maps precisions to whether the card records them as passing the
-    export check; `openvino` is its version (True: look it up), None when it is not installed.
+    """The precision to serve, or for `auto` the candidates to time. `validated` maps precisions to whether the
+    card records them as passing the export check; `openvino` is its version (True: look it up), None when it is
+    not installed. This is the one place that decides what the machine can run: bf16 needs OpenVINO and a CPU
+    with AMX or AVX512_BF16; int8 runs anywhere (OpenVINO where installed, else ONNX Runtime).
 
-    An explicit fp32/bf16/int8 is served as asked when the machine can run it (bf16 needs OpenVINO and a CPU
-    with AMX or AVX512_BF16), else fp32; `auto` picks the fastest precision the card validated that the
-    machine runs well: bf16 on AMX/AVX512_BF16, then int8, then fp32 (`service.model.load_model` then times it
-    against fp32 on this machine and keeps fp32 when it is not faster).
+    An explicit fp32/bf16/int8 is served as asked when the machine can run it, else fp32. `auto` returns fp32
+    with `candidates` fp32 and every reduced precision the card validated that the machine can run, in the order
+    fp32, bf16, int8; when there is more than one, `service.model.load_model` times them all here and serves the
+    fastest measured (`fastest_choice`). fp32 alone is served as it is.
     """
     if requested not in REQUESTS:
         raise ValueError(f"precision must be one of {', '.join(REQUESTS)}, got {requested!r}")
@@ -155,35 +177,61 @@ def choose_precision(
     ov = openvino_version() if openvino is True else (openvino or None)
     bf16_ok = features != "none" and ov is not None
     machine = f"CPU {features}, OpenVINO {ov or 'not installed'}"
+    bf16_lacks = (
+        "OpenVINO is not installed (pip install 'irvs[openvino]')" if ov is None else "no AMX or AVX512_BF16"
+    )
     if requested == "fp32":
-        return Choice("fp32", f"fp32 as asked ({machine})")
+        return Choice("fp32", f"fp32 as asked ({machine})", ("fp32",), machine)
     if requested == "bf16":
         if bf16_ok:
             note = "" if validated.get("bf16") else "; the card does not record a passing bf16 check"
-            return Choice("bf16", f"bf16 as asked ({machine}){note}")
-        why = (
-            "OpenVINO is not installed (pip install 'irvs[openvino]')"
-            if ov is None
-            else "no AMX or AVX512_BF16"
-        )
-        return Choice("fp32", f"bf16 asked but {why}: serving fp32 ({machine})")
+            return Choice("bf16", f"bf16 as asked ({machine}){note}", ("bf16",), machine)
+        return Choice("fp32", f"bf16 asked but {bf16_lacks}: serving fp32 ({machine})", ("fp32",), machine)
     if requested == "int8":
         note = "" if validated.get("int8") else "; the card does not record a passing int8 check"
-        return Choice("int8", f"int8 as asked ({machine}){note}")
-    # auto
-    order = ["bf16", "int8"] if bf16_ok else ["int8"]
-    for precision in order:
-        if validated.get(precision):
-            return Choice(
-                precision, f"auto: {precision}, the fastest precision the card validated ({machine})"
-            )  # type: ignore[arg-type]
-    passed = sorted(p for p, ok in validated.items() if ok and p != "fp32")
-    if passed:
-        return Choice(
-            "fp32",
-            f"auto: fp32; the card validated {', '.join(passed)} but this machine lacks it ({machine})",
-        )
-    return Choice("fp32", f"auto: fp32, the card validates no reduced precision ({machine})")
+        return Choice("int8", f"int8 as asked ({machine}){note}", ("int8",), machine)
+    # auto: every validated reduced precision the machine can run is timed against fp32 (int8 runs anywhere).
+    reduced = [p for p, runs in (("bf16", bf16_ok), ("int8", True)) if validated.get(p) and runs]
+    candidates: tuple[Precision, ...] = ("fp32", *reduced)  # type: ignore[arg-type]
+    lost = bool(validated.get("bf16")) and not bf16_ok
+    note = f"; the card validated bf16 but this machine cannot run it: {bf16_lacks}" if lost else ""
+    if reduced:
+        reason = f"auto: timing {', '.join(candidates)} here{note} ({machine})"
+    elif lost:
+        reason = f"auto: fp32{note} ({machine})"
+    else:
+        reason = f"auto: fp32, the card validates no reduced precision ({machine})"
+    return Choice("fp32", reason, candidates, machine, note)
+
+
+def step_times(engines: dict[str, Engine], card, *, rounds: int = 2) -> dict[str, float]:
+    """Seconds of one Langevin step at TIMING_BATCH states on each engine (keyed by precision, fp32 among them):
+    `time_engine`'s best over `rounds` in which the engines take turns (so a burst of load elsewhere does not
+    land on one of them only). A reduced precision computes the final (selecting) energies in fp32, one fp32
+    call per K steps: its time is its own call plus 1/K of fp32's."""
+    best = dict.fromkeys(engines, float("inf"))
+    for _ in range(rounds):
+        for name, engine in engines.items():
+            best[name] = min(best[name], time_engine(engine, card))
+    steps = max(card.sampler.steps if card.sampler is not None else 1, 1)
+    t32 = best["fp32"]
+    return {name: t if name == "fp32" else t + t32 / steps for name, t in best.items()}
+
+
+def fastest_choice(choice: Choice, times: dict[str, float], failed: dict[str, str] | None = None) -> Choice:
+    """`auto`'s precision once its candidates are timed (`times` from `step_times`; `failed`: candidates that
+    did not open, with why): the fastest measured (fp32 on a tie), with a reason that lists every timing."""
+    served: Precision = min(times, key=lambda p: (times[p], p != "fp32"))  # type: ignore[assignment]
+    timings = ", ".join(f"{p} {1e3 * times[p]:.2f} ms" for p in choice.candidates if p in times)
+    skipped = "".join(f"; {p} failed to open ({why})" for p, why in (failed or {}).items())
+    return Choice(
+        served,
+        f"auto: {served}, the fastest measured of {timings} per step at {TIMING_BATCH} states"
+        f"{skipped}{choice.note} ({choice.machine})",
+        choice.candidates,
+        choice.machine,
+        choice.note,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ devices
@@ -374,7 +422,7 @@ def open_engine(data: bytes, precision: Precision, threads: int, *, card=None) -
     raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
 
 
-def time_engine(engine: Engine, card, *, batch: int = 16, repeats: int = 3) -> float:
+def time_engine(engine: Engine, card, *, batch: int = TIMING_BATCH, repeats: int = 3) -> float:
     """Best seconds of one call at [batch, the card's chains] (the time of one Langevin step's evaluation)."""
     import time
 
@@ -485,6 +533,7 @@ def quantize_int8(data: bytes, card) -> bytes:
 
 __all__ = [
     "PRECISIONS",
+    "TIMING_BATCH",
     "REQUESTS",
     "DEVICES",
     "Choice",
@@ -498,11 +547,13 @@ __all__ = [
     "choose_device",
     "choose_precision",
     "cpu_features",
+    "fastest_choice",
     "has_int8_dot",
     "open_engine",
     "ort_session",
     "openvino_version",
     "quantize_int8",
+    "step_times",
     "time_engine",
     "untie_weights",
 ]

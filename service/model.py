@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import onnx
@@ -28,6 +28,7 @@ from pydantic import ValidationError
 
 from service.backends import (
     CPU_PROVIDERS,
+    Choice,
     DeviceChoice,
     DeviceUnavailable,
     Engine,
@@ -35,9 +36,10 @@ from service.backends import (
     Precision,
     choose_device,
     choose_precision,
+    fastest_choice,
     open_engine,
     ort_session,
-    time_engine,
+    step_times,
 )
 from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
 from service.device_steps import StepEngine, step_graph
@@ -78,6 +80,9 @@ class ServedModel:
     # The precision the energy graph is served at and why (explicit models are always fp32).
     precision: Precision = "fp32"
     precision_reason: str = "fp32"
+    # `auto` on the CPU: the seconds per Langevin step each candidate measured at load (service.backends.step_times);
+    # `precision` is the fastest of them. Empty when nothing was timed.
+    precision_times: dict[str, float] = field(default_factory=dict)
     # Where the graph runs ("cpu", or "cuda": ONNX Runtime's GPU providers) and why.
     device: str = "cpu"
     device_reason: str = "cpu"
@@ -115,7 +120,9 @@ def load_model(
     """Read, check and open a model file; raise ModelContractError saying what is wrong with it.
 
     `precision` (fp32, bf16, int8 or auto) picks the energy graph's engine through
-    `service.backends.choose_precision`, which falls back to fp32 where the machine cannot run the request.
+    `service.backends.choose_precision`, which falls back to fp32 where the machine cannot run the request; for
+    `auto` on the CPU every candidate it names (fp32 and each validated reduced precision this machine runs) is
+    opened and timed here, and the fastest measured is served (`precision_times` keeps the timings).
     `device` (cpu, cuda, auto: `service.backends.choose_device`) picks ONNX Runtime's execution providers; a GPU
     serves fp32 on one engine (no CPU row tiles), and `cuda` where it cannot raises DeviceUnavailable."""
     placement = choose_device(device)
@@ -160,6 +167,7 @@ def load_model(
     engine = tile_engine = step_engine = None
     choice = choose_precision(precision, validated=card.validated_precisions(), openvino=True)
     served, reason = choice.precision, choice.reason
+    times: dict[str, float] = {}
     if placement.device == "cuda":
         # bf16 and int8 are CPU engines (OpenVINO, ORT's CPU kernels); the GPU runs the graph as exported.
         served, reason = "fp32", f"fp32 on the GPU (asked {precision}; bf16 and int8 are CPU engines)"
@@ -172,33 +180,22 @@ def load_model(
             "fp32",
             f"fp32: {card.algorithm} is an explicit model (no Langevin steps to speed up)",
         )
-    elif served == "fp32":
-        engine = OrtEngine(session, threads)
-        tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
     else:
-        try:
-            engine = open_engine(data, served, threads, card=card)
-            if isinstance(engine, OrtEngine):
-                tile_engine = engine if threads == 1 else open_engine(data, served, 1, card=card)
-        except Exception as exc:  # a runtime that cannot compile the graph: say so and serve fp32
-            reason = f"{served} failed to open ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}): serving fp32"
-            served = "fp32"
+        if choice.measured:
+            # auto: fastest means measured here (AVX512_BF16 without AMX runs int8 faster than bf16; a small
+            # net's GEMMs are too small for the matrix units to pay off at all).
+            served, engine, reason, times = _fastest_engine(data, session, card, threads, choice)
+            tile_engine = _tile_engine(path, data, card, engine, threads)
+        elif served != "fp32":
+            try:
+                engine = open_engine(data, served, threads, card=card)
+                tile_engine = _tile_engine(path, data, card, engine, threads)
+            except Exception as exc:  # a runtime that cannot compile the graph: say so and serve fp32
+                reason = f"{served} failed to open ({_why(exc)}): serving fp32"
+                served, engine = "fp32", None
+        if engine is None:
             engine = OrtEngine(session, threads)
-            tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
-        if precision == "auto" and served != "fp32":
-            # Fastest means measured: a small net's GEMMs are too small for the matrix units to pay off.
-            fp32_engine = OrtEngine(session, threads)
-            t32, tlow = time_engine(fp32_engine, card), time_engine(engine, card)
-            # A reduced precision computes the final (selecting) energies in fp32: one fp32 call per K steps.
-            steps = max(card.sampler.steps if card.sampler is not None else 1, 1)
-            effective = tlow + t32 / steps
-            timing = f"{1e3 * effective:.2f} ms vs fp32 {1e3 * t32:.2f} ms per step at 16 states"
-            if effective >= t32:
-                reason += f"; measured slower than fp32 here ({timing}): serving fp32"
-                served, engine = "fp32", fp32_engine
-                tile_engine = engine if threads == 1 else OrtEngine(_open_session(path, data, 1), 1)
-            else:
-                reason += f" ({timing})"
+            tile_engine = _tile_engine(path, data, card, engine, threads)
     log.info(
         "loaded %s model %s (obs_dim %d, act_dim %d, %d threads); device %s; precision %s",
         card.algorithm, path, card.obs_dim, card.act_dim, threads, placement.reason, reason,
@@ -214,11 +211,48 @@ def load_model(
         tile_engine=tile_engine,
         precision=served,
         precision_reason=reason,
+        precision_times=times,
         device=placement.device,
         device_reason=placement.reason,
         step_engine=step_engine,
         reference_engine=OrtEngine(session, threads) if served != "fp32" and engine is not None else None,
     )
+
+
+def _fastest_engine(
+    data: bytes, session: ort.InferenceSession, card: ModelCard, threads: int, choice: Choice
+) -> tuple[Precision, Engine, str, dict[str, float]]:
+    """`auto`: open every candidate of `choice` (a candidate that fails to open is skipped, the reason says why),
+    time them all against fp32 here and keep the fastest; the others are dropped. (precision, engine, reason,
+    seconds per step of each candidate timed)."""
+    engines: dict[str, Engine] = {"fp32": OrtEngine(session, threads)}
+    failed: dict[str, str] = {}
+    for candidate in choice.candidates:
+        if candidate == "fp32":
+            continue
+        try:
+            engines[candidate] = open_engine(data, candidate, threads, card=card)
+        except Exception as exc:  # a runtime that cannot compile the graph: the others still compete
+            failed[candidate] = _why(exc)
+    times = step_times(engines, card)
+    fastest = fastest_choice(choice, times, failed)
+    return fastest.precision, engines[fastest.precision], fastest.reason, times
+
+
+def _tile_engine(path: Path, data: bytes, card: ModelCard, engine: Engine, threads: int) -> Engine | None:
+    """The one-thread engine of `engine`'s graph for the sampler's row tiles (ONNX Runtime engines only)."""
+    if not isinstance(engine, OrtEngine):
+        return None
+    if threads == 1:
+        return engine
+    if engine.precision == "fp32":
+        return OrtEngine(_open_session(path, data, 1), 1)
+    return open_engine(data, engine.precision, 1, card=card)
+
+
+def _why(exc: Exception) -> str:
+    first = str(exc).splitlines()[0][:200] if str(exc) else ""
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
 
 
 def available_cores(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int:

@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import json
 import logging
 
 import numpy as np
+import onnx
 import pytest
 
 from service.backends import (
@@ -13,10 +15,12 @@ from service.backends import (
     OrtEngine,
     choose_precision,
     cpu_features,
+    fastest_choice,
     has_int8_dot,
     openvino_version,
     ort_session,
 )
+from service.card import CARD_KEY, PrecisionCheck
 from service.model import load_model
 from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
@@ -69,27 +73,87 @@ def test_precision_choice_falls_back_and_says_why():
     none_valid = {"fp32": True}
     bf16_valid = {"fp32": True, "bf16": True}
     both = {"fp32": True, "bf16": True, "int8": True}
-    # auto picks the fastest validated precision the machine runs.
-    assert choose_precision("auto", validated=both, features="amx", openvino="2026.5.0").precision == "bf16"
-    assert choose_precision("auto", validated=both, features="none", openvino="2026.5.0").precision == "int8"
-    assert (
-        choose_precision("auto", validated=bf16_valid, features="avx512_bf16", openvino="x").precision
-        == "bf16"
-    )
+    # auto without a reduced candidate serves fp32 as it is (nothing to time).
     choice = choose_precision("auto", validated=bf16_valid, features="none", openvino="2026.5.0")
-    assert choice.precision == "fp32" and "lacks" in choice.reason and "none" in choice.reason
+    assert choice.precision == "fp32" and choice.candidates == ("fp32",) and not choice.measured
+    assert "cannot run it" in choice.reason and "no AMX or AVX512_BF16" in choice.reason
     choice = choose_precision("auto", validated=none_valid, features="amx", openvino="2026.5.0")
     assert choice.precision == "fp32" and "validates no reduced precision" in choice.reason
+    assert not choice.measured
     # An explicit request is served where the machine can, with a note when the card did not validate it.
     choice = choose_precision("bf16", validated=none_valid, features="amx", openvino="2026.5.0")
     assert choice.precision == "bf16" and "does not record" in choice.reason
+    assert choice.candidates == ("bf16",) and not choice.measured
     choice = choose_precision("bf16", validated=bf16_valid, features="amx", openvino=None)
     assert choice.precision == "fp32" and "not installed" in choice.reason
     choice = choose_precision("bf16", validated=bf16_valid, features="none", openvino="2026.5.0")
     assert choice.precision == "fp32" and "no AMX or AVX512_BF16" in choice.reason
+    choice = choose_precision("int8", validated=none_valid, features="none", openvino=None)
+    assert choice.precision == "int8" and "does not record" in choice.reason and not choice.measured
     assert choose_precision("fp32", validated=both, features="amx", openvino="x").precision == "fp32"
     with pytest.raises(ValueError, match="precision must be one of"):
         choose_precision("fp16", validated=both)
+
+
+@pytest.mark.parametrize(
+    ("validated", "features", "openvino", "want"),
+    [
+        # Both validated, a machine that runs both: fp32, bf16 and int8 are all timed.
+        (("bf16", "int8"), "amx", "2026.5.0", ("fp32", "bf16", "int8")),
+        (("bf16", "int8"), "avx512_bf16", "2026.5.0", ("fp32", "bf16", "int8")),
+        # No bf16 instructions, or no OpenVINO: bf16 drops out, int8 (which runs anywhere) stays.
+        (("bf16", "int8"), "none", "2026.5.0", ("fp32", "int8")),
+        (("bf16", "int8"), "amx", None, ("fp32", "int8")),
+        (("int8",), "none", None, ("fp32", "int8")),
+        (("int8",), "amx", "2026.5.0", ("fp32", "int8")),
+        (("bf16",), "avx512_bf16", "2026.5.0", ("fp32", "bf16")),
+        (("bf16",), "amx", None, ("fp32",)),
+        ((), "amx", "2026.5.0", ("fp32",)),
+    ],
+)
+def test_auto_times_every_validated_precision_the_machine_runs(validated, features, openvino, want):
+    checks = {"fp32": True, **dict.fromkeys(validated, True)}
+    choice = choose_precision("auto", validated=checks, features=features, openvino=openvino)
+    assert choice.candidates == want
+    assert choice.measured == (len(want) > 1)
+    # Until the candidates are timed, auto serves fp32.
+    assert choice.precision == "fp32"
+    assert choice.machine == f"CPU {features}, OpenVINO {openvino or 'not installed'}"
+    assert choice.machine in choice.reason
+    if "bf16" in validated and "bf16" not in want:
+        why = "not installed" if openvino is None else "no AMX or AVX512_BF16"
+        assert "bf16" in choice.note and why in choice.note and choice.note in choice.reason
+    else:
+        assert choice.note == ""
+    # A precision the card did not validate is never a candidate.
+    unvalidated = {"fp32": True, **dict.fromkeys(validated, False)}
+    assert choose_precision(
+        "auto", validated=unvalidated, features=features, openvino=openvino
+    ).candidates == ("fp32",)
+
+
+def test_the_fastest_measured_candidate_is_chosen_and_every_timing_named():
+    choice = choose_precision(
+        "auto",
+        validated={"fp32": True, "bf16": True, "int8": True},
+        features="avx512_bf16",
+        openvino="2026.5.0",
+    )
+    fastest = fastest_choice(choice, {"fp32": 1.23e-3, "bf16": 0.61e-3, "int8": 0.48e-3})
+    assert fastest.precision == "int8"
+    assert fastest.reason == (
+        "auto: int8, the fastest measured of fp32 1.23 ms, bf16 0.61 ms, int8 0.48 ms per step at 16 states "
+        "(CPU avx512_bf16, OpenVINO 2026.5.0)"
+    )
+    assert fastest_choice(choice, {"fp32": 1e-3, "bf16": 2e-3, "int8": 3e-3}).precision == "fp32"
+    # A tie keeps fp32; a candidate that failed to open is named with why.
+    assert fastest_choice(choice, {"fp32": 1e-3, "int8": 1e-3}).precision == "fp32"
+    failed = fastest_choice(choice, {"fp32": 1e-3, "int8": 0.5e-3}, {"bf16": "RuntimeError: no kernel"})
+    assert failed.precision == "int8"
+    assert (
+        "fp32 1.00 ms, int8 0.50 ms" in failed.reason
+        and "bf16 failed to open (RuntimeError: no kernel)" in (failed.reason)
+    )
 
 
 def test_explicit_models_are_served_in_fp32(tiny_models):
@@ -102,6 +166,86 @@ def test_the_load_log_says_which_precision_was_chosen(tiny_models, caplog):
         model = load_model(tiny_models["irvs"], threads=1, precision="auto")
     assert model.precision == "fp32"  # the tiny model's card validates nothing
     assert any("precision auto: fp32" in r.getMessage() for r in caplog.records)
+
+
+def _validating(src, dst, *precisions):
+    """A copy of the model file `src` whose card records a passing export check for each of `precisions`."""
+    proto = onnx.load(str(src))
+    entry = next(e for e in proto.metadata_props if e.key == CARD_KEY)
+    card = json.loads(entry.value)
+    check = {
+        "passed": True, "states": 8, "chains": 16, "steps": 5, "ranking_agreement": 0.99,
+        "action_error_median": 0.01, "action_error_p90": 0.02, "fp32_spread_p90": 0.03,
+        "min_ranking_agreement": 0.95, "max_action_error_p90": 0.03, "runtime": "test", "cpu": cpu_features(),
+    }  # fmt: skip
+    card["precisions"] = {p: PrecisionCheck(precision=p, **check).model_dump(mode="json") for p in precisions}
+    entry.value = json.dumps(card)
+    onnx.save(proto, str(dst))
+    return dst
+
+
+def _assert_fastest_served(model, timed):
+    """auto timed exactly `timed`, serves the fastest of its recorded times, and its reason names each."""
+    times = model.precision_times
+    assert set(times) == set(timed), model.precision_reason
+    assert all(t > 0 for t in times.values())
+    assert model.precision == min(times, key=times.get), (times, model.precision_reason)
+    assert model.precision_reason.startswith(f"auto: {model.precision}, the fastest measured of ")
+    for precision, seconds in times.items():
+        assert f"{precision} {1e3 * seconds:.2f} ms" in model.precision_reason
+    assert model.engine.precision == model.precision
+    if model.precision == "fp32":
+        assert model.reference_engine is None
+    else:
+        assert model.reference_engine is not None and model.reference_engine.precision == "fp32"
+    # Row tiles only for ONNX Runtime engines, at the served precision.
+    if isinstance(model.engine, OrtEngine):
+        assert model.tile_engine is not None and model.tile_engine.precision == model.precision
+    else:
+        assert model.tile_engine is None
+
+
+def test_auto_serves_the_faster_of_fp32_and_a_validated_int8(tiny_models, tmp_path, caplog):
+    path = _validating(tiny_models["irvs"], tmp_path / "int8.onnx", "int8")
+    with caplog.at_level(logging.INFO, logger="service.model"):
+        model = load_model(path, threads=2, precision="auto")
+    _assert_fastest_served(model, {"fp32", "int8"})
+    assert "bf16 " not in model.precision_reason.split("(CPU")[0]
+    # The reason is what the load log line says.
+    assert any(model.precision_reason in r.getMessage() for r in caplog.records)
+    # Explicit requests are not timed.
+    for precision in ("fp32", "int8"):
+        explicit = load_model(path, threads=1, precision=precision)
+        assert explicit.precision == precision and explicit.precision_times == {}
+        assert explicit.precision_reason.startswith(f"{precision} as asked")
+
+
+@pytest.mark.parametrize("algo", ["irvs", "ibc"])
+def test_auto_times_bf16_and_int8_where_both_are_validated(tiny_models, tmp_path, algo):
+    path = _validating(tiny_models[algo], tmp_path / f"{algo}.onnx", "bf16", "int8")
+    model = load_model(path, threads=1, precision="auto")
+    # bf16 competes where this machine can run it (OpenVINO and AMX or AVX512_BF16), int8 everywhere.
+    _assert_fastest_served(model, {"fp32", "int8", "bf16"} if HAVE_BF16 else {"fp32", "int8"})
+    if not HAVE_BF16:
+        assert "the card validated bf16 but this machine cannot run it" in model.precision_reason
+
+
+def test_auto_skips_a_candidate_that_fails_to_open(tiny_models, tmp_path, monkeypatch):
+    import service.model
+
+    path = _validating(tiny_models["irvs"], tmp_path / "int8.onnx", "int8")
+    real = service.model.open_engine
+
+    def no_int8(data, precision, threads, *, card=None):
+        if precision == "int8":
+            raise RuntimeError("cannot compile the quantised graph\nsecond line")
+        return real(data, precision, threads, card=card)
+
+    monkeypatch.setattr(service.model, "open_engine", no_int8)
+    model = load_model(path, threads=1, precision="auto")
+    assert model.precision == "fp32" and set(model.precision_times) == {"fp32"}
+    assert "int8 failed to open (RuntimeError: cannot compile the quantised graph)" in model.precision_reason
+    assert model.reference_engine is None and model.engine.precision == "fp32"
 
 
 def _feeds(card, batch=5, chains=16, seed=0):

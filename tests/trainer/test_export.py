@@ -193,7 +193,6 @@ def test_trainer_export_refuses_a_folder_without_a_run(tmp_path, capsys):
 def test_export_records_a_reduced_precision_only_when_it_passes(tiny_runs, tmp_path):
     """`trainer export --precision`: the check runs the service's own engine on the dataset's states; a
     precision that meets its bars is recorded in the card (and `auto` may serve it), one that misses is not."""
-    from service.backends import openvino_version
     from trainer.export import check_precision, dataset_states, export_policy, record_precisions
     from trainer.run import load_policy
 
@@ -213,13 +212,10 @@ def test_export_records_a_reduced_precision_only_when_it_passes(tiny_runs, tmp_p
     card = record_precisions(out, [loose])
     assert card.precisions["int8"].passed and load_model(out).card.validated_precisions()["int8"]
     served = load_model(out, threads=1, precision="auto")
-    want = "bf16" if "bf16" in card.precisions and openvino_version() else "int8"
-    # auto serves it unless it measures slower than fp32 here (a tiny net's GEMMs are too small to gain).
-    assert "ms vs fp32" in served.precision_reason
-    if "measured slower" in served.precision_reason:
-        assert served.precision == "fp32"
-    else:
-        assert served.precision == want, served.precision_reason
+    # auto times it against fp32 here and serves the faster (a tiny net's GEMMs are often too small to gain).
+    assert set(served.precision_times) == {"fp32", "int8"}, served.precision_reason
+    times = served.precision_times
+    assert served.precision == min(times, key=times.get), served.precision_reason
 
 
 def test_export_cli_refuses_to_record_a_failing_precision(tiny_runs, tmp_path, monkeypatch, capsys):
