@@ -115,8 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["fp32", "bf16", "int8", "auto"],
         help="arithmetic of the energy graph: fp32 (ONNX Runtime), bf16 (OpenVINO on a CPU with AMX or "
-        "AVX512_BF16), int8 (quantised), or auto: the fastest precision the model card validated that this "
-        "machine runs (default auto; fp32 when the card validates none). The log says what was chosen and why",
+        "AVX512_BF16), int8 (quantised), or auto: fp32 and every precision the model card validated that this "
+        "machine runs are timed at load and the fastest measured is served (default auto; fp32 when the card "
+        "validates none). The log says what was chosen and each timing",
     )
     add(
         "--device",

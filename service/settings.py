@@ -54,8 +54,9 @@ class ServiceSettings(BaseSettings):
     api_key: SecretStr | None = None
     # Cores the sampler may use (None: service.model.available_cores, affinity mask capped by the cgroup quota).
     threads: int | None = Field(default=None, ge=1)
-    # Precision of the energy graph: fp32, bf16 (OpenVINO on AMX/AVX512_BF16), int8, or auto (the fastest one the
-    # model card validated that this machine runs; fp32 when none). See service.backends.
+    # Precision of the energy graph: fp32, bf16 (OpenVINO on AMX/AVX512_BF16), int8, or auto (fp32 and each one the
+    # model card validated that this machine runs are timed at load, the fastest measured is served; fp32 when the
+    # card validates none). See service.backends.
     precision: Literal["fp32", "bf16", "int8", "auto"] = "auto"
     # Where the graph runs: cpu, cuda (ONNX Runtime's CUDA provider, TensorRT first where present; the `gpu`
     # extra), or auto (cuda when ONNX Runtime offers it, else cpu). See service.backends.choose_device.
