@@ -7,13 +7,19 @@ joints up to 0.05 rad, kettle and slide cabinet up to 5 mm), so no two episodes 
 The env is made with the four D4RL target tasks (microwave, kettle, light switch, slide cabinet), so the reward is
 the number of target tasks completed at that step (each counts once) and an episode's return is 0-4.
 
-    complete   every episode runs the four tasks in the complete order
-    partial    half the episodes run the four in order; the rest run one to three of them (random order) and then
-               goal-agnostic reaching to random hand positions until the episode's step budget
-    mixed      one to three of the four in random orders, then goal-agnostic reaching: never all four in sequence
+Like D4RL's demonstrations, every episode works four objects one after another, and the target tasks it does come
+in the complete order; in partial and mixed some of the four are other objects (the burner knobs, the hinge
+cabinet: touched, not worked; kitchen_controller.OTHER_TASKS). So episodes share prefixes and part ways where one
+goes on to the next target task and another to some other object, as D4RL's do:
 
-Only the four target tasks are scripted; where D4RL's partial and mixed data do other kitchen tasks, these do
-goal-agnostic reaching motions instead. Reference scores are D4RL's: 0 and 4.
+    complete   every episode runs the four tasks in the complete order
+    partial    half the episodes run the four in order; in the rest one or two of the four (at random places in
+               the order) are replaced by another object
+    mixed      one to three of the four are replaced by another object: never all four, though every target task
+               follows its predecessor somewhere in the data (a policy must stitch to do all four)
+
+Episodes that are not the complete four then reach for random hand positions until the env's step budget, so they
+end where evaluation episodes end. Reference scores are D4RL's: 0 and 4.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 from clients.console import progress as progress_bar
 from clients.envs import make_env
 from clients.envs.reset_noise import DEFAULT_RESET_NOISE
-from trainer.datagen.kitchen_controller import COMPLETE_ORDER, KitchenController
+from trainer.datagen.kitchen_controller import COMPLETE_ORDER, OTHER_TASKS, KitchenController
 from trainer.datagen.kitchen_ik import FINGER_OPEN, FrankaIK
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
 
@@ -57,7 +63,9 @@ MIXED_EPISODE_STEPS = 280
 
 
 def default_id(variant: str) -> str:
-    return f"irvs/kitchen/{variant}-v0"
+    # v1: partial and mixed replace target tasks by other objects in the complete order (v0: random subsets of the
+    # target tasks in random orders).
+    return f"irvs/kitchen/{variant}-v1"
 
 
 def make_kitchen_env() -> Any:
@@ -65,15 +73,25 @@ def make_kitchen_env() -> Any:
 
 
 def task_plan(variant: str, rng: np.random.Generator) -> list[str]:
-    """The target tasks one episode of `variant` scripts, in order."""
+    """The four objects one episode of `variant` works, in order: the complete order with some target tasks
+    replaced by other objects (none in complete; in partial none for half the episodes, else one or two; in
+    mixed one to three)."""
     if variant == "complete":
         return list(COMPLETE_ORDER)
-    if variant == "partial" and rng.random() < 0.5:
-        return list(COMPLETE_ORDER)
-    if variant in ("partial", "mixed"):
-        count = int(rng.integers(1, len(COMPLETE_ORDER)))
-        return [COMPLETE_ORDER[i] for i in rng.permutation(len(COMPLETE_ORDER))[:count]]
-    raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    if variant == "partial":
+        if rng.random() < 0.5:
+            return list(COMPLETE_ORDER)
+        replaced = int(rng.integers(1, 3))
+    elif variant == "mixed":
+        replaced = int(rng.integers(1, len(COMPLETE_ORDER)))
+    else:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    plan = list(COMPLETE_ORDER)
+    # Distinct other objects, as a demonstration works each object once.
+    others = rng.permutation(list(OTHER_TASKS))
+    for place, other in zip(rng.choice(len(plan), size=replaced, replace=False), others):
+        plan[int(place)] = str(other)
+    return plan
 
 
 def run_episode(
@@ -168,7 +186,7 @@ def generate_kitchen(
     records: list[EpisodeRecord] = []
     for index in progress_bar(range(episodes), desc=f"kitchen {variant}", disable=not progress):
         tasks = task_plan(variant, rng)
-        wander = None if len(tasks) == len(COMPLETE_ORDER) else MIXED_EPISODE_STEPS
+        wander = None if tasks == list(COMPLETE_ORDER) else MIXED_EPISODE_STEPS
         records.append(
             run_episode(env, tasks, seed * 1_000_003 + index, rng, noise=noise, wander_until=wander)
         )
@@ -189,7 +207,8 @@ def generate_kitchen(
         env_kwargs=ENV_KWARGS,
         algorithm_name=f"scripted DLS-IK controller, {variant}, action noise {noise}",
         description=f"FrankaKitchen-v1 with the tasks microwave, kettle, light switch, slide cabinet; {variant} "
-        "(D4RL-style split). Reward: target tasks completed at that step (return 0-4).",
+        "(D4RL-style split: partial and mixed replace target tasks by other objects in the complete order). "
+        "Reward: target tasks completed at that step (return 0-4).",
         ref_min_score=0.0,
         ref_max_score=4.0,
     )

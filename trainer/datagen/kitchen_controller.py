@@ -9,6 +9,12 @@ Tasks (D4RL's "complete" order is microwave, kettle, light switch, slide cabinet
                    set down, let go
     light switch   closed fingers push the lever about its hinge
     slide cabinet  fingers straddle the vertical handle and slide it along the rail
+
+Other objects (D4RL's partial and mixed demonstrations also work the burners and the hinge cabinet; these are
+stand-ins, not scripted manipulations): the closed hand goes to the object, touches it and backs off.
+    bottom burner  the lower-left burner knob
+    top burner     the upper-left burner knob
+    hinge cabinet  the right door's handle
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ from trainer.datagen.kitchen_ik import FINGER_CLOSED, FINGER_OPEN, FrankaIK, rot
 
 # The four tasks of D4RL's kitchen datasets, in the "complete" order.
 COMPLETE_ORDER = ("microwave", "kettle", "light switch", "slide cabinet")
+# Objects the partial and mixed data visit besides the target tasks, with the site the hand touches.
+OTHER_TASKS = {"bottom burner": "knob2_site", "top burner": "knob4_site", "hinge cabinet": "hinge_site2"}
 # Goal of the kettle's free joint position (x, y, z) in the env (OBS_ELEMENT_GOALS["kettle"][:3]).
 KETTLE_GOAL_XYZ = np.array([-0.23, 0.75, 1.62])
 
@@ -215,7 +223,17 @@ def task_phases(task: str, rot0: np.ndarray) -> list[Phase]:
             _slide_follow("slide_cabinet", 0.42, rot0, FINGER_OPEN, 0.1, 40, enough=0.1),
             _back_off(rot0, FINGER_OPEN, 0.1 * back),
         ]
-    raise ValueError(f"no script for task {task!r}; scripted tasks: {', '.join(COMPLETE_ORDER)}")
+    if task in OTHER_TASKS:
+        site = OTHER_TASKS[task]
+        spot = Frozen(lambda ik: ik.site_pos(site))
+        return [
+            _reach("before object", lambda ik: spot(ik) + 0.12 * back, rot0, FINGER_CLOSED, 0.04),
+            _reach("touch", lambda ik: spot(ik) + 0.03 * back, rot0, FINGER_CLOSED, 0.02, max_steps=15),
+            Phase("hold", _pose(lambda ik: spot(ik) + 0.03 * back, rot0, FINGER_CLOSED), lambda ik: False, 4),
+            _back_off(rot0, FINGER_CLOSED, 0.12 * back),
+        ]
+    scripted = (*COMPLETE_ORDER, *OTHER_TASKS)
+    raise ValueError(f"no script for task {task!r}; scripted tasks: {', '.join(scripted)}")
 
 
 class KitchenController:

@@ -199,8 +199,11 @@ def _task_completion_step(record: Any, task: str) -> int | None:
 
 
 # ---------------------------------------------------------------------------------------------- datasets
-# Bump when a generator changes what it writes, so cached datasets are made again.
-DATA_VERSION = 2
+# Per kind of dataset: bump when a generator changes what it writes, so cached datasets of that kind are made
+# again (kitchen 3: partial and mixed replace target tasks by other objects).
+DATA_VERSION = {"pointmaze": 2, "kitchen": 3}
+# Bump when the scripted kitchen controller's target tasks change, so its check runs again.
+CONTROLLER_VERSION = 2
 
 
 def generate(
@@ -213,7 +216,7 @@ def generate(
 
     folder = root / spec.name
     stamp = folder / "spec.json"
-    wanted = {**asdict(spec), "data_version": DATA_VERSION}
+    wanted = {**asdict(spec), "data_version": DATA_VERSION[spec.kind]}
     if stamp.is_file():
         made = json.loads(stamp.read_text())
         if made.get("spec") == wanted:
@@ -662,7 +665,7 @@ def run_robotic(
         "missing": [],
     }
     tasks: list[Task] = []
-    controller_file = work / f"controller-{config.controller_episodes}-v{DATA_VERSION}.json"
+    controller_file = work / f"controller-{config.controller_episodes}-v{CONTROLLER_VERSION}.json"
     if not skip_controller:
         if controller_file.is_file():
             results["controller"] = json.loads(controller_file.read_text())
