@@ -10,6 +10,7 @@ from clients.envs import make_env
 from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.data.loaders import load_offline_dataset
 from trainer.datagen.kitchen import COMPLETE_ORDER, generate_kitchen, make_kitchen_env, run_episode, task_plan
+from trainer.datagen.kitchen_controller import OTHER_TASKS
 from trainer.datagen.kitchen_ik import FrankaIK, rot_z, rotvec_between
 
 
@@ -60,11 +61,24 @@ def test_controller_opens_the_microwave_from_reset() -> None:
 def test_task_plans_follow_the_d4rl_split() -> None:
     rng = np.random.default_rng(0)
     assert task_plan("complete", rng) == list(COMPLETE_ORDER)
-    mixed = [task_plan("mixed", rng) for _ in range(50)]
-    assert all(1 <= len(p) < 4 and len(set(p)) == len(p) for p in mixed)
-    assert any(p[0] != "microwave" for p in mixed)  # other orders too
-    partial = [task_plan("partial", rng) for _ in range(50)]
-    assert any(p == list(COMPLETE_ORDER) for p in partial) and any(len(p) < 4 for p in partial)
+    targets = set(COMPLETE_ORDER)
+
+    def kept(plan: list[str]) -> list[str]:
+        return [task for task in plan if task in targets]
+
+    mixed = [task_plan("mixed", rng) for _ in range(200)]
+    partial = [task_plan("partial", rng) for _ in range(200)]
+    for plan in mixed + partial:
+        # Four distinct objects; the target tasks kept stay in the complete order and at their places in it.
+        assert len(plan) == 4 and len(set(plan)) == 4
+        assert set(plan) <= targets | set(OTHER_TASKS)
+        assert all(task == COMPLETE_ORDER[i] for i, task in enumerate(plan) if task in targets)
+    # mixed keeps one to three target tasks, never all four; every target task is in some episode.
+    assert {len(kept(p)) for p in mixed} == {1, 2, 3}
+    assert {task for p in mixed for task in kept(p)} == targets
+    # partial: about half the complete four, the rest two or three of them.
+    complete = sum(p == list(COMPLETE_ORDER) for p in partial)
+    assert 60 < complete < 140 and {len(kept(p)) for p in partial} == {2, 3, 4}
     with pytest.raises(ValueError, match="variant"):
         task_plan("expert", rng)
 
@@ -96,8 +110,8 @@ def test_partial_dataset_loads_back(tmp_path) -> None:
     data = load_offline_dataset(
         str(generate_kitchen(str(tmp_path / "p"), variant="partial", episodes=1, seed=2, progress=False))
     )
-    assert data.dataset_id == "irvs/kitchen/partial-v0"
+    assert data.dataset_id == "irvs/kitchen/partial-v1"
     assert (data.obs_dim, data.act_dim) == (81, 9)
     plan = task_plan("partial", np.random.default_rng(2))
-    # An episode stops when its script (and, for fewer than four tasks, the reaching that follows) is over.
-    assert 0.0 <= data.episodes[0].total_reward <= len(plan)
+    # An episode stops when its script (and, short of the complete four, the reaching that follows) is over.
+    assert 0.0 <= data.episodes[0].total_reward <= sum(task in COMPLETE_ORDER for task in plan)

@@ -1122,10 +1122,13 @@ def write_doc(
         "(steps at the goal). Reference scores are this project's own (uniform random policy, noise-free planner), "
         "so these scores are not comparable with published maze2d numbers, and a good episode can score above 100.",
         "- FrankaKitchen (`trainer datagen kitchen`): a scripted damped-least-squares IK controller, action noise σ "
-        "0.05. `partial`: half the episodes do all four target tasks in order, the rest one to three of them and "
-        "then goal-agnostic reaching until the 280-step limit; `mixed`: one to three in random orders, then "
-        "reaching, never all four. Only the four target tasks are scripted (D4RL's partial/mixed also touch other "
-        "objects). Every partial/mixed episode runs to the env's 280-step limit, as evaluation does.",
+        "0.05. As in D4RL, every episode works four objects, and the target tasks it does come in the complete "
+        "order (microwave, kettle, light switch, slide cabinet); in `partial` and `mixed` some of the four are "
+        "replaced by another object (a burner knob or the hinge cabinet: touched, not worked). `partial`: half the "
+        "episodes do all four target tasks, the rest two or three; `mixed`: one to three, never all four (every "
+        "target task follows its predecessor somewhere in the data, so a policy can stitch all four). Episodes "
+        "short of all four then reach for random hand positions, so every partial/mixed episode runs to the env's "
+        "280-step limit, as evaluation does.",
         "",
         "## Configuration",
         "",
