@@ -137,7 +137,16 @@ class RoboticConfig:
 
     # Per-method overrides of `train` (nested dicts, as `trainer.config.merge` takes them): settings one method
     # was measured to need (docs/results/robotic.md, ablation), which the other methods keep at `train`'s.
-    method_train: dict[str, dict[str, Any]] = field(default_factory=dict)
+    method_train: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: {
+            # The return-conditioned methods scale G between its 2nd and 98th percentiles: on the kitchen data the
+            # average return-to-go peaks where a task completes near an episode's end (up to 1.0 against a typical
+            # 0.004-0.014), so min-max scaling put 99.8% of G within 0.1 of -1 and every counter-example with
+            # another G was told apart by G alone. On PointMaze both scalings give the same G.
+            algo: {"data": {"return_scaling": "percentile"}}
+            for algo in ("irvs", "rvs")
+        }
+    )
 
     def shared_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
         """`train` for one run, without the method's own overrides."""
