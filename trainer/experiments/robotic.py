@@ -1149,10 +1149,26 @@ def write_doc(
         f"{train['ebm']['num_counter_examples']} counter-examples from {train['ebm']['train_sampler']['steps']}-step "
         f"Langevin; inference {train['inference']['num_samples']} chains × {train['inference']['steps']} steps",
         *(
-            f"- {LABELS.get(algo, algo)}'s own settings (over the shared ones above, chosen by the ablation): "
+            f"- {LABELS.get(algo, algo)}'s own settings (over the shared ones above): "
             f"`{json.dumps(over, sort_keys=True)}`"
             for algo, over in cfg.get("method_train", {}).items()
             if over
+        ),
+        *(
+            [
+                "- Why the return-conditioned methods scale G by percentiles: on the kitchen data the average "
+                "return-to-go peaks where a task completes near an episode's end (G up to 1.0, while most G lie "
+                "near 0), so min-max scaling puts nearly every G next to -1 and a counter-example with another G "
+                "is told apart by G alone. The 2nd and 98th percentiles map to -1 and 1 instead (beyond them G is "
+                "clipped); on PointMaze they are the min and max, so its G is the same either way "
+                "(`docs/results/return-scaling.md`; `python -m trainer.diagnostics DATASET` prints both "
+                "scalings' spread for a dataset)."
+            ]
+            if any(
+                over.get("data", {}).get("return_scaling") == "percentile"
+                for over in cfg.get("method_train", {}).values()
+            )
+            else []
         ),
         f"- RvS: {train['rvs']['num_atoms']}-atom p(G|s), {train['rvs']['width']}×{train['rvs']['depth']} MLPs",
         f"- d3rlpy 2.7.0 IQL, TD3+BC, CQL: library defaults, batch {cfg['d3rlpy_batch_size']}",
