@@ -89,7 +89,8 @@ def task_plan(variant: str, rng: np.random.Generator) -> list[str]:
     plan = list(COMPLETE_ORDER)
     # Distinct other objects, as a demonstration works each object once.
     others = rng.permutation(list(OTHER_TASKS))
-    for place, other in zip(rng.choice(len(plan), size=replaced, replace=False), others):
+    places = rng.choice(len(plan), size=replaced, replace=False)
+    for place, other in zip(places, others[:replaced], strict=True):
         plan[int(place)] = str(other)
     return plan
 
