@@ -58,7 +58,12 @@ ABLATION_ROWS: tuple[AblationRow, ...] = (
     AblationRow(
         "shared settings",
         "the settings every project method shares (128x2 net, batch 128, 8 counter-examples from 10-step "
-        "chains, inference 32 chains x 20 steps)",
+        "chains, inference 32 chains x 20 steps, G min-max scaled)",
+    ),
+    AblationRow(
+        "percentile return scaling",
+        "G's 2nd and 98th percentiles map to -1 and 1 (the shared settings: min and max), G beyond them clipped",
+        train={"data": {"return_scaling": "percentile"}},
     ),
     AblationRow(
         "3-step counter-example chains",
