@@ -41,7 +41,8 @@ def data(tmp_path_factory):
 
 def test_rows_selection_episodes_shared_fit_and_section(tmp_path, data) -> None:
     work = tmp_path / "work"
-    config = _config()
+    # No per-method overrides: the shared settings are the protocol's IRvS.
+    config = _config(method_train={})
     spec, path = data
     saved = []
     out = run_ablation(
@@ -91,3 +92,13 @@ def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path
     results = {"config": config.to_dict(), "machine": "m", "rows": [], "datasets": {}, "command": "c"}
     page = write_doc(results, tmp_path / "robotic.md", command="c", ablation=out).read_text()
     assert "**2-step chains** (the protocol's IRvS settings)" in page and "IRvS's own settings" in page
+
+
+def test_return_conditioned_methods_scale_g_by_percentiles(data) -> None:
+    _, path = data
+    config = _config()
+    for algo in ("irvs", "rvs"):
+        assert config.train_config(algo, path, 0).data.return_scaling == "percentile"
+    for algo in ("ibc", "bc"):
+        assert config.train_config(algo, path, 0).data.return_scaling == "minmax"
+        assert config.train_config(algo, path, 0).to_dict() == config.shared_config(algo, path, 0).to_dict()
