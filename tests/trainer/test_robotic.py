@@ -131,8 +131,12 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
         test_episodes=1,
         selection_episodes=1,
         eta_grid={"irvs": (2.0,)},
+        method_inference={"irvs": {"num_samples": 12}},
     )
     results = run_robotic(tmp_path / "work", config, progress=False, skip_controller=True, command="c")
+    # Every evaluation (selection and test) used the method's inference settings over the run's own.
+    evals = [json.loads(f.read_text()) for f in (tmp_path / "work" / "evals").iterdir()]
+    assert evals and all(e["sampler"] == {"num_samples": 12} for e in evals)
     rows = results["rows"]
     assert all("selection_return" in r for r in rows)
     best = best_kitchen_irvs(results)
@@ -141,6 +145,8 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     assert not Path(best["run_dir"]).is_absolute()
     assert card.algorithm == "irvs" and card.env_id == "irvs/FrankaKitchen-v1"
     assert card.sampler.eta_inv == 2.0 == card.evaluation["eta_inv"]
+    # The card serves what was scored: the method's chains, the run's own steps.
+    assert card.sampler.num_samples == 12 and card.sampler.steps == SMALL_TRAIN.inference.steps
     assert card.evaluation["dataset"] == "kitchen-tiny" and card.evaluation["budget_cpu_seconds"] == 0.3
     assert card.evaluation["test_normalized_score"] == best["normalized_score"]
     assert card.training.seed == best["seed"]

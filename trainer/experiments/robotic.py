@@ -148,6 +148,20 @@ class RoboticConfig:
         }
     )
 
+    # Per-method inference settings (SamplerSpec fields) over the run's own `train.inference`, at every
+    # evaluation (selection and test) and in the exported kitchen card. Inference does not change a fit, so these
+    # leave the cached runs alone. IRvS draws the paper's 64 chains: its argmin of E - eta_inv * G ranks chains
+    # over (a, G), and on kitchen-mixed (3 selection-only training seeds x 20 selection episodes, eta_inv 3) 64
+    # chains scored 0.42 tasks per episode (0.47 with 50 steps) against 0.35 with 32; 50 steps with 32 chains
+    # scored 0.37. IBC with 64 chains x 50 steps scored as with 32 x 20 (0.32 both), so it keeps the shared ones.
+    method_inference: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: {"irvs": {"num_samples": 64}}
+    )
+
+    def inference_for(self, algo: str) -> dict[str, Any] | None:
+        """The method's inference overrides for `evaluate_cached` (None: the run's own settings)."""
+        return dict(self.method_inference.get(algo, {})) or None
+
     def shared_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
         """`train` for one run, without the method's own overrides."""
         from trainer.config import merge
@@ -436,8 +450,8 @@ def selection_evaluation(
 
 
 def _selection_return(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> float:
-    """Mean return of a fit on the selection episodes at one tilt."""
-    return selection_evaluation(fit, eta, cfg, work)["mean_return"]
+    """Mean return of a fit on the selection episodes at one tilt, with the method's inference settings."""
+    return selection_evaluation(fit, eta, cfg, work, sampler=cfg.inference_for(fit["algo"]))["mean_return"]
 
 
 def select_eta(
@@ -459,8 +473,16 @@ def test_row(
     """Fit (or find) one test run, score it on its test episodes and its curve points: one results row."""
     fit = fit_cached(cfg, spec.name, path, algo, seed, work)
     base = TEST_SEED_BASE + 1000 * seed
+    sampler = cfg.inference_for(algo)
     test = evaluate_cached(
-        fit, 1.0, seed=base, episodes=cfg.test_episodes, eta_inv=eta, work=work, cached_only=cfg.cached_only
+        fit,
+        1.0,
+        seed=base,
+        episodes=cfg.test_episodes,
+        eta_inv=eta,
+        work=work,
+        cached_only=cfg.cached_only,
+        sampler=sampler,
     )
     curve = []
     for point in fit["points"]:
@@ -475,6 +497,7 @@ def test_row(
                 eta_inv=eta,
                 work=work,
                 cached_only=cfg.cached_only,
+                sampler=sampler,
             )
         curve.append(
             {
@@ -930,7 +953,9 @@ def export_kitchen(results: dict[str, Any], out: Path, work: Path) -> Path | Non
     if best is None:
         return None
     policy = load_policy(Path(work) / best["run_dir"] / _point_name(1.0))
-    policy.config.inference = policy.config.inference.replace(eta_inv=best["eta_inv"])
+    # The card's sampler is the one the run was scored with: the method's inference settings and the chosen tilt.
+    inference = results["config"].get("method_inference", {}).get("irvs", {})
+    policy.config.inference = policy.config.inference.replace(**inference, eta_inv=best["eta_inv"])
     evaluation = {
         "protocol": results["command"],
         "dataset": best["dataset"],
@@ -1152,6 +1177,12 @@ def write_doc(
             f"- {LABELS.get(algo, algo)}'s own settings (over the shared ones above): "
             f"`{json.dumps(over, sort_keys=True)}`"
             for algo, over in cfg.get("method_train", {}).items()
+            if over
+        ),
+        *(
+            f"- {LABELS.get(algo, algo)}'s own inference settings, at every evaluation and in kitchen.onnx's card: "
+            f"`{json.dumps(over, sort_keys=True)}`"
+            for algo, over in cfg.get("method_inference", {}).items()
             if over
         ),
         *(
