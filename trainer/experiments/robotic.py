@@ -154,9 +154,7 @@ class RoboticConfig:
     # over (a, G), and on kitchen-mixed (3 selection-only training seeds x 20 selection episodes, eta_inv 3) 64
     # chains scored 0.42 tasks per episode (0.47 with 50 steps) against 0.35 with 32; 50 steps with 32 chains
     # scored 0.37. IBC with 64 chains x 50 steps scored as with 32 x 20 (0.32 both), so it keeps the shared ones.
-    method_inference: dict[str, dict[str, Any]] = field(
-        default_factory=lambda: {"irvs": {"num_samples": 64}}
-    )
+    method_inference: dict[str, dict[str, Any]] = field(default_factory=lambda: {"irvs": {"num_samples": 64}})
 
     def inference_for(self, algo: str) -> dict[str, Any] | None:
         """The method's inference overrides for `evaluate_cached` (None: the run's own settings)."""
