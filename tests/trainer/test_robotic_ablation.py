@@ -27,6 +27,8 @@ ROWS = (
 
 def _config(**changes) -> RoboticConfig:
     spec = DatasetSpec("pm-tiny", "pointmaze", "mixed", 3)
+    # No per-method inference settings unless a test gives them: the shared row is then the protocol's.
+    changes.setdefault("method_inference", {})
     return RoboticConfig(
         datasets=[spec], algos=("irvs",), cpu_seconds=0.3, curve_fractions=(), selection_episodes=2, **changes
     )
@@ -89,6 +91,10 @@ def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path
     assert config.train_config("ibc", path, 0).ebm.train_sampler.steps == 10
     out = run_ablation(config, [(spec, path)], work, rows=ROWS[:2], command="c")
     assert [r["is_protocol"] for r in out["rows"]] == [False, True]
+    # With the method's own inference settings, the protocol's row is the one that scores with them.
+    with_inference = _config(method_train={}, method_inference={"irvs": dict(ROWS[2].sampler)})
+    again = run_ablation(with_inference, [(spec, path)], work, rows=ROWS[::2], command="c")
+    assert [r["is_protocol"] for r in again["rows"]] == [False, True]
     results = {"config": config.to_dict(), "machine": "m", "rows": [], "datasets": {}, "command": "c"}
     page = write_doc(results, tmp_path / "robotic.md", command="c", ablation=out).read_text()
     assert "**2-step chains** (the protocol's IRvS settings)" in page and "IRvS's own settings" in page

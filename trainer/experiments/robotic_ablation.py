@@ -66,6 +66,13 @@ ABLATION_ROWS: tuple[AblationRow, ...] = (
         train={"data": {"return_scaling": "percentile"}},
     ),
     AblationRow(
+        "percentile return scaling, 64 inference chains",
+        "G scaled by percentiles (the row above) and 64 inference chains, the paper's count (the shared "
+        "settings: 32); same fit as the row above",
+        train={"data": {"return_scaling": "percentile"}},
+        sampler={"num_samples": 64},
+    ),
+    AblationRow(
         "3-step counter-example chains",
         "counter-examples from 3-step Langevin chains (cheaper steps: more of them in the budget)",
         train={"ebm": {"train_sampler": {"steps": 3}}},
@@ -119,9 +126,10 @@ def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationR
         "what": row.what,
         "train": row.train,
         "sampler": row.sampler,
-        # The row whose training settings are the protocol's IRvS settings (RoboticConfig.method_train).
+        # The row whose training and inference settings are the protocol's IRvS settings
+        # (RoboticConfig.method_train and method_inference).
         "is_protocol": train.to_dict() == cfg.train_config("irvs", dataset, cfg.selection_seed).to_dict()
-        and not row.sampler,
+        and row.sampler == (cfg.inference_for("irvs") or {}),
         "steps": fit["steps"],
         "samples": fit["samples"],
         "budget_cpu_seconds": cfg.cpu_seconds,
