@@ -471,32 +471,24 @@ def test_row(
     """Fit (or find) one test run, score it on its test episodes and its curve points: one results row."""
     fit = fit_cached(cfg, spec.name, path, algo, seed, work)
     base = TEST_SEED_BASE + 1000 * seed
-    sampler = cfg.inference_for(algo)
-    test = evaluate_cached(
-        fit,
-        1.0,
-        seed=base,
-        episodes=cfg.test_episodes,
-        eta_inv=eta,
-        work=work,
-        cached_only=cfg.cached_only,
-        sampler=sampler,
-    )
+
+    def score_at(fraction: float, episodes: int) -> dict[str, Any]:
+        # The first `episodes` test episodes of the seed, with the method's inference settings.
+        return evaluate_cached(
+            fit,
+            fraction,
+            seed=base,
+            episodes=episodes,
+            eta_inv=eta,
+            work=work,
+            cached_only=cfg.cached_only,
+            sampler=cfg.inference_for(algo),
+        )
+
+    test = score_at(1.0, cfg.test_episodes)
     curve = []
     for point in fit["points"]:
-        if point["fraction"] == 1.0:
-            score = test
-        else:
-            score = evaluate_cached(
-                fit,
-                point["fraction"],
-                seed=base,
-                episodes=cfg.curve_episodes,
-                eta_inv=eta,
-                work=work,
-                cached_only=cfg.cached_only,
-                sampler=sampler,
-            )
+        score = test if point["fraction"] == 1.0 else score_at(point["fraction"], cfg.curve_episodes)
         curve.append(
             {
                 "fraction": point["fraction"],
