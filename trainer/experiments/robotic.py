@@ -1028,8 +1028,9 @@ def write_doc(
         f"- **Seeds**: training seeds {', '.join(map(str, cfg['seeds']))} are tested; seed {cfg['selection_seed']} "
         f"only selects. eta_inv is picked per dataset on the selection seed's model over {cfg['selection_episodes']} "
         f"selection episodes (env seeds {SELECTION_SEED_BASE}+): IRvS from {list(cfg['eta_grid'].get('irvs', []))}, "
-        f"RvS from {list(cfg['eta_grid'].get('rvs', []))}. Nothing else is tuned: the other settings are the "
-        "configuration below and d3rlpy 2.7.0's defaults.",
+        f"RvS from {list(cfg['eta_grid'].get('rvs', []))}. Nothing else is tuned per dataset: the other settings are "
+        "the configuration below (its per-method settings were measured on selection-only training seeds and the "
+        "selection episodes, never on test ones) and d3rlpy 2.7.0's defaults.",
         f"- **Test**: {cfg['test_episodes']} episodes per training seed (env seeds {TEST_SEED_BASE} + 1000·seed + i, "
         "disjoint from the selection episodes and the data's seeds); score = mean over episodes, then mean ± "
         "standard error over the training seeds. Normalised score = 100·(R − min)/(max − min) with the dataset's "
