@@ -122,12 +122,19 @@ class OptimConfig:
     steps: int = 3000
     # Clip the global gradient norm (None: no clipping).
     grad_clip: float | None = None
+    # Decay of an exponential moving average of the weights, updated after every step; checkpoints then save the
+    # average as the model that evaluation and export use (None: the last step's weights). An energy model
+    # trained on its own Langevin counter-examples moves between good and poor fits from one few hundred steps
+    # to the next, so its last iterate is a draw; the average is the middle of where it moved.
+    ema_decay: float | None = None
 
     def __post_init__(self) -> None:
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0 < self.lr_decay <= 1:
             raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1) or null, got {self.ema_decay}")
         if self.lr_decay_steps < 1 or self.batch_size < 1 or self.steps < 0:
             raise ValueError(
                 f"lr_decay_steps and batch_size must be >= 1 and steps >= 0, got "
@@ -139,6 +146,10 @@ class OptimConfig:
 class EBMConfig:
     # Counter-examples per positive in the InfoNCE loss.
     num_counter_examples: int = 8
+    # Of those, how many keep the positive's G and move only the action (IRvS; IBC has no G). The others move
+    # (a, G) jointly from uniform starts: those teach p(a, G | s), but most of them are told apart from the
+    # positive by G alone, so the conditional ones are what teach E's shape over actions at the data's G.
+    conditional_counter_examples: int = 0
     # Langevin schedule used to draw counter-examples during training (eta_inv is ignored there: always 0).
     train_sampler: SamplerSpec = field(default_factory=lambda: SamplerSpec(steps=10))
     # Weight of the gradient penalty mean(max(0, ||dE/dy||_inf - margin)^2) (0: off, the default here: a sampler
@@ -157,6 +168,11 @@ class EBMConfig:
             self.train_sampler = SamplerSpec(**self.train_sampler)
         if self.num_counter_examples < 1:
             raise ValueError(f"num_counter_examples must be >= 1, got {self.num_counter_examples}")
+        if not 0 <= self.conditional_counter_examples <= self.num_counter_examples:
+            raise ValueError(
+                f"conditional_counter_examples must be in [0, num_counter_examples = {self.num_counter_examples}], "
+                f"got {self.conditional_counter_examples}"
+            )
         if self.grad_penalty_coords not in ("action", "all"):
             raise ValueError(
                 f"grad_penalty_coords must be 'action' or 'all', got {self.grad_penalty_coords!r}"

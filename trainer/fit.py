@@ -32,6 +32,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig, without_placement
@@ -184,6 +185,12 @@ class Trainer:
         self.schedule = torch.optim.lr_scheduler.StepLR(
             self.optimizer, step_size=config.optim.lr_decay_steps, gamma=config.optim.lr_decay
         )
+        # The weights' moving average (optim.ema_decay): a copy of the algorithm that follows it, buffers too.
+        self.ema: AveragedModel | None = None
+        if config.optim.ema_decay is not None:
+            self.ema = AveragedModel(
+                self.algorithm, multi_avg_fn=get_ema_multi_avg_fn(config.optim.ema_decay), use_buffers=True
+            )
         # Each rank draws its own shard of every batch from its own stream; rank 0's is the single-process one.
         self.generator = torch.Generator().manual_seed(config.seed + self.dist.rank)
         self.step = 0
@@ -231,8 +238,17 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
+        # "model" holds the weights a loaded policy uses: the moving average where there is one, with the
+        # trained weights beside it (a resumed run goes on from those).
+        averaged = {}
+        if self.ema is not None:
+            averaged = {
+                "trained_model": _cpu_state(self.algorithm.state_dict()),
+                "ema_count": int(self.ema.n_averaged),
+            }
         return {
-            "model": _cpu_state(self.algorithm.state_dict()),
+            "model": _cpu_state((self.ema.module if self.ema is not None else self.algorithm).state_dict()),
+            **averaged,
             "optimizer": _cpu_state(self.optimizer.state_dict()),
             "schedule": self.schedule.state_dict(),
             "generator": self.generator.get_state(),
@@ -241,7 +257,17 @@ class Trainer:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.algorithm.load_state_dict(state["model"])
+        if self.ema is not None:
+            if "trained_model" not in state:
+                raise ValueError(
+                    "the checkpoint has no moving average of the weights (optim.ema_decay was off when it was "
+                    "saved); resume with the same settings or use a new --out"
+                )
+            self.algorithm.load_state_dict(state["trained_model"])
+            self.ema.module.load_state_dict(state["model"])
+            self.ema.n_averaged.fill_(int(state["ema_count"]))
+        else:
+            self.algorithm.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.schedule.load_state_dict(state["schedule"])
         self.step = int(state["step"])
@@ -302,6 +328,8 @@ class Trainer:
         if self.config.optim.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.algorithm.parameters(), self.config.optim.grad_clip)
         self.optimizer.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.algorithm)
         self.schedule.step()
         self.step += 1
         metrics["lr"] = self.optimizer.param_groups[0]["lr"]

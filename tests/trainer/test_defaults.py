@@ -106,3 +106,27 @@ def test_percentile_return_scaling_uses_the_range_and_is_recorded(tiny_dataset):
     assert float(robust.returns.abs().mean()) >= float(minmax.returns.abs().mean()) - 1e-6
     with pytest.raises(ValueError, match="return_scaling"):
         DataConfig(return_scaling="rank")  # type: ignore[arg-type]
+
+
+def test_conditional_counter_examples_keep_the_positives_return():
+    config = merge(
+        preset("cpu"),
+        {
+            "network": {"width": 16, "depth": 2},
+            "ebm": {"num_counter_examples": 4, "conditional_counter_examples": 3},
+        },
+    )
+    policy = EnergyPolicy(config, obs_dim=3, act_dim=2)
+    ret = torch.rand(8, 1) * 2 - 1
+    feat = policy.net.encode_obs(torch.randn(8, 3)).detach()
+    with torch.no_grad():
+        y = policy._conditional_counter_examples(feat, ret, 3, torch.Generator().manual_seed(0))
+    assert y.shape == (8, 3, 3)
+    assert torch.equal(y[..., -1], ret.expand(8, 3))
+    low, high = config.ebm.train_sampler.box
+    assert float(y[..., :2].min()) >= low and float(y[..., :2].max()) <= high
+    # The loss trains on them beside the joint ones.
+    loss, _ = policy.loss(torch.randn(8, 3), torch.rand(8, 2) * 2 - 1, ret, torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="conditional_counter_examples"):
+        EBMConfig(num_counter_examples=4, conditional_counter_examples=5)

@@ -56,6 +56,43 @@ def test_resume_gives_the_same_next_step_as_an_uninterrupted_run(didactic_data, 
     assert [json.loads(line)["step"] for line in lines] == list(range(0, 11))
 
 
+@pytest.mark.parametrize("spectral_norm", [False, True])
+def test_weight_average_is_what_a_loaded_policy_uses_and_resumes_exactly(
+    didactic_data, tmp_path, spectral_norm
+):
+    ema = {
+        "optim": {"batch_size": 64, "steps": 10, "ema_decay": 0.5},
+        "network": {"spectral_norm": spectral_norm},
+    }
+    straight = fit(tiny_config("irvs", didactic_data, **ema), tmp_path / "straight", progress=False)
+    # The loaded policy holds the average, not the last step's weights, and it follows the weights it averages.
+    loaded = load_policy(tmp_path / "straight").algorithm.state_dict()
+    trained = straight.algorithm.state_dict()
+    moved = [name for name in trained if not torch.equal(loaded[name], trained[name])]
+    assert moved and all(torch.isfinite(loaded[name]).all() for name in moved)
+    # Resumed from a checkpoint at step 5: the same weights and the same average as the run without a stop.
+    half = {**ema, "optim": {**ema["optim"], "steps": 5}}
+    fit(tiny_config("irvs", didactic_data, **half), tmp_path / "resumed", progress=False)
+    fit(tiny_config("irvs", didactic_data, **ema), tmp_path / "resumed", resume=True, progress=False)
+    first = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
+    second = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=True)
+    assert first["ema_count"] == second["ema_count"] == 10
+    for part in ("model", "trained_model"):
+        for name, value in first[part].items():
+            torch.testing.assert_close(value, second[part][name], rtol=0, atol=0, msg=f"{part} {name}")
+    # A checkpoint without an average cannot resume a run that keeps one.
+    fit(
+        tiny_config("irvs", didactic_data, optim={"batch_size": 64, "steps": 5}),
+        tmp_path / "plain",
+        progress=False,
+    )
+    (tmp_path / "plain" / "config.json").write_text(
+        json.dumps(tiny_config("irvs", didactic_data, **half).to_dict())
+    )
+    with pytest.raises(ValueError, match="moving average"):
+        fit(tiny_config("irvs", didactic_data, **ema), tmp_path / "plain", resume=True, progress=False)
+
+
 def test_resume_refuses_a_changed_config(didactic_data, tmp_path):
     fit(tiny_config("bc", didactic_data), tmp_path, progress=False)
     with pytest.raises(ValueError, match="config differs"):

@@ -73,26 +73,16 @@ class EnergyPolicy(Algorithm):
             self._materialize_weights()
             feat = self.net.encode_obs(obs)
             with torch.no_grad():
-                spec = cfg.train_sampler
-                y0 = uniform_init(
-                    len(obs),
-                    cfg.num_counter_examples,
-                    self.y_dim,
-                    spec,
-                    generator,
-                    has_return=self.uses_return,
-                    device=obs.device,
-                )
                 feat_const = feat.detach()
-                y_neg, _ = langevin(
-                    lambda y: self.net.energy_and_grad(feat_const, y),
-                    y0,
-                    spec,
-                    has_return=self.uses_return,
-                    eta_inv=0.0,
-                    generator=generator,
-                    **self._chain_parts(feat_const, weights_fixed=True),  # inside parametrize.cached()
+                conditional = cfg.conditional_counter_examples if self.uses_return else 0
+                y_neg = self._joint_counter_examples(
+                    feat_const, cfg.num_counter_examples - conditional, generator
                 )
+                if conditional:
+                    y_neg = torch.cat(
+                        [y_neg, self._conditional_counter_examples(feat_const, ret, conditional, generator)],
+                        dim=1,
+                    )
             y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
             energy, grad = self.net.energy_and_grad(feat, y_all)
         labels = torch.zeros(len(obs), dtype=torch.long, device=obs.device)
@@ -128,6 +118,55 @@ class EnergyPolicy(Algorithm):
             stacked = torch.stack([v.detach().float() for v in values.values()]).tolist()
             metrics = dict(zip(values, stacked, strict=True))
         return loss, metrics
+
+    def _joint_counter_examples(
+        self, feat: torch.Tensor, count: int, generator: torch.Generator
+    ) -> torch.Tensor:
+        """[B, count, y_dim] Langevin chains over all of y from uniform starts (inside parametrize.cached())."""
+        spec = self.ebm_config.train_sampler
+        y0 = uniform_init(
+            len(feat), count, self.y_dim, spec, generator, has_return=self.uses_return, device=feat.device
+        )
+        if not count:
+            return y0
+        y, _ = langevin(
+            lambda y: self.net.energy_and_grad(feat, y),
+            y0,
+            spec,
+            has_return=self.uses_return,
+            eta_inv=0.0,
+            generator=generator,
+            **self._chain_parts(feat, weights_fixed=True),
+        )
+        return y
+
+    def _conditional_counter_examples(
+        self, feat: torch.Tensor, ret: torch.Tensor, count: int, generator: torch.Generator
+    ) -> torch.Tensor:
+        """[B, count, y_dim] counter-examples at the positive's G: Langevin chains over the action coordinates
+        only, from uniform starts in the action box (inside parametrize.cached())."""
+        spec = self.ebm_config.train_sampler
+        g = ret.unsqueeze(1).expand(len(feat), count, 1)
+
+        def with_g(a: torch.Tensor) -> torch.Tensor:
+            return torch.cat([a, g], dim=-1)
+
+        def energy_grad(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            energy, grad = self.net.energy_and_grad(feat, with_g(a))
+            return energy, grad[..., : self.act_dim]
+
+        a0 = uniform_init(len(feat), count, self.act_dim, spec, generator, device=feat.device)
+        a, _ = langevin(
+            energy_grad,
+            a0,
+            spec,
+            has_return=False,
+            eta_inv=0.0,
+            generator=generator,
+            grad_only=lambda a: self.net.input_grad(feat, with_g(a))[..., : self.act_dim],
+            energy_only=lambda a: self.net.trunk_energy(feat, with_g(a)),
+        )
+        return with_g(a)
 
     @torch.no_grad()
     def sample_chains(
