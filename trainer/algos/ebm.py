@@ -6,7 +6,8 @@ against Langevin counter-examples, optionally with a gradient penalty.
 The penalty's norm covers the action coordinates (`grad_penalty_coords="action"`, as IBC: dE/dG stays free) or
 all of y, and is taken at the positive and the counter-examples (`grad_penalty_samples="all"`, as IBC) or at the
 counter-examples only. Counter-examples y~ come from the current model by the Langevin sampler with eta_inv = 0
-(no gradient through the chain). At inference the chains descend the tilted energy E - eta_inv * G (IRvS;
+(no gradient through the chain): over all of y from uniform starts, or for `ebm.conditional_counter_examples` of
+them (IRvS) over the action only, at the positive's G. At inference the chains descend the tilted energy E - eta_inv * G (IRvS;
 eta_inv = 0 is IBC-style).
 """
 

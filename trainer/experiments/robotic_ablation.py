@@ -95,6 +95,18 @@ ABLATION_ROWS: tuple[AblationRow, ...] = (
         train={"data": {"return_definition": "cumulative"}},
     ),
     AblationRow(
+        "weight average",
+        "the model is the moving average of the weights (decay 0.998, about the last 500 steps), not the last "
+        "step's weights",
+        train={"optim": {"ema_decay": 0.998}},
+    ),
+    AblationRow(
+        "counter-examples at the positive's G",
+        "4 of the 8 counter-examples keep the positive's G and move only the action (the shared settings: all 8 "
+        "move a and G from uniform starts)",
+        train={"ebm": {"conditional_counter_examples": 4}},
+    ),
+    AblationRow(
         "inference 128 chains",
         "128 inference chains (same fit as the shared settings)",
         sampler={"num_samples": 128},
