@@ -5,6 +5,7 @@ the protocol's IRvS, and the page's section comes from the JSON."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -108,3 +109,22 @@ def test_return_conditioned_methods_scale_g_by_percentiles(data) -> None:
     for algo in ("ibc", "bc"):
         assert config.train_config(algo, path, 0).data.return_scaling == "minmax"
         assert config.train_config(algo, path, 0).to_dict() == config.shared_config(algo, path, 0).to_dict()
+
+
+def test_a_dataset_kinds_own_settings_reach_only_its_datasets_and_the_page(data, tmp_path) -> None:
+    spec, path = data
+    kind = {"pointmaze": {"irvs": {"data": {"return_definition": "cumulative"}}}}
+    config = _config(kind_train=kind)
+    assert config.kind_of(spec.name) == "pointmaze" and config.kind_of("elsewhere") is None
+    assert config.train_config("irvs", path, 0, "pointmaze").data.return_definition == "cumulative"
+    # The method's own settings stay under the kind's, other kinds and other methods are untouched.
+    assert config.train_config("irvs", path, 0, "pointmaze").data.return_scaling == "percentile"
+    assert config.train_config("irvs", path, 0, "kitchen").data.return_definition == "average"
+    assert config.train_config("rvs", path, 0, "pointmaze").data.return_definition == "average"
+    # The protocol's fit of the dataset is trained with them.
+    fit = fit_cached(config, spec.name, path, "irvs", config.selection_seed, tmp_path)
+    saved = json.loads((Path(fit["run_dir"]) / "at-1" / "config.json").read_text())
+    assert saved["data"]["return_definition"] == "cumulative"
+    results = {"config": config.to_dict(), "machine": "m", "rows": [], "datasets": {}, "command": "c"}
+    page = write_doc(results, tmp_path / "robotic.md", command="c").read_text()
+    assert "IRvS's own settings on the pointmaze datasets" in page and '"cumulative"' in page

@@ -156,6 +156,11 @@ class RoboticConfig:
     # scored 0.37. IBC with 64 chains x 50 steps scored as with 32 x 20 (0.32 both), so it keeps the shared ones.
     method_inference: dict[str, dict[str, Any]] = field(default_factory=lambda: {"irvs": {"num_samples": 64}})
 
+    # Per-dataset-kind overrides ("kitchen", "pointmaze") of a method's settings, over `method_train`: a setting
+    # one method was measured to need on one kind of task, e.g. how G is defined where the reward is a count of
+    # tasks done. Empty: every dataset trains a method the same way.
+    kind_train: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+
     def inference_for(self, algo: str) -> dict[str, Any] | None:
         """The method's inference overrides for `evaluate_cached` (None: the run's own settings)."""
         return dict(self.method_inference.get(algo, {})) or None
@@ -166,10 +171,16 @@ class RoboticConfig:
 
         return merge(self.train, {"algo": algo, "dataset": str(dataset), "seed": seed})
 
-    def train_config(self, algo: str, dataset: Path, seed: int) -> TrainConfig:
+    def train_config(self, algo: str, dataset: Path, seed: int, kind: str | None = None) -> TrainConfig:
+        """One run's settings: `train`, the method's own (`method_train`), then those of the dataset's `kind`."""
         from trainer.config import merge
 
-        return merge(self.shared_config(algo, dataset, seed), self.method_train.get(algo, {}))
+        config = merge(self.shared_config(algo, dataset, seed), self.method_train.get(algo, {}))
+        return merge(config, self.kind_train.get(kind or "", {}).get(algo, {}))
+
+    def kind_of(self, name: str) -> str | None:
+        """The kind of the dataset named `name` (None: not one of `datasets`)."""
+        return next((spec.kind for spec in self.datasets if spec.name == name), None)
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -346,7 +357,7 @@ def fit_cached(
     method's config when not the protocol's (`cfg.train_config`), as the ablation's rows."""
     fractions = sorted(set(cfg.curve_fractions) | {1.0})
     if algo in PROJECT_ALGOS:
-        train = train or cfg.train_config(algo, dataset, seed)
+        train = train or cfg.train_config(algo, dataset, seed, cfg.kind_of(name))
         # Keyed without the placement keys, so runs cached before devices existed are found again.
         payload = {"train": without_placement(train.to_dict())}
     elif algo in D3RLPY_ALGOS:
@@ -1168,6 +1179,13 @@ def write_doc(
             f"- {LABELS.get(algo, algo)}'s own settings (over the shared ones above): "
             f"`{json.dumps(over, sort_keys=True)}`"
             for algo, over in cfg.get("method_train", {}).items()
+            if over
+        ),
+        *(
+            f"- {LABELS.get(algo, algo)}'s own settings on the {kind} datasets (over the above): "
+            f"`{json.dumps(over, sort_keys=True)}`"
+            for kind, methods in cfg.get("kind_train", {}).items()
+            for algo, over in methods.items()
             if over
         ),
         *(

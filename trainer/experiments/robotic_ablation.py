@@ -140,7 +140,8 @@ def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationR
         "sampler": row.sampler,
         # The row whose training and inference settings are the protocol's IRvS settings
         # (RoboticConfig.method_train and method_inference).
-        "is_protocol": train.to_dict() == cfg.train_config("irvs", dataset, cfg.selection_seed).to_dict()
+        "is_protocol": train.to_dict()
+        == cfg.train_config("irvs", dataset, cfg.selection_seed, spec.kind).to_dict()
         and row.sampler == (cfg.inference_for("irvs") or {}),
         "steps": fit["steps"],
         "samples": fit["samples"],
