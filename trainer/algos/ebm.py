@@ -7,8 +7,8 @@ The penalty's norm covers the action coordinates (`grad_penalty_coords="action"`
 all of y, and is taken at the positive and the counter-examples (`grad_penalty_samples="all"`, as IBC) or at the
 counter-examples only. Counter-examples y~ come from the current model by the Langevin sampler with eta_inv = 0
 (no gradient through the chain): over all of y from uniform starts, or for `ebm.conditional_counter_examples` of
-them (IRvS) over the action only, at the positive's G. At inference the chains descend the tilted energy E - eta_inv * G (IRvS;
-eta_inv = 0 is IBC-style).
+them (IRvS) over the action only, at the positive's G. At inference the chains descend the tilted energy
+E - eta_inv * G (IRvS; eta_inv = 0 is IBC-style).
 """
 
 from __future__ import annotations
@@ -152,20 +152,23 @@ class EnergyPolicy(Algorithm):
         def with_g(a: torch.Tensor) -> torch.Tensor:
             return torch.cat([a, g], dim=-1)
 
-        def energy_grad(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            energy, grad = self.net.energy_and_grad(feat, with_g(a))
-            return energy, grad[..., : self.act_dim]
+        # The chain's steps need only dE/da and its end only E (the weights are fixed inside parametrize.cached()).
+        def grad_only(a: torch.Tensor) -> torch.Tensor:
+            return self.net.input_grad(feat, with_g(a))[..., : self.act_dim]
+
+        def energy_only(a: torch.Tensor) -> torch.Tensor:
+            return self.net.trunk_energy(feat, with_g(a))
 
         a0 = uniform_init(len(feat), count, self.act_dim, spec, generator, device=feat.device)
         a, _ = langevin(
-            energy_grad,
+            lambda a: (energy_only(a), grad_only(a)),
             a0,
             spec,
             has_return=False,
             eta_inv=0.0,
             generator=generator,
-            grad_only=lambda a: self.net.input_grad(feat, with_g(a))[..., : self.act_dim],
-            energy_only=lambda a: self.net.trunk_energy(feat, with_g(a)),
+            grad_only=grad_only,
+            energy_only=energy_only,
         )
         return with_g(a)
 
