@@ -152,6 +152,21 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     assert card.training.seed == best["seed"]
 
 
+def test_the_time_from_nothing_sums_the_lines_up_to_the_first_complete_run() -> None:
+    from trainer.experiments.robotic import from_nothing_hours
+
+    def line(wall: float, empty: bool, complete: bool, cached: bool = False) -> dict:
+        return {"wall_seconds": wall, "from_empty_work": empty, "complete": complete, "cached_only": cached}
+
+    stopped, resumed, page = line(7200, True, False), line(1800, False, True), line(10, False, True, True)
+    assert from_nothing_hours([stopped, resumed, page]) == (2.5, 2)
+    assert from_nothing_hours([line(3600, True, True), page]) == (1.0, 1)
+    # A cached-only line does not finish a run; a folder that was not empty at first gives no figure.
+    assert from_nothing_hours([stopped, page]) is None
+    assert from_nothing_hours([resumed, page]) is None
+    assert from_nothing_hours([]) is None
+
+
 def test_a_stopped_run_keeps_its_timing_line(tmp_path) -> None:
     from trainer.experiments.robotic import _Timing
 

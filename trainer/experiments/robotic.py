@@ -975,6 +975,19 @@ def export_kitchen(results: dict[str, Any], out: Path, work: Path) -> Path | Non
     return export_policy(policy, out, evaluation=evaluation)
 
 
+def from_nothing_hours(timings: list[dict[str, Any]]) -> tuple[float, int] | None:
+    """Wall hours from an empty work folder to the first complete (not cached-only) run, and how many timing
+    lines that spans; None when the first line did not start from an empty folder or no run has completed."""
+    if not timings or not timings[0]["from_empty_work"]:
+        return None
+    wall = 0.0
+    for count, t in enumerate(timings, start=1):
+        wall += t["wall_seconds"]
+        if t.get("complete", True) and not t["cached_only"]:
+            return wall / 3600, count
+    return None
+
+
 def timings_section(timings: list[dict[str, Any]]) -> list[str]:
     """How long the command took: every invocation on the work folder behind this page (the first one from an
     empty folder, when it was), wall and CPU hours."""
@@ -992,6 +1005,15 @@ def timings_section(timings: list[dict[str, Any]]) -> list[str]:
             if timings[0]["from_empty_work"]
             else [
                 "The first line below did not start from an empty folder: what ran before it was not timed.",
+                "",
+            ]
+        ),
+        *(
+            []
+            if (total := from_nothing_hours(timings)) is None
+            else [
+                f"From an empty work folder to a complete run: **{total[0]:.2f} h** of wall "
+                f"({'the first line' if total[1] == 1 else f'the first {total[1]} lines'} below).",
                 "",
             ]
         ),
