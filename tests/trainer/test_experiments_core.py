@@ -119,6 +119,32 @@ def test_a_task_graph_runs_follow_ups_after_what_they_need(jobs):
     assert order[0] == "a" and order.index("b") < order.index("d")
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_the_costliest_ready_task_starts_first(jobs):
+    log: list = []
+
+    def then(name: str, follow: list[Task]):
+        def after(result):
+            log.append(name)
+            return follow
+
+        return after
+
+    # "small" releases "big" (cost 9), which then outranks "mid" (cost 3) that was ready before it.
+    big = Task(operator.add, (1, 1), then("big", []), cost=9.0)
+    tasks = [
+        Task(operator.add, (1, 2), then("small", [big]), cost=5.0),
+        Task(operator.add, (1, 3), then("mid", []), cost=3.0),
+        Task(operator.add, (1, 4), then("tiny", []), cost=1.0),
+    ]
+    run_graph(tasks, jobs)
+    if jobs == 1:
+        assert log == ["small", "big", "mid", "tiny"]
+    else:
+        # Two at a time ("small" and "mid" first): every follow-up still comes after what released it.
+        assert sorted(log) == ["big", "mid", "small", "tiny"] and log.index("small") < log.index("big")
+
+
 def test_a_failing_task_stops_the_graph_and_raises():
     log: list = []
 

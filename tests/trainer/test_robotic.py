@@ -152,6 +152,27 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     assert card.training.seed == best["seed"]
 
 
+def test_task_estimates_put_the_long_tasks_first() -> None:
+    from trainer.experiments.robotic import estimated_seconds
+
+    cfg = RoboticConfig()
+    specs = {spec.name: spec for spec in cfg.datasets}
+    kitchen, umaze = specs["kitchen-mixed"], specs["pointmaze-umaze-mixed"]
+    # A selection releases a test row, so it counts one; kitchen episodes and energy models cost the most.
+    assert estimated_seconds(cfg, kitchen, "irvs", "selection") > estimated_seconds(
+        cfg, kitchen, "irvs", "test"
+    )
+    assert estimated_seconds(cfg, kitchen, "irvs", "test") > estimated_seconds(cfg, kitchen, "bc", "test")
+    assert estimated_seconds(cfg, kitchen, "bc", "test") > estimated_seconds(cfg, umaze, "bc", "test")
+    assert estimated_seconds(cfg, kitchen, None, "data") > estimated_seconds(cfg, umaze, None, "data")
+    # Every test row costs at least its training budget.
+    assert all(
+        estimated_seconds(cfg, spec, algo, "test") >= cfg.cpu_seconds
+        for spec in cfg.datasets
+        for algo in cfg.algos
+    )
+
+
 def test_the_time_from_nothing_sums_the_lines_up_to_the_first_complete_run() -> None:
     from trainer.experiments.robotic import from_nothing_hours
 

@@ -13,8 +13,8 @@ rendered from results by templates.
   quick runs) on one training seed, with eta_inv chosen on separate episodes of that run, and fewer episodes.
   Its results go to `<results>/quick/`, beside and never over the full protocol's.
 * **Task graphs.** `run_graph(tasks, jobs)`: tasks whose follow-ups start as soon as what they need is done
-  (a dataset's fits while the next dataset is still being generated), so a long experiment's processes idle
-  only at its very end, not at the end of every phase.
+  (a dataset's fits while the next dataset is still being generated), the costliest ready one first (each
+  task's `cost` estimate), so a long experiment's processes idle only at its very end, and briefly.
 * **Results.** `save_results` / `load_results`: one JSON file per experiment part, with the command, the config,
   the timings and the CPU flags of the machine; pages are rendered from these files only (`--doc-only`).
 * **Templates.** `render(template, **values)`: `string.Template` pages (`$name` placeholders) in
@@ -24,6 +24,7 @@ rendered from results by templates.
 from __future__ import annotations
 
 import hashlib
+import heapq
 import json
 import logging
 import multiprocessing
@@ -31,7 +32,6 @@ import os
 import resource
 import string
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -202,33 +202,57 @@ def fit_seconds(run_dir: Path) -> dict[str, float]:
 @dataclass
 class Task:
     """`fn(*args)` in a worker process (a module-level function, its arguments picklable); `then(result)` runs in
-    the calling process and returns the tasks that can start now that this one is done."""
+    the calling process and returns the tasks that can start now that this one is done. `cost`: a rough estimate
+    of its seconds with what it releases (any unit, only compared): of the ready tasks the costliest starts
+    first, so the long ones do not end up last, each alone on one process while the others idle."""
 
     fn: Callable[..., Any]
     args: tuple[Any, ...]
     then: Callable[[Any], list[Task]]
+    cost: float = 0.0
+
+
+class _Ready:
+    """Ready tasks, costliest first; among equal costs, in the order they became ready."""
+
+    def __init__(self, tasks: Iterable[Task]) -> None:
+        self._heap: list[tuple[float, int, Task]] = []
+        self._count = 0
+        self.extend(tasks)
+
+    def extend(self, tasks: Iterable[Task]) -> None:
+        for task in tasks:
+            heapq.heappush(self._heap, (-task.cost, self._count, task))
+            self._count += 1
+
+    def pop(self) -> Task:
+        return heapq.heappop(self._heap)[2]
+
+    def __bool__(self) -> bool:
+        return bool(self._heap)
 
 
 def run_graph(tasks: Iterable[Task], jobs: int = 1) -> None:
     """Run `tasks` and every task their `then` returns, `jobs` spawned processes at a time (in this process when
-    jobs is 1), in the order they became ready. An exception in a task cancels the tasks not yet started and is
-    raised here once the running ones end."""
-    ready = deque(tasks)
+    jobs is 1), the costliest ready task first (see `Task.cost`). An exception in a task cancels the tasks not
+    yet started and is raised here once the running ones end."""
+    ready = _Ready(tasks)
     if jobs <= 1:
         while ready:
-            task = ready.popleft()
+            task = ready.pop()
             ready.extend(task.then(task.fn(*task.args)))
         return
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    # Spawned workers: a clean interpreter each (no inherited torch thread pools).
+    # Spawned workers: a clean interpreter each (no inherited torch thread pools). A task is handed to the pool
+    # only when a process is free, so the choice of what runs next is made then, among everything ready.
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         running: dict[Any, tuple[int, Task]] = {}
         submitted = 0
         try:
             while ready or running:
-                while ready:
-                    task = ready.popleft()
+                while ready and len(running) < jobs:
+                    task = ready.pop()
                     running[pool.submit(task.fn, *task.args)] = (submitted, task)
                     submitted += 1
                 done, _ = wait(running, return_when=FIRST_COMPLETED)

@@ -560,6 +560,37 @@ def _check_controller(episodes: int) -> dict[str, Any]:
     return check_kitchen_controller(episodes, progress=False)
 
 
+# Rough seconds per environment step, of the simulation and of one policy call's share in a batched evaluation,
+# as measured on a 2-core AVX2 machine (kitchen physics about 4 ms a step; energy models' 20-step Langevin chains
+# about 5 ms). They only order the tasks (`Task.cost`): no result depends on them.
+SIM_STEP_SECONDS = {"kitchen": 4e-3, "pointmaze": 2e-4}
+POLICY_STEP_SECONDS = {"irvs": 5e-3, "ibc": 3e-3}
+OTHER_POLICY_STEP_SECONDS = 2e-4
+# Environment steps of an episode (the registered time limits), for the estimates only.
+EPISODE_STEPS = {"kitchen": 280, "umaze": 300, "medium": 600}
+
+
+def _episode_steps(spec: DatasetSpec) -> int:
+    return EPISODE_STEPS["kitchen" if spec.kind == "kitchen" else spec.maze]
+
+
+def estimated_seconds(cfg: RoboticConfig, spec: DatasetSpec, algo: str | None, task: str) -> float:
+    """A rough CPU-second estimate of one task of the run (`Task.cost`): "data", "selection" (with a test row it
+    releases) or "test"."""
+    steps, sim = _episode_steps(spec), SIM_STEP_SECONDS.get(spec.kind, 0.0)
+    if task == "data":
+        return spec.episodes * steps * sim
+    per_episode = steps * (sim + POLICY_STEP_SECONDS.get(algo or "", OTHER_POLICY_STEP_SECONDS))
+    test_episodes = cfg.test_episodes + len(cfg.curve_fractions) * cfg.curve_episodes
+    if algo == "irvs" and spec.kind == "kitchen":
+        test_episodes += cfg.selection_episodes  # the score kitchen.onnx is chosen by
+    test = cfg.cpu_seconds + test_episodes * per_episode
+    if task == "test":
+        return test
+    grid = len(cfg.eta_grid.get(algo or "", ()))
+    return cfg.cpu_seconds + grid * cfg.selection_episodes * per_episode + test
+
+
 class _DatasetRun:
     """One dataset's part of the run as tasks: its data; then the selection of each tuned method and the test
     rows of the untuned ones; then the tuned methods' test rows once their eta_inv is chosen. `on_finished` is
@@ -585,11 +616,24 @@ class _DatasetRun:
         return 1 + len(self.tuned) + len(self.cfg.algos) * len(self.cfg.seeds)
 
     def start(self) -> Task:
+        # The data releases everything else of the dataset: its cost counts its longest follow-up too.
+        follow = max(
+            (
+                estimated_seconds(self.cfg, self.spec, algo, "selection" if algo in self.tuned else "test")
+                for algo in self.cfg.algos
+            ),
+            default=0.0,
+        )
         return self._task(
-            _generate, self.spec, self.work / "data", self.cfg.cached_only, then=self._generated
+            _generate,
+            self.spec,
+            self.work / "data",
+            self.cfg.cached_only,
+            then=self._generated,
+            cost=estimated_seconds(self.cfg, self.spec, None, "data") + follow,
         )
 
-    def _task(self, fn: Any, *args: Any, then: Any) -> Task:
+    def _task(self, fn: Any, *args: Any, then: Any, cost: float) -> Task:
         self.pending += 1
 
         def after(got: Any) -> list[Task]:
@@ -601,7 +645,7 @@ class _DatasetRun:
                 self.on_finished()
             return follow
 
-        return Task(_or_missing, (fn, *args), after)
+        return Task(_or_missing, (fn, *args), after, cost)
 
     def _generated(self, got: Any) -> list[Task]:
         if isinstance(got, NotCached):
@@ -612,7 +656,16 @@ class _DatasetRun:
         self.info = {**asdict(self.spec), "cpu_seconds": cpu, **dataset_stats(self.path)}
         name, cfg = self.spec.name, self.cfg
         selections = [
-            self._task(select_eta, cfg, name, self.path, algo, self.work, then=self._selected(algo))
+            self._task(
+                select_eta,
+                cfg,
+                name,
+                self.path,
+                algo,
+                self.work,
+                then=self._selected(algo),
+                cost=estimated_seconds(cfg, self.spec, algo, "selection"),
+            )
             for algo in self.tuned
         ]
         untuned = [t for algo in cfg.algos if algo not in self.tuned for t in self._tests(algo, None)]
@@ -642,6 +695,7 @@ class _DatasetRun:
                 eta,
                 self.work,
                 then=self._tested(algo, seed),
+                cost=estimated_seconds(self.cfg, self.spec, algo, "test"),
             )
             for seed in self.cfg.seeds
         ]
@@ -712,7 +766,8 @@ def run_robotic(
                 advance(1)
                 return []
 
-            tasks.append(Task(_check_controller, (config.controller_episodes,), checked))
+            cost = config.controller_episodes * EPISODE_STEPS["kitchen"] * SIM_STEP_SECONDS["kitchen"]
+            tasks.append(Task(_check_controller, (config.controller_episodes,), checked, cost))
     runs: list[_DatasetRun] = []
 
     def assemble() -> dict[str, Any]:
