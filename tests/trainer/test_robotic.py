@@ -71,6 +71,7 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
     # eta_inv comes from the selection seed's model on the selection episodes, and only IRvS has a grid here.
     selection = results["selection"]["pm-tiny"]
     assert list(selection) == ["irvs"] and selection["irvs"]["eta_inv"] in (0.0, 1.0)
+    assert list(selection["irvs"]["selection_se"]) == list(selection["irvs"]["selection_returns"])
     assert {r["eta_inv"] for r in rows if r["algo"] == "irvs"} == {selection["irvs"]["eta_inv"]}
     assert TEST_SEED_BASE + 1000 * max(config.seeds) + config.test_episodes < SELECTION_SEED_BASE
     assert any(
@@ -150,6 +151,25 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
     assert card.evaluation["dataset"] == "kitchen-tiny" and card.evaluation["budget_cpu_seconds"] == 0.3
     assert card.evaluation["test_normalized_score"] == best["normalized_score"]
     assert card.training.seed == best["seed"]
+
+
+def test_eta_is_the_least_tilt_within_one_standard_error_of_the_best() -> None:
+    from trainer.experiments.robotic import pick_eta
+
+    grid = (0.0, 1.0, 3.0, 10.0)
+    means = {"0.0": 0.45, "1.0": 0.35, "3.0": 0.20, "10.0": 0.55}
+    errors = {"0.0": 0.11, "1.0": 0.11, "3.0": 0.09, "10.0": 0.11}
+    assert pick_eta(grid, means, errors, "best") == 10.0
+    assert pick_eta(grid, means, errors, "one_se") == 0.0  # 0.45 >= 0.55 - 0.11
+    # A best that stands out by more than its SE is kept; ties go to the first listed under both rules.
+    assert pick_eta(grid, {**means, "10.0": 0.70}, errors, "one_se") == 10.0
+    tied = dict.fromkeys(means, 0.3)
+    assert pick_eta(grid, tied, dict.fromkeys(means, 0.0), "best") == 0.0
+    assert pick_eta(grid, tied, dict.fromkeys(means, 0.0), "one_se") == 0.0
+    with pytest.raises(ValueError, match="selection_rule must be one of best, one_se"):
+        pick_eta(grid, means, errors, "median")
+    with pytest.raises(ValueError, match="selection_rule must be one of"):
+        RoboticConfig(selection_rule="top")
 
 
 def test_task_estimates_put_the_long_tasks_first() -> None:

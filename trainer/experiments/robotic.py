@@ -22,6 +22,7 @@ import os
 import platform
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,8 @@ LABELS = {
 # SELECTION_SEED_BASE + i; the two ranges never meet (and neither meets the data's seeds, 0 .. episodes).
 TEST_SEED_BASE = 100_000
 SELECTION_SEED_BASE = 900_000
+# How eta_inv can be picked from its selection returns (`RoboticConfig.selection_rule`, `pick_eta`).
+SELECTION_RULES = ("best", "one_se")
 
 
 class NotCached(LookupError):
@@ -103,10 +106,17 @@ class RoboticConfig:
     curve_episodes: int = 10
     # Selection episodes per candidate setting.
     selection_episodes: int = 20
-    # eta_inv candidates per return-conditioned method, picked on the selection seed and episodes.
+    # eta_inv candidates per return-conditioned method, picked on the selection seed and episodes; each grid is
+    # listed from the least tilt up (`selection_rule` reads that order).
     eta_grid: dict[str, tuple[float, ...]] = field(
         default_factory=lambda: {"irvs": (0.0, 1.0, 3.0, 10.0), "rvs": (1.0, 10.0, 100.0)}
     )
+    # How eta_inv is picked from the selection returns: "best" (the highest mean return) or "one_se" (the least
+    # tilt whose mean is within one standard error, over the selection episodes, of the highest). A 20-episode
+    # mean of kitchen tasks has an SE of about 0.1 task, as large as the differences between tilts, so "best"
+    # mostly picks noise: over 23 selection-only kitchen-mixed IRvS fits it picked eta_inv 0, the best tilt
+    # pooled over them, 11 times; "one_se" picked it 15 times.
+    selection_rule: str = "one_se"
     # Seeded controller-check episodes (seeds 0 .. n-1).
     controller_episodes: int = 50
     # d3rlpy batch size (its default).
@@ -160,6 +170,12 @@ class RoboticConfig:
     # one method was measured to need on one kind of task, e.g. how G is defined where the reward is a count of
     # tasks done. Empty: every dataset trains a method the same way.
     kind_train: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.selection_rule not in SELECTION_RULES:
+            raise ValueError(
+                f"selection_rule must be one of {', '.join(SELECTION_RULES)}, got {self.selection_rule!r}"
+            )
 
     def inference_for(self, algo: str) -> dict[str, Any] | None:
         """The method's inference overrides for `evaluate_cached` (None: the run's own settings)."""
@@ -458,22 +474,57 @@ def selection_evaluation(
     )
 
 
+def mean_and_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (over seeds, or over episodes); the SE of one value is 0."""
+    arr = np.asarray(values, dtype=float)
+    se = float(arr.std(ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
+    return float(arr.mean()), se
+
+
+def _selection_returns(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> list[float]:
+    """Returns of a fit on the selection episodes at one tilt, with the method's inference settings."""
+    return selection_evaluation(fit, eta, cfg, work, sampler=cfg.inference_for(fit["algo"]))["returns"]
+
+
 def _selection_return(fit: dict, eta: float, cfg: RoboticConfig, work: Path) -> float:
-    """Mean return of a fit on the selection episodes at one tilt, with the method's inference settings."""
-    return selection_evaluation(fit, eta, cfg, work, sampler=cfg.inference_for(fit["algo"]))["mean_return"]
+    return float(np.mean(_selection_returns(fit, eta, cfg, work)))
+
+
+# How the page says each selection rule picks.
+_RULE_TEXT = {
+    "best": "the one with the highest mean return",
+    "one_se": "the least tilt whose mean return is within one standard error (over the selection episodes) of "
+    "the highest",
+}
+
+
+def pick_eta(grid: Sequence[float], means: dict[str, float], errors: dict[str, float], rule: str) -> float:
+    """eta_inv from its selection returns' means and standard errors (keyed by str(eta)), `grid` listed from the
+    least tilt up: the highest mean ("best"; ties: the first listed), or the least tilt within one standard error
+    of it ("one_se")."""
+    if rule not in SELECTION_RULES:
+        raise ValueError(f"selection_rule must be one of {', '.join(SELECTION_RULES)}, got {rule!r}")
+    best = max(grid, key=lambda eta: means[str(eta)])
+    if rule == "best":
+        return float(best)
+    floor = means[str(best)] - errors[str(best)]
+    return float(next(eta for eta in grid if means[str(eta)] >= floor))
 
 
 def select_eta(
     cfg: RoboticConfig, name: str, dataset: Path, algo: str, work: Path
-) -> tuple[float | None, dict[str, float]]:
-    """eta_inv of `algo` picked on the selection seed's model and the selection episodes (None: no choice)."""
+) -> tuple[float | None, dict[str, float], dict[str, float]]:
+    """eta_inv of `algo` picked on the selection seed's model and the selection episodes by `cfg.selection_rule`
+    (None: no choice), with the mean return and its standard error over those episodes per candidate."""
     grid = cfg.eta_grid.get(algo)
     if not grid:
-        return None, {}
+        return None, {}, {}
     fit = fit_cached(cfg, name, dataset, algo, cfg.selection_seed, work)
-    scores = {str(eta): _selection_return(fit, eta, cfg, work) for eta in grid}
-    best = max(grid, key=lambda eta: scores[str(eta)])  # ties: the first listed
-    return float(best), scores
+    got = {str(eta): _selection_returns(fit, eta, cfg, work) for eta in grid}
+    stats = {eta: mean_and_se(returns) for eta, returns in got.items()}
+    means = {eta: mean for eta, (mean, _) in stats.items()}
+    errors = {eta: se for eta, (_, se) in stats.items()}
+    return pick_eta(grid, means, errors, cfg.selection_rule), means, errors
 
 
 def test_row(
@@ -653,7 +704,7 @@ class _DatasetRun:
             self.on_task(self.tasks - 1)
             return []
         self.path, cpu = got
-        self.info = {**asdict(self.spec), "cpu_seconds": cpu, **dataset_stats(self.path)}
+        self.info = {**asdict(self.spec), "cpu_seconds": cpu, **datasetmean_and_se(self.path)}
         name, cfg = self.spec.name, self.cfg
         selections = [
             self._task(
@@ -677,8 +728,8 @@ class _DatasetRun:
                 self.missing[(algo, -1)] = f"{self.spec.name} {algo} selection"
                 self.on_task(len(self.cfg.seeds))
                 return []
-            eta, scores = got
-            self.selection[algo] = {"eta_inv": eta, "selection_returns": scores}
+            eta, scores, errors = got
+            self.selection[algo] = {"eta_inv": eta, "selection_returns": scores, "selection_se": errors}
             return self._tests(algo, eta)
 
         return then
@@ -876,7 +927,7 @@ def machine() -> str:
     )
 
 
-def dataset_stats(path: Path) -> dict[str, Any]:
+def datasetmean_and_se(path: Path) -> dict[str, Any]:
     """What the page says about a dataset: size, return spread and (kitchen) how many episodes hold k tasks."""
     from trainer.data.loaders import load_offline_dataset, summarize
 
@@ -899,13 +950,6 @@ def dataset_stats(path: Path) -> dict[str, Any]:
 
 
 # -------------------------------------------------------------------------------------------------- doc
-def _stats(values: list[float]) -> tuple[float, float]:
-    """Mean and standard error over seeds."""
-    arr = np.asarray(values, dtype=float)
-    se = float(arr.std(ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
-    return float(arr.mean()), se
-
-
 def _score(row: dict[str, Any]) -> float:
     return row["normalized_score"] if row["normalized_score"] is not None else row["mean_return"]
 
@@ -918,8 +962,8 @@ def cells(results: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
     for methods in out.values():
         for cell in methods.values():
             rows = cell["rows"]
-            cell["score"], cell["se"] = _stats([_score(r) for r in rows])
-            cell["return"], cell["return_se"] = _stats([r["mean_return"] for r in rows])
+            cell["score"], cell["se"] = mean_and_se([_score(r) for r in rows])
+            cell["return"], cell["return_se"] = mean_and_se([r["mean_return"] for r in rows])
             cell["steps"] = float(np.mean([r["steps"] for r in rows]))
             cell["samples"] = float(np.mean([r["samples"] for r in rows]))
             cell["success"] = float(np.mean([r["success_rate"] for r in rows]))
@@ -969,7 +1013,7 @@ def plot_curves(results: dict[str, Any], folder: Path) -> list[Path]:
             for fraction in fractions:
                 points = [p for r in cell["rows"] for p in r["curve"] if p["fraction"] == fraction]
                 xs.append(float(np.mean([p["cpu_seconds"] for p in points])))
-                mean, se = _stats(
+                mean, se = mean_and_se(
                     [
                         p["normalized_score"] if p["normalized_score"] is not None else p["mean_return"]
                         for p in points
@@ -1116,7 +1160,8 @@ def write_doc(
         f"- **Seeds**: training seeds {', '.join(map(str, cfg['seeds']))} are tested; seed {cfg['selection_seed']} "
         f"only selects. eta_inv is picked per dataset on the selection seed's model over {cfg['selection_episodes']} "
         f"selection episodes (env seeds {SELECTION_SEED_BASE}+): IRvS from {list(cfg['eta_grid'].get('irvs', []))}, "
-        f"RvS from {list(cfg['eta_grid'].get('rvs', []))}. Nothing else is tuned per dataset: the other settings are "
+        f"RvS from {list(cfg['eta_grid'].get('rvs', []))}, {_RULE_TEXT[cfg.get('selection_rule', 'best')]}. "
+        "Nothing else is tuned per dataset: the other settings are "
         "the configuration below (its per-method settings were measured on selection-only training seeds and the "
         "selection episodes, never on test ones) and d3rlpy 2.7.0's defaults.",
         f"- **Test**: {cfg['test_episodes']} episodes per training seed (env seeds {TEST_SEED_BASE} + 1000·seed + i, "
@@ -1179,10 +1224,17 @@ def write_doc(
     for file in curves:
         lines += [f"![{file.stem}](robotic/{file.name})", ""]
     if results.get("selection"):
-        lines += ["### Selection (selection seed, selection episodes: mean return per eta_inv)", ""]
+        lines += [
+            "### Selection (selection seed, selection episodes: mean return ± SE over the episodes, per eta_inv)",
+            "",
+        ]
         for name, per_algo in results["selection"].items():
             for algo, sel in per_algo.items():
-                got = ", ".join(f"{k}: {v:.2f}" for k, v in sel["selection_returns"].items())
+                errors = sel.get("selection_se", {})
+                got = ", ".join(
+                    f"{k}: {v:.2f}" + (f" ± {errors[k]:.2f}" if k in errors else "")
+                    for k, v in sel["selection_returns"].items()
+                )
                 lines.append(f"- {name}, {LABELS[algo]}: {got} → **{sel['eta_inv']:g}**")
         lines += [""]
     best = best_kitchen_irvs(results)

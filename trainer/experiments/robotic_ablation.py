@@ -16,8 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from trainer.config import TrainConfig, merge
 from trainer.experiments.robotic import (
     SELECTION_SEED_BASE,
@@ -26,6 +24,7 @@ from trainer.experiments.robotic import (
     _relative_to,
     fit_cached,
     machine,
+    mean_and_se,
     selection_evaluation,
 )
 
@@ -126,10 +125,8 @@ def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationR
     scores, errors, cpu = {}, {}, 0.0
     for eta in row.etas:
         got = selection_evaluation(fit, eta, cfg, work, sampler=row.sampler)
-        returns = np.asarray(got["returns"], dtype=float)
-        scores[f"{eta:g}"] = float(returns.mean())
         # Standard error over the selection episodes (one training seed: seed-to-seed spread is not in it).
-        errors[f"{eta:g}"] = float(returns.std(ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0
+        scores[f"{eta:g}"], errors[f"{eta:g}"] = mean_and_se(got["returns"])
         cpu += got["eval_cpu_seconds"]
     best = max(scores, key=lambda k: scores[k])  # ties: the first listed
     return {
