@@ -113,9 +113,9 @@ class RoboticConfig:
     )
     # How eta_inv is picked from the selection returns: "best" (the highest mean return) or "one_se" (the least
     # tilt whose mean is within one standard error, over the selection episodes, of the highest). A 20-episode
-    # mean of kitchen tasks has an SE of about 0.1 task, as large as the differences between tilts, so "best"
-    # mostly picks noise: over 23 selection-only kitchen-mixed IRvS fits it picked eta_inv 0, the best tilt
-    # pooled over them, 11 times; "one_se" picked it 15 times.
+    # mean of kitchen tasks has an SE of about 0.1 task, as large as the differences between tilts (kitchen-mixed's
+    # selection seed: 0.45 / 0.35 / 0.20 / 0.55 tasks at eta_inv 0 / 1 / 3 / 10, each ± 0.09-0.11), so "best"
+    # picks noise there; "one_se" takes more tilt only where the selection episodes show it pays.
     selection_rule: str = "one_se"
     # Seeded controller-check episodes (seeds 0 .. n-1).
     controller_episodes: int = 50
