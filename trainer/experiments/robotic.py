@@ -101,9 +101,10 @@ class RoboticConfig:
     cpu_seconds: float = 120.0
     # Fractions of the budget at which a model is also saved and scored (the learning curve).
     curve_fractions: tuple[float, ...] = (0.25, 0.5)
-    # Test episodes per training seed (final models) and per curve point.
+    # Test episodes per training seed (final models) and per curve point. The curve's earlier points take 5
+    # episodes (15 over the 3 seeds): at 10 they cost 9% of the whole run's CPU time, and they back no claim.
     test_episodes: int = 50
-    curve_episodes: int = 10
+    curve_episodes: int = 5
     # Selection episodes per candidate setting.
     selection_episodes: int = 20
     # eta_inv candidates per return-conditioned method, picked on the selection seed and episodes; each grid is
