@@ -705,7 +705,7 @@ class _DatasetRun:
             self.on_task(self.tasks - 1)
             return []
         self.path, cpu = got
-        self.info = {**asdict(self.spec), "cpu_seconds": cpu, **datasetmean_and_se(self.path)}
+        self.info = {**asdict(self.spec), "cpu_seconds": cpu, **dataset_stats(self.path)}
         name, cfg = self.spec.name, self.cfg
         selections = [
             self._task(
@@ -928,7 +928,7 @@ def machine() -> str:
     )
 
 
-def datasetmean_and_se(path: Path) -> dict[str, Any]:
+def dataset_stats(path: Path) -> dict[str, Any]:
     """What the page says about a dataset: size, return spread and (kitchen) how many episodes hold k tasks."""
     from trainer.data.loaders import load_offline_dataset, summarize
 
