@@ -63,6 +63,11 @@ SELECTION_SEED_BASE = 900_000
 SELECTION_RULES = ("best", "one_se")
 
 
+def _check_selection_rule(rule: str) -> None:
+    if rule not in SELECTION_RULES:
+        raise ValueError(f"selection_rule must be one of {', '.join(SELECTION_RULES)}, got {rule!r}")
+
+
 class NotCached(LookupError):
     """A fit or an evaluation that a cached-only run would have to compute."""
 
@@ -115,8 +120,9 @@ class RoboticConfig:
     # How eta_inv is picked from the selection returns: "best" (the highest mean return) or "one_se" (the least
     # tilt whose mean is within one standard error, over the selection episodes, of the highest). A 20-episode
     # mean of kitchen tasks has an SE of about 0.1 task, as large as the differences between tilts (kitchen-mixed's
-    # selection seed: 0.45 / 0.35 / 0.20 / 0.55 tasks at eta_inv 0 / 1 / 3 / 10, each ± 0.09-0.11), so "best"
-    # picks noise there; "one_se" takes more tilt only where the selection episodes show it pays.
+    # selection seed in the first complete run: 0.45 / 0.35 / 0.20 / 0.55 tasks at eta_inv 0 / 1 / 3 / 10, each
+    # ± 0.09-0.11), so "best" picks noise there; "one_se" takes more tilt only where the selection episodes show
+    # it pays.
     selection_rule: str = "one_se"
     # Seeded controller-check episodes (seeds 0 .. n-1).
     controller_episodes: int = 50
@@ -173,10 +179,7 @@ class RoboticConfig:
     kind_train: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.selection_rule not in SELECTION_RULES:
-            raise ValueError(
-                f"selection_rule must be one of {', '.join(SELECTION_RULES)}, got {self.selection_rule!r}"
-            )
+        _check_selection_rule(self.selection_rule)
 
     def inference_for(self, algo: str) -> dict[str, Any] | None:
         """The method's inference overrides for `evaluate_cached` (None: the run's own settings)."""
@@ -503,8 +506,7 @@ def pick_eta(grid: Sequence[float], means: dict[str, float], errors: dict[str, f
     """eta_inv from its selection returns' means and standard errors (keyed by str(eta)), `grid` listed from the
     least tilt up: the highest mean ("best"; ties: the first listed), or the least tilt within one standard error
     of it ("one_se")."""
-    if rule not in SELECTION_RULES:
-        raise ValueError(f"selection_rule must be one of {', '.join(SELECTION_RULES)}, got {rule!r}")
+    _check_selection_rule(rule)
     best = max(grid, key=lambda eta: means[str(eta)])
     if rule == "best":
         return float(best)
@@ -1014,12 +1016,7 @@ def plot_curves(results: dict[str, Any], folder: Path) -> list[Path]:
             for fraction in fractions:
                 points = [p for r in cell["rows"] for p in r["curve"] if p["fraction"] == fraction]
                 xs.append(float(np.mean([p["cpu_seconds"] for p in points])))
-                mean, se = mean_and_se(
-                    [
-                        p["normalized_score"] if p["normalized_score"] is not None else p["mean_return"]
-                        for p in points
-                    ]
-                )
+                mean, se = mean_and_se([_score(p) for p in points])
                 ys.append(mean)
                 es.append(se)
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(algo, algo))
