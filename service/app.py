@@ -117,17 +117,6 @@ def create_app(
     return app
 
 
-def request_stop(app: FastAPI) -> None:
-    """First step of a graceful stop (SIGTERM): close intake so new work is refused while queued work finishes,
-    and start the one drain deadline (--drain-timeout-s) by which everything accepted is answered."""
-    runtime: Runtime | None = getattr(app.state, "runtime", None)
-    if runtime is not None:
-        runtime.begin_drain()
-    channel = getattr(app.state, "zenoh", None)
-    if channel is not None:
-        channel.stop_intake()
-
-
 # ------------------------------------------------------------------------------------------------ errors
 
 

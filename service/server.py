@@ -13,7 +13,7 @@ bound on open connections, so slow or silent sockets pile up until the process r
 
 The body has its own deadline (`--body-timeout-s`, in `service.app.BodyLimitMiddleware`). Errors accepting a
 connection (out of file descriptors) and malformed-request warnings are logged at most once per interval, with a
-count of what was suppressed. `Server` also starts the drain on SIGTERM (`service.app.request_stop`).
+count of what was suppressed. `Server` also starts the drain on SIGTERM (`service.hooks.request_stop`).
 """
 
 from __future__ import annotations
@@ -34,15 +34,13 @@ import uvicorn
 from fastapi import FastAPI
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
+from service.hooks import RECEIVED_KEY, request_stop
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
 # At most one line per this many seconds for each kind of noisy event.
 LOG_EVERY_S = 10.0
-# ASGI scope key: time.monotonic() from when the request's first bytes were readable (`TurnClockSelector`; a
-# deadline counts from there, not from when the handler got to it after parsing and validation).
-RECEIVED_KEY = "irvs.received"
 # File descriptors kept for everything that is not an HTTP connection (model, Zenoh, logs, the listener).
 _FD_RESERVE = 64
 
@@ -429,7 +427,5 @@ class Server(uvicorn.Server):
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         if not self.should_exit:
-            from service.app import request_stop
-
             threading.Thread(target=request_stop, args=(self.config.app,), daemon=True).start()
         super().handle_exit(sig, frame)

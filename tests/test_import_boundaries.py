@@ -1,7 +1,8 @@
 """The layout's import rules, one test per arrow of docs/architecture.md (trainer -> clients -> service, and
 the protocol layer both ends of the wire import): the service never imports torch (its image has none), clients
 or trainer; clients never import trainer, torch or ONNX Runtime; the protocol pulls in neither FastAPI nor ONNX
-Runtime nor other service modules (clients import it as they are)."""
+Runtime nor other service modules (clients import it as they are). And no import circle anywhere in the project,
+imports inside functions included."""
 
 import ast
 import pkgutil
@@ -87,3 +88,85 @@ def test_protocol_imports_no_other_service_module():
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("service."):
                 assert node.module.startswith("service.protocol"), f"{module} imports {node.module}"
+
+
+# ------------------------------------------------------------------------------------------- the whole graph
+
+PROJECT = ("service", "clients", "trainer", "bench")
+
+
+def _module_files() -> dict[str, Path]:
+    """Every project module by dotted name (a package by its `__init__.py`)."""
+    files: dict[str, Path] = {}
+    for package in PROJECT:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return files
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports anywhere in its file (inside functions and `TYPE_CHECKING`
+    blocks included). `from a.b import c` reads the module `a.b.c` when there is one, else `a.b`; a package's
+    `__init__` counts only where the package itself is named."""
+    files = _module_files()
+
+    def known(name: str) -> str | None:
+        while name and name not in files:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for module, path in files.items():
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        found: set[str | None] = set()
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                found.update(known(alias.name) for alias in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parts = package.split(".")
+                    base = ".".join([*parts[: len(parts) - node.level + 1], *([base] if base else [])])
+                for alias in node.names:
+                    found.add(f"{base}.{alias.name}" if f"{base}.{alias.name}" in files else known(base))
+        graph[module] = {m for m in found if m is not None and m != module}
+    return graph
+
+
+def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle as its path (first module repeated at the end), or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(module: str) -> list[str] | None:
+        state[module] = 1
+        path.append(module)
+        for dep in sorted(graph.get(module, ())):
+            if state.get(dep) == 1:
+                return [*path[path.index(dep) :], dep]
+            if dep not in state and (cycle := visit(dep)):
+                return cycle
+        path.pop()
+        state[module] = 2
+        return None
+
+    for module in sorted(graph):
+        if module not in state and (cycle := visit(module)):
+            return cycle
+    return None
+
+
+def test_the_cycle_finder_reports_the_path():
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
+
+
+def test_no_import_circle_anywhere():
+    graph = _import_graph()
+    assert {"service.app", "clients.http", "trainer.export", "bench.common"} <= graph.keys()
+    assert "trainer.ood" in graph["trainer.export"] and "service.zenoh_channel" in graph["service.app"]
+    # trainer.experiments joins when the robotic experiment and its ablation stop importing each other (issue 35).
+    graph = {m: deps for m, deps in graph.items() if not m.startswith("trainer.experiments.")}
+    cycle = _find_cycle(graph)
+    assert cycle is None, "import circle: " + " -> ".join(cycle or [])

@@ -20,7 +20,7 @@ import onnx
 import torch
 from torch import nn
 
-from service.card import CARD_KEY, ModelCard, PrecisionCheck, ReturnInfo, TrainingInfo
+from service.card import CARD_KEY, EnergyQuantiles, ModelCard, PrecisionCheck, ReturnInfo, TrainingInfo
 from service.model import load_model, read_card
 from service.sampler import Sampler
 from trainer.algos import Algorithm, build_algorithm
@@ -28,6 +28,7 @@ from trainer.algos.ebm import EnergyPolicy
 from trainer.algos.explicit import BCPolicy, RvSPolicy
 from trainer.models.energy import EnergyNet
 from trainer.models.layers import fold_spectral_norm
+from trainer.ood import QUANTILE_STATES, energy_quantiles
 from trainer.run import TrainedPolicy, load_policy
 
 log = logging.getLogger(__name__)
@@ -233,8 +234,6 @@ def export_policy(
         raise
     tmp.replace(out)
     if policy.config.is_energy_model:
-        from trainer.ood import record_energy_quantiles
-
         record_energy_quantiles(policy, out)
     log.debug(
         "exported %s (%d steps) to %s, %.2f MB",
@@ -430,6 +429,24 @@ def update_card(path: Path | str, changes: Callable[[ModelCard], dict[str, Any]]
     _check_servable(tmp)
     tmp.replace(path)
     return card
+
+
+def record_energy_quantiles(policy: TrainedPolicy, path: Path | str) -> EnergyQuantiles | None:
+    """Compute the card's energy quantiles (`trainer.ood`) on the policy's dataset states and write them into the
+    file's card; None (with a warning) when the dataset cannot be read here, so the file serves without the flag."""
+    try:
+        states = dataset_states(policy, QUANTILE_STATES)
+    except (OSError, ValueError, KeyError) as exc:
+        log.warning(
+            "energy quantiles not recorded (the service's out-of-distribution flag stays off for this file): "
+            "cannot read the dataset %s (%s)",
+            policy.config.dataset,
+            exc,
+        )
+        return None
+    quantiles = energy_quantiles(path, states)
+    update_card(path, lambda card: {"energy_quantiles": quantiles})
+    return quantiles
 
 
 def validate_precisions(

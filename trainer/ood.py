@@ -5,7 +5,6 @@ state unlike them tends to leave every chain at a higher energy (`python -m benc
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +12,6 @@ import numpy as np
 from service.card import ENERGY_QUANTILE_LEVELS, EnergyQuantiles
 from service.model import load_model
 from service.sampler import Sampler
-from trainer.run import TrainedPolicy
-
-log = logging.getLogger(__name__)
 
 # Dataset states the quantiles are computed on (0.999 then rests on about one state), and per sampler call.
 QUANTILE_STATES = 1024
@@ -40,23 +36,3 @@ def energy_quantiles(path: Path | str, states: np.ndarray, *, seed: int = 0) -> 
         seed=seed,
         quantiles={f"{level:g}": float(v) for level, v in zip(ENERGY_QUANTILE_LEVELS, values, strict=True)},
     )
-
-
-def record_energy_quantiles(policy: TrainedPolicy, path: Path | str) -> EnergyQuantiles | None:
-    """Compute the quantiles on the policy's dataset states and write them into the file's card; None (with a
-    warning) when the dataset cannot be read here, so the file serves without the flag."""
-    from trainer.export import dataset_states, update_card
-
-    try:
-        states = dataset_states(policy, QUANTILE_STATES)
-    except (OSError, ValueError, KeyError) as exc:
-        log.warning(
-            "energy quantiles not recorded (the service's out-of-distribution flag stays off for this file): "
-            "cannot read the dataset %s (%s)",
-            policy.config.dataset,
-            exc,
-        )
-        return None
-    quantiles = energy_quantiles(path, states)
-    update_card(path, lambda card: {"energy_quantiles": quantiles})
-    return quantiles

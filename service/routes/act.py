@@ -11,11 +11,11 @@ from pydantic import TypeAdapter, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import ServiceError, error_json
+from service.hooks import RECEIVED_KEY
 from service.protocol.sampler import SESSION_ID_SCHEMA, SessionId
 from service.protocol.schemas import ActRequest, ActResponse, ErrorResponse
 from service.routes.deps import RuntimeDep
 from service.runtime import Runtime
-from service.server import RECEIVED_KEY
 
 # The header a client may name its warm-start session with instead of the body's `session` (the body wins).
 SESSION_HEADER = "X-Session-Id"
