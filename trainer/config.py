@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from service.protocol.sampler import SamplerSpec
+from trainer.schedule import check_schedule
 
 ALGORITHMS = ("irvs", "ibc", "bc", "rvs", "rvs-target")
 PRESETS = ("cpu", "paper")
@@ -112,9 +113,13 @@ class NetworkConfig:
 class OptimConfig:
     # Adam learning rate.
     lr: float = 1e-3
-    # Multiply the learning rate by this factor every `lr_decay_steps` steps.
+    # How the learning rate moves over the run's budget (trainer.schedule): "step" (x lr_decay every
+    # lr_decay_steps steps, the paper's), "cosine" (half a cosine from lr to 0 over the budget: optim.steps, or
+    # the CPU seconds of a budgeted experiment) or "constant".
+    lr_schedule: str = "step"
+    # "step": multiply the learning rate by this factor every `lr_decay_steps` steps.
     lr_decay: float = 0.99
-    # Steps between learning-rate decays.
+    # "step": steps between learning-rate decays.
     lr_decay_steps: int = 100
     # Transitions per gradient step.
     batch_size: int = 128
@@ -131,6 +136,7 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        check_schedule(self.lr_schedule)
         if not 0 < self.lr_decay <= 1:
             raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:

@@ -49,6 +49,7 @@ from trainer.run import (
     DatasetInfo,
     save_json,
 )
+from trainer.schedule import LearningRateSchedule
 from trainer.threads import net_width, threads_for
 
 log = logging.getLogger(__name__)
@@ -182,8 +183,8 @@ class Trainer:
             config, device=str(self.device.torch), device_name=self.device.name
         )
         self.optimizer = torch.optim.Adam(self.algorithm.parameters(), lr=config.optim.lr)
-        self.schedule = torch.optim.lr_scheduler.StepLR(
-            self.optimizer, step_size=config.optim.lr_decay_steps, gamma=config.optim.lr_decay
+        self.schedule = LearningRateSchedule(
+            config.optim.lr_schedule, config.optim.lr, config.optim.lr_decay, config.optim.lr_decay_steps
         )
         # The weights' moving average (optim.ema_decay): a copy of the algorithm that follows it, buffers too.
         self.ema: AveragedModel | None = None
@@ -250,7 +251,8 @@ class Trainer:
             "model": _cpu_state((self.ema.module if self.ema is not None else self.algorithm).state_dict()),
             **averaged,
             "optimizer": _cpu_state(self.optimizer.state_dict()),
-            "schedule": self.schedule.state_dict(),
+            # The learning rate is a function of the step and the budget spent (trainer.schedule): no state.
+            "schedule": {"kind": self.schedule.kind},
             "generator": self.generator.get_state(),
             "step": self.step,
             "normalization": self.data.normalization.to_dict(),
@@ -269,7 +271,6 @@ class Trainer:
         else:
             self.algorithm.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.schedule.load_state_dict(state["schedule"])
         self.step = int(state["step"])
         if not self.dist.enabled:
             self.generator.set_state(state["generator"])
@@ -317,7 +318,14 @@ class Trainer:
         self.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
 
     # ------------------------------------------------------------------------------------------ loop
-    def train_step(self) -> dict[str, float]:
+    def train_step(self, progress: float | None = None) -> dict[str, float]:
+        """One gradient step. `progress`: the fraction of the run's budget spent before it, which sets the
+        learning rate (default: steps done over optim.steps; a CPU-second budget passes its own)."""
+        if progress is None:
+            progress = self.step / max(self.config.optim.steps, 1)
+        lr = self.schedule.at(self.step, progress)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         self.algorithm.train()
         obs, action, ret = self.data.sample(self.batch_size, self.generator)
         # The CPU runs --precision (trainer.precision); a CUDA device its own bf16 autocast where supported.
@@ -330,7 +338,6 @@ class Trainer:
         self.optimizer.step()
         if self.ema is not None:
             self.ema.update_parameters(self.algorithm)
-        self.schedule.step()
         self.step += 1
         metrics["lr"] = self.optimizer.param_groups[0]["lr"]
         return metrics

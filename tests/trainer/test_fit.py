@@ -138,3 +138,14 @@ def test_cli_errors_are_one_line_without_traceback(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "does not exist" in err and "Traceback" not in err
+
+
+def test_the_cosine_schedule_follows_the_progress_it_is_given(didactic_data, tmp_path):
+    config = tiny_config("bc", didactic_data, optim={"batch_size": 64, "steps": 10, "lr_schedule": "cosine"})
+    trainer = Trainer(config, tmp_path)
+    # By steps when no budget is given: step 5 of 10 is half-way.
+    rates = [m["lr"] for _, m in trainer.fitter()]
+    assert rates[0] == pytest.approx(config.optim.lr)
+    assert rates[5] == pytest.approx(config.optim.lr / 2)
+    # A CPU-second budget passes its own fraction spent, whatever the step count.
+    assert trainer.train_step(progress=0.5)["lr"] == pytest.approx(config.optim.lr / 2)

@@ -315,7 +315,9 @@ def _train_project(config: TrainConfig, run_dir: Path, cpu_seconds: float, fract
     marks = list(fractions)
     last: list[dict[str, float]] = []
     while marks:
-        last = [*last[-(FINAL_METRIC_STEPS - 1) :], trainer.train_step()]
+        # The learning rate follows the CPU-second budget (optim.lr_schedule), not the step count.
+        progress = (time.process_time() - started) / cpu_seconds
+        last = [*last[-(FINAL_METRIC_STEPS - 1) :], trainer.train_step(progress)]
         spent = time.process_time() - started
         while marks and spent >= marks[0] * cpu_seconds:
             fraction = marks.pop(0)
