@@ -35,7 +35,7 @@ def build_policy(
     """An untrained (random-weight) policy of the given size; speed does not depend on the weights."""
     import torch
 
-    from service.normalization import Normalization
+    from service.protocol.normalization import Normalization
     from service.protocol.sampler import SamplerSpec
     from trainer.algos import build_algorithm
     from trainer.config import NetworkConfig, TrainConfig

@@ -24,7 +24,7 @@ import numpy as np
 
 from clients.errors import PolicyError
 from clients.policy import Policy
-from service.observations import flatten_observation
+from service.protocol.observations import flatten_observation
 
 log = logging.getLogger(__name__)
 

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from clients.policy import Policy
-from service.observations import flatten_dict_keys, flatten_observation
+from service.protocol.observations import flatten_dict_keys, flatten_observation
 
 log = logging.getLogger(__name__)
 

@@ -41,8 +41,8 @@ from service.backends import (
     ort_session,
     step_times,
 )
-from service.card import CARD_KEY, SCHEMA_VERSION, ModelCard
 from service.device_steps import StepEngine, step_graph
+from service.protocol.card import CARD_KEY, SCHEMA_VERSION, ModelCard
 
 log = logging.getLogger(__name__)
 

@@ -39,9 +39,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.backends import Engine, Runner
-from service.card import ModelCard
 from service.device_steps import DeviceChains
 from service.model import ServedModel
+from service.protocol.card import ModelCard
 from service.protocol.sampler import SamplerSpec
 
 logger = logging.getLogger(__name__)

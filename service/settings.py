@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.card import ENERGY_QUANTILE_LEVELS
+from service.protocol.card import ENERGY_QUANTILE_LEVELS
 from service.protocol.keys import check_name
 
 
@@ -79,7 +79,7 @@ class ServiceSettings(BaseSettings):
     session_ttl_s: float = Field(default=60.0, gt=0)
     session_keep: float = Field(default=0.5, gt=0, le=1)
     # Out-of-distribution flag: an answer's row is flagged (`ood`) when its chosen action's energy lies beyond this
-    # quantile of the training energies the card records (one of service.card.ENERGY_QUANTILE_LEVELS); 0: off.
+    # quantile of the training energies the card records (one of service.protocol.card.ENERGY_QUANTILE_LEVELS); 0: off.
     ood_quantile: float = Field(default=0.99, ge=0, lt=1)
     # Connection hygiene (HTTP): seconds to send the request line and headers, to send the body, and to stay idle
     # on a keep-alive connection; the most open connections (past it the oldest one still sending headers is

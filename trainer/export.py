@@ -20,8 +20,15 @@ import onnx
 import torch
 from torch import nn
 
-from service.card import CARD_KEY, EnergyQuantiles, ModelCard, PrecisionCheck, ReturnInfo, TrainingInfo
 from service.model import load_model, read_card
+from service.protocol.card import (
+    CARD_KEY,
+    EnergyQuantiles,
+    ModelCard,
+    PrecisionCheck,
+    ReturnInfo,
+    TrainingInfo,
+)
 from service.sampler import Sampler
 from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy

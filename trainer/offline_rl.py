@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 from service.protocol.sampler import SamplerSpec
 from trainer.algos.base import PolicyOutput
 from trainer.config import DataConfig

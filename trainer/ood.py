@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.card import ENERGY_QUANTILE_LEVELS, EnergyQuantiles
 from service.model import load_model
+from service.protocol.card import ENERGY_QUANTILE_LEVELS, EnergyQuantiles
 from service.sampler import Sampler
 
 # Dataset states the quantiles are computed on (0.999 then rests on about one state), and per sampler call.

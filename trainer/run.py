@@ -10,7 +10,7 @@ from typing import Any
 import torch
 
 from clients.rollout import normalized_score
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig
 from trainer.data.loaders import OfflineDataset

@@ -14,7 +14,7 @@ from clients.local import LocalPolicy
 from clients.policy import ActResult, as_observation_batch
 from clients.rollout import request_seed, run_episodes
 from clients.sim import plot_paths
-from service.observations import flatten_observation
+from service.protocol.observations import flatten_observation
 
 
 @pytest.fixture(scope="module")

@@ -108,7 +108,7 @@ def microwave_actions() -> np.ndarray:
 def _kitchen_card(tasks: list[str], **env_kwargs: Any) -> dict[str, Any]:
     """A card for FrankaKitchen with `tasks` (the observation keys as that env gives them)."""
     from clients.envs import make_env
-    from service.observations import flatten_dict_keys, flatten_observation
+    from service.protocol.observations import flatten_dict_keys, flatten_observation
     from trainer.datagen.kitchen import ENV_ID
 
     kwargs = {"tasks_to_complete": tasks, **env_kwargs}

@@ -20,8 +20,8 @@ from service.backends import (
     openvino_version,
     ort_session,
 )
-from service.card import CARD_KEY, PrecisionCheck
 from service.model import load_model
+from service.protocol.card import CARD_KEY, PrecisionCheck
 from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
 

@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.card import ModelCard
+from service.protocol.card import ModelCard
 from tests.service.conftest import live_server
 
 

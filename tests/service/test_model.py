@@ -9,10 +9,10 @@ from pathlib import Path
 import onnx
 import pytest
 
-from service.card import CARD_KEY, SCHEMA_VERSION
 from service.cli import main as service_main
 from service.inspect import describe_model, main_inspect
 from service.model import ModelContractError, expected_signature, load_model
+from service.protocol.card import CARD_KEY, SCHEMA_VERSION
 
 EXPECTED = {
     "irvs": (["obs", "action", "ret"], ["energy", "grad_action", "grad_ret"]),

@@ -9,8 +9,8 @@ from pydantic import ValidationError
 
 from clients.controller import ControllerConfig, FixedRateController
 from clients.local import LocalPolicy
-from service.card import ENERGY_QUANTILE_LEVELS
 from service.model import load_model
+from service.protocol.card import ENERGY_QUANTILE_LEVELS
 from service.settings import ServiceSettings
 from tests.service.conftest import live_server
 

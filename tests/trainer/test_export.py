@@ -12,9 +12,9 @@ import pytest
 import torch
 from torch.nn.utils import parametrize
 
-from service.card import CARD_KEY
 from service.model import load_model
-from service.normalization import Normalization
+from service.protocol.card import CARD_KEY
+from service.protocol.normalization import Normalization
 from service.protocol.sampler import SamplerSpec
 from trainer.algos import build_algorithm
 from trainer.cli import main as trainer_main

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 from trainer.algos.base import Algorithm, PolicyOutput
 from trainer.algos.ebm import EnergyPolicy
 from trainer.algos.explicit import BCPolicy, RvSPolicy

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 from service.protocol.sampler import SamplerSpec
 from trainer.algos.base import Algorithm, PolicyOutput
 from trainer.config import TrainConfig

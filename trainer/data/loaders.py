@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from service.observations import flatten_dict_keys, flatten_observations
+from service.protocol.observations import flatten_dict_keys, flatten_observations
 from trainer.data.episodes import Episode
 
 log = logging.getLogger(__name__)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 from trainer.config import DataConfig
 from trainer.data.episodes import returns_to_go
 from trainer.data.loaders import DatasetError, OfflineDataset

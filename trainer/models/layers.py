@@ -6,7 +6,7 @@ import torch
 from torch import nn
 from torch.nn.utils import parametrizations, parametrize
 
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 
 
 class ObsStandardizer(nn.Module):

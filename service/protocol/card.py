@@ -12,7 +12,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from service.normalization import Normalization
+from service.protocol.normalization import Normalization
 from service.protocol.sampler import SamplerSpec
 
 CARD_KEY = "irvs"
