@@ -89,7 +89,7 @@ def train_speed(dataset: str, device: str, steps: int, warmup: int, work: Path) 
     """Steps/s of the paper preset's training step on `device` (after `warmup` steps)."""
     import torch
 
-    from service.model import available_cores
+    from service.protocol.host import available_cores
     from trainer.config import merge, preset
     from trainer.fit import Trainer
 

@@ -47,12 +47,13 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+from service.protocol.host import CpuFeatures, cpu_features, has_int8_dot
+
 log = logging.getLogger(__name__)
 
 Precision = Literal["fp32", "bf16", "int8"]
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "int8")
 REQUESTS: tuple[str, ...] = (*PRECISIONS, "auto")
-CpuFeatures = Literal["amx", "avx512_bf16", "none"]
 ServeDevice = Literal["cpu", "cuda"]
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
 CPU_PROVIDERS = ("CPUExecutionProvider",)
@@ -89,36 +90,6 @@ class Engine(Protocol):
 
 
 # ------------------------------------------------------------------------------------------------- the CPU
-
-
-def cpu_features(cpuinfo: Path = Path("/proc/cpuinfo")) -> CpuFeatures:
-    """What the CPU offers for bf16: AMX tiles (amx_bf16), AVX512 bf16 dot products, or neither."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return "none"
-    flags: set[str] = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-            break
-    if "amx_bf16" in flags and "amx_tile" in flags:
-        return "amx"
-    if "avx512_bf16" in flags:
-        return "avx512_bf16"
-    return "none"
-
-
-def has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
-    """Whether the CPU has int8 dot-product instructions (VNNI or AMX int8)."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return False
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return bool(set(line.split(":", 1)[1].split()) & {"avx512_vnni", "avx_vnni", "amx_int8"})
-    return False
 
 
 def openvino_version() -> str | None:
@@ -546,9 +517,7 @@ __all__ = [
     "calibration_feeds",
     "choose_device",
     "choose_precision",
-    "cpu_features",
     "fastest_choice",
-    "has_int8_dot",
     "open_engine",
     "ort_session",
     "openvino_version",

@@ -17,7 +17,6 @@ The graph contract, per algorithm (B and N are dynamic; every tensor is float32)
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +42,7 @@ from service.backends import (
 )
 from service.device_steps import StepEngine, step_graph
 from service.protocol.card import CARD_KEY, SCHEMA_VERSION, ModelCard
+from service.protocol.host import available_cores
 
 log = logging.getLogger(__name__)
 
@@ -255,36 +255,6 @@ def _why(exc: Exception) -> str:
     return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
 
 
-def available_cores(cgroup_root: Path = Path("/sys/fs/cgroup")) -> int:
-    """CPUs this process may use: its affinity mask (which taskset and cpusets narrow), capped by a cgroup CPU
-    quota (`docker run --cpus`, a Kubernetes CPU limit), which the mask does not show. A fractional quota
-    rounds down: a thread past the quota would be throttled at the end of every period."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    quota = cgroup_cpu_quota(cgroup_root)
-    if quota is not None:
-        cores = min(cores, int(quota))
-    return max(1, cores)
-
-
-def cgroup_cpu_quota(root: Path) -> float | None:
-    """The CPU quota in cores from cgroup v2 (`cpu.max`) or v1 (`cpu/cpu.cfs_quota_us`); None when unlimited or
-    unreadable."""
-    try:
-        quota, period = (root / "cpu.max").read_text().split()[:2]
-        return None if quota == "max" else int(quota) / int(period)
-    except (OSError, ValueError):
-        pass
-    try:
-        quota_us = int((root / "cpu" / "cpu.cfs_quota_us").read_text())
-        period_us = int((root / "cpu" / "cpu.cfs_period_us").read_text())
-    except (OSError, ValueError):
-        return None
-    return quota_us / period_us if quota_us > 0 and period_us > 0 else None
-
-
 def read_card(proto: onnx.ModelProto, path: Path | str = "model") -> ModelCard:
     """The card in `metadata_props[CARD_KEY]`, validated."""
     props = {p.key: p.value for p in proto.metadata_props}
@@ -389,8 +359,6 @@ __all__ = [
     "SCHEMA_VERSION",
     "ModelContractError",
     "ServedModel",
-    "available_cores",
-    "cgroup_cpu_quota",
     "expected_signature",
     "load_model",
     "read_card",

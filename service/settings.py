@@ -52,7 +52,7 @@ class ServiceSettings(BaseSettings):
     queue_limit: int = Field(default=256, ge=1)
     # With a key, every endpoint but the health probes needs `Authorization: Bearer KEY`.
     api_key: SecretStr | None = None
-    # Cores the sampler may use (None: service.model.available_cores, affinity mask capped by the cgroup quota).
+    # Cores the sampler may use (None: service.protocol.host.available_cores, affinity mask capped by the cgroup quota).
     threads: int | None = Field(default=None, ge=1)
     # Precision of the energy graph: fp32, bf16 (OpenVINO on AMX/AVX512_BF16), int8, or auto (fp32 and each one the
     # model card validated that this machine runs are timed at load, the fastest measured is served; fp32 when the

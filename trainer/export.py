@@ -29,6 +29,7 @@ from service.protocol.card import (
     ReturnInfo,
     TrainingInfo,
 )
+from service.protocol.host import cpu_features
 from service.sampler import Sampler
 from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy
@@ -348,8 +349,6 @@ def check_precision(
     - its bar (unless `max_action_error_p90` is given): the same error between two fp32 runs with different
       initial chains and noise, i.e. a reduced precision may move the chosen action no more than resampling does.
     """
-    from service.backends import cpu_features
-
     fp32 = load_model(path, threads=1, precision="fp32")
     reduced = load_model(path, threads=1, precision=precision)
     if reduced.precision != precision:

@@ -1,5 +1,5 @@
 """Training precision: fp32, or bf16 autocast (`torch.autocast("cpu", torch.bfloat16)`) on a CPU with bf16
-instructions (AMX tiles or AVX512_BF16: `service.backends.cpu_features`). On a CPU without them bf16 would be
+instructions (AMX tiles or AVX512_BF16: `service.protocol.host.cpu_features`). On a CPU without them bf16 would be
 emulated (slower than fp32, for no gain), so `--precision bf16` is refused there and `auto` stays fp32 and says
 so. Master weights, the optimiser and the loss's reductions stay fp32 (autocast casts the matrix products only)."""
 
@@ -11,7 +11,7 @@ from typing import Literal
 
 import torch
 
-from service.backends import cpu_features
+from service.protocol.host import cpu_features
 
 TrainPrecision = Literal["fp32", "bf16"]
 PRECISION_CHOICES = ("fp32", "bf16", "auto")

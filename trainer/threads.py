@@ -3,12 +3,14 @@
 Training steps are [batch x chains, width] GEMMs. Measured here (docs/training-threads.md) on the cpu preset's
 256-wide net, a second thread gains little on an idle 2-core machine and loses several-fold when the cores are
 shared, so the default gives one thread per 256 units of width, capped by the CPUs this process may use
-(`service.model.available_cores`: the affinity mask, capped by a cgroup CPU quota such as docker --cpus).
+(`service.protocol.host.available_cores`: the affinity mask, capped by a cgroup CPU quota such as docker --cpus).
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+from service.protocol.host import available_cores
 
 # One thread per this many units of network width.
 WIDTH_PER_THREAD = 256
@@ -27,8 +29,6 @@ def net_width(config: Any) -> int:
 def default_threads(width: int, cores: int | None = None) -> int:
     """Torch threads for a net `width` wide on `cores` usable CPUs (default: `available_cores()`)."""
     if cores is None:
-        from service.model import available_cores
-
         cores = available_cores()
     return max(1, min(cores, width // WIDTH_PER_THREAD))
 
@@ -38,8 +38,6 @@ def threads_for(config_threads: int, width: int, processes: int = 1) -> tuple[in
     value, or the default rule's choice for 0 (the usable CPUs shared out between the processes)."""
     if config_threads > 0:
         return config_threads, "threads set by the config"
-    from service.model import available_cores
-
     cores = available_cores()
     share = max(1, cores // max(1, processes))
     where = f"{cores} usable CPU(s)" + (f" shared by {processes} processes" if processes > 1 else "")

@@ -14,14 +14,13 @@ from service.backends import (
     OpenVinoEngine,
     OrtEngine,
     choose_precision,
-    cpu_features,
     fastest_choice,
-    has_int8_dot,
     openvino_version,
     ort_session,
 )
 from service.model import load_model
 from service.protocol.card import CARD_KEY, PrecisionCheck
+from service.protocol.host import cpu_features, has_int8_dot
 from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
 

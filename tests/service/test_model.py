@@ -170,7 +170,7 @@ def test_a_card_that_is_not_json_is_refused(tiny_models, tmp_path):
 
 
 def test_available_cores_respects_a_cgroup_cpu_quota(tmp_path):
-    from service.model import available_cores, cgroup_cpu_quota
+    from service.protocol.host import available_cores, cgroup_cpu_quota
 
     assert cgroup_cpu_quota(tmp_path) is None  # nothing readable: no quota
     (tmp_path / "cpu.max").write_text("max 100000\n")

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from bench.train_precision import main as bench_main
-from service.backends import cpu_features
+from service.protocol.host import cpu_features
 from trainer.cli import EXIT_USAGE, main
 from trainer.precision import resolve_precision
 
