@@ -1,8 +1,9 @@
 """The layout's import rules, one test per arrow of docs/architecture.md (trainer -> clients -> service, and
 the protocol layer both ends of the wire import): the service never imports torch (its image has none), clients
 or trainer; clients never import trainer, torch or ONNX Runtime; the protocol pulls in neither FastAPI nor ONNX
-Runtime nor other service modules (clients import it as they are). And no import circle anywhere in the project,
-imports inside functions included."""
+Runtime nor other service modules (clients import it as they are); the trainer and the clients import from
+service only the protocol and the named few that check an export the way the service runs it. And no import
+circle anywhere in the project, imports inside functions included."""
 
 import ast
 import pkgutil
@@ -88,6 +89,55 @@ def test_protocol_imports_no_other_service_module():
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("service."):
                 assert node.module.startswith("service.protocol"), f"{module} imports {node.module}"
+
+
+# What the trainer and the clients import from service beyond service.protocol, name by name: only what checks an
+# export the way the service will run it (the model loader, the sampler). Anything else they need from the service
+# belongs in service.protocol.
+BEYOND_PROTOCOL = {
+    # The exporter checks every file it writes with the service's loader and sampler, and records the engine
+    # version a reduced precision was checked on.
+    ("trainer.export", "service.model"): {"load_model", "read_card"},
+    ("trainer.export", "service.sampler"): {"Sampler"},
+    ("trainer.export", "service.backends"): {"openvino_version"},
+    # The card's energy quantiles are the service's own sampler's energies on the exported file.
+    ("trainer.ood", "service.model"): {"load_model"},
+    ("trainer.ood", "service.sampler"): {"Sampler"},
+    # LocalPolicy serves an exported file in process as the service does, warm-start sessions included.
+    ("clients.local", "service.model"): {"load_model"},
+    ("clients.local", "service.sampler"): {"Sampler", "segment_for"},
+    ("clients.local", "service.sessions"): {"SessionConfig", "SessionStore"},
+}
+
+
+def _service_imports_beyond_protocol(package: str) -> dict[tuple[str, str], set[str]]:
+    """(importing module, service module) -> names imported, for every import of a service module outside
+    service.protocol anywhere in `package`'s files."""
+    found: dict[tuple[str, str], set[str]] = {}
+    for path in sorted((ROOT / package).rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        importer = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                pairs = [(node.module, alias.name) for alias in node.names]
+            elif isinstance(node, ast.Import):
+                pairs = [(alias.name, "*") for alias in node.names]
+            else:
+                continue
+            for module, name in pairs:
+                if module == "service" or module.startswith("service."):
+                    if module == "service.protocol" or module.startswith("service.protocol."):
+                        continue
+                    found.setdefault((importer, module), set()).add(name)
+    return found
+
+
+def test_trainer_and_clients_import_from_service_only_the_protocol_and_the_export_checks():
+    found = {**_service_imports_beyond_protocol("trainer"), **_service_imports_beyond_protocol("clients")}
+    extra = {key: names - BEYOND_PROTOCOL.get(key, set()) for key, names in found.items()}
+    extra = {key: names for key, names in extra.items() if names}
+    assert not extra, f"imports from service outside service.protocol that are not named here: {extra}"
+    assert found == BEYOND_PROTOCOL, "a named import is gone: take it out of BEYOND_PROTOCOL"
 
 
 # ------------------------------------------------------------------------------------------- the whole graph
