@@ -65,6 +65,9 @@ class DataConfig:
     return_scaling: ReturnScaling = "minmax"
     # Percentiles of the "percentile" scaling.
     return_percentiles: list[float] = field(default_factory=lambda: [2.0, 98.0])
+    # Observations are standardised by max(std, obs_std_floor) per coordinate (raw units; 0: the data's std),
+    # so a coordinate nearly constant in the data does not blow a small deviation up to thousands of std.
+    obs_std_floor: float = 0.0
 
     def __post_init__(self) -> None:
         if self.return_definition not in ("average", "cumulative"):
@@ -73,6 +76,8 @@ class DataConfig:
             )
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        if self.obs_std_floor < 0:
+            raise ValueError(f"obs_std_floor must be >= 0, got {self.obs_std_floor}")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise ValueError(f"validation_fraction must be in [0, 1), got {self.validation_fraction}")
         if self.return_scaling not in ("minmax", "percentile"):

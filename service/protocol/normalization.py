@@ -30,9 +30,15 @@ class Normalization:
         observations: np.ndarray,
         actions: np.ndarray,
         returns: np.ndarray,
+        obs_std_floor: float = 0.0,
     ) -> Normalization:
+        """`obs_std_floor` (raw units): a dimension that barely moves in the data is standardised by at least
+        this, so a state a little off it is not thousands of standard deviations out (one kitchen coordinate
+        with a std of 3.6e-5 reached |z| = 7,491 in a rollout)."""
+        if obs_std_floor < 0:
+            raise ValueError(f"obs_std_floor must be >= 0, got {obs_std_floor}")
         std = observations.std(axis=0)
-        std = np.where(std < MIN_RANGE, 1.0, std)
+        std = np.where(std < MIN_RANGE, 1.0, np.maximum(std, obs_std_floor))
         return cls(
             obs_mean=tuple(float(x) for x in observations.mean(axis=0)),
             obs_std=tuple(float(x) for x in std),

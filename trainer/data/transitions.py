@@ -77,7 +77,7 @@ def build_transitions(
         if config.return_scaling == "percentile":
             normalized_returns = np.clip(normalized_returns, -1.0, 1.0).astype(np.float32)
     else:
-        norm = Normalization.fit(obs, act, ret)
+        norm = Normalization.fit(obs, act, ret, obs_std_floor=config.obs_std_floor)
         normalized_returns = norm.normalize_return(ret)
         if config.return_scaling == "percentile":
             # The chosen percentiles map to -1 and 1; the returns beyond them are clipped onto the ends.
