@@ -1,0 +1,33 @@
+"""A model version's state, as Triton's repository index names them, with the reason it is in it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+
+class ModelState(StrEnum):
+    # Loaded, warmed up and taking requests.
+    READY = "READY"
+    # Not served: failed to load (the reason says why), unloaded, or not picked by the version policy.
+    UNAVAILABLE = "UNAVAILABLE"
+    # Being read, checked and warmed up; not taking requests yet.
+    LOADING = "LOADING"
+    # Retired: no new requests; answering what it accepted, then closed.
+    UNLOADING = "UNLOADING"
+
+
+@dataclass(frozen=True)
+class VersionStatus:
+    name: str
+    version: int
+    state: ModelState
+    # One line; empty when READY.
+    reason: str = ""
+
+    def index_entry(self) -> dict[str, str]:
+        """The entry of the KServe v2 repository index (Triton's form: the version as a string)."""
+        entry = {"name": self.name, "version": str(self.version), "state": str(self.state)}
+        if self.reason:
+            entry["reason"] = self.reason
+        return entry
