@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 # Experiment command modules under trainer/commands/, each exposing `add_parser(subparsers)`.
-EXPERIMENTS = ("reproduce_didactic", "reproduce_navigation", "reproduce_robotic")
+EXPERIMENTS = ("reproduce_didactic", "reproduce_navigation", "reproduce_robotic", "reproduce_kitchen_model")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

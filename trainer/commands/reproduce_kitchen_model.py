@@ -1,0 +1,86 @@
+"""`trainer reproduce kitchen-model`: the served kitchen model, one long IRvS run chosen on selection episodes."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from trainer.commands.common import add_list
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "kitchen-model",
+        help="the served kitchen model: one long IRvS run (docs/results/kitchen-model.md, models/kitchen.onnx)",
+        description="Generate a kitchen dataset (partial or mixed), train IRvS on it for --cpu-hours of process "
+        "time on one thread (checkpointed: a stopped run goes on where it was), score snapshots at every eta_inv "
+        "on selection episodes, pick one, score it on its own test episodes, export it with the choice and the "
+        "score in its card, and write docs/results/kitchen-model.md. Kept apart from `trainer reproduce "
+        "robotic`'s equal-budget table.",
+    )
+    parser.add_argument(
+        "--work", type=Path, default=Path("runs/kitchen-model"), help="cache of data, runs, evals"
+    )
+    parser.add_argument("--docs", type=Path, default=Path("docs/results"), help="where kitchen-model.md goes")
+    parser.add_argument("--out", type=Path, help="write the chosen model here (e.g. models/kitchen.onnx)")
+    parser.add_argument(
+        "--variant", choices=("partial", "mixed"), default="partial", help="the kitchen dataset"
+    )
+    parser.add_argument("--episodes", type=int, default=600, help="episodes of data (default 600)")
+    parser.add_argument("--cpu-hours", type=float, default=2.0, help="training budget (default 2)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    add_list(
+        parser,
+        "--snapshots",
+        convert=float,
+        metavar="FRACTION",
+        help="fractions of the budget scored on the selection episodes, ending at 1 (default 0.25 0.5 0.75 1)",
+    )
+    parser.add_argument("--selection-episodes", type=int, default=20, help="per candidate (default 20)")
+    parser.add_argument("--test-episodes", type=int, default=50, help="of the chosen model (default 50)")
+    parser.add_argument(
+        "--width", type=int, help="energy net width (default: the robotic protocol's IRvS setting)"
+    )
+    parser.add_argument("--depth", type=int, help="energy net depth (default: the protocol's)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from trainer.experiments.kitchen_model import KitchenModelConfig, run_kitchen_model
+    from trainer.experiments.robotic import DatasetSpec
+
+    network = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
+    cfg = KitchenModelConfig(
+        dataset=DatasetSpec(f"kitchen-{args.variant}", "kitchen", args.variant, args.episodes),
+        cpu_hours=args.cpu_hours,
+        seed=args.seed,
+        selection_episodes=args.selection_episodes,
+        test_episodes=args.test_episodes,
+        train_overrides={"network": network} if network else {},
+        **({"snapshots": tuple(args.snapshots)} if args.snapshots else {}),
+    )
+    results = run_kitchen_model(cfg, args.work, args.docs, args.out, _command(args))
+    test = results["test"]
+    print(
+        f"kitchen model: {test['mean_tasks']:.2f} ± {test['se_tasks']:.2f} tasks per episode over "
+        f"{test['episodes']} test episodes; wrote {args.docs / 'kitchen-model.md'}"
+        + (f" and {results['exported']}" if "exported" in results else "")
+    )
+    return 0
+
+
+def _command(args: argparse.Namespace) -> str:
+    parts = [f"trainer reproduce kitchen-model --variant {args.variant} --episodes {args.episodes}"]
+    parts.append(f"--cpu-hours {args.cpu_hours:g} --seed {args.seed}")
+    if args.snapshots:
+        parts.append("--snapshots " + " ".join(f"{f:g}" for f in args.snapshots))
+    if args.selection_episodes != 20:
+        parts.append(f"--selection-episodes {args.selection_episodes}")
+    if args.test_episodes != 50:
+        parts.append(f"--test-episodes {args.test_episodes}")
+    for flag in ("width", "depth"):
+        if getattr(args, flag) is not None:
+            parts.append(f"--{flag} {getattr(args, flag)}")
+    if args.out is not None:
+        parts.append(f"--out {args.out}")
+    return " ".join(parts)
