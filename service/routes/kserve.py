@@ -331,9 +331,14 @@ def _observations(runtime: Runtime, request: InferRequest, binary: bytes) -> np.
         raise BadRequest(
             f"input 'obs' must have a numeric datatype ({', '.join(DTYPES)}), got {tensor.datatype}"
         )
-    if len(tensor.shape) != 2 or any(d < 0 for d in tensor.shape):
-        raise BadRequest(f"input 'obs' must have shape [B, {runtime.model.card.obs_dim}], got {tensor.shape}")
-    count = int(np.prod(tensor.shape))
+    dim, most = runtime.model.card.obs_dim, runtime.settings.max_batch
+    # Bounds checked on Python ints before anything multiplies them: numpy's int64 product wraps (2**32 x 2**32
+    # is 0), which let an empty `data` pass the count check below.
+    if len(tensor.shape) != 2 or tensor.shape[1] != dim or not 1 <= tensor.shape[0] <= most:
+        raise BadRequest(
+            f"input 'obs' must have shape [B, {dim}] with B from 1 to {most} (max batch), got {tensor.shape}"
+        )
+    count = tensor.shape[0] * dim
     size = (tensor.parameters or {}).get("binary_data_size")
     if size is not None:
         itemsize = np.dtype(DTYPES[datatype]).itemsize

@@ -264,3 +264,19 @@ def test_a_head_over_the_bound_gets_a_json_400_whole_or_in_pieces_and_the_server
         headers = {"content-type": "application/json", "x-pad": "c" * (limit // 2)}
         resp = client.post("/act", content=body, headers=headers)
         assert resp.status_code == 200, resp.text
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [[4294967296, 4294967296], [2**62, 4], [2**64 + 1, 2], [10**30, 2], [0, 2], [1, 2**32 + 2]],
+)
+def test_a_kserve_shape_whose_element_count_overflows_gets_a_422_not_a_500(irvs_server, shape):
+    name = irvs_server.settings.served_name
+    request = {"inputs": [{"name": "obs", "shape": shape, "datatype": "FP32", "data": []}]}
+    with irvs_server.client() as client:
+        resp = client.post(f"/v2/models/{name}/infer", json=request)
+        assert resp.status_code == 422, resp.text
+        assert "input 'obs'" in resp.json()["error"] and "Traceback" not in resp.text
+        assert len(resp.content) < 600
+        good = {"inputs": [{"name": "obs", "shape": [1, 2], "datatype": "FP32", "data": [0.0, 0.0]}]}
+        assert client.post(f"/v2/models/{name}/infer", json=good).status_code == 200
