@@ -107,6 +107,19 @@ class ServiceSettings(BaseSettings):
             )
         return value
 
+    @field_validator("api_key")
+    @classmethod
+    def _usable_key(cls, value: SecretStr | None) -> SecretStr | None:
+        # An empty key would admit `Authorization: Bearer ` (anyone); spaces at its ends could never match, since
+        # the header's token is stripped.
+        key = None if value is None else value.get_secret_value()
+        if key is not None and (not key.strip() or key != key.strip()):
+            raise ValueError(
+                "is empty or starts or ends with whitespace; pass a key of visible characters, or leave it "
+                "(and IRVS_API_KEY) unset to serve without one"
+            )
+        return value
+
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")
     @classmethod
     def _split_endpoints(cls, value: object) -> object:
