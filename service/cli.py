@@ -16,7 +16,14 @@ import os
 import signal
 import socket
 import sys
-from typing import NoReturn
+import types
+import typing
+from typing import Annotated, Any, Literal, NoReturn
+
+from pydantic import ValidationError
+from pydantic.fields import FieldInfo
+
+from service.settings import ServiceSettings
 
 SUBCOMMANDS = {"inspect": "check a model file against the contract and print its card and graph signature"}
 
@@ -36,172 +43,74 @@ def build_parser() -> argparse.ArgumentParser:
         + "; ".join(f"{name}: {text}" for name, text in SUBCOMMANDS.items()),
         epilog=EXIT_CODES,
     )
-    add = parser.add_argument
-    add("--model", help="ONNX file written by `trainer export` (IRVS_MODEL)")
-    add("--name", help="served model name in URLs and Zenoh keys (default: the file's stem)")
-    add("--host", help="HTTP bind address (default 127.0.0.1)")
-    add("--port", type=int, help="HTTP port (default 8000)")
-    add(
-        "--zenoh-listen",
-        action="append",
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to listen on, e.g. "
-        "tcp/0.0.0.0:7447 (repeatable; IRVS_ZENOH_LISTEN takes a comma-separated list)",
-    )
-    add(
-        "--zenoh-connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="Zenoh endpoint (router or peer) to connect to (repeatable)",
-    )
-    add(
-        "--zenoh-config",
-        metavar="FILE",
-        help="a Zenoh config file (JSON5) the settings here are applied on: ACL rules (access_control), TLS "
-        "(transport/link/tls), anything Zenoh configures",
-    )
-    add(
-        "--zenoh-users-file",
-        metavar="FILE",
-        help="peers allowed to connect, one 'user:password' line each (Zenoh user/password authentication)",
-    )
-    add(
-        "--zenoh-user", metavar="USER", help="the user this service logs in as (to a router that requires it)"
-    )
-    add("--zenoh-password", metavar="PASSWORD", help="its password (better: IRVS_ZENOH_PASSWORD)")
-    add("--zenoh-tls-cert", metavar="FILE", help="TLS certificate for tls/ listen endpoints")
-    add("--zenoh-tls-key", metavar="FILE", help="its private key")
-    add("--zenoh-tls-ca", metavar="FILE", help="CA certificate peers' certificates are checked against")
-    add(
-        "--zenoh-require-login",
-        action="store_const",
-        const=True,
-        help="with --api-key and no --zenoh-users-file: Zenoh peers log in as user 'irvs' with the API key as "
-        "password (the image sets IRVS_ZENOH_REQUIRE_LOGIN=1)",
-    )
-    add(
-        "--zenoh",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="serve Zenoh as well as HTTP (default); --no-zenoh serves HTTP only (IRVS_NO_ZENOH=1), and --zenoh "
-        "overrides that environment setting",
-    )
-    add("--max-batch", type=int, metavar="ROWS", help="most observation rows per sampler call (default 64)")
-    add(
-        "--max-delay-ms",
-        type=float,
-        metavar="MS",
-        help="how long a batch waits for more requests (default 2)",
-    )
-    add(
-        "--deadline-window",
-        type=float,
-        metavar="FRACTION",
-        help="a request with deadline_ms waits up to this fraction of its time left for others to join its "
-        "sampler call, when traffic suggests company (default 0.25; 0: --max-delay-ms only)",
-    )
-    add(
-        "--queue-limit", type=int, metavar="N", help="waiting requests before 503 + Retry-After (default 256)"
-    )
-    add("--api-key", metavar="KEY", help="require `Authorization: Bearer KEY` (health probes excepted)")
-    add(
-        "--threads",
-        type=int,
-        metavar="N",
-        help="cores the sampler may use: ONNX Runtime intra-op threads for small blocks, concurrent row tiles "
-        "for large ones (default: the CPUs this process may run on, capped by a cgroup CPU quota such as docker --cpus)",
-    )
-    add(
-        "--precision",
-        choices=["fp32", "bf16", "int8", "auto"],
-        help="arithmetic of the energy graph: fp32 (ONNX Runtime), bf16 (OpenVINO on a CPU with AMX or "
-        "AVX512_BF16), int8 (quantised), or auto: fp32 and every precision the model card validated that this "
-        "machine runs are timed at load and the fastest measured is served (default auto; fp32 when the card "
-        "validates none). The log says what was chosen and each timing",
-    )
-    add(
-        "--device",
-        choices=["auto", "cpu", "cuda"],
-        help="where the energy graph runs: cpu, cuda (an NVIDIA GPU through ONNX Runtime's CUDA execution "
-        "provider, TensorRT first where present; needs pip install 'irvs[gpu]'), or auto: cuda when ONNX Runtime "
-        "offers it, else cpu (default auto; the log says which and why)",
-    )
-    add("--max-body-bytes", type=int, metavar="BYTES", help="largest request body (default 4 MiB)")
-    add(
-        "--max-work-gflop",
-        type=float,
-        metavar="GFLOP",
-        help="largest sampling work one request may ask for: rows x chains x (steps + 1) x FLOPs per chain-step "
-        "(from the card's net size); past it 422 (default 5000)",
-    )
-    add(
-        "--drain-timeout-s",
-        type=float,
-        metavar="S",
-        help="the one shutdown deadline: on SIGTERM everything accepted is served, or answered 503 once this "
-        "many seconds have passed; keep it below the orchestrator's grace period (default 30)",
-    )
-    add(
-        "--max-queue-wait-s",
-        type=float,
-        metavar="S",
-        help="/readyz answers 503 while the queue's estimated wait exceeds this (default 10)",
-    )
-    add(
-        "--session-mb",
-        type=float,
-        metavar="MB",
-        help="memory for warm-start chains of client sessions (requests with a session id); past it the least "
-        "recently used sessions are forgotten; 0 turns warm starts off (default 64)",
-    )
-    add(
-        "--session-ttl-s",
-        type=float,
-        metavar="S",
-        help="a session's chains are forgotten this long after its last request (default 60)",
-    )
-    add(
-        "--session-keep",
-        type=float,
-        metavar="FRACTION",
-        help="fraction of a warm request's chains that start from its session's best chains; the rest start "
-        "uniform (default 0.5)",
-    )
-    add(
-        "--ood-quantile",
-        type=float,
-        metavar="LEVEL",
-        help="flag an answer's row out of distribution (`ood`) when its chosen action's energy lies beyond this "
-        "quantile of the training energies the model card records (0.9, 0.95, 0.975, 0.99, 0.995, 0.999, ...; "
-        "0: off; default 0.99)",
-    )
-    add("--header-timeout-s", type=float, metavar="S", help="time to send the request head (default 10)")
-    add("--body-timeout-s", type=float, metavar="S", help="time to send the request body (default 30)")
-    add(
-        "--keep-alive-s",
-        type=float,
-        metavar="S",
-        help="idle time before a keep-alive connection closes (default 5)",
-    )
-    add(
-        "--max-connections",
-        type=int,
-        metavar="N",
-        help="open HTTP connections; past it the longest-idle one is closed, or the new one refused with 503 "
-        "(default 1000)",
-    )
-    add("--log-level", choices=["critical", "error", "warning", "info", "debug"], help="default info")
+    for name, field in ServiceSettings.model_fields.items():
+        flags, options = setting_flag(name, field)
+        parser.add_argument(*flags, **options)
     return parser
 
 
-def _settings(args: argparse.Namespace):
-    from pydantic import ValidationError
+class _NegatedFlag(argparse.BooleanOptionalAction):
+    """`--zenoh` / `--no-zenoh` for the setting `no_zenoh`: the `--no-` form sets it."""
 
-    from service.settings import ServiceSettings
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        setattr(namespace, self.dest, bool(option_string and option_string.startswith("--no-")))
 
-    given = {k: v for k, v in vars(args).items() if v is not None}
-    if "zenoh" in given:
-        given["no_zenoh"] = not given.pop("zenoh")
+
+def setting_flag(name: str, field: FieldInfo) -> tuple[list[str], dict[str, Any]]:
+    """The flag(s) and argparse options of one ServiceSettings field: its description as the help, followed by
+    its default and environment twin. Absent flags stay out of the namespace (`SUPPRESS`), so the environment
+    and the field's own default apply."""
+    env = f"IRVS_{name.upper()}"
+    flag = "--" + name.replace("_", "-")
+    kind = _value_type(field.annotation)
+    extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+    options: dict[str, Any] = {"dest": name, "default": argparse.SUPPRESS}
+    if "metavar" in extra:
+        options["metavar"] = extra["metavar"]
+    help_text = (field.description or "").replace("%", "%%")
+    if kind is bool:
+        # Both forms, so a flag can undo its environment twin; the help names the form in effect by default.
+        positive = "--" + name.removeprefix("no_").replace("_", "-")
+        negated = name.startswith("no_")
+        shown = positive if field.default != negated else "--no-" + positive.removeprefix("--")
+        if negated:
+            help_text = f"{flag}: {help_text}"
+        help_text = f"{help_text} [default: {shown}; env {env}=1]"
+        action = _NegatedFlag if negated else argparse.BooleanOptionalAction
+        return [positive], {**options, "action": action, "help": help_text}
+    if typing.get_origin(kind) is Literal:
+        options["choices"] = list(typing.get_args(kind))
+    elif kind in (int, float):
+        options["type"] = kind
+    if typing.get_origin(kind) is list:
+        options["action"] = "append"
+        help_text += "; repeatable"
+        env += ", a comma-separated list"
+    if field.is_required():
+        return [flag], {**options, "help": f"{help_text} [required: this flag or env {env}]"}
+    return [flag], {**options, "help": f"{help_text} [default: {shown_default(field)}; env {env}]"}
+
+
+def shown_default(field: FieldInfo) -> str:
+    """A field's default as the help says it: none for None or an empty list, floats in %g form."""
+    default = field.get_default(call_default_factory=True)
+    if default is None or default == []:
+        return "none"
+    return f"{default:g}" if isinstance(default, float) else str(default)
+
+
+def _value_type(annotation: Any) -> Any:
+    """The type a field holds, without `| None` and `Annotated[...]`."""
+    if typing.get_origin(annotation) is Annotated:
+        annotation = typing.get_args(annotation)[0]
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        inner = [arg for arg in typing.get_args(annotation) if arg is not type(None)]
+        annotation = inner[0]
+    return annotation
+
+
+def _settings(args: argparse.Namespace) -> ServiceSettings:
+    given = vars(args)
     try:
         return ServiceSettings(**given)
     except ValidationError as exc:

@@ -1,5 +1,5 @@
 """Service settings: one pydantic-settings class. Every field has an `IRVS_*` environment twin (IRVS_MODEL,
-IRVS_PORT, IRVS_MAX_BATCH, ...); command-line flags override the environment."""
+IRVS_PORT, IRVS_MAX_BATCH, ...) and a flag made from it; command-line flags override the environment."""
 
 from __future__ import annotations
 
@@ -14,82 +14,229 @@ from service.protocol.keys import check_name
 
 
 class ServiceSettings(BaseSettings):
+    """Every setting of `irvs-service`, written once: its type, bounds, default and description. The command
+    line (`service.cli`) is generated from these fields (a flag per field, the description as its help) and each
+    field reads its `IRVS_*` environment variable; `metavar` names the flag's value in the help."""
+
     model_config = SettingsConfigDict(env_prefix="IRVS_", extra="forbid")
 
-    # The ONNX file written by `trainer export`.
-    model: Path
-    # Served model name (URLs, Zenoh keys); defaults to the file's stem.
-    name: str | None = None
-    # HTTP bind address and port (loopback unless told otherwise).
-    host: str = "127.0.0.1"
-    port: int = Field(default=8000, ge=0, le=65535)
-    # Zenoh endpoints to listen on / connect to (e.g. tcp/127.0.0.1:7447); none: Zenoh's defaults (peer mode).
-    zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    # Zenoh's own access control (separate from the HTTP API key; see docs/deploy.md): a Zenoh config file (JSON5)
-    # the service's settings are applied on (ACL rules under access_control, TLS under transport/link/tls, ...);
-    # the peers allowed to connect ("user:password" lines); the credentials this service presents (to a router
-    # that requires them); TLS certificate, key and CA for tls/ endpoints; and, with --api-key and no users file,
-    # peers must log in as user "irvs" with the API key as password (the image turns this on).
-    zenoh_config: Path | None = None
-    zenoh_users_file: Path | None = None
-    zenoh_user: str | None = None
-    zenoh_password: SecretStr | None = None
-    zenoh_tls_cert: Path | None = None
-    zenoh_tls_key: Path | None = None
-    zenoh_tls_ca: Path | None = None
-    zenoh_require_login: bool = False
-    # Turn the Zenoh channel off entirely.
-    no_zenoh: bool = False
-    # Most observation rows merged into one sampler call (and the most one request may send).
-    max_batch: int = Field(default=64, ge=1)
-    # How long the first request of a batch waits for others to join it.
-    max_delay_ms: float = Field(default=2.0, ge=0)
-    # A request with deadline_ms waits up to this fraction of its time left (at least max_delay_ms) for others to
-    # share its sampler call: merged answers leave together, instead of calls cut short one after another.
-    deadline_window: float = Field(default=0.25, ge=0, lt=1)
-    # Requests waiting for the sampler; past this, answers are 503 with Retry-After at once.
-    queue_limit: int = Field(default=256, ge=1)
-    # With a key, every endpoint but the health probes needs `Authorization: Bearer KEY`.
-    api_key: SecretStr | None = None
-    # Cores the sampler may use (None: service.protocol.host.available_cores, affinity mask capped by the cgroup quota).
-    threads: int | None = Field(default=None, ge=1)
-    # Precision of the energy graph: fp32, bf16 (OpenVINO on AMX/AVX512_BF16), int8, or auto (fp32 and each one the
-    # model card validated that this machine runs are timed at load, the fastest measured is served; fp32 when the
-    # card validates none). See service.backends.
-    precision: Literal["fp32", "bf16", "int8", "auto"] = "auto"
-    # Where the graph runs: cpu, cuda (ONNX Runtime's CUDA provider, TensorRT first where present; the `gpu`
-    # extra), or auto (cuda when ONNX Runtime offers it, else cpu). See service.backends.choose_device.
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    # Largest accepted request body (413 past it).
-    max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)
-    # Seconds a client is told to wait after a 503.
-    retry_after_s: int = Field(default=1, ge=1)
-    # One shutdown deadline (SIGTERM): everything accepted is answered, or 503 once this many seconds have passed.
-    # Keep it below the orchestrator's grace period minus any preStop pause (the manifests: 45 s - 5 s > 30 s + 2 s).
-    drain_timeout_s: float = Field(default=30.0, gt=0)
-    # Largest work one request may ask for, in GFLOP (rows x chains x (steps + 1) x FLOPs per chain-step from the
-    # card's net size); past it the request is refused with 422. The default request of any preset is far below.
-    max_work_gflop: float = Field(default=5000.0, gt=0)
-    # /readyz answers 503 while the queue's estimated wait (queued work / measured sampler throughput) exceeds this.
-    max_queue_wait_s: float = Field(default=10.0, gt=0)
-    # Warm starts (service.sessions): memory for the kept chains of client sessions (0: off), their time to live
-    # after a session's last request, and the fraction of a warm request's chains that start from them.
-    session_mb: float = Field(default=64.0, ge=0)
-    session_ttl_s: float = Field(default=60.0, gt=0)
-    session_keep: float = Field(default=0.5, gt=0, le=1)
-    # Out-of-distribution flag: an answer's row is flagged (`ood`) when its chosen action's energy lies beyond this
-    # quantile of the training energies the card records (one of service.protocol.card.ENERGY_QUANTILE_LEVELS); 0: off.
-    ood_quantile: float = Field(default=0.99, ge=0, lt=1)
-    # Connection hygiene (HTTP): seconds to send the request line and headers, to send the body, and to stay idle
-    # on a keep-alive connection; the most open connections (past it the oldest one still sending headers is
-    # closed, or the new one is refused with 503); the largest request head.
-    header_timeout_s: float = Field(default=10.0, gt=0)
-    body_timeout_s: float = Field(default=30.0, gt=0)
-    keep_alive_s: float = Field(default=5.0, gt=0)
-    max_connections: int = Field(default=1000, ge=8)
-    max_header_bytes: int = Field(default=16 * 1024, ge=1024)
-    log_level: str = "info"
+    model: Path = Field(
+        description="ONNX file written by `trainer export`", json_schema_extra={"metavar": "FILE"}
+    )
+    name: str | None = Field(
+        default=None, description="served model name in URLs and Zenoh keys; none: the model file's stem"
+    )
+    host: str = Field(default="127.0.0.1", description="HTTP bind address (loopback unless told otherwise)")
+    port: int = Field(default=8000, ge=0, le=65535, description="HTTP port")
+    zenoh_listen: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447; none: Zenoh's defaults (peer mode)",
+        json_schema_extra={"metavar": "ENDPOINT"},
+    )
+    zenoh_connect: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Zenoh endpoint (router or peer) to connect to",
+        json_schema_extra={"metavar": "ENDPOINT"},
+    )
+    # Zenoh's own access control is separate from the HTTP API key (docs/deploy.md).
+    zenoh_config: Path | None = Field(
+        default=None,
+        description="a Zenoh config file (JSON5) the settings here are applied on: ACL rules (access_control), "
+        "TLS (transport/link/tls), anything Zenoh configures",
+        json_schema_extra={"metavar": "FILE"},
+    )
+    zenoh_users_file: Path | None = Field(
+        default=None,
+        description="peers allowed to connect, one 'user:password' line each (Zenoh user/password authentication)",
+        json_schema_extra={"metavar": "FILE"},
+    )
+    zenoh_user: str | None = Field(
+        default=None,
+        description="the user this service logs in as (to a router that requires it)",
+        json_schema_extra={"metavar": "USER"},
+    )
+    zenoh_password: SecretStr | None = Field(
+        default=None,
+        description="its password (better in the environment than on the command line)",
+        json_schema_extra={"metavar": "PASSWORD"},
+    )
+    zenoh_tls_cert: Path | None = Field(
+        default=None,
+        description="TLS certificate for tls/ listen endpoints",
+        json_schema_extra={"metavar": "FILE"},
+    )
+    zenoh_tls_key: Path | None = Field(
+        default=None, description="its private key", json_schema_extra={"metavar": "FILE"}
+    )
+    zenoh_tls_ca: Path | None = Field(
+        default=None,
+        description="CA certificate peers' certificates are checked against",
+        json_schema_extra={"metavar": "FILE"},
+    )
+    zenoh_require_login: bool = Field(
+        default=False,
+        description="with --api-key and no --zenoh-users-file: Zenoh peers log in as user 'irvs' with the API "
+        "key as password (the image turns this on)",
+    )
+    no_zenoh: bool = Field(default=False, description="serve HTTP only, no Zenoh channel")
+    max_batch: int = Field(
+        default=64,
+        ge=1,
+        description="most observation rows merged into one sampler call (and the most one request may send)",
+        json_schema_extra={"metavar": "ROWS"},
+    )
+    max_delay_ms: float = Field(
+        default=2.0,
+        ge=0,
+        description="how long the first request of a batch waits for others to join it",
+        json_schema_extra={"metavar": "MS"},
+    )
+    deadline_window: float = Field(
+        default=0.25,
+        ge=0,
+        lt=1,
+        description="a request with deadline_ms waits up to this fraction of its time left (at least "
+        "--max-delay-ms) for others to share its sampler call, so merged answers leave together instead of calls "
+        "cut short one after another (0: --max-delay-ms only)",
+        json_schema_extra={"metavar": "FRACTION"},
+    )
+    queue_limit: int = Field(
+        default=256,
+        ge=1,
+        description="requests waiting for the sampler; past this, answers are 503 with Retry-After at once",
+        json_schema_extra={"metavar": "N"},
+    )
+    api_key: SecretStr | None = Field(
+        default=None,
+        description="require `Authorization: Bearer KEY` on every endpoint but the health probes",
+        json_schema_extra={"metavar": "KEY"},
+    )
+    threads: int | None = Field(
+        default=None,
+        ge=1,
+        description="cores the sampler may use: ONNX Runtime intra-op threads for small blocks, concurrent row "
+        "tiles for large ones; none: the CPUs this process may run on, capped by a cgroup CPU quota such as "
+        "docker --cpus",
+        json_schema_extra={"metavar": "N"},
+    )
+    # The choice and its timings: service.backends.choose_precision.
+    precision: Literal["fp32", "bf16", "int8", "auto"] = Field(
+        default="auto",
+        description="arithmetic of the energy graph: fp32 (ONNX Runtime), bf16 (OpenVINO on a CPU with AMX or "
+        "AVX512_BF16), int8 (quantised), or auto: fp32 and every precision the model card validated that this "
+        "machine runs are timed at load and the fastest measured is served (fp32 when the card validates none); "
+        "the log says what was chosen and each timing",
+    )
+    # service.backends.choose_device.
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        default="auto",
+        description="where the energy graph runs: cpu, cuda (an NVIDIA GPU through ONNX Runtime's CUDA execution "
+        "provider, TensorRT first where present; needs pip install 'irvs[gpu]'), or auto: cuda when ONNX Runtime "
+        "offers it, else cpu; the log says which and why",
+    )
+    max_body_bytes: int = Field(
+        default=4 * 1024 * 1024,
+        ge=1024,
+        description="largest accepted request body, 413 past it",
+        json_schema_extra={"metavar": "BYTES"},
+    )
+    retry_after_s: int = Field(
+        default=1,
+        ge=1,
+        description="seconds a client is told to wait after a 503",
+        json_schema_extra={"metavar": "S"},
+    )
+    drain_timeout_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="the one shutdown deadline: on SIGTERM everything accepted is served, or answered 503 once "
+        "this many seconds have passed; keep it below the orchestrator's grace period minus any preStop pause "
+        "(the manifests: 45 s - 5 s > 30 s + 2 s)",
+        json_schema_extra={"metavar": "S"},
+    )
+    max_work_gflop: float = Field(
+        default=5000.0,
+        gt=0,
+        description="largest sampling work one request may ask for: rows x chains x (steps + 1) x FLOPs per "
+        "chain-step (from the card's net size); past it 422. The default request of any preset is far below",
+        json_schema_extra={"metavar": "GFLOP"},
+    )
+    max_queue_wait_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="/readyz answers 503 while the queue's estimated wait (queued work / measured sampler "
+        "throughput) exceeds this",
+        json_schema_extra={"metavar": "S"},
+    )
+    # Warm starts: service.sessions.
+    session_mb: float = Field(
+        default=64.0,
+        ge=0,
+        description="memory for warm-start chains of client sessions (requests with a session id); "
+        "past it the least recently used sessions are forgotten; 0 turns warm starts off",
+        json_schema_extra={"metavar": "MB"},
+    )
+    session_ttl_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="a session's chains are forgotten this long after its last request",
+        json_schema_extra={"metavar": "S"},
+    )
+    session_keep: float = Field(
+        default=0.5,
+        gt=0,
+        le=1,
+        description="fraction of a warm request's chains that start from its session's best chains; the rest "
+        "start uniform",
+        json_schema_extra={"metavar": "FRACTION"},
+    )
+    ood_quantile: float = Field(
+        default=0.99,
+        ge=0,
+        lt=1,
+        description="flag an answer's row out of distribution (`ood`) when its chosen action's energy lies beyond "
+        "this quantile of the training energies the model card records ("
+        + ", ".join(f"{level:g}" for level in ENERGY_QUANTILE_LEVELS)
+        + "); 0: off",
+        json_schema_extra={"metavar": "LEVEL"},
+    )
+    header_timeout_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="seconds to send the request line and headers",
+        json_schema_extra={"metavar": "S"},
+    )
+    body_timeout_s: float = Field(
+        default=30.0, gt=0, description="seconds to send the request body", json_schema_extra={"metavar": "S"}
+    )
+    keep_alive_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="idle seconds before a keep-alive connection closes",
+        json_schema_extra={"metavar": "S"},
+    )
+    max_connections: int = Field(
+        default=1000,
+        ge=8,
+        description="open HTTP connections; past it the longest-idle one (or one still sending its head) is "
+        "closed, or the new one refused with 503",
+        json_schema_extra={"metavar": "N"},
+    )
+    max_header_bytes: int = Field(
+        default=16 * 1024,
+        ge=1024,
+        description="largest request head (request line and headers), 400 past it",
+        json_schema_extra={"metavar": "BYTES"},
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
+        default="info", description="how much the log says"
+    )
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_level(cls, value: object) -> object:
+        # IRVS_LOG_LEVEL=DEBUG as well as debug.
+        return value.lower() if isinstance(value, str) else value
 
     @model_validator(mode="after")
     def _resolve_name(self) -> ServiceSettings:
