@@ -317,6 +317,10 @@ class BodyLimitMiddleware:
         await send({"type": "http.response.body", "body": body})
 
 
+# The status the metrics count a request under when its client closed the connection before any answer.
+CLIENT_GONE = 499
+
+
 class MetricsMiddleware:
     """Request count and latency by route template (not raw path, to bound label cardinality) and status."""
 
@@ -328,7 +332,9 @@ class MetricsMiddleware:
             await self.app(scope, receive, send)
             return
         start = time.perf_counter()
-        status = 500
+        # An app that returns without answering did so because the client left (mid-body, or while its job
+        # waited): nginx's 499, never a 5xx anyone could inflate by hanging up. An exception stays a 500.
+        status = CLIENT_GONE
 
         async def send_wrapper(message: Message) -> None:
             nonlocal status
@@ -338,6 +344,10 @@ class MetricsMiddleware:
 
         try:
             await self.app(scope, receive, send_wrapper)
+        except BaseException:
+            if status == CLIENT_GONE:
+                status = 500
+            raise
         finally:
             app = scope.get("app")
             runtime = getattr(app.state, "runtime", None) if app is not None else None

@@ -15,7 +15,8 @@ class ServiceMetrics:
         self.registry = CollectorRegistry()
         self.requests = Counter(
             "irvs_requests_total",
-            "Requests answered, by endpoint (route template or zenoh channel) and status code.",
+            "Requests answered, by endpoint (route template or zenoh channel) and status code (499: the client "
+            "closed the connection before its answer).",
             ["endpoint", "status"],
             registry=self.registry,
         )

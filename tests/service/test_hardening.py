@@ -280,3 +280,23 @@ def test_a_kserve_shape_whose_element_count_overflows_gets_a_422_not_a_500(irvs_
         assert len(resp.content) < 600
         good = {"inputs": [{"name": "obs", "shape": [1, 2], "datatype": "FP32", "data": [0.0, 0.0]}]}
         assert client.post(f"/v2/models/{name}/infer", json=good).status_code == 200
+
+
+def test_a_client_that_leaves_mid_body_is_counted_499_never_500(irvs_server):
+    port = irvs_server.settings.port
+    for _ in range(3):
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.sendall(
+                b"POST /act HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n"
+                b'content-length: 100000\r\n\r\n{"observations": [[0.1'
+            )
+            time.sleep(0.2)  # the head is read and the body has begun before the client goes
+
+    def counted() -> float:
+        with irvs_server.client() as client:
+            return _metric(client.get("/metrics").text, "irvs_requests_total", endpoint="/act", status="499")
+
+    assert _wait_until(lambda: counted() >= 3.0)
+    with irvs_server.client() as client:
+        text = client.get("/metrics").text
+    assert 'status="500"' not in text, [line for line in text.splitlines() if 'status="500"' in line]
