@@ -54,13 +54,6 @@ def test_lists_take_spaces_or_commas_and_are_checked_when_parsed(capsys):
     assert parser.parse_args(["datagen", "leftmost", "--out", "x"]).episodes == 100_000
 
 
-def test_robotic_methods_match_the_experiment():
-    from trainer.commands.reproduce_robotic import METHODS
-    from trainer.experiments.robotic import D3RLPY_ALGOS, PROJECT_ALGOS
-
-    assert METHODS == PROJECT_ALGOS + D3RLPY_ALGOS
-
-
 def test_verbose_before_or_after_the_subcommand():
     parser = build_parser()
     assert parser.parse_args(["-v", "eval", "run"]).verbose

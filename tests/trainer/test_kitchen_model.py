@@ -5,7 +5,7 @@ import json
 import onnx
 
 from trainer.experiments.kitchen_model import KITCHEN_MODEL_TEST_BASE, KitchenModelConfig, run_kitchen_model
-from trainer.experiments.robotic import SELECTION_SEED_BASE, DatasetSpec
+from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec
 
 
 def test_a_tiny_kitchen_model_run_is_chosen_on_selection_episodes_and_exported(tmp_path):

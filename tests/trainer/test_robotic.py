@@ -13,13 +13,17 @@ from service.protocol.sampler import SamplerSpec
 
 pytest.importorskip("d3rlpy")
 
-from trainer.experiments.robotic import (  # noqa: E402
+from trainer.experiments.robotic.configuration import (  # noqa: E402
     SELECTION_SEED_BASE,
     TEST_SEED_BASE,
     DatasetSpec,
     RoboticConfig,
+)
+from trainer.experiments.robotic.graph import Timing, estimated_seconds, run_robotic  # noqa: E402
+from trainer.experiments.robotic.protocol import best_kitchen_irvs, export_kitchen, pick_eta  # noqa: E402
+from trainer.experiments.robotic.report import (  # noqa: E402
     claims,
-    run_robotic,
+    from_nothing_hours,
     write_doc,
     write_results_json,
 )
@@ -120,7 +124,6 @@ def test_protocol_rows_selection_cache_and_page(tmp_path) -> None:
 
 def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) -> None:
     from service.model import load_model
-    from trainer.experiments.robotic import best_kitchen_irvs, export_kitchen
 
     config = RoboticConfig(
         train=SMALL_TRAIN,
@@ -154,8 +157,6 @@ def test_kitchen_model_is_the_irvs_run_chosen_on_selection_episodes(tmp_path) ->
 
 
 def test_eta_is_the_least_tilt_within_one_standard_error_of_the_best() -> None:
-    from trainer.experiments.robotic import pick_eta
-
     grid = (0.0, 1.0, 3.0, 10.0)
     means = {"0.0": 0.45, "1.0": 0.35, "3.0": 0.20, "10.0": 0.55}
     errors = {"0.0": 0.11, "1.0": 0.11, "3.0": 0.09, "10.0": 0.11}
@@ -173,8 +174,6 @@ def test_eta_is_the_least_tilt_within_one_standard_error_of_the_best() -> None:
 
 
 def test_task_estimates_put_the_long_tasks_first() -> None:
-    from trainer.experiments.robotic import estimated_seconds
-
     cfg = RoboticConfig()
     specs = {spec.name: spec for spec in cfg.datasets}
     kitchen, umaze = specs["kitchen-mixed"], specs["pointmaze-umaze-mixed"]
@@ -194,8 +193,6 @@ def test_task_estimates_put_the_long_tasks_first() -> None:
 
 
 def test_the_time_from_nothing_sums_the_lines_up_to_the_first_complete_run() -> None:
-    from trainer.experiments.robotic import from_nothing_hours
-
     def line(wall: float, empty: bool, complete: bool, cached: bool = False) -> dict:
         return {"wall_seconds": wall, "from_empty_work": empty, "complete": complete, "cached_only": cached}
 
@@ -209,14 +206,12 @@ def test_the_time_from_nothing_sums_the_lines_up_to_the_first_complete_run() -> 
 
 
 def test_a_stopped_run_keeps_its_timing_line(tmp_path) -> None:
-    from trainer.experiments.robotic import _Timing
-
     config = RoboticConfig(datasets=[DatasetSpec("pm-tiny", "pointmaze", "mixed", 4)])
-    first = _Timing(tmp_path, config)
+    first = Timing(tmp_path, config)
     first.tasks = 3
     first.record(complete=False)  # the last rewrite of a run killed after its third task
-    resumed = _Timing(tmp_path, config)
-    beside = _Timing(tmp_path, config)  # another invocation on the same folder at the same time
+    resumed = Timing(tmp_path, config)
+    beside = Timing(tmp_path, config)  # another invocation on the same folder at the same time
     resumed.record(complete=False)
     beside.record(complete=True)
     resumed.tasks = 2

@@ -9,15 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from trainer.experiments.robotic import (
-    SELECTION_SEED_BASE,
-    DatasetSpec,
-    RoboticConfig,
-    fit_cached,
-    generate,
-    write_doc,
-)
-from trainer.experiments.robotic_ablation import AblationRow, ablation_section, run_ablation
+from trainer.experiments.robotic.ablation import AblationRow, ablation_section, run_ablation
+from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
+from trainer.experiments.robotic.data import generate
+from trainer.experiments.robotic.protocol import fit_cached
+from trainer.experiments.robotic.report import write_doc
 
 ROWS = (
     AblationRow("shared settings", "the shared settings", etas=(0.0, 3.0)),

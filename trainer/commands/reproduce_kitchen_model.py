@@ -47,7 +47,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from trainer.experiments.kitchen_model import KitchenModelConfig, run_kitchen_model
-    from trainer.experiments.robotic import DatasetSpec
+    from trainer.experiments.robotic.configuration import DatasetSpec
 
     network = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
     cfg = KitchenModelConfig(

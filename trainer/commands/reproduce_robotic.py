@@ -9,10 +9,10 @@ import os
 from pathlib import Path
 
 from trainer.commands.common import add_list
+from trainer.experiments.robotic.configuration import D3RLPY_ALGOS, PROJECT_ALGOS, RoboticConfig
 
-# The methods --algos may name (trainer.experiments.robotic's PROJECT_ALGOS + D3RLPY_ALGOS; a test holds them
-# equal), here so the command line is checked without importing torch.
-METHODS = ("irvs", "ibc", "bc", "rvs", "iql", "td3bc", "cql")
+# The methods --algos may name (the configuration imports no torch, so the command line is checked without it).
+METHODS = PROJECT_ALGOS + D3RLPY_ALGOS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -100,13 +100,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.experiments.robotic import (
-        RoboticConfig,
-        check_kitchen_controller,
-        run_robotic,
-        write_doc,
-        write_results_json,
-    )
+    from trainer.experiments.robotic.data import check_kitchen_controller
+    from trainer.experiments.robotic.graph import run_robotic
+    from trainer.experiments.robotic.report import write_doc, write_results_json
 
     page = args.docs / "robotic.md"
     folder = args.docs / "robotic"
@@ -145,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             )
         config.curve_fractions = fractions
     if args.ablation and not args.datasets:
-        from trainer.experiments.robotic_ablation import ABLATION_DATASETS
+        from trainer.experiments.robotic.ablation import ABLATION_DATASETS
 
         args.datasets = list(ABLATION_DATASETS)
     if args.datasets:
@@ -186,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _ablation(folder: Path) -> dict | None:
-    from trainer.experiments.robotic_ablation import ABLATION_FILE
+    from trainer.experiments.robotic.ablation import ABLATION_FILE
 
     file = folder / ABLATION_FILE
     return json.loads(file.read_text()) if file.is_file() else None
@@ -195,8 +191,9 @@ def _ablation(folder: Path) -> dict | None:
 def _run_ablation(args: argparse.Namespace, config, command: str, page: Path, folder: Path) -> int:
     """The ablation on the chosen datasets; its JSON after every row, then the page (when the comparison's
     results are there to render it from)."""
-    from trainer.experiments.robotic import generate, write_doc
-    from trainer.experiments.robotic_ablation import ABLATION_FILE, run_ablation
+    from trainer.experiments.robotic.ablation import ABLATION_FILE, run_ablation
+    from trainer.experiments.robotic.data import generate
+    from trainer.experiments.robotic.report import write_doc
 
     datasets = [
         (spec, generate(spec, args.work / "data", progress=not args.quiet, cached_only=config.cached_only)[0])
@@ -220,7 +217,7 @@ def _run_ablation(args: argparse.Namespace, config, command: str, page: Path, fo
 
 
 def _export(results: dict, out: Path | None, work: Path) -> None:
-    from trainer.experiments.robotic import export_kitchen
+    from trainer.experiments.robotic.protocol import export_kitchen
 
     if out is None:
         return

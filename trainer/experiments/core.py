@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from trainer.config import TrainConfig, merge, without_placement
 
 log = logging.getLogger(__name__)
@@ -50,14 +52,19 @@ def config_key(config: TrainConfig, work: Path) -> str:
     """12 hex digits naming `config` (dataset written relative to `work` when inside it)."""
     # Where a run computes is not part of what it is (and keys of runs from before devices stay the same).
     raw = without_placement(config.to_dict())
-    raw["dataset"] = _relative(raw["dataset"], work)
-    digest = hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest()
-    return digest[:12]
+    raw["dataset"] = relative_path(raw["dataset"], work)
+    return payload_key(raw)
 
 
-def _relative(path: str, work: Path) -> str:
+def payload_key(payload: Any) -> str:
+    """12 hex digits naming a JSON-able `payload` (what a cached fit or evaluation depends on)."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def relative_path(path: str, root: Path) -> str:
+    """`path` relative to `root` when inside it, else as given."""
     try:
-        return str(Path(path).resolve().relative_to(Path(work).resolve()))
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
     except ValueError:
         return path
 
@@ -125,6 +132,12 @@ def _cpu_seconds() -> float:
     """User + system CPU seconds of this process (all its threads)."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
+
+
+def cpu_with_children() -> float:
+    """CPU seconds of this process and of its ended child processes (the workers, once they exit)."""
+    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in usage)
 
 
 def _fit_job(job: tuple[dict[str, Any], str]) -> tuple[str, dict[str, float]]:
@@ -286,6 +299,13 @@ def cpu_flags() -> dict[str, bool]:
     except OSError:
         flags = set()
     return {name: name in flags for name in ("amx_bf16", "amx_int8", "avx512_bf16")}
+
+
+def mean_and_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (over seeds, or over episodes); the SE of one value is 0."""
+    arr = np.asarray(values, dtype=float)
+    se = float(arr.std(ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
+    return float(arr.mean()), se
 
 
 def machine() -> dict[str, Any]:

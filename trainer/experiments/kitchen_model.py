@@ -24,17 +24,10 @@ from typing import Any
 import numpy as np
 
 from trainer.config import TrainConfig, merge, without_placement
-from trainer.experiments.robotic import (
-    SELECTION_SEED_BASE,
-    DatasetSpec,
-    RoboticConfig,
-    _key,
-    evaluate_cached,
-    generate,
-    machine,
-    mean_and_se,
-    pick_eta,
-)
+from trainer.experiments.core import mean_and_se, payload_key
+from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
+from trainer.experiments.robotic.data import generate
+from trainer.experiments.robotic.protocol import evaluate_cached, machine, pick_eta
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +105,7 @@ def train_long(cfg: KitchenModelConfig, config: TrainConfig, work: Path) -> dict
         "cpu_seconds": cfg.cpu_seconds,
         "snapshots": list(cfg.snapshots),
     }
-    run_dir = work / "kitchen-model" / f"seed{cfg.seed}-{_key(payload)}"
+    run_dir = work / "kitchen-model" / f"seed{cfg.seed}-{payload_key(payload)}"
     done = run_dir / "fit.json"
     if done.is_file():
         return json.loads(done.read_text())

@@ -11,22 +11,16 @@ only inference changes reuse the fit of the row with the same training settings.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from trainer.config import TrainConfig, merge
-from trainer.experiments.robotic import (
-    SELECTION_SEED_BASE,
-    DatasetSpec,
-    RoboticConfig,
-    _relative_to,
-    fit_cached,
-    machine,
-    mean_and_se,
-    selection_evaluation,
-)
+from trainer.experiments.core import markdown_table, mean_and_se, relative_path
+from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
+from trainer.experiments.robotic.protocol import fit_cached, machine, selection_evaluation
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +144,7 @@ def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationR
         "best_return": scores[best],
         "best_se": errors[best],
         "eval_cpu_seconds": cpu,
-        "run_dir": _relative_to(fit["run_dir"], work),
+        "run_dir": relative_path(fit["run_dir"], work),
     }
 
 
@@ -179,7 +173,7 @@ def run_ablation(
     for spec, path in datasets:
         for row in rows:
             out["rows"].append(run_row(cfg, spec, path, row, work))
-            out["load_average"].append([round(x, 2) for x in _load()])
+            out["load_average"].append([round(x, 2) for x in os.getloadavg()])
             out["wall_seconds"] = time.perf_counter() - started
             done = out["rows"][-1]
             log.info("ablation %s %s: %.2f at eta_inv %g", spec.name, row.name, done["best_return"],
@@ -187,12 +181,6 @@ def run_ablation(
             if on_row is not None:
                 on_row(out)
     return out
-
-
-def _load() -> tuple[float, float, float]:
-    import os
-
-    return os.getloadavg()
 
 
 def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: float | None = None) -> list[str]:
@@ -204,8 +192,6 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
     etas = sorted({float(k) for r in ablation["rows"] for k in r["selection_returns"]})
     header = ["dataset", "row", "what it changes", "steps", *[f"eta_inv={e:g}" for e in etas]]
     header += ["best (± SE over episodes)", "InfoNCE / positive lowest (last 50 steps)"]
-    from trainer.experiments.core import markdown_table
-
     table = []
     for r in ablation["rows"]:
         m = r["final_metrics"]
