@@ -216,7 +216,6 @@ def test_no_import_circle_anywhere():
     graph = _import_graph()
     assert {"service.app", "clients.http", "trainer.export", "bench.common"} <= graph.keys()
     assert "trainer.ood" in graph["trainer.export"] and "service.zenoh_channel" in graph["service.app"]
-    # trainer.experiments joins when the robotic experiment and its ablation stop importing each other (issue 35).
-    graph = {m: deps for m, deps in graph.items() if not m.startswith("trainer.experiments.")}
+    assert "trainer.experiments.robotic.protocol" in graph["trainer.experiments.robotic.ablation"]
     cycle = _find_cycle(graph)
     assert cycle is None, "import circle: " + " -> ".join(cycle or [])
