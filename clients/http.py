@@ -2,7 +2,9 @@
 
 Both keep one connection pool alive (keep-alive), bound every request by a timeout, and retry a 503 (queue full)
 after the server's Retry-After, and a refused connection (a replica restarting) with backoff, until one overall
-deadline per call. Other errors raise at once with the server's message.
+deadline per call. Other errors raise at once with the server's message. Each call is written once, as a
+generator of the requests and pauses it needs (`_act_call`, `_card_call`); the two clients differ only in how
+they run one (`_run`: blocking, or awaiting).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import email.utils
 import time
+from collections.abc import Generator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -138,8 +141,63 @@ def _get_json(response: httpx.Response) -> Any:
     return body
 
 
-class HttpPolicy:
-    """Blocking client. Thread-safe: one client may serve several threads (httpx pools connections)."""
+@dataclass(frozen=True)
+class _Request:
+    """One HTTP exchange a call asks its client to make."""
+
+    method: str
+    path: str
+    timeout: float
+    json: Any = None
+
+
+@dataclass(frozen=True)
+class _Pause:
+    """A wait before the next try."""
+
+    seconds: float
+
+
+# A call written once for both clients: a generator that yields what to do next (a request, a pause), is sent
+# each response (or has the transport error thrown in where it yielded the request) and returns the result. The
+# sync client runs it with blocking I/O, the async one with awaits.
+Call = Generator[_Request | _Pause, Any, Any]
+
+
+def _act_call(config: HttpConfig, payload: dict[str, Any]) -> Call:
+    """POST /act under the call's deadline: a 503 retried after its Retry-After, a refused connection with
+    backoff, a slow exchange raised at its timeout, anything else answered at once."""
+    attempts = _Attempts(config)
+    while True:
+        try:
+            response = yield _Request("POST", "/act", attempts.request_timeout(), payload)
+        except httpx.ConnectError as exc:
+            yield _Pause(attempts.wait_refused(exc))
+            continue
+        except httpx.TimeoutException as exc:
+            raise PolicyTimeoutError(
+                f"{config.url}/act did not answer within {config.timeout:g} s ({exc})"
+            ) from None
+        if response.status_code == 503:
+            yield _Pause(attempts.wait_busy(response))
+            continue
+        return _result_or_raise(response, attempts)
+
+
+def _card_call(config: HttpConfig) -> Call:
+    """GET /v1/model: the model card as a dict."""
+    try:
+        response = yield _Request("GET", "/v1/model", config.timeout)
+    except httpx.TransportError as exc:
+        raise _unreachable(config, exc) from None
+    return _get_json(response)
+
+
+class _HttpClient:
+    """What both clients hold: the config, the default sampler settings and one keep-alive pool."""
+
+    # httpx.Client or httpx.AsyncClient.
+    _pool_type: Any
 
     def __init__(
         self,
@@ -153,42 +211,52 @@ class HttpPolicy:
     ) -> None:
         self.config = HttpConfig(url.rstrip("/"), api_key, timeout, deadline)
         self.settings = settings or SamplerSettings()
-        # Every connection kept alive, as in AsyncHttpPolicy: with httpx's default (20 kept) a rollout's 100
-        # threads closed and reopened connections on every step, and such runs failed reading a closed socket
-        # ("Bad file descriptor").
-        self._client = httpx.Client(
+        # Every connection kept alive: with httpx's default (20 kept) a rollout's 100 threads closed and reopened
+        # connections on every step, and such runs failed reading a closed socket ("Bad file descriptor").
+        self._client = self._pool_type(
             base_url=self.config.url,
             headers=self.config.headers(),
             limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
         )
 
-    def infer(self, observations: Any, **settings: Any) -> ActResult:
-        payload = build_request(observations, self.settings.merged(**settings))
-        attempts = _Attempts(self.config)
-        while True:
-            try:
-                response = self._client.post("/act", json=payload, timeout=attempts.request_timeout())
-            except httpx.ConnectError as exc:
-                time.sleep(attempts.wait_refused(exc))
-                continue
-            except httpx.TimeoutException as exc:
-                raise PolicyTimeoutError(
-                    f"{self.config.url}/act did not answer within {self.config.timeout:g} s ({exc})"
-                ) from None
-            if response.status_code == 503:
-                time.sleep(attempts.wait_busy(response))
-                continue
-            return _result_or_raise(response, attempts)
+    def _act(self, observations: Any, settings: dict[str, Any]) -> Call:
+        return _act_call(self.config, build_request(observations, self.settings.merged(**settings)))
 
     def reset(self) -> None:
         """Nothing to forget: the service is stateless per request."""
 
+
+class HttpPolicy(_HttpClient):
+    """Blocking client. Thread-safe: one client may serve several threads (httpx pools connections)."""
+
+    _pool_type = httpx.Client
+    _client: httpx.Client
+
+    def _run(self, call: Call) -> Any:
+        try:
+            step = next(call)
+            while True:
+                if isinstance(step, _Pause):
+                    time.sleep(step.seconds)
+                    step = call.send(None)
+                    continue
+                try:
+                    response = self._client.request(
+                        step.method, step.path, json=step.json, timeout=step.timeout
+                    )
+                except httpx.TransportError as exc:
+                    step = call.throw(exc)
+                    continue
+                step = call.send(response)
+        except StopIteration as done:
+            return done.value
+
+    def infer(self, observations: Any, **settings: Any) -> ActResult:
+        return self._run(self._act(observations, settings))
+
     def card(self) -> dict[str, Any]:
         """The model card (GET /v1/model) as a dict."""
-        try:
-            return _get_json(self._client.get("/v1/model", timeout=self.config.timeout))
-        except httpx.TransportError as exc:
-            raise _unreachable(self.config, exc) from None
+        return self._run(_card_call(self.config))
 
     def ready(self) -> bool:
         try:
@@ -225,54 +293,37 @@ class HttpPolicy:
         self.close()
 
 
-class AsyncHttpPolicy:
+class AsyncHttpPolicy(_HttpClient):
     """asyncio client: `await policy.infer(obs)`; many calls may be in flight on one client."""
 
-    def __init__(
-        self,
-        url: str,
-        *,
-        api_key: str | None = None,
-        timeout: float = 10.0,
-        deadline: float = 30.0,
-        settings: SamplerSettings | None = None,
-        max_connections: int = 100,
-    ) -> None:
-        self.config = HttpConfig(url.rstrip("/"), api_key, timeout, deadline)
-        self.settings = settings or SamplerSettings()
-        self._client = httpx.AsyncClient(
-            base_url=self.config.url,
-            headers=self.config.headers(),
-            limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
-        )
+    _pool_type = httpx.AsyncClient
+    _client: httpx.AsyncClient
+
+    async def _run(self, call: Call) -> Any:
+        try:
+            step = next(call)
+            while True:
+                if isinstance(step, _Pause):
+                    await asyncio.sleep(step.seconds)
+                    step = call.send(None)
+                    continue
+                try:
+                    response = await self._client.request(
+                        step.method, step.path, json=step.json, timeout=step.timeout
+                    )
+                except httpx.TransportError as exc:
+                    step = call.throw(exc)
+                    continue
+                step = call.send(response)
+        except StopIteration as done:
+            return done.value
 
     async def infer(self, observations: Any, **settings: Any) -> ActResult:
-        payload = build_request(observations, self.settings.merged(**settings))
-        attempts = _Attempts(self.config)
-        while True:
-            try:
-                response = await self._client.post("/act", json=payload, timeout=attempts.request_timeout())
-            except httpx.ConnectError as exc:
-                await asyncio.sleep(attempts.wait_refused(exc))
-                continue
-            except httpx.TimeoutException as exc:
-                raise PolicyTimeoutError(
-                    f"{self.config.url}/act did not answer within {self.config.timeout:g} s ({exc})"
-                ) from None
-            if response.status_code == 503:
-                await asyncio.sleep(attempts.wait_busy(response))
-                continue
-            return _result_or_raise(response, attempts)
-
-    def reset(self) -> None:
-        """Nothing to forget: the service is stateless per request."""
+        return await self._run(self._act(observations, settings))
 
     async def card(self) -> dict[str, Any]:
         """The model card (GET /v1/model) as a dict."""
-        try:
-            return _get_json(await self._client.get("/v1/model", timeout=self.config.timeout))
-        except httpx.TransportError as exc:
-            raise _unreachable(self.config, exc) from None
+        return await self._run(_card_call(self.config))
 
     async def aclose(self) -> None:
         await self._client.aclose()

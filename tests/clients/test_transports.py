@@ -101,3 +101,19 @@ def test_unreachable_services_fail_within_the_deadline(service: RunningService) 
         with policy, pytest.raises(PolicyConnectionError, match=match):
             policy.infer(OBS)
         assert time.monotonic() - start < default / 2
+
+
+def test_the_async_client_retries_a_refused_connection_under_the_same_deadline():
+    """The async face runs the same call as the sync one: refused connections are retried until the deadline,
+    then one typed error, for /act and for the card."""
+
+    async def calls() -> None:
+        async with AsyncHttpPolicy(f"http://127.0.0.1:{free_port()}", deadline=0.5) as policy:
+            start = time.monotonic()
+            with pytest.raises(PolicyConnectionError, match="is irvs-service running"):
+                await policy.infer(OBS)
+            assert time.monotonic() - start < HttpConfig("http://x").deadline / 2
+            with pytest.raises(PolicyConnectionError, match="is irvs-service running"):
+                await policy.card()
+
+    asyncio.run(calls())
