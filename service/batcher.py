@@ -316,21 +316,9 @@ class Batcher:
         work: float = 0.0,
         deadline: float | None = None,
         session: str | None = None,
-    ) -> Future:
-        """Enqueue one request; its future resolves to a `BatchOutput`. Raises Overloaded without waiting."""
-        return self.submit_job(obs, spec, seed, work=work, deadline=deadline, session=session).future
-
-    def submit_job(
-        self,
-        obs: np.ndarray,
-        spec: SamplerSpec,
-        seed: int | None = None,
-        *,
-        work: float = 0.0,
-        deadline: float | None = None,
-        session: str | None = None,
     ) -> Job:
-        """As `submit`, returning the job (for `abandon`)."""
+        """Enqueue one request; its `future` resolves to a `BatchOutput` (the job itself is what `abandon` takes).
+        Raises Overloaded without waiting."""
         job = Job(obs=obs, spec=spec, seed=seed, work=work, deadline=deadline, session=session)
         with self._intake:
             if not self._accepting:

@@ -9,7 +9,6 @@ import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
-from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -84,7 +83,7 @@ class Runtime:
         obs = np.asarray(self.model.card.obs_mean, dtype=np.float32)[None]
         start = time.perf_counter()
         # With its work, so the throughput is measured before the first request's deadline is judged.
-        self.batcher.submit(obs, self.defaults, seed=0, work=self.work(1, self.defaults)).result()
+        self.batcher.submit(obs, self.defaults, seed=0, work=self.work(1, self.defaults)).future.result()
         logger.info("warm-up call of %s took %.1f ms", self.name, 1000 * (time.perf_counter() - start))
         self.ready = True
 
@@ -176,15 +175,16 @@ class Runtime:
             )
         return work
 
-    def submit_job(
+    def submit(
         self,
         obs: np.ndarray,
         overrides: SamplerSettings,
         deadline_ms: float | None = None,
         received: float | None = None,
     ) -> Job:
-        """Check and enqueue. Raises BadRequest (settings, work budget) or Overloaded at once. The deadline
-        counts from `received` (time.monotonic() when the request's first bytes were read), else from now."""
+        """Check and enqueue; the job's `future` resolves to a BatchOutput. Raises BadRequest (settings, work
+        budget) or Overloaded at once. The deadline counts from `received` (time.monotonic() when the request's
+        first bytes were read), else from now."""
         spec = self.spec_for(overrides)
         work = self.check_budget(len(obs), spec)
         if deadline_ms is None:
@@ -196,16 +196,13 @@ class Runtime:
                     f"the deadline must be between 0 and {MAX_DEADLINE_MS:.0f} ms (one hour), got {deadline_ms} ms"
                 )
             deadline = (time.monotonic() if received is None else received) + deadline_ms / 1000.0
-        return self.batcher.submit_job(
+        return self.batcher.submit(
             obs, spec, overrides.seed, work=work, deadline=deadline, session=overrides.session
         )
 
-    def submit(self, obs: np.ndarray, overrides: SamplerSettings) -> Future:
-        """Check and enqueue; the future resolves to a BatchOutput. Raises BadRequest or Overloaded at once."""
-        return self.submit_job(obs, overrides).future
-
-    def submit_act(self, request: ActRequest) -> Future:
-        return self.submit(self.observations(request.observations), request)
+    def submit_act(self, request: ActRequest, received: float | None = None) -> Job:
+        """`submit` for an /act request (HTTP or Zenoh): its observations checked, its settings and deadline."""
+        return self.submit(self.observations(request.observations), request, received=received)
 
     async def wait(
         self, job: Job, receive: Callable[[], Awaitable[dict[str, Any]]] | None = None
@@ -276,7 +273,7 @@ class Runtime:
         first bytes were readable (its deadline counts from there). Returns the answer and, for a request with
         a deadline, when its sampler call finished: the caller reports `answer_sent(finished)` once the answer
         has been handed to the socket."""
-        job = self.submit_job(self.observations(request.observations), request, received=received)
+        job = self.submit_act(request, received)
         out = await self.wait(job, receive)
         return self.act_response(out, request.id), (None if job.deadline is None else out.finished)
 

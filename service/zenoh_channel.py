@@ -220,7 +220,7 @@ class ZenohChannel:
         payload = sample.payload.to_bytes()
         try:
             request = parse_request(payload, self.runtime.settings.max_body_bytes)
-            future = self.runtime.submit_act(request)
+            future = self.runtime.submit_act(request).future
         except ServiceError as exc:
             self._publish_error(client, exc, _request_id(payload), start)
             return
@@ -255,7 +255,7 @@ class ZenohChannel:
         payload = query.payload.to_bytes() if query.payload is not None else None
         try:
             request = parse_request(payload, self.runtime.settings.max_body_bytes)
-            future = self.runtime.submit_act(request)
+            future = self.runtime.submit_act(request).future
         except ServiceError as exc:
             self._reply_error(query, exc, _request_id(payload), start)
             return

@@ -453,7 +453,7 @@ async def _infer(request: Request, runtime: Runtime) -> Response:
     settings, deadline_ms = _settings(parameters)
     wanted = _wanted(runtime, infer_request, bool(parameters.get("binary_data_output") or False))
     obs = _observations(runtime, infer_request, binary)
-    job = runtime.submit_job(obs, settings, deadline_ms=deadline_ms)
+    job = runtime.submit(obs, settings, deadline_ms=deadline_ms)
     out = await runtime.wait(job, request.receive)
     result = runtime.checked(out.result)
     values = {"action": result.actions, "return": result.returns, "energy": result.energies}

@@ -29,7 +29,7 @@ def _obs(rows: int) -> np.ndarray:
 def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.2, queue_limit=100, metrics=ServiceMetrics())
     batcher.accept()
-    futures = [batcher.submit(_obs(3), SPEC, seed=i) for i in range(5)]
+    futures = [batcher.submit(_obs(3), SPEC, seed=i).future for i in range(5)]
     batcher.start()
     try:
         outs = [f.result(timeout=120) for f in futures]
@@ -45,9 +45,9 @@ def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
 def test_different_sampler_settings_are_served_by_separate_calls(sampler):
     batcher = Batcher(sampler, max_batch=64, max_delay_s=0.2, queue_limit=100)
     batcher.accept()
-    a = batcher.submit(_obs(1), SPEC, seed=1)
-    b = batcher.submit(_obs(1), SPEC.replace(num_samples=6), seed=1)
-    c = batcher.submit(_obs(1), SPEC.replace(eta_inv=3.0), seed=1)
+    a = batcher.submit(_obs(1), SPEC, seed=1).future
+    b = batcher.submit(_obs(1), SPEC.replace(num_samples=6), seed=1).future
+    c = batcher.submit(_obs(1), SPEC.replace(eta_inv=3.0), seed=1).future
     batcher.start()
     try:
         outs = [f.result(timeout=120) for f in (a, b, c)]
@@ -61,7 +61,7 @@ def test_full_queue_refuses_at_once_and_stop_drains_what_was_accepted(sampler):
     batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=3, metrics=ServiceMetrics())
     # Intake open, worker not started: nothing is taken, so the bound is exact.
     batcher.accept()
-    futures = [batcher.submit(_obs(1), SPEC) for _ in range(3)]
+    futures = [batcher.submit(_obs(1), SPEC).future for _ in range(3)]
     with pytest.raises(Overloaded, match="queue is full") as refused:
         batcher.submit(_obs(1), SPEC)
     assert refused.value.headers == {"Retry-After": "1"}
@@ -77,12 +77,12 @@ def test_a_failing_sampler_call_answers_every_job_with_the_error(sampler):
     batcher.start()
     try:
         # Rows of the wrong width reach the sampler only past the request edge's checks: it raises for the call.
-        futures = [batcher.submit(np.zeros((1, 5), dtype=np.float32), SPEC) for _ in range(3)]
+        futures = [batcher.submit(np.zeros((1, 5), dtype=np.float32), SPEC).future for _ in range(3)]
         for f in futures:
             with pytest.raises(ValueError, match="shape"):
                 f.result(timeout=120)
         # The worker survives and keeps serving.
-        assert batcher.submit(_obs(1), SPEC).result(timeout=120).result.actions.shape == (1, 2)
+        assert batcher.submit(_obs(1), SPEC).future.result(timeout=120).result.actions.shape == (1, 2)
     finally:
         batcher.stop()
 
@@ -94,7 +94,7 @@ def test_a_lone_client_is_not_made_to_wait_the_batching_window(sampler):
     batcher.start()
     try:
         for _ in range(3):  # one request at a time, as a single closed-loop client sends them
-            out = batcher.submit(_obs(1), SPEC).result(timeout=window / 2)
+            out = batcher.submit(_obs(1), SPEC).future.result(timeout=window / 2)
             assert out.queue_s < window, f"a lone request waited {out.queue_s:.3f} s"
     finally:
         batcher.stop()
@@ -104,13 +104,15 @@ def test_a_deadline_job_waits_a_fraction_of_its_time_left_for_company_and_no_lon
     # No fixed window at all; a job with a deadline a minute away may wait up to half of it for company.
     batcher = Batcher(sampler, max_batch=2, max_delay_s=0.0, queue_limit=10, deadline_window=0.5)
     batcher.accept()
-    warm = [batcher.submit(_obs(1), SPEC, seed=i) for i in range(2)]  # one merged call: company is expected
+    warm = [
+        batcher.submit(_obs(1), SPEC, seed=i).future for i in range(2)
+    ]  # one merged call: company is expected
     batcher.start()
     try:
         assert [f.result(timeout=120).batch_rows for f in warm] == [2, 2]
-        first = batcher.submit(_obs(1), SPEC, seed=3, deadline=time.monotonic() + 60)
+        first = batcher.submit(_obs(1), SPEC, seed=3, deadline=time.monotonic() + 60).future
         time.sleep(0.2)  # far past max_delay_s
-        second = batcher.submit(_obs(1), SPEC, seed=4, deadline=time.monotonic() + 60)
+        second = batcher.submit(_obs(1), SPEC, seed=4, deadline=time.monotonic() + 60).future
         # Both in one call, answered once max_batch rows were there (not after the 30 s the window allows).
         outs = [f.result(timeout=25) for f in (first, second)]
     finally:
@@ -131,8 +133,8 @@ def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_st
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
     batcher.start()
     try:
-        long = batcher.submit_job(_obs(8), LONG, seed=0)  # 8 x 4096 chains x 1001 steps
-        short = batcher.submit_job(_obs(1), SPEC, seed=1, deadline=time.monotonic() + 0.02)
+        long = batcher.submit(_obs(8), LONG, seed=0)  # 8 x 4096 chains x 1001 steps
+        short = batcher.submit(_obs(1), SPEC, seed=1, deadline=time.monotonic() + 0.02)
         with pytest.raises(DeadlineExceeded, match="deadline"):
             short.future.result(timeout=120)
         assert not long.future.done(), "the call ahead should still be running"
@@ -140,7 +142,7 @@ def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_st
         batcher.abandon(long)
         with pytest.raises(ClientGone):
             long.future.result(timeout=120)
-        assert batcher.submit(_obs(1), SPEC).result(timeout=120).result.actions.shape == (1, 2)
+        assert batcher.submit(_obs(1), SPEC).future.result(timeout=120).result.actions.shape == (1, 2)
     finally:
         batcher.stop()
     text = batcher.metrics.render().decode()
@@ -167,7 +169,7 @@ def test_the_sampler_stops_between_steps_when_asked(sampler):
 def test_the_drain_deadline_answers_every_accepted_job_503_and_counts_it(sampler):
     batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
     batcher.start()
-    jobs = [batcher.submit_job(_obs(1), LONG, seed=i) for i in range(4)]
+    jobs = [batcher.submit(_obs(1), LONG, seed=i) for i in range(4)]
     assert not batcher.stop(timeout_s=0.01)
     for job in jobs:
         with pytest.raises(Overloaded, match="shutting down"):
@@ -184,13 +186,13 @@ def test_a_deadline_job_is_admitted_on_its_first_step_and_the_rate_counts_the_st
     try:
         # Two steps of the long job's chains (3 of its 1001 evaluations), at the work they stand for.
         short = LONG.replace(steps=2)
-        first = batcher.submit(_obs(1), short, work=3e6 / 1001).result(timeout=120)
+        first = batcher.submit(_obs(1), short, work=3e6 / 1001).future.result(timeout=120)
         rate = batcher.rate
         assert rate == pytest.approx(3e6 / 1001 / first.sampler_s)
         # 20 times those 3 evaluations: room for its first step 60 times over, while its 1001 evaluations take
         # ~330 times as long (a stall in the measurement above would have to be 16-fold to reach them).
         deadline = time.monotonic() + 20 * first.sampler_s
-        out = batcher.submit(_obs(1), LONG, work=1e6, deadline=deadline).result(timeout=120)
+        out = batcher.submit(_obs(1), LONG, work=1e6, deadline=deadline).future.result(timeout=120)
         assert 0 < out.result.steps < LONG.steps
         ran = 1e6 * (out.result.steps + 1) / (LONG.steps + 1)
         assert batcher.rate == pytest.approx(0.7 * rate + 0.3 * ran / out.sampler_s)
@@ -202,9 +204,9 @@ def test_a_call_with_a_deadline_counts_in_the_wait_only_until_that_deadline(samp
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
     batcher.start()
     try:
-        first = batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        first = batcher.submit(_obs(1), SPEC, work=1000.0).future.result(timeout=120)
         budget = max(200 * first.sampler_s, 0.5)
-        job = batcher.submit_job(_obs(1), LONG, work=1e6, deadline=time.monotonic() + budget)
+        job = batcher.submit(_obs(1), LONG, work=1e6, deadline=time.monotonic() + budget)
         while not job.running and not job.future.done():
             time.sleep(0.001)
         # Its work would be a thousand times the first call's; the sampler stops it at the deadline.
@@ -221,12 +223,12 @@ def test_a_running_call_is_brought_forward_for_a_deadline_job_admitted_behind_it
     batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10)
     batcher.start()
     try:
-        first = batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        first = batcher.submit(_obs(1), SPEC, work=1000.0).future.result(timeout=120)
         budget = max(400 * first.sampler_s, 2.0)
-        ahead = batcher.submit_job(_obs(1), LONG, work=1e6, deadline=time.monotonic() + budget)
+        ahead = batcher.submit(_obs(1), LONG, work=1e6, deadline=time.monotonic() + budget)
         while not ahead.running and not ahead.future.done():
             time.sleep(0.001)
-        behind = batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + budget / 2)
+        behind = batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + budget / 2).future
         out = ahead.future.result(timeout=120)
         assert out.result.steps < LONG.steps
         assert behind.result(timeout=120).result.actions.shape == (1, 2)
@@ -249,12 +251,15 @@ def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
     batcher.start()
     try:
         assert batcher.estimated_wait_s() == 0.0  # nothing measured yet
-        batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120)
+        batcher.submit(_obs(1), SPEC, work=1000.0).future.result(timeout=120)
         assert batcher.rate is not None and batcher.rate > 0
         with pytest.raises(Overloaded, match="estimated wait") as refused:
             batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + 1e-9)
         assert refused.value.status == 429 and "Retry-After" in refused.value.headers
         # Without a deadline the same job is taken.
-        assert batcher.submit(_obs(1), SPEC, work=1000.0).result(timeout=120).result.actions.shape == (1, 2)
+        assert batcher.submit(_obs(1), SPEC, work=1000.0).future.result(timeout=120).result.actions.shape == (
+            1,
+            2,
+        )
     finally:
         batcher.stop()

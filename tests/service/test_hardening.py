@@ -157,7 +157,7 @@ def test_readyz_says_busy_while_the_estimated_wait_exceeds_the_bound(tiny_models
             == 200
         )
         jobs = [
-            server.runtime.submit_job(server.runtime.observations([[0.0, 0.0]]), _overrides(LONG))
+            server.runtime.submit(server.runtime.observations([[0.0, 0.0]]), _overrides(LONG))
             for _ in range(2)
         ]
         try:

@@ -60,9 +60,9 @@ def test_a_cancelled_request_is_skipped_and_the_others_are_served(tiny_models):
     spec = SamplerSpec(steps=3, num_samples=4)
     batcher = Batcher(sampler, max_batch=64, max_delay_s=0.0, queue_limit=10)
     batcher.accept()  # queue before the worker runs, so all three wait together
-    first = batcher.submit(np.zeros((2, 2), np.float32), spec, seed=0)
-    cancelled = batcher.submit(np.zeros((5, 2), np.float32), spec, seed=1)
-    last = batcher.submit(np.zeros((3, 2), np.float32), spec, seed=2)
+    first = batcher.submit(np.zeros((2, 2), np.float32), spec, seed=0).future
+    cancelled = batcher.submit(np.zeros((5, 2), np.float32), spec, seed=1).future
+    last = batcher.submit(np.zeros((3, 2), np.float32), spec, seed=2).future
     assert cancelled.cancel()
     batcher.start()
     try:

@@ -105,7 +105,7 @@ def _batcher(sampler: Sampler, keep: float = 0.5) -> Batcher:
 def _episode(batcher: Batcher, session, seeds, obs) -> list[tuple[np.ndarray, int | None]]:
     out = []
     for seed in seeds:
-        answer = batcher.submit(obs, SPEC, seed=seed, session=session).result(timeout=60)
+        answer = batcher.submit(obs, SPEC, seed=seed, session=session).future.result(timeout=60)
         out.append((answer.result.actions, answer.warm_rows))
     return out
 
@@ -139,9 +139,9 @@ def test_a_warm_start_with_no_steps_keeps_the_chosen_action(sampler):
     obs = np.array([[0.2, 0.1]], dtype=np.float32)
     batcher = _batcher(sampler, keep=1.0)
     try:
-        first = batcher.submit(obs, SPEC, seed=1, session="k").result(timeout=60)
-        again = batcher.submit(obs, SPEC.replace(steps=0), seed=2, session="k").result(timeout=60)
-        cold = batcher.submit(obs, SPEC.replace(steps=0), seed=2).result(timeout=60)
+        first = batcher.submit(obs, SPEC, seed=1, session="k").future.result(timeout=60)
+        again = batcher.submit(obs, SPEC.replace(steps=0), seed=2, session="k").future.result(timeout=60)
+        cold = batcher.submit(obs, SPEC.replace(steps=0), seed=2).future.result(timeout=60)
     finally:
         assert batcher.stop()
     assert again.warm_rows == 1
@@ -152,13 +152,13 @@ def test_a_warm_start_with_no_steps_keeps_the_chosen_action(sampler):
 def test_a_session_warm_starts_only_a_request_with_as_many_rows(sampler):
     batcher = _batcher(sampler)
     try:
-        first = batcher.submit(np.zeros((2, 2), dtype=np.float32), SPEC, seed=0, session="r").result(
+        first = batcher.submit(np.zeros((2, 2), dtype=np.float32), SPEC, seed=0, session="r").future.result(
             timeout=60
         )
-        other = batcher.submit(np.zeros((3, 2), dtype=np.float32), SPEC, seed=0, session="r").result(
+        other = batcher.submit(np.zeros((3, 2), dtype=np.float32), SPEC, seed=0, session="r").future.result(
             timeout=60
         )
-        again = batcher.submit(np.zeros((3, 2), dtype=np.float32), SPEC, seed=0, session="r").result(
+        again = batcher.submit(np.zeros((3, 2), dtype=np.float32), SPEC, seed=0, session="r").future.result(
             timeout=60
         )
     finally:
