@@ -133,7 +133,9 @@ def test_cli_datagen_leftmost(tmp_path, capsys) -> None:
 
 
 def test_experiment_pipeline_writes_tables_plots_and_doc(tmp_path) -> None:
-    from trainer.experiments.navigation import NavigationConfig, run_navigation, write_doc
+    from trainer.experiments.navigation.configuration import NavigationConfig
+    from trainer.experiments.navigation.pipeline import run_navigation
+    from trainer.experiments.navigation.report import write_doc
 
     config = NavigationConfig(
         size=400,

@@ -1,7 +1,7 @@
 """The navigation page's claims read the results the way the page says: IRvS >= RvS with one standard error of
 slack, and the tilt judged only on datasets whose goals the state tells apart."""
 
-from trainer.experiments.navigation import TILT_MIN_DELTA, claims
+from trainer.experiments.navigation.report import TILT_MIN_DELTA, claims
 
 
 def _row(value: float, irvs: float, rvs: float, scores: dict[str, float]) -> dict:

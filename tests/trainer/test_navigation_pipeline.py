@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import json
 
-from trainer.experiments.navigation import NavigationConfig, run_navigation
+from trainer.experiments.navigation.configuration import NavigationConfig
+from trainer.experiments.navigation.pipeline import run_navigation
 
 
 def _tiny(jobs: int) -> NavigationConfig:

@@ -67,7 +67,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from trainer.experiments.navigation import NavigationConfig, quick_config, run_navigation, write_doc
+    from trainer.experiments.navigation.configuration import NavigationConfig, quick_config
+    from trainer.experiments.navigation.pipeline import run_navigation
+    from trainer.experiments.navigation.report import write_doc
 
     config = quick_config() if args.quick else NavigationConfig()
     changes: dict = {}
