@@ -7,12 +7,16 @@ is sent from the batcher's completion callback. A malformed payload is answered 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
 from pathlib import Path
 
 import zenoh
@@ -37,31 +41,39 @@ API_KEY_USER = "irvs"
 _LOOPBACK = ("127.", "localhost", "[::1]")
 
 
-def service_zenoh_config(settings) -> tuple[zenoh.Config, bool]:
-    """The service's Zenoh config from its settings, and whether peers must authenticate to reach it."""
+@contextmanager
+def service_zenoh_config(settings) -> Iterator[tuple[zenoh.Config, bool]]:
+    """The service's Zenoh config from its settings, and whether peers must authenticate to reach it. Open the
+    session inside the `with`: with --zenoh-require-login the users file holding the API key exists only until
+    then (Zenoh reads it once, when the session opens)."""
     base = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config is not None else None
     config = zenoh_config(connect=settings.zenoh_connect, listen=settings.zenoh_listen, base=base)
-    users_file = settings.zenoh_users_file
-    if users_file is None and settings.zenoh_require_login and settings.api_key is not None:
-        users_file = _api_key_users_file(settings.api_key.get_secret_value())
-    if users_file is not None:
-        config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
-    # Credentials only when asked for: a session that presents them cannot join a router that has no users
-    # file, so logging in to the service's own listener does not make the service log in anywhere.
-    user, password = settings.zenoh_user, settings.zenoh_password
-    if user is not None:
-        secret = password.get_secret_value() if password is not None else ""
-        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        config.insert_json5("transport/auth/usrpwd/password", json.dumps(secret))
-    for key, path in (
-        ("listen_certificate", settings.zenoh_tls_cert),
-        ("listen_private_key", settings.zenoh_tls_key),
-        ("root_ca_certificate", settings.zenoh_tls_ca),
-    ):
-        if path is not None:
-            config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(path)))
-    closed = users_file is not None or _config_has(config, "transport/auth/usrpwd/dictionary_file")
-    return config, closed
+    by_key = (
+        settings.zenoh_users_file is None and settings.zenoh_require_login and settings.api_key is not None
+    )
+    with (
+        _api_key_users_file(settings.api_key.get_secret_value())
+        if by_key
+        else contextlib.nullcontext(settings.zenoh_users_file)
+    ) as users_file:
+        if users_file is not None:
+            config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
+        # Credentials only when asked for: a session that presents them cannot join a router that has no users
+        # file, so logging in to the service's own listener does not make the service log in anywhere.
+        user, password = settings.zenoh_user, settings.zenoh_password
+        if user is not None:
+            secret = password.get_secret_value() if password is not None else ""
+            config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+            config.insert_json5("transport/auth/usrpwd/password", json.dumps(secret))
+        for key, path in (
+            ("listen_certificate", settings.zenoh_tls_cert),
+            ("listen_private_key", settings.zenoh_tls_key),
+            ("root_ca_certificate", settings.zenoh_tls_ca),
+        ):
+            if path is not None:
+                config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(path)))
+        closed = users_file is not None or _config_has(config, "transport/auth/usrpwd/dictionary_file")
+        yield config, closed
 
 
 def _config_has(config: zenoh.Config, key: str) -> bool:
@@ -71,13 +83,30 @@ def _config_has(config: zenoh.Config, key: str) -> bool:
         return False
 
 
-def _api_key_users_file(key: str) -> Path:
-    """A private dictionary file with the one user `irvs` whose password is the API key."""
+@contextmanager
+def _api_key_users_file(key: str) -> Iterator[Path]:
+    """A dictionary file with the one user `irvs` whose password is the API key, for as long as the `with` lasts.
+    On Linux it is an anonymous in-memory file (memfd, named by /proc/self/fd), so the key never reaches a disk
+    or a shared temp folder, and nothing is left behind whatever ends the process; elsewhere a private (0600)
+    temp file, removed on the way out."""
+    line = f"{API_KEY_USER}:{key}\n".encode()
+    if hasattr(os, "memfd_create") and Path("/proc/self/fd").is_dir():
+        fd = os.memfd_create("irvs-zenoh-users", os.MFD_CLOEXEC)
+        try:
+            os.write(fd, line)
+            yield Path(f"/proc/self/fd/{fd}")
+        finally:
+            os.close(fd)
+        return
     folder = Path(tempfile.mkdtemp(prefix="irvs-zenoh-"))
     path = folder / "users.txt"
-    path.touch(mode=0o600)
-    path.write_text(f"{API_KEY_USER}:{key}\n")
-    return path
+    try:
+        path.touch(mode=0o600)
+        path.write_bytes(line)
+        yield path
+    finally:
+        path.unlink(missing_ok=True)
+        folder.rmdir()
 
 
 def warn_if_open(settings, closed: bool) -> None:
@@ -104,12 +133,18 @@ def warn_if_open(settings, closed: bool) -> None:
 def open_session(settings) -> zenoh.Session:
     """Open the service's Zenoh session from its settings, or raise ZenohStartError in one sentence."""
     try:
-        config, closed = service_zenoh_config(settings)
+        with service_zenoh_config(settings) as (config, closed):
+            session = _open(config, settings)
     except (zenoh.ZError, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ZenohStartError(f"the Zenoh settings cannot be used: {first[:300]}") from None
+    warn_if_open(settings, closed)
+    return session
+
+
+def _open(config: zenoh.Config, settings) -> zenoh.Session:
     try:
-        session = zenoh.open(config)
+        return zenoh.open(config)
     except zenoh.ZError as exc:
         text = str(exc)
         busy = "Address already in use" in text or "AddrInUse" in text
@@ -121,8 +156,6 @@ def open_session(settings) -> zenoh.Session:
             ) from None
         first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
         raise ZenohStartError(f"cannot open the Zenoh session (listen {where}): {first[:300]}") from None
-    warn_if_open(settings, closed)
-    return session
 
 
 def parse_request(payload: bytes | None, max_bytes: int = MAX_PAYLOAD_BYTES) -> ActRequest:

@@ -141,7 +141,8 @@ def test_zenoh_settings_a_config_file_and_the_open_warning(tiny_models, tmp_path
     acl = tmp_path / "zenoh.json5"
     acl.write_text('{ access_control: { enabled: true, default_permission: "deny" } }')
     settings = ServiceSettings(model=tiny_models["bc"], zenoh_config=acl, zenoh_listen=["tcp/0.0.0.0:7447"])
-    config, closed = service_zenoh_config(settings)
+    with service_zenoh_config(settings) as (config, closed):
+        pass
     assert json.loads(config.get_json("access_control/default_permission")) == "deny"
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
     assert not closed
@@ -152,5 +153,46 @@ def test_zenoh_settings_a_config_file_and_the_open_warning(tiny_models, tmp_path
     assert len(warnings) == 1 and "0.0.0.0" in warnings[0]
     # With the API key and --zenoh-require-login, the listener needs a login; the service presents none itself.
     keyed = settings.model_copy(update={"api_key": SecretStr("k"), "zenoh_require_login": True})
-    config, closed = service_zenoh_config(keyed)
+    with service_zenoh_config(keyed) as (config, closed):
+        pass
     assert closed and json.loads(config.get_json("transport/auth/usrpwd/user")) in (None, "")
+
+
+def test_the_api_key_never_reaches_a_file_while_serving_or_after_sigterm(tiny_models, tmp_path):
+    import signal
+
+    from tests.service.test_cli import _start, _wait_ready
+
+    key = "k-" + tmp_path.name
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+
+    def files_holding_the_key() -> list[str]:
+        return [str(p) for p in tmp_path.rglob("*") if p.is_file() and key.encode() in p.read_bytes()]
+
+    proc = _start(
+        "--model", str(tiny_models["bc"]), "--port", str(port), "--name", "m", "--api-key", key,
+        "--zenoh-require-login", "--zenoh-listen", endpoint,
+        env={"TMPDIR": str(tmp_path)},  # where a temp file for the key would go
+    )  # fmt: skip
+    try:
+        _wait_ready(proc, f"http://127.0.0.1:{port}")
+        assert files_holding_the_key() == []
+        # The key still logs a peer in.
+        config = zenoh.Config()
+        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps("irvs"))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(key))
+        session = zenoh.open(config)
+        try:
+            assert zenoh_get(session, "irvs/m/model")[0].ok is not None
+        finally:
+            session.close()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert files_holding_the_key() == []
