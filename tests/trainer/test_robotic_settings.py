@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import pytest
 
-from trainer.experiments.robotic import DatasetSpec, RoboticConfig, fit_cached, generate
-from trainer.experiments.robotic_settings import SETTINGS_ROWS, run_settings, settings_table
+from trainer.experiments.robotic.configuration import DatasetSpec, RoboticConfig
+from trainer.experiments.robotic.data import generate
+from trainer.experiments.robotic.protocol import fit_cached
+from trainer.experiments.robotic.settings import SETTINGS_ROWS, run_settings, settings_table
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ protocol's selection rule picks. The rows: the learning-rate schedule (the paper
 the budget, against half a cosine over the CPU-second budget) and the floor on the observations' standard
 deviation.
 
-    python -m trainer.experiments.robotic_settings --work WORK --datasets pointmaze-umaze-mixed kitchen-partial
+    python -m trainer.experiments.robotic.settings --work WORK --datasets pointmaze-umaze-mixed kitchen-partial
 
 writes docs/results/robotic/settings.json after every cell, so a stopped run keeps what it measured and a rerun
 goes on from the cache.
@@ -22,19 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from trainer.config import TrainConfig, merge
-from trainer.experiments.core import markdown_table, save_results
-from trainer.experiments.robotic import (
+from trainer.experiments.core import markdown_table, mean_and_se, save_results
+from trainer.experiments.robotic.configuration import (
     PROJECT_ALGOS,
     SELECTION_SEED_BASE,
     DatasetSpec,
     RoboticConfig,
-    fit_cached,
-    generate,
-    machine,
-    mean_and_se,
-    pick_eta,
-    selection_evaluation,
 )
+from trainer.experiments.robotic.data import generate
+from trainer.experiments.robotic.protocol import fit_cached, machine, pick_eta, selection_evaluation
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown dataset(s) {', '.join(unknown)}; choose from {', '.join(specs)}")
     datasets = [(specs[name], generate(specs[name], args.work / "data")[0]) for name in args.datasets]
-    command = "python -m trainer.experiments.robotic_settings --datasets " + " ".join(args.datasets)
+    command = "python -m trainer.experiments.robotic.settings --datasets " + " ".join(args.datasets)
     command += " --seeds " + " ".join(map(str, args.seeds))
     out_file = args.docs / "robotic" / SETTINGS_FILE
 
