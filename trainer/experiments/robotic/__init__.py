@@ -19,5 +19,7 @@ The modules, each one job, importing only down this list:
 * `protocol`: fits, evaluations, the eta_inv choice (`pick_eta`), test rows and the kitchen model;
 * `graph`: the whole run as one task graph, and its timings;
 * `ablation`: IRvS with one setting changed per row (it uses the protocol; the protocol never uses it);
+* `settings`: a shared setting (the learning-rate schedule, the obs std floor) for every project method on
+  selection seeds before it becomes a default (it uses the protocol, as the ablation does);
 * `report`: the page (`templates/robotic.md`), its tables, claims and curves, from the results JSON alone.
 """
