@@ -31,6 +31,7 @@ def build_policy(
     obs_dim: int = OBS_DIM,
     act_dim: int = ACT_DIM,
     seed: int = 0,
+    spectral_norm: bool = True,
 ):
     """An untrained (random-weight) policy of the given size; speed does not depend on the weights."""
     import torch
@@ -44,7 +45,7 @@ def build_policy(
     torch.manual_seed(seed)
     config = TrainConfig(
         algo=algo,
-        network=NetworkConfig(width=width, depth=depth, spectral_norm=True),
+        network=NetworkConfig(width=width, depth=depth, spectral_norm=spectral_norm),
         inference=SamplerSpec(steps=steps, num_samples=num_samples),
     )
     norm = Normalization(

@@ -1,0 +1,167 @@
+"""The pure parts of `python -m bench.fleet`: the miss rule over a trial's robots, the search for N_max, task
+success against the reference, and the tables. Nothing here starts a process or reads a clock."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from bench.common import print_table
+
+
+def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
+    """One trial's figures from its group processes' results (`bench.fleet_robots`).
+
+    A miss is a tick whose controller applied the fallback: its answer came later than the period (the action
+    deadline), failed, found every request slot busy, or ran fewer Langevin steps than the fleet asks (fewer
+    than one: an answer that ran none is a miss too). The trial passes when no tick missed."""
+    robots = [robot for group in groups for robot in group["robots"]]
+    stats = [robot["stats"] for robot in robots]
+    ticks = sum(s["ticks"] for s in stats)
+    misses = sum(s["misses"] for s in stats)
+    latencies = np.asarray([x for robot in robots for x in robot["latencies_ms"]], dtype=np.float64)
+    steps = np.asarray([x for robot in robots for x in robot["steps"] if x is not None], dtype=np.float64)
+    service_cpu = [g["service_cpu_s"] for g in groups if g.get("service_cpu_s") is not None]
+    own_cpu = sum(g["own_cpu_s"] for g in groups)
+    return {
+        "robots": len(robots),
+        "ticks": ticks,
+        "misses": misses,
+        "late": sum(s["late_dropped"] for s in stats),
+        "errors": sum(s["errors"] for s in stats),
+        "too_few_steps": sum(robot["too_few_steps"] for robot in robots),
+        "overruns": sum(s["overruns"] for s in stats),
+        "p50_ms": float(np.percentile(latencies, 50)) if latencies.size else None,
+        "p99_ms": float(np.percentile(latencies, 99)) if latencies.size else None,
+        "max_ms": float(latencies.max()) if latencies.size else None,
+        "steps_mean": float(steps.mean()) if steps.size else None,
+        "steps_min": int(steps.min()) if steps.size else None,
+        "service_cpu_ms_per_action": 1000 * sum(service_cpu) / ticks if service_cpu and ticks else None,
+        # The robots' own processes: the load generator, or (samplers in each robot's process) the sampling.
+        "robot_cpu_ms_per_action": 1000 * own_cpu / ticks if ticks else None,
+        "window_s": max((g["window_s"] for g in groups), default=0.0),
+        "stopped_early": any(g.get("stopped_early") for g in groups),
+        "period_ms": 1000 * period_s,
+        "passed": ticks > 0 and misses == 0,
+    }
+
+
+def search_n_max(
+    passes: Callable[[int], bool], *, start: int = 1, limit: int = 256, resolution: float = 0.0
+) -> tuple[int, int | None]:
+    """The largest N in [1, limit] for which `passes(N)`, assuming that fewer robots pass wherever more do:
+    doubling from `start` to the first failure (or halving down to the first pass), then bisection until the
+    gap between the largest pass and the smallest failure is at most max(1, resolution x the pass). Returns
+    (largest pass, smallest failure): (0, 1) when even one robot fails, (limit, None) when the limit passes.
+    Each N is tried once."""
+    if limit < 1:
+        raise ValueError(f"limit must be >= 1, got {limit}")
+    tried: dict[int, bool] = {}
+
+    def ok(n: int) -> bool:
+        if n not in tried:
+            tried[n] = passes(n)
+        return tried[n]
+
+    n = max(1, min(start, limit))
+    low, high = 0, None
+    if ok(n):
+        low = n
+        while low < limit:
+            n = min(2 * low, limit)
+            if not ok(n):
+                high = n
+                break
+            low = n
+    else:
+        high = n
+        while high > 1:
+            n = high // 2
+            if ok(n):
+                low = n
+                break
+            high = n
+    while high is not None and high - low > max(1, math.floor(resolution * low)):
+        mid = (low + high) // 2
+        if ok(mid):
+            low = mid
+        else:
+            high = mid
+    return low, high
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    """Mean and its standard error (sample standard deviation / sqrt(n); 0 for fewer than two values)."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    se = float(arr.std(ddof=1) / math.sqrt(arr.size)) if arr.size > 1 else 0.0
+    return float(arr.mean()), se
+
+
+def success_comparison(fleet: list[dict[str, Any]], reference: list[dict[str, Any]]) -> dict[str, Any]:
+    """Tasks per episode at the operating point against the reference (one robot served cold), on the same env
+    seeds: both means with their standard errors, the paired difference and its standard error. The bar: the
+    fleet's mean is not below the reference's by more than one standard error of the reference."""
+    fleet_tasks = [e["tasks"] for e in fleet]
+    ref_tasks = [e["tasks"] for e in reference]
+    fleet_mean, fleet_se = mean_se(fleet_tasks)
+    ref_mean, ref_se = mean_se(ref_tasks)
+    by_seed = {e["seed"]: e["tasks"] for e in reference}
+    diffs = [e["tasks"] - by_seed[e["seed"]] for e in fleet if e["seed"] in by_seed]
+    diff_mean, diff_se = mean_se(diffs)
+    return {
+        "episodes": len(fleet_tasks),
+        "reference_episodes": len(ref_tasks),
+        "tasks_mean": fleet_mean,
+        "tasks_se": fleet_se,
+        "reference_tasks_mean": ref_mean,
+        "reference_tasks_se": ref_se,
+        "paired_episodes": len(diffs),
+        "difference_mean": diff_mean,
+        "difference_se": diff_se,
+        "success_rate": float(np.mean([e["success"] for e in fleet])) if fleet else None,
+        "reference_success_rate": float(np.mean([e["success"] for e in reference])) if reference else None,
+        "within_one_se": bool(fleet_tasks and ref_tasks and fleet_mean >= ref_mean - ref_se),
+    }
+
+
+def _cell(value: Any, digits: int = 1) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+TRIAL_HEADERS = [
+    "contender", "N", "ticks", "misses", "late", "errors", "< min steps", "p50 ms", "p99 ms", "steps/action",
+    "service CPU ms/action", "robot CPU ms/action", "window s", "load 1-min", "no miss",
+]  # fmt: skip
+
+
+def trial_cells(name: str, row: dict[str, Any]) -> list[str]:
+    steps = "-" if row["steps_mean"] is None else f"{row['steps_mean']:.1f} [min {row['steps_min']}]"
+    return [
+        name, str(row["robots"]), str(row["ticks"]), str(row["misses"]), str(row["late"]), str(row["errors"]),
+        str(row["too_few_steps"]), _cell(row["p50_ms"]), _cell(row["p99_ms"]), steps,
+        _cell(row["service_cpu_ms_per_action"], 2), _cell(row["robot_cpu_ms_per_action"], 2),
+        _cell(row["window_s"]) + (" (stopped at a miss)" if row["stopped_early"] else ""),
+        _cell(row.get("load_start"), 2), "yes" if row["passed"] else "no",
+    ]  # fmt: skip
+
+
+def print_trials(trials: list[tuple[str, dict[str, Any]]]) -> None:
+    print_table(TRIAL_HEADERS, [trial_cells(name, row) for name, row in trials])
+
+
+def print_summary(model: str, n_max: dict[str, tuple[int, int | None]], limits: dict[str, int]) -> None:
+    rows = []
+    for name, (low, high) in n_max.items():
+        bound = f">= {low} (the limit)" if high is None else f"{low} ({high} missed)"
+        rows.append([name, bound, str(limits[name])])
+    print(f"\n{model}: N_max, the most robots with no miss")
+    print_table(["contender", "N_max", "searched up to"], rows)
