@@ -297,14 +297,14 @@ class Fleet:
     def reference(self) -> list[dict[str, Any]]:
         """One robot served cold at the card's settings, alone: the episode runner, one request per step."""
         from clients.http import HttpPolicy
-        from clients.rollout import run_episodes
+        from clients.rollout import RolloutSettings, run_episodes
 
         a, card = self.args, self.model.card
+        rollout = RolloutSettings(
+            episodes=a.live_episodes, seed=a.live_seed, progress=False, transport="http"
+        )
         with HttpPolicy(self.start_service().url) as policy:
-            report = run_episodes(
-                policy, card["env_id"], card, episodes=a.live_episodes, seed=a.live_seed, progress=False,
-                transport="http",
-            )  # fmt: skip
+            report = run_episodes(policy, card["env_id"], card, rollout)
         return [{"seed": r.seed, "tasks": r.total_return, "success": r.success} for r in report.results]
 
 

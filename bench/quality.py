@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from clients.local import LocalPolicy
-    from clients.rollout import run_episodes
+    from clients.rollout import RolloutSettings, run_episodes
 
     precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
     grid = list(itertools.product(_ints(args.steps), _ints(args.chains)))
@@ -78,10 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     rows, results = [], []
     for steps, chains in grid:
         for p in precisions:
-            report = run_episodes(
-                policies[p], env_id, card, episodes=args.episodes, seed=args.seed, parallel=args.episodes,
-                progress=False, steps=steps, num_samples=chains, **settings,
+            rollout = RolloutSettings(
+                episodes=args.episodes, seed=args.seed, parallel=args.episodes, progress=False,
+                sampler={"steps": steps, "num_samples": chains, **settings},
             )  # fmt: skip
+            report = run_episodes(policies[p], env_id, card, rollout)
             rate = args.rate_batch / best[p, steps, chains]
             success = report.success_rate
             se = math.sqrt(max(success * (1 - success), 0.0) / args.episodes)

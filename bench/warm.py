@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from clients.http import HttpPolicy
-    from clients.rollout import run_episodes
+    from clients.rollout import RolloutSettings, run_episodes
 
     firsts: list[int | None] = list(_ints(args.first_steps)) if args.first_steps else [None]
     configs = [("cold", None, k) for k in _ints(args.cold_steps)] + [
@@ -132,11 +132,12 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"{args.model} records no env_id: pass --env")
             for start, first, steps in configs:
                 policy = CountingPolicy(http)
-                report = run_episodes(
-                    policy, env_id, card, episodes=args.episodes, seed=args.seed, parallel=min(args.parallel, args.episodes),
-                    progress=False, transport="http", sessions=f"bench-{first}-{steps}" if start == "warm" else None,
-                    first_steps=first, steps=steps, num_samples=args.chains, eta_inv=args.eta_inv,
+                rollout = RolloutSettings(
+                    episodes=args.episodes, seed=args.seed, parallel=min(args.parallel, args.episodes), progress=False,
+                    transport="http", sessions=f"bench-{first}-{steps}" if start == "warm" else None, first_steps=first,
+                    sampler={"steps": steps, "num_samples": args.chains, "eta_inv": args.eta_inv},
                 )  # fmt: skip
+                report = run_episodes(policy, env_id, card, rollout)
                 counts = policy.counts
                 success = report.success_rate
                 results.append(

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from clients.console import progress as progress_bar
 from clients.policy import Policy
 from service.protocol.observations import flatten_dict_keys, flatten_observation
 
@@ -115,6 +116,57 @@ def _percentiles(values: list[float]) -> tuple[float, float]:
     return float(np.percentile(values, 50)), float(np.percentile(values, 99))
 
 
+@dataclass(frozen=True)
+class RolloutSettings:
+    """How `run_episodes` rolls out: which episodes, how many environments at once, the pace, warm starts, what it
+    records, and the sampler settings every policy call asks for."""
+
+    # Episodes to roll out, on env seeds seed, seed + 1, ...; `seed` also fixes every call's sampler seed.
+    episodes: int = 10
+    seed: int = 0
+    # Environments stepping in lockstep, one policy call for all live ones per step (1: one request per step, as
+    # a robot asks).
+    parallel: int = 1
+    # At most this many policy calls per second (None: as fast as the answers come).
+    max_hz: float | None = None
+    # How actions are obtained, for the report: http, zenoh-stream, zenoh-query, local, trainer.
+    transport: str = ""
+    # The environment's constructor arguments (None: the card's, when the card is of this environment).
+    env_kwargs: dict[str, Any] | None = None
+    # Options of every reset (e.g. the left-most-goal task's goal radius).
+    reset_options: dict[str, Any] | None = None
+    # Record the first two flattened observation coordinates of every step (path plots).
+    record_paths: bool = False
+    # A progress bar over environment steps.
+    progress: bool = True
+    # Warm starts: each episode its own session `{sessions}/{episode}`, so every step after an episode's first
+    # starts from the chains its last step kept; the live episodes then ask one request each per step (a
+    # session's chains are one block of rows), concurrently (a service merges them into one sampler call), with
+    # the per-row seeds of `parallel=1`.
+    sessions: str | None = None
+    # The Langevin steps of an episode's first request under `sessions` (its session has no chains yet), where
+    # the other requests ask for the sampler's `steps`.
+    first_steps: int | None = None
+    # Sampler settings of every policy call (eta_inv, num_samples, steps, select, ...; a None is the model's).
+    sampler: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.parallel < 1:
+            raise ValueError(f"parallel must be >= 1, got {self.parallel}")
+        if self.max_hz is not None and self.max_hz <= 0:
+            raise ValueError(f"max_hz must be > 0, got {self.max_hz}")
+
+    def asked(self) -> dict[str, Any]:
+        """What the run asked for, as its report records it (sampler settings not given are the model's)."""
+        return {
+            **{k: v for k, v in self.sampler.items() if v is not None},
+            **({"sessions": self.sessions} if self.sessions is not None else {}),
+            **({"first_steps": self.first_steps} if self.first_steps and self.sessions is not None else {}),
+        }
+
+
 @dataclass
 class _Episode:
     index: int
@@ -129,190 +181,204 @@ def run_episodes(
     policy: Policy,
     env_id: str,
     card: dict[str, Any],
+    settings: RolloutSettings | None = None,
     *,
-    episodes: int = 10,
-    seed: int = 0,
-    parallel: int = 1,
-    max_hz: float | None = None,
-    transport: str = "",
-    env_kwargs: dict[str, Any] | None = None,
-    reset_options: dict[str, Any] | None = None,
-    record_paths: bool = False,
-    progress: bool = True,
     on_episode: Callable[[EpisodeStats], None] | None = None,
-    sessions: str | None = None,
-    first_steps: int | None = None,
-    **settings: Any,
 ) -> RolloutReport:
-    """Roll out `episodes` episodes (env seeds seed, seed+1, ...). `parallel` environments step in lockstep, one
-    policy call for all live ones per step (1: one request per step, as a robot asks). `card` is the model card
-    (or any dict with its `obs_dim`, `obs_keys`, `env_id`, `env_kwargs`, `ref_min_score`, `ref_max_score`).
-    `sessions`: warm starts, each episode its own session `{sessions}/{episode}`, so every step after an
-    episode's first starts from the chains its last step kept; the live episodes then ask one request each per
-    step (a session's chains are one block of rows), concurrently (a service merges them into one sampler call),
-    with the per-row seeds of `parallel=1`. `first_steps`: the Langevin steps of an episode's first request (its
-    session has no chains yet), where the other requests ask for `steps`."""
-    from clients.console import progress as progress_bar
-    from clients.envs import make_env
-
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if parallel < 1:
-        raise ValueError(f"parallel must be >= 1, got {parallel}")
-    if max_hz is not None and max_hz <= 0:
-        raise ValueError(f"max_hz must be > 0, got {max_hz}")
-    keys = card.get("obs_keys")
-    if env_kwargs is None:
-        env_kwargs = (card.get("env_kwargs") or {}) if env_id == card.get("env_id") else {}
-    envs = [make_env(env_id, **env_kwargs) for _ in range(min(parallel, episodes))]
-    space = envs[0].action_space
-    low, high = getattr(space, "low", None), getattr(space, "high", None)
-    period = 1.0 / max_hz if max_hz else 0.0
-    results: list[EpisodeStats | None] = [None] * episodes
-    live: dict[int, _Episode] = {}  # env slot -> its episode
-    next_episode = 0
-    all_latencies: list[float] = []
-    total_steps = 0
-    model = ""
-
-    def flat_obs(obs: Any) -> np.ndarray:
-        if isinstance(obs, dict) and keys is None:
-            raise ValueError(
-                f"{env_id} gives dict observations ({', '.join(flatten_dict_keys(obs))}) but the model card "
-                "records no obs_keys: the model was trained on flat observations of another environment"
-            )
-        flat = flatten_observation(obs, keys)
-        if flat.shape[0] != card["obs_dim"]:
-            raise ValueError(
-                f"{env_id} gives {flat.shape[0]} observation numbers after flattening (keys {keys}), but the "
-                f"model expects obs_dim {card['obs_dim']}; is this the environment it was trained on?"
-            )
-        return flat
-
-    def start(slot: int) -> None:
-        nonlocal next_episode
-        obs, _ = envs[slot].reset(seed=seed + next_episode, options=reset_options)
-        flat = flat_obs(obs)
-        live[slot] = _Episode(next_episode, flat, path=[flat[:2].tolist()] if record_paths else None)
-        next_episode += 1
-
-    start_time = time.monotonic()
-    # The bar counts environment steps, not episodes: episodes in lockstep all finish near the end. An episode
-    # that ends before the time limit adds its unused steps, so the bar ends at episodes x limit.
-    limit = getattr(envs[0].spec, "max_episode_steps", None) if envs[0].spec is not None else None
-    bar = progress_bar(
-        total=episodes * limit if limit else None,
-        desc=f"{env_id} via {transport or 'policy'} ({episodes} episodes)",
-        unit="step",
-        disable=not progress,
-    )
-    # Threads for the live episodes' concurrent requests in session mode.
-    askers = (
-        ThreadPoolExecutor(len(envs), thread_name_prefix="irvs-rollout")
-        if sessions and len(envs) > 1
-        else None
-    )
+    """Roll out `settings.episodes` episodes of `env_id` with actions from `policy` (`RolloutSettings` says how).
+    `card` is the model card (or any dict with its `obs_dim`, `obs_keys`, `env_id`, `env_kwargs`,
+    `ref_min_score`, `ref_max_score`). `on_episode(stats)` is called as each episode ends."""
+    rollout = _Rollout(policy, env_id, card, settings or RolloutSettings(), on_episode)
     try:
-        policy.reset()
-        for slot in range(len(envs)):
-            start(slot)
+        rollout.run()
+    finally:
+        rollout.close()
+    return rollout.report()
+
+
+class _Rollout:
+    """One `run_episodes` call: its environments, the live episodes (one per environment slot) and the ended ones."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        env_id: str,
+        card: dict[str, Any],
+        settings: RolloutSettings,
+        on_episode: Callable[[EpisodeStats], None] | None,
+    ) -> None:
+        # gymnasium (the sim extra) only where episodes run: trainer.run imports this module for normalized_score.
+        from clients.envs import make_env
+
+        self.policy, self.env_id, self.card, self.settings = policy, env_id, card, settings
+        self.on_episode = on_episode
+        env_kwargs = settings.env_kwargs
+        if env_kwargs is None:
+            env_kwargs = (card.get("env_kwargs") or {}) if env_id == card.get("env_id") else {}
+        self.envs = [make_env(env_id, **env_kwargs) for _ in range(min(settings.parallel, settings.episodes))]
+        space = self.envs[0].action_space
+        self.low, self.high = getattr(space, "low", None), getattr(space, "high", None)
+        self.results: list[EpisodeStats | None] = [None] * settings.episodes
+        self.live: dict[int, _Episode] = {}  # env slot -> its episode
+        self.next_episode = 0
+        self.latencies: list[float] = []
+        self.total_steps = 0
+        self.model = ""
+        self.start_time = time.monotonic()
+        # The bar counts environment steps, not episodes: episodes in lockstep all finish near the end. An
+        # episode that ends before the time limit adds its unused steps, so the bar ends at episodes x limit.
+        spec = self.envs[0].spec
+        self.limit = getattr(spec, "max_episode_steps", None) if spec is not None else None
+        self.bar = progress_bar(
+            total=settings.episodes * self.limit if self.limit else None,
+            desc=f"{env_id} via {settings.transport or 'policy'} ({settings.episodes} episodes)",
+            unit="step",
+            disable=not settings.progress,
+        )
+        # Threads for the live episodes' concurrent requests in session mode.
+        self.askers = (
+            ThreadPoolExecutor(len(self.envs), thread_name_prefix="irvs-rollout")
+            if settings.sessions and len(self.envs) > 1
+            else None
+        )
+
+    def run(self) -> None:
+        """Every episode to its end: each step, one ask for the live episodes, then each environment's step."""
+        period = 1.0 / self.settings.max_hz if self.settings.max_hz else 0.0
+        self.policy.reset()
+        for slot in range(len(self.envs)):
+            self._start(slot)
         next_tick = time.monotonic()
-        while live:
-            slots = sorted(live)
-            batch = np.stack([live[s].obs for s in slots])
-            if sessions is None:
-                call_seed = request_seed(seed, *((live[s].index, live[s].steps) for s in slots))
-                result = policy.infer(batch, seed=call_seed, **settings)
-                answers, latency = result.actions, result.latency_ms
-                model = result.model or model
-            else:
-                calls = [
-                    partial(
-                        policy.infer,
-                        batch[i : i + 1],
-                        seed=request_seed(seed, (live[s].index, live[s].steps)),
-                        session=f"{sessions}/{live[s].index}",
-                        **{
-                            **settings,
-                            **({"steps": first_steps} if first_steps and not live[s].steps else {}),
-                        },
-                    )
-                    for i, s in enumerate(slots)
-                ]
-                replies = list(askers.map(lambda call: call(), calls)) if askers else [calls[0]()]
-                answers = np.concatenate([r.actions for r in replies])
-                latency = float(np.mean([r.latency_ms for r in replies]))
-                model = replies[0].model or model
-            all_latencies.append(latency)
-            bar.update(len(slots))
+        while self.live:
+            slots = sorted(self.live)
+            answers, latency = self._ask(slots)
+            self.latencies.append(latency)
+            self.bar.update(len(slots))
             for slot, action in zip(slots, answers, strict=True):
-                episode = live[slot]
-                if low is not None and high is not None:
-                    action = np.clip(action, low, high)
-                obs, reward, terminated, truncated, info = envs[slot].step(action)
-                episode.obs = flat_obs(obs)
-                episode.total += float(reward)
-                episode.steps += 1
-                episode.latencies.append(latency)
-                if episode.path is not None:
-                    episode.path.append(episode.obs[:2].tolist())
-                if not (terminated or truncated):
-                    continue
-                p50, p99 = _percentiles(episode.latencies)
-                stats = EpisodeStats(
-                    episode.index,
-                    seed + episode.index,
-                    episode.total,
-                    is_success(info),
-                    episode.steps,
-                    p50,
-                    p99,
-                    _jsonable(info.get("goal")),
-                    episode.path,
-                )
-                results[episode.index] = stats
-                total_steps += episode.steps
-                del live[slot]
-                if on_episode is not None:
-                    on_episode(stats)
-                if limit and episode.steps < limit:
-                    bar.update(limit - episode.steps)
-                if next_episode < episodes:
-                    policy.reset()
-                    start(slot)
+                self._step(slot, action, latency)
             if period:
                 next_tick += period
                 time.sleep(max(0.0, next_tick - time.monotonic()))
-    finally:
-        bar.close()
-        if askers is not None:
-            askers.shutdown()
-        for env in envs:
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.askers is not None:
+            self.askers.shutdown()
+        for env in self.envs:
             env.close()
-    wall = time.monotonic() - start_time
-    done = [r for r in results if r is not None]
-    returns = np.array([r.total_return for r in done])
-    p50, p99 = _percentiles(all_latencies)
-    return RolloutReport(
-        env_id=env_id,
-        transport=transport,
-        model=model,
-        episodes=episodes,
-        seed=seed,
-        settings={
-            **{k: v for k, v in settings.items() if v is not None},
-            **({"sessions": sessions} if sessions is not None else {}),
-            **({"first_steps": first_steps} if first_steps and sessions is not None else {}),
-        },
-        success_rate=float(np.mean([r.success for r in done])),
-        mean_return=float(returns.mean()),
-        std_return=float(returns.std()),
-        normalized_score=normalized_score(
-            float(returns.mean()), card.get("ref_min_score"), card.get("ref_max_score")
-        ),
-        mean_steps=float(np.mean([r.steps for r in done])),
-        latency_p50_ms=p50,
-        latency_p99_ms=p99,
-        steps_per_s=total_steps / wall if wall > 0 else 0.0,
-        results=done,
-    )
+
+    def _flat_obs(self, obs: Any) -> np.ndarray:
+        keys = self.card.get("obs_keys")
+        if isinstance(obs, dict) and keys is None:
+            raise ValueError(
+                f"{self.env_id} gives dict observations ({', '.join(flatten_dict_keys(obs))}) but the model card "
+                "records no obs_keys: the model was trained on flat observations of another environment"
+            )
+        flat = flatten_observation(obs, keys)
+        if flat.shape[0] != self.card["obs_dim"]:
+            raise ValueError(
+                f"{self.env_id} gives {flat.shape[0]} observation numbers after flattening (keys {keys}), but the "
+                f"model expects obs_dim {self.card['obs_dim']}; is this the environment it was trained on?"
+            )
+        return flat
+
+    def _start(self, slot: int) -> None:
+        """The next episode in environment `slot`."""
+        obs, _ = self.envs[slot].reset(
+            seed=self.settings.seed + self.next_episode, options=self.settings.reset_options
+        )
+        flat = self._flat_obs(obs)
+        path = [flat[:2].tolist()] if self.settings.record_paths else None
+        self.live[slot] = _Episode(self.next_episode, flat, path=path)
+        self.next_episode += 1
+
+    def _ask(self, slots: list[int]) -> tuple[np.ndarray, float]:
+        """The actions of the live episodes in `slots` (in that order) and the call's latency in ms: one call for
+        all of them, or under `sessions` one one-row request per episode, concurrently (their mean latency)."""
+        settings, live = self.settings, self.live
+        batch = np.stack([live[s].obs for s in slots])
+        if settings.sessions is None:
+            call_seed = request_seed(settings.seed, *((live[s].index, live[s].steps) for s in slots))
+            result = self.policy.infer(batch, seed=call_seed, **settings.sampler)
+            self.model = result.model or self.model
+            return result.actions, result.latency_ms
+        calls = [
+            partial(
+                self.policy.infer,
+                batch[i : i + 1],
+                seed=request_seed(settings.seed, (live[s].index, live[s].steps)),
+                session=f"{settings.sessions}/{live[s].index}",
+                **{
+                    **settings.sampler,
+                    **({"steps": settings.first_steps} if settings.first_steps and not live[s].steps else {}),
+                },
+            )
+            for i, s in enumerate(slots)
+        ]
+        replies = list(self.askers.map(lambda call: call(), calls)) if self.askers else [calls[0]()]
+        self.model = replies[0].model or self.model
+        return np.concatenate([r.actions for r in replies]), float(np.mean([r.latency_ms for r in replies]))
+
+    def _step(self, slot: int, action: np.ndarray, latency: float) -> None:
+        """One environment step of the episode in `slot`; an episode that ends is recorded and the next starts."""
+        episode = self.live[slot]
+        if self.low is not None and self.high is not None:
+            action = np.clip(action, self.low, self.high)
+        obs, reward, terminated, truncated, info = self.envs[slot].step(action)
+        episode.obs = self._flat_obs(obs)
+        episode.total += float(reward)
+        episode.steps += 1
+        episode.latencies.append(latency)
+        if episode.path is not None:
+            episode.path.append(episode.obs[:2].tolist())
+        if terminated or truncated:
+            self._end(slot, info)
+
+    def _end(self, slot: int, info: dict[str, Any]) -> None:
+        episode = self.live.pop(slot)
+        p50, p99 = _percentiles(episode.latencies)
+        stats = EpisodeStats(
+            episode.index,
+            self.settings.seed + episode.index,
+            episode.total,
+            is_success(info),
+            episode.steps,
+            p50,
+            p99,
+            _jsonable(info.get("goal")),
+            episode.path,
+        )
+        self.results[episode.index] = stats
+        self.total_steps += episode.steps
+        if self.on_episode is not None:
+            self.on_episode(stats)
+        if self.limit and episode.steps < self.limit:
+            self.bar.update(self.limit - episode.steps)
+        if self.next_episode < self.settings.episodes:
+            self.policy.reset()
+            self._start(slot)
+
+    def report(self) -> RolloutReport:
+        wall = time.monotonic() - self.start_time
+        done = [r for r in self.results if r is not None]
+        returns = np.array([r.total_return for r in done])
+        p50, p99 = _percentiles(self.latencies)
+        return RolloutReport(
+            env_id=self.env_id,
+            transport=self.settings.transport,
+            model=self.model,
+            episodes=self.settings.episodes,
+            seed=self.settings.seed,
+            settings=self.settings.asked(),
+            success_rate=float(np.mean([r.success for r in done])),
+            mean_return=float(returns.mean()),
+            std_return=float(returns.std()),
+            normalized_score=normalized_score(
+                float(returns.mean()), self.card.get("ref_min_score"), self.card.get("ref_max_score")
+            ),
+            mean_steps=float(np.mean([r.steps for r in done])),
+            latency_p50_ms=p50,
+            latency_p99_ms=p99,
+            steps_per_s=self.total_steps / wall if wall > 0 else 0.0,
+            results=done,
+        )

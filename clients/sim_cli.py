@@ -11,7 +11,7 @@ from typing import Any
 
 from clients.errors import PolicyConnectionError, PolicyError, ServiceError
 from clients.policy import add_sampler_arguments, error_message, sampler_arguments
-from clients.rollout import EpisodeStats, RolloutReport, run_episodes
+from clients.rollout import EpisodeStats, RolloutReport, RolloutSettings, run_episodes
 from clients.sim import plot_paths
 
 # Seconds irvs-sim waits for a service that is still starting (loading and warming up its model).
@@ -200,19 +200,22 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("the model card records no environment; pass --env with a gymnasium id")
         if not args.quiet:
             print(TABLE_HEADER)
-        report = run_episodes(
-            policy,
-            env_id,
-            card,
+        rollout = RolloutSettings(
             episodes=args.episodes,
             seed=args.seed,
             max_hz=args.max_hz,
             transport=transport,
             record_paths=args.plot is not None,
             progress=not args.quiet,
-            on_episode=None if args.quiet else lambda stats: tqdm.write(_row(stats)),
             sessions=args.session,
-            **settings.to_payload(),
+            sampler=settings.to_payload(),
+        )
+        report = run_episodes(
+            policy,
+            env_id,
+            card,
+            rollout,
+            on_episode=None if args.quiet else lambda stats: tqdm.write(_row(stats)),
         )
     except PolicyError as exc:
         print(_error(exc), file=sys.stderr)

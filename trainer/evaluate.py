@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from clients.policy import ActResult, as_observation_batch
-from clients.rollout import RolloutReport, run_episodes
+from clients.rollout import RolloutReport, RolloutSettings, run_episodes
 from service.protocol.sampler import SamplerSpec
 from trainer.run import TrainedPolicy
 
@@ -88,18 +88,18 @@ def evaluate(
         raise ValueError("the run's dataset records no environment; pass --env with a gymnasium id")
     local = TorchPolicy(policy, **sampler_overrides)
     spec = local.spec
-    return run_episodes(
-        local,
-        env_id,
-        local.card(),
+    settings = RolloutSettings(
         episodes=episodes,
         seed=seed,
         parallel=parallel,
         transport="trainer",
         reset_options=reset_options,
         progress=progress,
-        eta_inv=spec.eta_inv,
-        num_samples=spec.num_samples,
-        steps=spec.steps,
-        select=spec.select,
+        sampler={
+            "eta_inv": spec.eta_inv,
+            "num_samples": spec.num_samples,
+            "steps": spec.steps,
+            "select": spec.select,
+        },
     )
+    return run_episodes(local, env_id, local.card(), settings)

@@ -12,7 +12,7 @@ from clients.envs import FOUR_GOAL_ROOM, make_env
 from clients.envs.four_goal_room import BEST_GOAL
 from clients.local import LocalPolicy
 from clients.policy import ActResult, as_observation_batch
-from clients.rollout import request_seed, run_episodes
+from clients.rollout import RolloutSettings, request_seed, run_episodes
 from clients.sim import plot_paths
 from service.protocol.observations import flatten_observation
 
@@ -37,7 +37,10 @@ def test_local_policy_is_deterministic_under_a_seed(local_irvs: LocalPolicy) -> 
 
 def test_sim_adapter_finishes_didactic_episodes(local_irvs: LocalPolicy, tmp_path: Path) -> None:
     report = run_episodes(
-        local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), episodes=3, seed=5, record_paths=True, progress=False
+        local_irvs,
+        FOUR_GOAL_ROOM,
+        local_irvs.card(),
+        RolloutSettings(episodes=3, seed=5, record_paths=True, progress=False),
     )
     assert report.episodes == 3 and len(report.results) == 3
     for result in report.results:
@@ -45,7 +48,9 @@ def test_sim_adapter_finishes_didactic_episodes(local_irvs: LocalPolicy, tmp_pat
         # The room's success is reaching the +1 goal, as the env's own flag says.
         assert result.success == (result.outcome == BEST_GOAL)
     assert report.success_rate == np.mean([r.success for r in report.results]) and report.latency_p50_ms > 0
-    again = run_episodes(local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), episodes=3, seed=5, progress=False)
+    again = run_episodes(
+        local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), RolloutSettings(episodes=3, seed=5, progress=False)
+    )
     assert [r.total_return for r in again.results] == [r.total_return for r in report.results]
     assert plot_paths(report, tmp_path / "paths.png").stat().st_size > 1000
 
@@ -53,7 +58,7 @@ def test_sim_adapter_finishes_didactic_episodes(local_irvs: LocalPolicy, tmp_pat
 def test_sim_adapter_refuses_an_env_of_another_width(local_irvs: LocalPolicy) -> None:
     card = {**local_irvs.card(), "obs_dim": 5}
     with pytest.raises(ValueError, match="obs_dim 5"):
-        run_episodes(local_irvs, FOUR_GOAL_ROOM, card, episodes=1, progress=False)
+        run_episodes(local_irvs, FOUR_GOAL_ROOM, card, RolloutSettings(episodes=1, progress=False))
 
 
 class RecordingPolicy:
@@ -78,9 +83,8 @@ def test_dict_observations_are_flattened_in_the_card_order() -> None:
     keys = ["observation", "desired_goal"]
     card = {"obs_dim": 6, "obs_keys": keys, "env_id": env_id}
     policy = RecordingPolicy(act_dim=2)
-    report = run_episodes(
-        policy, env_id, card, episodes=1, seed=11, progress=False, env_kwargs={"max_episode_steps": 3}
-    )
+    settings = RolloutSettings(episodes=1, seed=11, progress=False, env_kwargs={"max_episode_steps": 3})
+    report = run_episodes(policy, env_id, card, settings)
     assert report.results[0].steps == 3 and len(policy.rows) == 3
     env = make_env(env_id, max_episode_steps=3)
     obs, _ = env.reset(seed=11)
@@ -99,7 +103,10 @@ def test_request_seeds_differ_per_step_and_episode() -> None:
 
 def test_max_hz_caps_the_step_rate(local_irvs: LocalPolicy) -> None:
     report = run_episodes(
-        local_irvs, FOUR_GOAL_ROOM, local_irvs.card(), episodes=1, max_hz=100.0, progress=False
+        local_irvs,
+        FOUR_GOAL_ROOM,
+        local_irvs.card(),
+        RolloutSettings(episodes=1, max_hz=100.0, progress=False),
     )
     # The cap is an upper bound (sleeping never returns early); how far below it a loaded machine runs is not
     # the code's doing.

@@ -11,7 +11,7 @@ import pytest
 from clients.envs import FOUR_GOAL_ROOM
 from clients.envs.four_goal_room import BEST_GOAL, GOAL_REWARDS, GOALS
 from clients.policy import ActResult, as_observation_batch
-from clients.rollout import is_success, normalized_score, run_episodes
+from clients.rollout import RolloutSettings, is_success, normalized_score, run_episodes
 
 ROOM_CARD = {"obs_dim": 2, "obs_keys": None, "env_id": FOUR_GOAL_ROOM}
 
@@ -39,9 +39,9 @@ class HeadFor:
 @pytest.mark.parametrize("goal", range(len(GOALS)))
 def test_lockstep_and_one_at_a_time_give_the_same_episodes(goal: int) -> None:
     one, lockstep = HeadFor(goal), HeadFor(goal)
-    alone = run_episodes(one, FOUR_GOAL_ROOM, ROOM_CARD, episodes=5, seed=3, progress=False)
+    alone = run_episodes(one, FOUR_GOAL_ROOM, ROOM_CARD, RolloutSettings(episodes=5, seed=3, progress=False))
     together = run_episodes(
-        lockstep, FOUR_GOAL_ROOM, ROOM_CARD, episodes=5, seed=3, parallel=3, progress=False
+        lockstep, FOUR_GOAL_ROOM, ROOM_CARD, RolloutSettings(episodes=5, seed=3, parallel=3, progress=False)
     )
     key = [(r.episode, r.seed, r.total_return, r.success, r.steps, r.outcome) for r in alone.results]
     assert key == [
@@ -58,8 +58,8 @@ def test_lockstep_and_one_at_a_time_give_the_same_episodes(goal: int) -> None:
 
 def test_one_at_a_time_seeds_are_fixed_by_episode_and_step() -> None:
     first, again = HeadFor(0), HeadFor(0)
-    run_episodes(first, FOUR_GOAL_ROOM, ROOM_CARD, episodes=2, seed=7, progress=False)
-    run_episodes(again, FOUR_GOAL_ROOM, ROOM_CARD, episodes=2, seed=7, progress=False)
+    run_episodes(first, FOUR_GOAL_ROOM, ROOM_CARD, RolloutSettings(episodes=2, seed=7, progress=False))
+    run_episodes(again, FOUR_GOAL_ROOM, ROOM_CARD, RolloutSettings(episodes=2, seed=7, progress=False))
     assert first.seeds == again.seeds and len(set(first.seeds)) == len(first.seeds)
 
 
@@ -123,7 +123,9 @@ def _kitchen_card(tasks: list[str], **env_kwargs: Any) -> dict[str, Any]:
 def test_kitchen_success_is_an_empty_task_list(microwave_actions: np.ndarray) -> None:
     """FrankaKitchen reports no success flag: an episode succeeds when every task it was given is done."""
     card = _kitchen_card(["microwave"])
-    report = run_episodes(Replay(microwave_actions), card["env_id"], card, episodes=1, seed=0, progress=False)
+    report = run_episodes(
+        Replay(microwave_actions), card["env_id"], card, RolloutSettings(episodes=1, seed=0, progress=False)
+    )
     (episode,) = report.results
     # The env ends the episode once its only task is done (the script goes on to let go of the door).
     assert episode.success and episode.total_return == 1.0 and episode.steps <= len(microwave_actions)
@@ -132,7 +134,9 @@ def test_kitchen_success_is_an_empty_task_list(microwave_actions: np.ndarray) ->
 
 def test_kitchen_with_a_task_left_is_no_success(microwave_actions: np.ndarray) -> None:
     card = _kitchen_card(["microwave", "kettle"], max_episode_steps=len(microwave_actions) + 5)
-    report = run_episodes(Replay(microwave_actions), card["env_id"], card, episodes=1, seed=0, progress=False)
+    report = run_episodes(
+        Replay(microwave_actions), card["env_id"], card, RolloutSettings(episodes=1, seed=0, progress=False)
+    )
     (episode,) = report.results
     assert episode.total_return == 1.0 and not episode.success and report.success_rate == 0.0
 
@@ -157,10 +161,15 @@ class Sessions:
 
 def test_sessions_give_each_episode_its_own_warm_started_requests(tiny_models) -> None:
     policy = Sessions(tiny_models["irvs"])
-    report = run_episodes(
-        policy, FOUR_GOAL_ROOM, ROOM_CARD, episodes=3, parallel=2, progress=False, sessions="run",
-        first_steps=7, steps=2, num_samples=4,
-    )  # fmt: skip
+    settings = RolloutSettings(
+        episodes=3,
+        parallel=2,
+        progress=False,
+        sessions="run",
+        first_steps=7,
+        sampler={"steps": 2, "num_samples": 4},
+    )
+    report = run_episodes(policy, FOUR_GOAL_ROOM, ROOM_CARD, settings)
     assert report.settings["sessions"] == "run" and report.settings["first_steps"] == 7
     for episode in report.results:
         asked = [
