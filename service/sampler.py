@@ -396,7 +396,7 @@ class Sampler:
         should_stop: Callable[[], bool] | None = None,
         deadline: float | Callable[[], float | None] | None = None,
     ) -> SampleResult:
-        batch, chains, dim, act = len(obs), spec.num_samples, self.y_dim, self.act_dim
+        batch, chains, dim = len(obs), spec.num_samples, self.y_dim
         due: Callable[[], float | None] = deadline if callable(deadline) else (lambda: deadline)
         sizes = spec.step_sizes()
         if init is not None and init.shape != (batch, chains, dim):
@@ -406,9 +406,6 @@ class Sampler:
                 f"noise must have shape {(len(sizes), batch, chains, dim)}, got {tuple(noise.shape)}"
             )
         buf = self._buffers_for(batch, chains)
-        low, high = spec.box
-        # The return coordinate starts and stays in the data's [-1, 1] (the spec's return box), not the buffered box.
-        ret_low, ret_high = spec.return_box
         bounds = [(0, 0)] * len(segments)
         start = 0
         for i, seg in enumerate(segments):
@@ -416,26 +413,11 @@ class Sampler:
             start += seg.rows
 
         buf.obs[...] = obs
-        # Initial chains: uniform in the box, drawn per segment (same order as the torch twin: low + span * U).
-        if init is not None:
-            buf.action[...] = init[..., :act]
-            if self.chain_has_return:
-                buf.ret[...] = init[..., act:]
-        else:
-            for (r0, r1), seg in zip(bounds, segments, strict=True):
-                draw = seg.rng.random((r1 - r0, chains, dim), dtype=np.float32)
-                buf.action[r0:r1] = low + (high - low) * draw[..., :act]
-                if self.chain_has_return:
-                    buf.ret[r0:r1] = ret_low + (ret_high - ret_low) * draw[..., act:]
-        warm_rows = [self._place_warm(buf, r0, seg) for (r0, _), seg in zip(bounds, segments, strict=True)]
-        if self.chain_has_return:
-            for (r0, r1), seg in zip(bounds, segments, strict=True):
-                # d/dG of -eta_inv * G: the tilt sits on the return coordinate only.
-                buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
-
+        warm_rows = self._start_chains(buf, spec, segments, bounds, init)
         sigma, clip = np.float32(spec.noise_scale), spec.delta_clip
         device = buf.device
         if device is not None:
+            (low, high), (ret_low, ret_high) = spec.box, spec.return_box
             box = {
                 "sigma": sigma,
                 "clip": clip,
@@ -473,8 +455,6 @@ class Sampler:
                 for (r0, r1), seg in zip(bounds, segments, strict=True):
                     seg.rng.standard_normal(dtype=np.float32, out=eps[r0:r1])
             alpha32 = np.float32(alpha)
-            # u = clip(0.5 * (grad + tilt) + sigma * eps, -c, c); y = clip(y - alpha * u, box). Same op order as
-            # the torch twin, so float32 results agree to rounding (the step graph on a device, too).
             if device is not None:
                 device.step(eps, alpha32)
                 if k == 0 and spec.select == "sample":
@@ -482,33 +462,7 @@ class Sampler:
                     buf.energy[...] = device.energies()
                     start_score = self._tilted(buf)
             else:
-                self._step(
-                    buf.action,
-                    buf.grad_action,
-                    None,
-                    eps[..., :act],
-                    buf.u_action,
-                    buf.t_action,
-                    sigma,
-                    clip,
-                    alpha32,
-                    low,
-                    high,
-                )
-            if device is None and self.chain_has_return:
-                self._step(
-                    buf.ret,
-                    buf.grad_ret,
-                    buf.tilt,
-                    eps[..., act:],
-                    buf.u_ret,
-                    buf.t_ret,
-                    sigma,
-                    clip,
-                    alpha32,
-                    ret_low,
-                    ret_high,
-                )
+                self._host_step(buf, eps, sigma, clip, alpha32, spec)
             now = clock()
             # The slowest recent step of this shape, decaying: a stall counts at once, a recovery slowly.
             buf.step_seconds = max(now - last, 0.9 * buf.step_seconds)
@@ -524,6 +478,81 @@ class Sampler:
         result.steps = steps_run
         result.warm_rows = warm_rows
         return result
+
+    def _start_chains(
+        self,
+        buf: _Buffers,
+        spec: SamplerSpec,
+        segments: list[Segment],
+        bounds: list[tuple[int, int]],
+        init: np.ndarray | None,
+    ) -> list[int]:
+        """The chains' starts (`init`, else uniform in the box, drawn per segment in the torch twin's order:
+        low + span * U), each segment's warm chains over its first uniform ones, and the tilt; returns each
+        segment's warm rows."""
+        chains, dim, act = spec.num_samples, self.y_dim, self.act_dim
+        low, high = spec.box
+        # The return coordinate starts and stays in the data's [-1, 1] (the spec's return box), not the buffered box.
+        ret_low, ret_high = spec.return_box
+        if init is not None:
+            buf.action[...] = init[..., :act]
+            if self.chain_has_return:
+                buf.ret[...] = init[..., act:]
+        else:
+            for (r0, r1), seg in zip(bounds, segments, strict=True):
+                draw = seg.rng.random((r1 - r0, chains, dim), dtype=np.float32)
+                buf.action[r0:r1] = low + (high - low) * draw[..., :act]
+                if self.chain_has_return:
+                    buf.ret[r0:r1] = ret_low + (ret_high - ret_low) * draw[..., act:]
+        warm_rows = [self._place_warm(buf, r0, seg) for (r0, _), seg in zip(bounds, segments, strict=True)]
+        if self.chain_has_return:
+            for (r0, r1), seg in zip(bounds, segments, strict=True):
+                # d/dG of -eta_inv * G: the tilt sits on the return coordinate only.
+                buf.tilt[r0:r1] = -seg.eta_inv if seg.eta_inv else 0.0
+        return warm_rows
+
+    def _host_step(
+        self,
+        buf: _Buffers,
+        eps: np.ndarray,
+        sigma: np.float32,
+        clip: float,
+        alpha: np.float32,
+        spec: SamplerSpec,
+    ) -> None:
+        """One Langevin step of the host's chains: u = clip(0.5 * (grad + tilt) + sigma * eps, -c, c);
+        y = clip(y - alpha * u, box), actions in the buffered box, the return in the return box. Same op order as
+        the torch twin, so float32 results agree to rounding (the step graph on a device, too)."""
+        act = self.act_dim
+        low, high = spec.box
+        self._step(
+            buf.action,
+            buf.grad_action,
+            None,
+            eps[..., :act],
+            buf.u_action,
+            buf.t_action,
+            sigma,
+            clip,
+            alpha,
+            low,
+            high,
+        )
+        if self.chain_has_return:
+            ret_low, ret_high = spec.return_box
+            self._step(
+                buf.ret,
+                buf.grad_ret,
+                buf.tilt,
+                eps[..., act:],
+                buf.u_ret,
+                buf.t_ret,
+                sigma,
+                clip,
+                alpha,
+                ret_low,
+                ret_high,
+            )
 
     def _place_warm(self, buf: _Buffers, r0: int, seg: Segment) -> int:
         """Put a segment's warm chains over its first uniform ones; the rows that got them."""
