@@ -16,6 +16,8 @@ import warnings
 from collections.abc import Iterable, Iterator
 from typing import Any, TextIO
 
+from tqdm import tqdm
+
 # The packages whose log messages and warnings are this project's own.
 PROJECT_PACKAGES = ("trainer", "service", "clients", "bench")
 DEFAULT_LINE_SECONDS = 30.0
@@ -97,8 +99,6 @@ class LineProgress:
             self._write(time.monotonic())
 
     def line(self, now: float | None = None) -> str:
-        from tqdm import tqdm
-
         elapsed = (time.monotonic() if now is None else now) - self.start
         rate = (self.n - self.initial) / elapsed if elapsed > 0 else None
         return tqdm.format_meter(
@@ -131,8 +131,6 @@ def progress(
 ) -> Any:
     """A tqdm bar when `file` (default stderr) is a terminal, else a `LineProgress`; a disabled tqdm (which
     shows nothing) when `disable`."""
-    from tqdm import tqdm
-
     out = file if file is not None else sys.stderr
     if disable:
         return tqdm(iterable, total=total, disable=True)
@@ -174,7 +172,8 @@ def setup_output(verbose: bool = False) -> None:
     # with a coloured "WARN: ".
     warnings.filterwarnings("ignore", message=r"(\x1b\[\d+m)?WARN: ")
     try:
-        # gymnasium and gymnasium-robotics print a notice for some versions to stderr when first imported
+        # Here, not at the top: farama_notifications comes with gymnasium (the sim extra), which a client without
+        # environments does not have. gymnasium and gymnasium-robotics print a notice for some versions to stderr when first imported
         # (gymnasium-robotics 1.4.2: the Adroit reward note); drop them before anything imports either.
         import farama_notifications
 

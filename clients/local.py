@@ -30,6 +30,7 @@ class LocalPolicy:
         """`sessions`: warm starts for requests with a session id, kept as the service keeps them (default
         settings; a request's session is honoured either way). `ood_quantile`: flag rows out of distribution as
         `irvs-service --ood-quantile` does (None: no flag)."""
+        # Here, not at the top: these pull in onnxruntime (the service extra), which the rest of clients avoids.
         from service.model import load_model
         from service.sampler import Sampler
         from service.sessions import SessionConfig, SessionStore
@@ -49,7 +50,7 @@ class LocalPolicy:
         return self._sampler.card.model_dump(mode="json")
 
     def infer(self, observations: Any, **settings: Any) -> ActResult:
-        from service.sampler import segment_for
+        from service.sampler import segment_for  # onnxruntime, as in __init__
 
         start = time.monotonic()
         merged = self.settings.merged(**settings)

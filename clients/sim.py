@@ -12,6 +12,7 @@ from clients.rollout import RolloutReport
 def plot_paths(report: RolloutReport, out: Path) -> Path:
     """Draw every recorded episode path (first two observation coordinates), success in green, into a PNG."""
     try:
+        # matplotlib is in the trainer extra, not the sim one: only plotting needs it.
         import matplotlib
 
         matplotlib.use("Agg")

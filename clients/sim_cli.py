@@ -9,10 +9,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import httpx
+from tqdm import tqdm
+
+from clients.console import setup_output
 from clients.errors import PolicyConnectionError, PolicyError, ServiceError
+from clients.http import HttpPolicy
 from clients.policy import add_sampler_arguments, error_message, sampler_arguments
 from clients.rollout import EpisodeStats, RolloutReport, RolloutSettings, run_episodes
 from clients.sim import plot_paths
+from clients.zenoh_policy import ZenohPolicy
 
 # Seconds irvs-sim waits for a service that is still starting (loading and warming up its model).
 DEFAULT_WAIT_S = 30.0
@@ -99,8 +105,6 @@ def build_parser() -> argparse.ArgumentParser:
 def load_card(source: str, api_key: str | None = None, timeout: float = 10.0) -> dict[str, Any]:
     """A model card from a JSON file or from a URL that serves one (the service's GET /v1/model)."""
     if source.startswith(("http://", "https://")):
-        import httpx
-
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         try:
             response = httpx.get(source, headers=headers, timeout=timeout)
@@ -120,15 +124,11 @@ def load_card(source: str, api_key: str | None = None, timeout: float = 10.0) ->
 def _open_policy(args: argparse.Namespace) -> tuple[Any, str]:
     """(policy, transport label) for the chosen transport."""
     if args.server:
-        from clients.http import HttpPolicy
-
         return HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout), "http"
     if not args.name:
         raise ValueError(
             "--zenoh needs --name (the served model name: irvs-service --name, or the file's stem)"
         )
-    from clients.zenoh_policy import ZenohPolicy
-
     return ZenohPolicy(
         args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout
     ), f"zenoh-{args.mode}"
@@ -181,10 +181,6 @@ def _summary(report: RolloutReport) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from tqdm import tqdm
-
-    from clients.console import setup_output
-
     setup_output(args.verbose)
 
     if args.wait < 0:

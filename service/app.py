@@ -19,13 +19,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.auth import ApiKeyMiddleware
+from service.auth import OPEN_PATHS, ApiKeyMiddleware
 from service.errors import ServiceError, error_json
 from service.model import ServedModel, load_model
 from service.protocol.errors import validation_message
+from service.protocol.schemas import ErrorResponse, InferRequest
 from service.routes import act, docs, health, kserve
 from service.runtime import Runtime
 from service.settings import ServiceSettings
+from service.zenoh_channel import ZenohChannel
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +52,6 @@ def create_app(
         runtime.start()
         channel = None
         if not settings.no_zenoh:
-            from service.zenoh_channel import ZenohChannel
-
             channel = ZenohChannel(
                 runtime,
                 listen=settings.zenoh_listen,
@@ -149,8 +149,6 @@ def _install_openapi(app: FastAPI, settings: ServiceSettings, model: ServedModel
     """The OpenAPI document as the server behaves: the bearer scheme (required on every guarded operation when
     an API key is set), the statuses every operation can answer before its handler runs (401, and 408/413 for
     bodies), errors as ErrorResponse, the served name as the only valid {name}, the KServe request schema."""
-    from service.auth import OPEN_PATHS
-    from service.protocol.schemas import ErrorResponse, InferRequest
 
     def openapi() -> dict:
         if app.openapi_schema is not None:

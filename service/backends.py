@@ -38,7 +38,9 @@ from __future__ import annotations
 
 import importlib.metadata
 import logging
+import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -283,7 +285,7 @@ class OpenVinoEngine:
     runtime = "openvino"
 
     def __init__(self, data: bytes, threads: int, precision: Precision) -> None:
-        import openvino as ov
+        import openvino as ov  # the optional openvino extra: only bf16 and int8 engines need it
 
         core = ov.Core()
         config: dict[str, Any] = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
@@ -395,8 +397,6 @@ def open_engine(data: bytes, precision: Precision, threads: int, *, card=None) -
 
 def time_engine(engine: Engine, card, *, batch: int = TIMING_BATCH, repeats: int = 3) -> float:
     """Best seconds of one call at [batch, the card's chains] (the time of one Langevin step's evaluation)."""
-    import time
-
     chains = card.sampler.num_samples if card.sampler is not None else 64
     rng = np.random.default_rng(0)
     feeds = {
@@ -460,8 +460,8 @@ def calibration_feeds(card, *, batches: int = CALIBRATION_BATCHES, seed: int = C
 
 def quantize_int8(data: bytes, card) -> bytes:
     """Static int8 quantisation (QDQ) of every MatMul and Gemm, calibrated on `calibration_feeds`."""
-    import tempfile
-
+    # Here, not at the top: ONNX Runtime's quantisation tools take about 2 s to import (onnx, sympy), which
+    # only an int8 load needs.
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     feeds = calibration_feeds(card)

@@ -23,7 +23,13 @@ from typing import Annotated, Any, Literal, NoReturn
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
+from service.app import create_app
+from service.backends import DeviceUnavailable
+from service.inspect import main_inspect
+from service.model import ModelContractError, load_model
+from service.server import Server, server_config
 from service.settings import ServiceSettings
+from service.zenoh_channel import ZenohStartError, open_session
 
 SUBCOMMANDS = {"inspect": "check a model file against the contract and print its card and graph signature"}
 
@@ -163,11 +169,6 @@ def serve(argv: list[str]) -> int:
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
 
-    from service.app import create_app
-    from service.backends import DeviceUnavailable
-    from service.model import ModelContractError, load_model
-    from service.server import Server, server_config
-
     # Check the model before any port opens: a bad file exits 2 with one sentence.
     try:
         model = load_model(
@@ -181,8 +182,6 @@ def serve(argv: list[str]) -> int:
         return _error(str(exc), EXIT_START)
     session = None
     if not settings.no_zenoh:
-        from service.zenoh_channel import ZenohStartError, open_session
-
         try:
             session = open_session(settings)
         except ZenohStartError as exc:
@@ -248,8 +247,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     where = _subcommand(argv)
     if where is not None:
-        from service.inspect import main_inspect
-
         return main_inspect(argv[:where] + argv[where + 1 :])
     return serve(argv)
 

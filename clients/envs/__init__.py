@@ -42,6 +42,7 @@ def make_env(env_id: str, **kwargs: object) -> gym.Env:
     register_envs()
     if not env_id.startswith("irvs/"):
         try:
+            # gymnasium-robotics loads MuJoCo: only its own environments need it, never the irvs ones.
             import gymnasium_robotics
 
             gym.register_envs(gymnasium_robotics)

@@ -64,6 +64,7 @@ class KitchenResetNoise(gym.Wrapper):
 def make_kitchen(reset_noise: dict[str, float] | None = None, **kwargs: Any) -> gym.Env:
     """The entry point of irvs/FrankaKitchen-v1: a KitchenEnv (kwargs as FrankaKitchen-v1's) in KitchenResetNoise
     (reset_noise None: DEFAULT_RESET_NOISE; {"robot": 0, "object": 0}: FrankaKitchen-v1's own fixed reset)."""
+    # MuJoCo (through gymnasium-robotics) loads when a kitchen is made, not when the irvs environments register.
     from gymnasium_robotics.envs.franka_kitchen import KitchenEnv
 
     ratios = dict(DEFAULT_RESET_NOISE if reset_noise is None else reset_noise)

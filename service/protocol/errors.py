@@ -7,6 +7,8 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from service.protocol.schemas import ActRequest
+
 
 def validation_message(
     errors: list[Any], model: type[BaseModel] | None = None, prefix: tuple[str, ...] = ()
@@ -24,8 +26,6 @@ def validation_message(
         return f"{'.'.join(loc)} is required"
     if first.get("type") == "extra_forbidden" and loc:
         if model is None:
-            from service.protocol.schemas import ActRequest
-
             model = ActRequest
         return f"unknown field {'.'.join(loc)!r}; allowed fields are {', '.join(_wire_order(model))}"
     if not loc and first.get("type") in ("model_attributes_type", "dict_type"):
