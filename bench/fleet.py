@@ -183,7 +183,7 @@ def run_groups(specs: list[GroupSpec], work: Path, timeout_s: float) -> list[dic
         out_path.unlink(missing_ok=True)
         log = (work / f"group-{i}.log").open("w")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "bench.fleet_robots", str(spec_path), str(out_path)],
+            [sys.executable, "-m", "bench.fleet_group", str(spec_path), str(out_path)],
             cwd=ROOT, env=_env(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
         )  # fmt: skip
         procs.append((proc, out_path, work / f"group-{i}.log"))

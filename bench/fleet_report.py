@@ -13,7 +13,7 @@ from bench.common import print_table
 
 
 def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
-    """One trial's figures from its group processes' results (`bench.fleet_robots`).
+    """One trial's figures from its group processes' results (`bench.fleet_group`).
 
     A miss is a tick whose controller applied the fallback: its answer came later than the period (the action
     deadline), failed, found every request slot busy, or ran fewer Langevin steps than the fleet asks (fewer

@@ -1,7 +1,7 @@
 """The robots of `python -m bench.fleet`, one group per process: each robot a `FixedRateController` ticking at the
 fleet's rate with the action deadline equal to its period.
 
-    python -m bench.fleet_robots GROUP.json RESULT.json
+    python -m bench.fleet_group GROUP.json RESULT.json
 
 A group is either replay robots (observations replayed from a dataset's episodes in order: no physics in this
 process) or live robots (a MuJoCo environment stepped by the action each tick applies). The process prints
@@ -16,15 +16,12 @@ switched on together are. A robot names its own warm-start session per episode (
 from __future__ import annotations
 
 import contextlib
-import json
-import logging
 import os
 import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -327,7 +324,7 @@ def _ready_and_start() -> float:
     return float(line) if line.strip() else time.time()
 
 
-def _run_replay_group(spec: GroupSpec) -> tuple[list[RobotResult], dict[str, Any]]:
+def run_replay_group(spec: GroupSpec) -> tuple[list[RobotResult], dict[str, Any]]:
     episodes = np.load(spec.obs_path or "")
     shared: dict[str, Any] = {}
     robots = [ReplayRobot(i, episodes, spec) for i in spec.robots]
@@ -352,28 +349,3 @@ def close_policies(shared: dict[str, Any], policies: list[Policy]) -> None:
             close()
     if "zenoh" in shared:
         shared["zenoh"].close()
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 2:
-        print("usage: python -m bench.fleet_robots GROUP.json RESULT.json", file=sys.stderr)
-        return 2
-    # Controllers log every fallback; an overloaded trial has thousands, and the result counts them.
-    logging.basicConfig(level=logging.ERROR)
-    raw = json.loads(Path(argv[0]).read_text())
-    live = raw.pop("live", None)
-    spec = GroupSpec(**raw, live=LiveSpec(**live) if live else None)
-    if spec.live is not None:
-        from bench.fleet_live import run_live_group
-
-        results, window = run_live_group(spec)
-    else:
-        results, window = _run_replay_group(spec)
-    payload = {"spec": asdict(spec), "robots": [asdict(r) for r in results], **window}
-    Path(argv[1]).write_text(json.dumps(payload))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
