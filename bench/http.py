@@ -179,7 +179,7 @@ def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: in
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m bench.http", description=__doc__.split("\n\n")[0])
     parser.add_argument("--width", type=int, default=256)
     parser.add_argument("--depth", type=int, default=2)
@@ -197,22 +197,11 @@ def main(argv: list[str] | None = None) -> int:
         "--rounds", type=int, default=2, help="HTTP rounds per level, batching on and off in turn"
     )
     parser.add_argument("--json", type=Path, default=Path("bench/results/http.json"))
-    args = parser.parse_args(argv)
-    levels = [int(c) for c in args.concurrency.split(",")]
+    return parser
 
-    tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
-    model = export_bench_model(tmp / "bench.onnx", args.width, args.depth, steps=args.steps,
-                               num_samples=args.num_samples)  # fmt: skip
-    rng = np.random.default_rng(0)
-    body = {"observations": rng.standard_normal((1, 59)).round(4).tolist()}
 
-    in_process_ms, merged_row_ms = in_process_reference(model, args.threads, body)
-    print(
-        f"in-process sampler, one request: median {in_process_ms:.2f} ms; per row in a 64-row call "
-        f"{merged_row_ms:.2f} ms (merging can gain at most {in_process_ms / merged_row_ms:.2f}x)",
-        flush=True,
-    )
-
+def _measure(args: argparse.Namespace, model: Path, body: dict, levels: list[int]) -> list[dict]:
+    """Every level over HTTP with batching on and off (one server each, taking turns), then over Zenoh."""
     results: list[dict] = []
     zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
     modes = {
@@ -254,19 +243,16 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for server in servers.values():
             server.stop()
+    return results
+
+
+def _targets(results: list[dict], levels: list[int], in_process_ms: float) -> dict[str, dict]:
+    """The bars: batching's speed-up at the highest concurrency, the overhead over the sampler at concurrency 1."""
 
     def find(transport: str, mode: str, c: int) -> dict | None:
         return next((r for r in results if (r["transport"], r["batching"], r["concurrency"]) == (transport, mode, c)),
                     None)  # fmt: skip
 
-    print(f"\n{args.width}x{args.depth} energy net, {args.steps} steps, {args.num_samples} chains, one-row requests, "
-          f"server threads {args.threads}; in-process sampler {in_process_ms:.2f} ms per request")  # fmt: skip
-    print_table(
-        ["transport", "batching", "concurrency", "req/s", "p50 ms", "p99 ms", "sampler p50 ms", "overhead p50 ms",
-         "batch rows p50"],
-        [[r["transport"], r["batching"], r["concurrency"], r["requests_per_s"], r["p50_ms"], r["p99_ms"],
-          r["sampler_p50_ms"], r["overhead_p50_ms"], r["batch_rows_p50"]] for r in results],
-    )  # fmt: skip
     targets = {}
     on64, off64 = find("http", "on", max(levels)), find("http", "off", max(levels))
     if on64 and off64:
@@ -286,6 +272,35 @@ def main(argv: list[str] | None = None) -> int:
         print(f"p50 at concurrency 1 minus in-process sampler time: {gap:.2f} ms; p50 of (latency - the server's "
               f"sampler time for that request): {on1['overhead_p50_ms']:.2f} ms (target <= 3 ms: "
               f"{'met' if on1['overhead_p50_ms'] <= 3 else 'MISSED'})")  # fmt: skip
+    return targets
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    levels = [int(c) for c in args.concurrency.split(",")]
+
+    tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
+    model = export_bench_model(tmp / "bench.onnx", args.width, args.depth, steps=args.steps,
+                               num_samples=args.num_samples)  # fmt: skip
+    rng = np.random.default_rng(0)
+    body = {"observations": rng.standard_normal((1, 59)).round(4).tolist()}
+
+    in_process_ms, merged_row_ms = in_process_reference(model, args.threads, body)
+    print(
+        f"in-process sampler, one request: median {in_process_ms:.2f} ms; per row in a 64-row call "
+        f"{merged_row_ms:.2f} ms (merging can gain at most {in_process_ms / merged_row_ms:.2f}x)",
+        flush=True,
+    )
+    results = _measure(args, model, body, levels)
+    print(f"\n{args.width}x{args.depth} energy net, {args.steps} steps, {args.num_samples} chains, one-row requests, "
+          f"server threads {args.threads}; in-process sampler {in_process_ms:.2f} ms per request")  # fmt: skip
+    print_table(
+        ["transport", "batching", "concurrency", "req/s", "p50 ms", "p99 ms", "sampler p50 ms", "overhead p50 ms",
+         "batch rows p50"],
+        [[r["transport"], r["batching"], r["concurrency"], r["requests_per_s"], r["p50_ms"], r["p99_ms"],
+          r["sampler_p50_ms"], r["overhead_p50_ms"], r["batch_rows_p50"]] for r in results],
+    )  # fmt: skip
+    targets = _targets(results, levels, in_process_ms)
     write_json(
         args.json,
         {

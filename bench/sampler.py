@@ -15,14 +15,19 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from bench.common import ACT_DIM, OBS_DIM, build_policy, gemm_roofline, machine, print_table, write_json
+from service.model import load_model
+from service.sampler import Sampler
 
 DEFAULT_SIZES = "1x16,1x64,16x64,64x64"
 TARGET_SPEEDUP = {"1x16": 2.0, "1x64": 1.5, "64x64": 1.15}
@@ -31,6 +36,7 @@ TARGET_ROOFLINE = {"16x64": 0.85, "64x64": 0.85}
 
 def torch_eager_sampler(net, spec, has_return: bool):
     """The textbook way: autograd through the energy at every step (no hand-written gradient, no export)."""
+    # torch only in the torch contender's process: the service contender's process imports this module too.
     import torch
 
     low, high = spec.box
@@ -100,6 +106,7 @@ def _serve(conn, make_runner) -> None:
 
 def _torch_worker(conn, net_path: str, spec, threads: int) -> None:
     def make():
+        # torch only in this contender's process (see torch_eager_sampler).
         import torch
 
         torch.set_num_threads(threads)
@@ -120,9 +127,6 @@ def _torch_worker(conn, net_path: str, spec, threads: int) -> None:
 
 def _service_worker(conn, model_path: str, spec, threads: int) -> None:
     def make():
-        from service.model import load_model
-        from service.sampler import Sampler
-
         sampler = Sampler(load_model(model_path, threads=threads))
 
         def run(obs: np.ndarray, chains: int, steps: int) -> None:
@@ -153,7 +157,7 @@ def best_times(
     return best, rounds
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m bench.sampler", description=__doc__.split("\n\n")[0])
     parser.add_argument("--width", type=int, default=512)
     parser.add_argument("--depth", type=int, default=8)
@@ -173,40 +177,36 @@ def main(argv: list[str] | None = None) -> int:
         help="MxKxN of the fp32 GEMM that measures the roofline (default 4096x2048x2048)",
     )
     parser.add_argument("--json", type=Path, default=Path("bench/results/sampler.json"))
-    args = parser.parse_args(argv)
-    m, k, n = (int(x) for x in args.gemm.lower().split("x"))
+    return parser
 
+
+def _export(args: argparse.Namespace, folder: Path) -> tuple[Path, Path, Any, float]:
+    """The benchmark's net in `folder`: exported for the service and saved (spectral norm folded) for torch; with
+    the sampler settings both run and the FLOPs of one chain-step."""
+    # torch only here and in the torch worker: the service contender's process imports this module too.
     import torch
 
-    from service.model import load_model
-    from service.sampler import Sampler
     from trainer.export import export_policy
     from trainer.models.layers import fold_spectral_norm
 
     torch.set_num_threads(1)  # this process only builds and exports; the contenders run in their own
     policy = build_policy(args.width, args.depth, steps=args.steps)
-    tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
-    model_path = export_policy(policy, tmp / "bench.onnx")
-    net_path = tmp / "net.pt"
+    model_path = export_policy(policy, folder / "bench.onnx")
+    net_path = folder / "net.pt"
     torch.save(fold_spectral_norm(policy.algorithm.net), net_path)
     sampler = Sampler(load_model(model_path, threads=1))
     spec = sampler.default_spec.replace(steps=args.steps)
     flops_chain_step = sampler.flops_per_chain_step()
     assert flops_chain_step is not None
-    y_dim = sampler.y_dim
-    del sampler
-    assert y_dim == ACT_DIM + 1
+    assert sampler.y_dim == ACT_DIM + 1
+    return model_path, net_path, spec, flops_chain_step
 
-    roof_start = gemm_roofline(args.threads, m, k, n)
-    print(
-        f"fp32 GEMM {m}x{k}x{n}: numpy {roof_start['numpy']:.0f}, onnxruntime "
-        f"{roof_start['onnxruntime']:.0f} GFLOP/s"
-    )
-    contenders = {
-        "torch": Contender(_torch_worker, str(net_path), spec, args.threads),
-        "service": Contender(_service_worker, str(model_path), spec, args.threads),
-    }
-    rows, results = [], []
+
+def _measure(
+    contenders: dict[str, Contender], args: argparse.Namespace, flops_chain_step: float
+) -> list[dict]:
+    """Every size's best time of each contender, as actions per second and GFLOP/s."""
+    results = []
     for size in args.sizes.split(","):
         batch, chains = (int(x) for x in size.lower().split("x"))
         flops = flops_chain_step * batch * chains * args.steps
@@ -222,11 +222,12 @@ def main(argv: list[str] | None = None) -> int:
         results.append(result)
         print(f"{size}: torch eager {t_torch * 1e3:.1f} ms, service {t_service * 1e3:.1f} ms (best of {rounds})",
               flush=True)  # fmt: skip
-    for contender in contenders.values():
-        contender.close()
-    shutil.rmtree(tmp, ignore_errors=True)
-    roof_end = gemm_roofline(args.threads, m, k, n)
-    roofline = max(*roof_start.values(), *roof_end.values())
+    return results
+
+
+def _score(results: list[dict], roofline: float) -> list[list]:
+    """Each result against its targets (speed-up over torch, fraction of the roofline); the table's rows."""
+    rows = []
     for r in results:
         r["service_fraction_of_roofline"] = r["service_gflops"] / roofline
         r["speedup_target"] = TARGET_SPEEDUP.get(r["size"])
@@ -244,6 +245,31 @@ def main(argv: list[str] | None = None) -> int:
             r["service_gflops"], f"{r['service_fraction_of_roofline']:.0%}", f"{r['speedup']:.2f}x",
             ", ".join(met),
         ])  # fmt: skip
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    m, k, n = (int(x) for x in args.gemm.lower().split("x"))
+    tmp = Path(tempfile.mkdtemp(prefix="irvs-bench-"))
+    model_path, net_path, spec, flops_chain_step = _export(args, tmp)
+
+    roof_start = gemm_roofline(args.threads, m, k, n)
+    print(
+        f"fp32 GEMM {m}x{k}x{n}: numpy {roof_start['numpy']:.0f}, onnxruntime "
+        f"{roof_start['onnxruntime']:.0f} GFLOP/s"
+    )
+    contenders = {
+        "torch": Contender(_torch_worker, str(net_path), spec, args.threads),
+        "service": Contender(_service_worker, str(model_path), spec, args.threads),
+    }
+    results = _measure(contenders, args, flops_chain_step)
+    for contender in contenders.values():
+        contender.close()
+    shutil.rmtree(tmp, ignore_errors=True)
+    roof_end = gemm_roofline(args.threads, m, k, n)
+    roofline = max(*roof_start.values(), *roof_end.values())
+    rows = _score(results, roofline)
     print(
         f"\n{args.width}x{args.depth} energy net, {args.steps} steps, {args.threads} threads; "
         f"roofline {roofline:.0f} GFLOP/s (best fp32 GEMM of numpy / ONNX Runtime in this run)"
@@ -265,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json,
         {
             "benchmark": "sampler",
-            "command": "python -m bench.sampler " + " ".join(argv if argv is not None else __import__("sys").argv[1:]),
+            "command": "python -m bench.sampler " + " ".join(argv if argv is not None else sys.argv[1:]),
             "net": {"width": args.width, "depth": args.depth, "obs_dim": OBS_DIM, "act_dim": ACT_DIM},
             "threads": args.threads,
             "flops_per_chain_step": flops_chain_step,
@@ -273,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
             "gemm_shape": [m, k, n],
             "gemm_start": roof_start,
             "gemm_end": roof_end,
-            "machine": machine() | {"load_avg": __import__("os").getloadavg()},
+            "machine": machine() | {"load_avg": os.getloadavg()},
             "results": results,
         },
     )  # fmt: skip

@@ -28,6 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from bench.common import ServiceProcess, cpu_flags, machine, print_table, write_json
+from clients.http import HttpPolicy
+from clients.rollout import RolloutSettings, run_episodes
 
 
 def _ints(text: str) -> list[int]:
@@ -86,7 +88,7 @@ def fewest_steps(results: list[dict[str, Any]], start: str, reference: float, ep
     return min(fits, default=None)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m bench.warm", description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--model", type=Path, required=True, help="exported energy model with an env_id in its card"
@@ -109,15 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="irvs-service --threads")
     parser.add_argument("--parallel", type=int, default=100, help="episodes in lockstep at a time")
     parser.add_argument("--json", type=Path, default=Path("bench/results/warm.json"))
-    args = parser.parse_args(argv)
+    return parser
 
-    from clients.http import HttpPolicy
-    from clients.rollout import RolloutSettings, run_episodes
 
-    firsts: list[int | None] = list(_ints(args.first_steps)) if args.first_steps else [None]
-    configs = [("cold", None, k) for k in _ints(args.cold_steps)] + [
-        ("warm", first, k) for first in firsts for k in _ints(args.warm_steps)
-    ]
+def _measure(args: argparse.Namespace, configs: list[tuple[str, int | None, int]]) -> dict[str, Any]:
+    """Every configuration's rollouts against one service process; with the load before and after."""
     load_start = os.getloadavg()
     service = ServiceProcess(
         args.model, "--no-zenoh", "--threads", str(args.threads), "--session-keep", str(args.keep),
@@ -164,6 +162,18 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         service.stop()
     load_end = os.getloadavg()
+    return {"results": results, "env_id": env_id, "load_start": load_start, "load_end": load_end}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    firsts: list[int | None] = list(_ints(args.first_steps)) if args.first_steps else [None]
+    configs = [("cold", None, k) for k in _ints(args.cold_steps)] + [
+        ("warm", first, k) for first in firsts for k in _ints(args.warm_steps)
+    ]
+    measured = _measure(args, configs)
+    results, env_id = measured["results"], measured["env_id"]
+    load_start, load_end = measured["load_start"], measured["load_end"]
 
     cold = [r for r in results if r["start"] == "cold"]
     top = max(cold, key=lambda r: r["steps"])
