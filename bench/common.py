@@ -212,10 +212,11 @@ class ServiceProcess:
     `capture` pipes its stdout/stderr (read them after `stop` or `proc.communicate`); otherwise they are inherited.
     """
 
-    def __init__(self, model: Path, *args: str, capture: bool = False) -> None:
+    def __init__(self, model: Path, *args: str, capture: bool = False, root: Path | None = None) -> None:
+        """`root`: run the service of another checkout of the project (a before/after comparison)."""
         import httpx
 
-        root = Path(__file__).resolve().parents[1]
+        root = root or Path(__file__).resolve().parents[1]
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         pipe = subprocess.PIPE if capture else None

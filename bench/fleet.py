@@ -217,6 +217,8 @@ class Fleet:
         self.model, self.args, self.work, self.obs_path = model, args, work, obs_path
         self.period = 1.0 / args.rate_hz
         self.service: ServiceProcess | None = None
+        # The checkout whose service runs (None: this one; --before-root: another, for a before/after).
+        self.root: Path | None = None
         self.zenoh_port = free_port()
         self.trials: list[tuple[str, dict[str, Any]]] = []
 
@@ -226,9 +228,15 @@ class Fleet:
             self.service = ServiceProcess(
                 self.model.path, "--threads", str(a.threads), "--precision", a.precision,
                 "--zenoh-listen", f"tcp/127.0.0.1:{self.zenoh_port}", "--max-batch", str(a.max_batch),
-                "--queue-limit", "4096", "--session-mb", "256", *a.service_args.split(),
+                "--queue-limit", "4096", "--session-mb", "256", *a.service_args.split(), root=self.root,
             )  # fmt: skip
         return self.service
+
+    def use_root(self, root: Path | None) -> None:
+        """Serve from another checkout (None: this one), restarting the service when that changes."""
+        if root != self.root:
+            self.stop_service()
+            self.root = root
 
     def stop_service(self) -> None:
         if self.service is not None:
@@ -256,8 +264,8 @@ class Fleet:
         )  # fmt: skip
         return replace(spec, **changes)
 
-    def trial(self, name: str, n: int) -> dict[str, Any]:
-        contender = CONTENDERS[name]
+    def trial(self, name: str, n: int, contender_name: str | None = None) -> dict[str, Any]:
+        contender = CONTENDERS[contender_name or name]
         if contender.kind in ("ort", "torch"):
             specs = [self.spec(contender, [i], n) for i in range(n)]
         else:
@@ -328,9 +336,12 @@ def run_model(name: str, args: argparse.Namespace, work: Path) -> dict[str, Any]
     out: dict[str, Any] = {"model": name, "path": str(model.path), "precision": model.precision,
                            "card_sampler": model.card["sampler"], "min_steps": model.min_steps}  # fmt: skip
     try:
-        live = args.live_episodes > 0 and name == "kitchen"
+        live = args.live_episodes > 0 and name == "kitchen" and args.before_root is None
         reference = fleet.reference() if live else []
         n_max = {}
+        if args.before_root is not None:
+            out["before_after"] = before_after(fleet, args)
+            args = argparse.Namespace(**{**vars(args), "contenders": []})
         for contender in args.contenders:
             if args.n:
                 for n in args.n:
@@ -350,6 +361,35 @@ def run_model(name: str, args: argparse.Namespace, work: Path) -> dict[str, Any]
         fleet.stop_service()
     out["trials"] = [{"contender": c, **row} for c, row in fleet.trials]
     return out
+
+
+def before_after(fleet: Fleet, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Each contender at each --n, served from --before-root and then from this checkout, --rounds times in
+    turn; the ratios of the two services' CPU per action and misses."""
+    rows = []
+    for contender in args.contenders:
+        for n in args.n or [args.start_n]:
+            runs: dict[str, list[dict[str, Any]]] = {"before": [], "after": []}
+            for _ in range(args.rounds):
+                for label, root in (("before", args.before_root), ("after", None)):
+                    fleet.use_root(root)
+                    runs[label].append(fleet.trial(f"{contender}@{label}", n, contender))
+            cpu = {k: [r["service_cpu_ms_per_action"] or 0.0 for r in v] for k, v in runs.items()}
+            row = {
+                "contender": contender, "n": n, "rounds": args.rounds,
+                "before_cpu_ms_per_action": cpu["before"], "after_cpu_ms_per_action": cpu["after"],
+                "cpu_ratio_before_over_after": float(np.mean(cpu["before"]) / max(np.mean(cpu["after"]), 1e-9)),
+                "before_misses": [r["misses"] for r in runs["before"]],
+                "after_misses": [r["misses"] for r in runs["after"]],
+                "before_p99_ms": [r["p99_ms"] for r in runs["before"]],
+                "after_p99_ms": [r["p99_ms"] for r in runs["after"]],
+            }  # fmt: skip
+            rows.append(row)
+            print(f"\n{contender} at N = {n}: service CPU per action before/after "
+                  f"{row['cpu_ratio_before_over_after']:.2f}x (before {cpu['before']}, after {cpu['after']}); misses "
+                  f"before {row['before_misses']}, after {row['after_misses']}", flush=True)  # fmt: skip
+    fleet.use_root(None)
+    return rows
 
 
 def _limit(contender: str, args: argparse.Namespace) -> int:
@@ -409,6 +449,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--op-n", type=int, default=None, help="robots at the live operating point (default: N_max)"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--before-root",
+        type=Path,
+        default=None,
+        help="a before/after: every contender at every --n served from this other checkout of the "
+        "project, then from this one, --rounds times in turn (no search, no live episodes)",
+    )
+    p.add_argument("--rounds", type=int, default=2, help="before/after rounds")
     p.add_argument("--work", type=Path, default=None, help="folder for data, exports and group files")
     p.add_argument("--json", type=Path, default=Path("bench/results/fleet.json"))
     args = p.parse_args(argv)

@@ -39,9 +39,13 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         "max_ms": float(latencies.max()) if latencies.size else None,
         "steps_mean": float(steps.mean()) if steps.size else None,
         "steps_min": int(steps.min()) if steps.size else None,
-        "service_cpu_ms_per_action": 1000 * sum(service_cpu) / ticks if service_cpu and ticks else None,
+        # Per action answered (in time or late): a tick that found its request slots busy asked nothing.
+        "answers": int(latencies.size),
+        "service_cpu_ms_per_action": 1000 * sum(service_cpu) / latencies.size
+        if service_cpu and latencies.size
+        else None,
         # The robots' own processes: the load generator, or (samplers in each robot's process) the sampling.
-        "robot_cpu_ms_per_action": 1000 * own_cpu / ticks if ticks else None,
+        "robot_cpu_ms_per_action": 1000 * own_cpu / latencies.size if latencies.size else None,
         "window_s": max((g["window_s"] for g in groups), default=0.0),
         "stopped_early": any(g.get("stopped_early") for g in groups),
         "period_ms": 1000 * period_s,

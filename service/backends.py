@@ -367,6 +367,11 @@ def ort_session(
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
+    # Idle workers sleep instead of spinning: between two Langevin steps (the update runs in numpy) a spinning
+    # worker kept a core from the event loop, the Zenoh threads and every other process. 4 robots at 12.5 Hz on
+    # the kitchen model cost the service 1.8x less CPU per action without the spin (`python -m bench.fleet
+    # --before-root`, docs/benchmarks.md "A fleet at control rate").
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if "CUDAExecutionProvider" in providers and hasattr(ort, "preload_dlls"):
         # The CUDA and cuDNN libraries of the gpu extra's nvidia-* wheels, which the loader does not search.
         ort.preload_dlls()

@@ -55,7 +55,7 @@ def test_trial_row_counts_misses_and_cpu_per_action() -> None:
              "window_s": 1.0}  # fmt: skip
     row = trial_row([clean], 0.08)
     assert row["passed"] and row["robots"] == 2 and row["ticks"] == 20 and row["misses"] == 0
-    assert row["service_cpu_ms_per_action"] == pytest.approx(50.0)
+    assert row["answers"] == 20 and row["service_cpu_ms_per_action"] == pytest.approx(50.0)
     assert row["robot_cpu_ms_per_action"] == pytest.approx(25.0)
     assert row["steps_mean"] == 20 and row["p50_ms"] == 10.0
     # One answer that ran no step is a miss, and the trial fails.
