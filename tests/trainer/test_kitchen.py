@@ -1,5 +1,6 @@
-"""FrankaKitchen: the scripted IK controller completes a task from reset in the real env, and the generated
-datasets load back through the trainer's loader with the expected spaces, reference scores and return mix."""
+"""FrankaKitchen: the scripted IK controller is Markov (its action is a function of the state alone) and completes
+its tasks in the real env, and the generated datasets load back through the trainer's loader with the expected
+spaces, reference scores and return mix."""
 
 from __future__ import annotations
 
@@ -9,14 +10,22 @@ import pytest
 from clients.envs import make_env
 from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.data.loaders import load_offline_dataset
-from trainer.datagen.kitchen import COMPLETE_ORDER, generate_kitchen, make_kitchen_env, run_episode, task_plan
-from trainer.datagen.kitchen_controller import OTHER_TASKS
-from trainer.datagen.kitchen_ik import FrankaIK, rot_z, rotvec_between
+from trainer.datagen.kitchen import (
+    COMPLETE_ORDER,
+    default_id,
+    generate_kitchen,
+    make_kitchen_env,
+    run_episode,
+    task_plan,
+)
+from trainer.datagen.kitchen_controller import OTHER_TASKS, KitchenController
+from trainer.datagen.kitchen_ik import FrankaIK, rot_axis, rot_z, rotvec_between
 
 
 def test_rotvec_between_recovers_a_turn() -> None:
     np.testing.assert_allclose(rotvec_between(np.eye(3), rot_z(0.7)), [0.0, 0.0, 0.7], atol=1e-9)
     np.testing.assert_allclose(rotvec_between(rot_z(0.3), rot_z(0.3)), np.zeros(3), atol=1e-9)
+    np.testing.assert_allclose(rot_axis(np.array([0.0, 0.0, 1.0]), 0.7), rot_z(0.7), atol=1e-12)
 
 
 def test_reset_noise_gives_each_seed_its_own_start() -> None:
@@ -42,7 +51,9 @@ def test_ik_moves_the_hand_to_a_target() -> None:
     ik = FrankaIK(env)
     target, rot = ik.ee_pos + np.array([-0.1, 0.1, -0.1]), ik.ee_rot
     for _ in range(25):
+        ik.observe()
         env.step(ik.action(target, rot, 0.04))
+    ik.observe()
     assert np.linalg.norm(ik.ee_pos - target) < 0.01
     env.close()
 
@@ -54,8 +65,62 @@ def test_controller_opens_the_microwave_from_reset() -> None:
     assert record.rewards.sum() == 1.0
     microwave = record.observations["achieved_goal"]["microwave"]
     assert microwave[0, 0] > -0.05 and microwave[-1, 0] < -0.45  # closed at reset, open (goal -0.75 +- 0.3)
-    assert len(record.actions) < 80
+    # The episode stops once the plan is over: the door open past its done angle and the hand clear of it.
+    assert len(record.actions) < 90
     assert np.all(np.abs(record.actions) <= 1.0)
+
+
+@pytest.mark.parametrize(
+    "plan",
+    [list(COMPLETE_ORDER), ["bottom burner", "hinge cabinet", "top burner", "light switch"]],
+    ids=["complete", "other objects"],
+)
+def test_controller_is_markov(plan: list[str]) -> None:
+    """At random steps of a noisy episode, a controller built afresh on another env and handed only the state
+    (qpos, qvel) asks for exactly the action the running one asks for: no step counters, no frozen targets, nothing
+    kept from the episode's reset."""
+    env, other = make_kitchen_env(), make_kitchen_env()
+    other.reset(seed=123)  # another start: nothing of this episode's reset may matter
+    rng = np.random.default_rng(5)
+    checks = set(rng.choice(150, size=12, replace=False).tolist())
+    seen: list[str] = []
+
+    def compare(step: int, controller: KitchenController) -> None:
+        if step not in checks:
+            return
+        data = env.unwrapped.data
+        qpos, qvel = np.array(data.qpos), np.array(data.qvel)
+        running = controller.act()
+        fresh = KitchenController(FrankaIK(other), plan)
+        np.testing.assert_allclose(fresh.act(qpos, qvel), running, rtol=0, atol=1e-9)
+        seen.append(fresh.command().phase)
+
+    record = run_episode(env, plan, seed=3, rng=rng, noise=0.05, to_limit=True, on_step=compare)
+    env.close()
+    other.close()
+    assert len(seen) == len([s for s in checks if s < len(record.actions)]) >= 10
+    # The checks fall in different phases of more than one task.
+    assert len({phase.split(":")[0] for phase in seen}) >= 2 and len(set(seen)) >= 4
+
+
+def test_other_objects_are_worked_so_their_joints_record_it() -> None:
+    """The burner knobs and the hinge cabinet end past their done angles (visible in the observation), not
+    touched and left as they were."""
+    env = make_kitchen_env()
+    last: dict[str, KitchenController] = {}
+    record = run_episode(
+        env, list(OTHER_TASKS), seed=1, rng=np.random.default_rng(1), on_step=lambda _, c: last.update(c=c)
+    )
+    controller = last["c"]
+    controller.ik.observe()
+    env.close()
+    assert controller.finished and len(record.actions) < 280
+    for task in controller.plan:
+        assert task.done(controller.ik), task.name
+    qpos = record.observations["observation"][-1]
+    # Observation layout: robot qpos (9) and qvel (9), then the objects' qpos from joint 9 (knob 1) on.
+    knob2, knob4, right_door = qpos[18 + 2], qpos[18 + 6], qpos[18 + 12]
+    assert knob2 < -0.5 and knob4 < -0.5 and right_door > 0.4
 
 
 def test_task_plans_follow_the_d4rl_split() -> None:
@@ -104,14 +169,16 @@ def test_datasets_load_back_with_spaces_scores_and_returns(tmp_path) -> None:
     assert 0.0 < mixed.episodes[0].total_reward < 4.0
     # A mixed episode runs to the env's own 280-step limit (a time-limit truncation), as evaluation does.
     assert len(mixed.episodes[0]) == 280 and not mixed.episodes[0].terminated
+    assert complete.dataset_id == default_id("complete") == "irvs/kitchen/complete-v2"
 
 
 def test_partial_dataset_loads_back(tmp_path) -> None:
     data = load_offline_dataset(
         str(generate_kitchen(str(tmp_path / "p"), variant="partial", episodes=1, seed=2, progress=False))
     )
-    assert data.dataset_id == "irvs/kitchen/partial-v1"
+    assert data.dataset_id == "irvs/kitchen/partial-v2"
     assert (data.obs_dim, data.act_dim) == (81, 9)
     plan = task_plan("partial", np.random.default_rng(2))
-    # An episode stops when its script (and, short of the complete four, the reaching that follows) is over.
+    # Every episode runs until the env ends it: all four target tasks, or the 280-step limit.
     assert 0.0 <= data.episodes[0].total_reward <= sum(task in COMPLETE_ORDER for task in plan)
+    assert data.episodes[0].terminated or len(data.episodes[0]) == 280

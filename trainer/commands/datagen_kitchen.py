@@ -11,12 +11,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "kitchen",
         help="FrankaKitchen-v1 (microwave, kettle, light switch, slide cabinet) from a scripted IK controller",
-        description="Script the four D4RL kitchen target tasks with damped-least-squares IK toward the handle "
-        "sites, with Gaussian action noise. Variants mirror D4RL: every episode works four objects in the complete "
-        "order (microwave, kettle, light switch, slide cabinet), some of them replaced by another object (a "
-        "burner knob or the hinge cabinet, touched): complete (none replaced), partial (half the episodes none, "
-        "the rest one or two), mixed (one to three: never all four). Episodes short of all four then reach for "
-        "random hand positions until the 280-step limit. Reward: target tasks completed (return 0-4).",
+        description="Script the four D4RL kitchen target tasks with damped-least-squares IK, with Gaussian action "
+        "noise. The controller is Markov: each action is a function of the current state and the episode's task "
+        "plan. Variants mirror D4RL: every episode works four objects in the complete order (microwave, kettle, "
+        "light switch, slide cabinet), some of them replaced by another object (a burner knob turned or the hinge "
+        "cabinet opened): complete (none replaced), partial (half the episodes none, the rest one or two), mixed "
+        "(one to three: never all four). Episodes run until the env ends them (all four target tasks, or its "
+        "280-step limit). Reward: target tasks completed (return 0-4).",
     )
     parser.add_argument("--out", required=True, help="folder (./path, /path) or Minari id (ns/env/name-vN)")
     parser.add_argument(

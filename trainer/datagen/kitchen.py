@@ -1,5 +1,6 @@
-"""FrankaKitchen-v1 datasets made the way D4RL's three kitchen datasets are split, from the scripted controller
-(trainer.datagen.kitchen_controller) with Gaussian action noise instead of human teleoperation.
+"""FrankaKitchen-v1 datasets made the way D4RL's three kitchen datasets are split, from the Markov scripted
+controller (trainer.datagen.kitchen_controller: the action is a function of the current state and the episode's
+task plan) with Gaussian action noise instead of human teleoperation.
 
 Every episode starts from a seeded perturbation of the env's fixed reset state (clients.envs.reset_noise: robot
 joints up to 0.05 rad, kettle and slide cabinet up to 5 mm), so no two episodes are alike.
@@ -9,8 +10,8 @@ the number of target tasks completed at that step (each counts once) and an epis
 
 Like D4RL's demonstrations, every episode works four objects one after another, and the target tasks it does come
 in the complete order; in partial and mixed some of the four are other objects (the burner knobs, the hinge
-cabinet: touched, not worked; kitchen_controller.OTHER_TASKS). So episodes share prefixes and part ways where one
-goes on to the next target task and another to some other object, as D4RL's do:
+cabinet, worked so that their joints record it: kitchen_controller.OTHER_TASKS). So episodes share prefixes and
+part ways where one goes on to the next target task and another to some other object, as D4RL's do:
 
     complete   every episode runs the four tasks in the complete order
     partial    half the episodes run the four in order; in the rest one or two of the four (at random places in
@@ -18,8 +19,9 @@ goes on to the next target task and another to some other object, as D4RL's do:
     mixed      one to three of the four are replaced by another object: never all four, though every target task
                follows its predecessor somewhere in the data (a policy must stitch to do all four)
 
-Episodes that are not the complete four then reach for random hand positions until the env's step budget, so they
-end where evaluation episodes end. Reference scores are D4RL's: 0 and 4.
+Every episode runs until the env ends it: all four target tasks done, or its 280-step limit (where evaluation
+episodes end too); a plan that is over before then holds the hand at the nominal reset pose. Reference scores are
+D4RL's: 0 and 4.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from clients.console import progress as progress_bar
 from clients.envs import make_env
 from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.datagen.kitchen_controller import COMPLETE_ORDER, OTHER_TASKS, KitchenController
-from trainer.datagen.kitchen_ik import FINGER_OPEN, FrankaIK
+from trainer.datagen.kitchen_ik import FrankaIK
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
 
 log = logging.getLogger(__name__)
@@ -48,24 +50,15 @@ ENV_KWARGS: dict[str, Any] = {
     "reset_noise": dict(DEFAULT_RESET_NOISE),
 }
 VARIANTS = ("complete", "partial", "mixed")
-# Hand positions for goal-agnostic reaching: a box in front of the counter, clear of the objects' handles.
-WANDER_LOW = np.array([-0.6, 0.1, 1.9])
-WANDER_HIGH = np.array([0.1, 0.45, 2.3])
-# A reaching target counts as reached this close (m), or after this many steps.
-WANDER_REACHED = 0.05
-WANDER_STEPS = 25
-# Std of the Gaussian action noise (action units). At 0.05 the script still finishes all four tasks within the
-# 280-step limit; at 0.1 it mostly finishes three.
+# Std of the Gaussian action noise (action units). At 0.05 the controller still finishes all four tasks within the
+# 280-step limit (trainer.experiments.kitchen_learnability's controller check measures how often).
 DEFAULT_NOISE = 0.05
-# Steps of each episode that the partial/mixed reaching fills up to: the env's own limit, so these episodes end
-# where evaluation episodes end (a time-limit truncation at 280), not earlier.
-MIXED_EPISODE_STEPS = 280
 
 
 def default_id(variant: str) -> str:
-    # v1: partial and mixed replace target tasks by other objects in the complete order (v0: random subsets of the
-    # target tasks in random orders).
-    return f"irvs/kitchen/{variant}-v1"
+    # v2: the Markov controller, other objects worked (v1: step-timed phases, other objects touched; v0: random
+    # subsets of the target tasks in random orders).
+    return f"irvs/kitchen/{variant}-v2"
 
 
 def make_kitchen_env() -> Any:
@@ -102,38 +95,25 @@ def run_episode(
     rng: np.random.Generator,
     *,
     noise: float = 0.0,
-    wander_until: int | None = None,
+    to_limit: bool = False,
     on_step: Callable[[int, KitchenController], None] | None = None,
 ) -> EpisodeRecord:
-    """Script `tasks` from env.reset(seed=seed) with N(0, noise^2) action noise; once the script is over, reach for
-    random hand positions until `wander_until` steps (None: stop when the script is over)."""
+    """Script `tasks` from env.reset(seed=seed) with N(0, noise^2) action noise until the env ends the episode (all
+    target tasks done, or its step limit) or, unless `to_limit`, until the plan is over (every object done, the
+    hand clear of the last). `on_step(step, controller)` is called before each step's action is taken."""
     obs, _ = env.reset(seed=seed)
-    ik = FrankaIK(env)
-    controller = KitchenController(ik, tasks)
+    controller = KitchenController(FrankaIK(env), tasks)
     observations, actions, rewards, terms, truncs = [_copy_obs(obs)], [], [], [], []
-    wander_target: np.ndarray | None = None
-    wander_steps = 0
     while True:
-        if not controller.finished:
-            action = controller.act()
-        else:
-            if wander_until is None or len(actions) >= wander_until:
-                break
-            if (
-                wander_target is None
-                or wander_steps >= WANDER_STEPS
-                or (np.linalg.norm(ik.ee_pos - wander_target) < WANDER_REACHED)
-            ):
-                wander_target, wander_steps = rng.uniform(WANDER_LOW, WANDER_HIGH), 0
-            wander_steps += 1
-            action = ik.action(wander_target, controller.rot0, FINGER_OPEN)
+        action = controller.act()
+        if not to_limit and controller.finished:
+            break
+        if on_step is not None:
+            on_step(len(actions), controller)
         if noise > 0:
             action = action + noise * rng.standard_normal(action.shape)
         action = np.clip(action, env.action_space.low, env.action_space.high)
         obs, reward, terminated, truncated, _ = env.step(action)
-        controller.advance()
-        if on_step is not None:
-            on_step(len(actions), controller)
         observations.append(_copy_obs(obs))
         actions.append(action.astype(np.float32))
         rewards.append(float(reward))
@@ -141,7 +121,7 @@ def run_episode(
         truncs.append(bool(truncated))
         if terminated or truncated:
             break
-    if not (terms[-1] or truncs[-1]):
+    if actions and not (terms[-1] or truncs[-1]):
         truncs[-1] = True  # the script ended the episode early: a time-limit-like cut, not a terminal state
     return EpisodeRecord(
         observations=_stack(observations),
@@ -187,10 +167,7 @@ def generate_kitchen(
     records: list[EpisodeRecord] = []
     for index in progress_bar(range(episodes), desc=f"kitchen {variant}", disable=not progress):
         tasks = task_plan(variant, rng)
-        wander = None if tasks == list(COMPLETE_ORDER) else MIXED_EPISODE_STEPS
-        records.append(
-            run_episode(env, tasks, seed * 1_000_003 + index, rng, noise=noise, wander_until=wander)
-        )
+        records.append(run_episode(env, tasks, seed * 1_000_003 + index, rng, noise=noise, to_limit=True))
     env.close()
     returns = np.array([r.rewards.sum() for r in records])
     log.info(
@@ -206,9 +183,10 @@ def generate_kitchen(
         records,
         env_id=ENV_ID,
         env_kwargs=ENV_KWARGS,
-        algorithm_name=f"scripted DLS-IK controller, {variant}, action noise {noise}",
+        algorithm_name=f"Markov scripted DLS-IK controller, {variant}, action noise {noise}",
         description=f"FrankaKitchen-v1 with the tasks microwave, kettle, light switch, slide cabinet; {variant} "
-        "(D4RL-style split: partial and mixed replace target tasks by other objects in the complete order). "
+        "(D4RL-style split: partial and mixed replace target tasks by other objects in the complete order; the "
+        "demonstrator's action is a function of the current state and the episode's task plan). "
         "Reward: target tasks completed at that step (return 0-4).",
         ref_min_score=0.0,
         ref_max_score=4.0,

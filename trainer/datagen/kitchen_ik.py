@@ -3,7 +3,12 @@
 The env's action is a joint velocity in [-1, 1] (x 2 rad/s) that its position servos integrate over one step
 (frame skip 40: 0.08 s). So a Cartesian end-effector twist v (toward a target pose) maps to an action by
 dq = J^T (J J^T + lambda^2 I)^-1 v (J: the 6x7 site Jacobian of the arm joints), plus a null-space pull toward a
-rest posture that keeps the elbow where it started and a gravity feed-forward, divided by the action scale.
+rest posture (the env's fixed reset posture, the same in every episode) and a gravity feed-forward, divided by
+the action scale.
+
+The IK reads a private copy of the state (`observe`: qpos and qvel copied in, then `mj_forward`), so what it
+computes is a function of (qpos, qvel) alone: the env's own MjData holds positions from the last substep's start,
+and nothing here depends on when or how often the IK was called before.
 """
 
 from __future__ import annotations
@@ -43,6 +48,24 @@ def rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation matrix of `angle` radians about the unit vector `axis` (Rodrigues)."""
+    x, y, z = axis
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def _room(base: np.ndarray, extra: np.ndarray) -> float:
+    """The largest a in [0, 1] with every |base + a * extra| <= 1 (base already within [-1, 1])."""
+    room = 1.0
+    for b, e in zip(base, extra, strict=True):
+        if e > 1e-12:
+            room = min(room, (1.0 - b) / e)
+        elif e < -1e-12:
+            room = min(room, (-1.0 - b) / e)
+    return max(room, 0.0)
+
+
 def clip_norm(vector: np.ndarray, limit: float) -> np.ndarray:
     norm = float(np.linalg.norm(vector))
     return vector if norm <= limit else vector * (limit / norm)
@@ -64,7 +87,7 @@ class IKConfig:
 
 @dataclass
 class FrankaIK:
-    """IK on a live env: reads the MuJoCo state of `env.unwrapped`, returns 9-D actions."""
+    """IK for the arm of a FrankaKitchen-v1 env: `observe` the state, then ask for 9-D actions."""
 
     env: Any
     config: IKConfig = field(default_factory=IKConfig)
@@ -72,7 +95,9 @@ class FrankaIK:
     def __post_init__(self) -> None:
         base = self.env.unwrapped
         self.model = base.model
-        self.data = base.data
+        # The env's live data, read only by `observe`; everything else reads the private copy.
+        self._live = base.data
+        self.data = mujoco.MjData(self.model)
         self.dt = float(base.robot_env.dt)
         self.site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, EE_SITE)
         if self.site < 0:
@@ -81,16 +106,25 @@ class FrankaIK:
         self._jacr = np.zeros((3, self.model.nv))
         self._low = self.model.jnt_range[:ARM_DOFS, 0].copy()
         self._high = self.model.jnt_range[:ARM_DOFS, 1].copy()
-        self.rest_posture = self._rest()
         self._kp = self.model.actuator_gainprm[:ARM_DOFS, 0].copy()
+        # The env's fixed reset state (before any reset noise): the rest posture and the nominal hand pose.
+        self.nominal_qpos = np.array(base.robot_env.init_qpos, dtype=np.float64)
+        margin = LIMIT_MARGIN * 3  # the reset has the shoulder a hair past its limit
+        self.rest_posture = np.clip(self.nominal_qpos[:ARM_DOFS], self._low + margin, self._high - margin)
+        self.observe(self.nominal_qpos, np.zeros(self.model.nv))
+        self.nominal_ee_pos, self.nominal_ee_rot = self.ee_pos, self.ee_rot
+        self.observe()
 
-    def _rest(self) -> np.ndarray:
-        # The reset posture, kept clear of the joint limits (the reset has the shoulder a hair past its limit).
-        margin = LIMIT_MARGIN * 3
-        return np.clip(self.data.qpos[:ARM_DOFS], self._low + margin, self._high - margin)
+    def observe(self, qpos: np.ndarray | None = None, qvel: np.ndarray | None = None) -> None:
+        """Load a state (default: the env's current one) into the private copy and compute its kinematics."""
+        self.data.qpos[:] = self._live.qpos if qpos is None else qpos
+        self.data.qvel[:] = self._live.qvel if qvel is None else qvel
+        mujoco.mj_forward(self.model, self.data)
 
-    def reset(self) -> None:
-        self.rest_posture = self._rest()
+    @property
+    def finger_opening(self) -> float:
+        """Mean opening of the two fingers (m per finger: 0.04 open, 0 closed)."""
+        return float(np.mean(self.data.qpos[ARM_DOFS : ARM_DOFS + 2]))
 
     def site_id(self, name: str) -> int:
         sid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, name)
@@ -141,20 +175,26 @@ class FrankaIK:
             jac_free = jac * free
             gram = jac_free @ jac_free.T + cfg.damping**2 * np.eye(6)
             pinv = jac_free.T @ np.linalg.solve(gram, np.eye(6))
-            # Null-space posture term: it moves the elbow without moving the hand.
-            dq = pinv @ twist + (np.eye(ARM_DOFS) - pinv @ jac_free) @ (posture * free)
+            task = pinv @ twist
+            # Null-space posture term: it moves the elbow without moving the hand. The damped solve lets some of
+            # it leak into the hand's motion (all of it when a joint at its limit leaves no null space): take
+            # that part out again.
+            rest = (np.eye(ARM_DOFS) - pinv @ jac_free) @ (posture * free)
+            rest = rest - pinv @ (jac_free @ rest)
+            dq = task + rest
             blocked = free & (
                 ((q <= self._low + LIMIT_MARGIN) & (dq < 0)) | ((q >= self._high - LIMIT_MARGIN) & (dq > 0))
             )
             if not blocked.any():
                 break
             free &= ~blocked
-        dq = dq * free
-        # The servos are proportional (force = kp (ctrl - q)): without this the arm sags under gravity by
-        # bias/kp, about 0.02-0.03 rad at the shoulder, and small commands never move it.
-        arm = (dq + self.data.qfrc_bias[:ARM_DOFS] / self._kp / self.dt) / ACTION_SCALE
+        # The servos are proportional (force = kp (ctrl - q)): without the feed-forward the arm sags under
+        # gravity by bias/kp, about 0.02-0.03 rad at the shoulder, and small commands never move it.
+        arm = (task * free + self.data.qfrc_bias[:ARM_DOFS] / self._kp / self.dt) / ACTION_SCALE
         peak = float(np.max(np.abs(arm)))
         if peak > 1.0:  # scale, not clip, so the hand keeps its direction
             arm = arm / peak
+        # The posture only gets what the hand's motion leaves of the joints' speed range.
+        arm = arm + _room(arm, rest * free / ACTION_SCALE) * (rest * free / ACTION_SCALE)
         fingers = (finger - self.data.qpos[ARM_DOFS : ARM_DOFS + 2]) / self.dt / ACTION_SCALE
         return np.concatenate([arm, np.clip(fingers, -1.0, 1.0)])
