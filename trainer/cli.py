@@ -11,6 +11,7 @@ import importlib
 import sys
 import traceback
 
+from clients.console import setup_output
 from trainer.commands.common import add_verbose
 
 # Subcommand modules, in the order `trainer --help` lists them.
@@ -60,8 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from clients.console import setup_output
-
     parser = build_parser()
     args = parser.parse_args(argv)
     verbose = bool(getattr(args, "verbose", False))

@@ -11,6 +11,8 @@ at the same states, and how does E change over G at the data's action?
 
 from __future__ import annotations
 
+import argparse
+import json
 from pathlib import Path
 from typing import Any
 
@@ -18,8 +20,10 @@ import numpy as np
 import torch
 
 from trainer.algos.ebm import EnergyPolicy
+from trainer.config import DataConfig
 from trainer.data.loaders import load_offline_dataset
 from trainer.data.transitions import Transitions, build_transitions
+from trainer.figures import pyplot
 from trainer.run import TrainedPolicy
 
 
@@ -83,10 +87,7 @@ def energy_over_return(
 
 def plot_energy_over_return(curves: dict[str, dict[str, Any]], path: Path, title: str = "") -> Path:
     """One panel per model: E(s, a_data, G) - min over G, a line per state, the data's G marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     shown = {name: c for name, c in curves.items() if c}
     fig, axes = plt.subplots(1, max(1, len(shown)), figsize=(4.2 * max(1, len(shown)), 3.4), squeeze=False)
@@ -119,8 +120,6 @@ def diagnose(policy: TrainedPolicy, states: int = 1000, seed: int = 0) -> dict[s
 def return_scaling_summary(source: str, **data: Any) -> dict[str, Any]:
     """Normalised returns of a dataset under each `DataConfig.return_scaling`: mean, quartiles and the share
     of transitions within 0.1 of either end of [-1, 1] (where the tilt has no room)."""
-    from trainer.config import DataConfig
-
     dataset = load_offline_dataset(source)
     out: dict[str, Any] = {"dataset_id": dataset.dataset_id}
     for scaling in ("minmax", "percentile"):
@@ -138,9 +137,6 @@ def return_scaling_summary(source: str, **data: Any) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m trainer.diagnostics DATASET ...`: the return-scaling table of each dataset (markdown)."""
-    import argparse
-    import json
-
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("datasets", nargs="+", help="Minari ids or folders, or D4RL-style HDF5 files")
     parser.add_argument("--json", type=Path, help="also write the numbers here")

@@ -17,9 +17,11 @@ from typing import Any
 
 import numpy as np
 import onnx
+import onnxruntime
 import torch
 from torch import nn
 
+from service.backends import openvino_version
 from service.model import load_model, read_card
 from service.protocol.card import (
     CARD_KEY,
@@ -30,10 +32,12 @@ from service.protocol.card import (
     TrainingInfo,
 )
 from service.protocol.host import cpu_features
+from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler
 from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy
 from trainer.algos.explicit import BCPolicy, RvSPolicy
+from trainer.data.loaders import load_offline_dataset
 from trainer.models.energy import EnergyNet
 from trainer.models.layers import fold_spectral_norm
 from trainer.ood import QUANTILE_STATES, energy_quantiles
@@ -262,10 +266,6 @@ def parity_error(policy: TrainedPolicy, path: Path | str, *, seed: int = 0) -> f
     """Largest error of the exported graph against the training module, relative to the largest reference
     magnitude, over B in {1, 7} and N in {1, 16}: energy models against torch autograd of `EnergyNet.energy`
     (energy and both input gradients), explicit models against their torch forward pass."""
-    import numpy as np
-
-    from service.protocol.sampler import SamplerSpec
-
     session = load_model(path).session
     names = [o.name for o in session.get_outputs()]
     rng = np.random.default_rng(seed)
@@ -321,8 +321,6 @@ class PrecisionCheckFailed(ValueError):
 
 def dataset_states(policy: TrainedPolicy, count: int = 256, *, seed: int = 0) -> np.ndarray:
     """`count` observations of the policy's own dataset, drawn without replacement (seeded)."""
-    from trainer.data.loaders import load_offline_dataset
-
     dataset = load_offline_dataset(policy.config.dataset)
     obs = np.concatenate([e.observations for e in dataset.episodes]).astype(np.float32)
     rng = np.random.default_rng(seed)
@@ -405,12 +403,8 @@ def check_precision(
 
 
 def _runtime_version(runtime: str) -> str:
-    from service.backends import openvino_version
-
     if runtime == "openvino":
         return openvino_version() or "?"
-    import onnxruntime
-
     return onnxruntime.__version__
 
 

@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+from clients.console import progress as progress_bar
 from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig, without_placement
 from trainer.data.loaders import OfflineDataset, load_offline_dataset
@@ -50,6 +51,7 @@ from trainer.run import (
     save_json,
 )
 from trainer.schedule import LearningRateSchedule
+from trainer.summary import Check, read_metrics, summarize
 from trainer.threads import net_width, threads_for
 
 log = logging.getLogger(__name__)
@@ -362,9 +364,6 @@ def fit(
     """Train `config` into `run_dir` (created), with a progress bar, metric lines, checkpoints and, at the end,
     the learning check's summary (RUN/summary.json, RUN/learning-curve.png; see trainer/summary.py).
     `precision`: fp32, bf16 (refused on a CPU without bf16 instructions) or auto (`trainer.precision`)."""
-    from clients.console import progress as progress_bar
-    from trainer.summary import Check, read_metrics, summarize
-
     if run_device(config, DistributedContext.from_env()).type == "cpu":
         chosen, why = resolve_precision(precision)
     else:  # a CUDA device trains at its own precision (bf16 autocast where supported: trainer.device)

@@ -42,6 +42,7 @@ META_FILE = "d3rlpy.json"
 
 
 def _require_d3rlpy() -> Any:
+    # d3rlpy (the optional 'baselines' extra) only where a baseline is built or loaded, here and below.
     try:
         import d3rlpy
     except ImportError:
@@ -54,10 +55,8 @@ def _require_d3rlpy() -> Any:
 def replay_buffer(dataset: OfflineDataset) -> Any:
     """The project's episodes as a d3rlpy ReplayBuffer (observations as the project's loader gives them)."""
     d3rlpy = _require_d3rlpy()
-    from d3rlpy.dataset import Episode, InfiniteBuffer, ReplayBuffer
-
     episodes = [
-        Episode(
+        d3rlpy.dataset.Episode(
             observations=e.observations.astype(np.float32),
             actions=e.actions.astype(np.float32),
             rewards=e.rewards.astype(np.float32).reshape(-1, 1),
@@ -65,16 +64,13 @@ def replay_buffer(dataset: OfflineDataset) -> Any:
         )
         for e in dataset.episodes
     ]
-    del d3rlpy
-    return ReplayBuffer(InfiniteBuffer(), episodes=episodes)
+    return d3rlpy.dataset.ReplayBuffer(d3rlpy.dataset.InfiniteBuffer(), episodes=episodes)
 
 
 def make_algo(name: str, normalization: Normalization, *, batch_size: int = 256) -> Any:
     """A d3rlpy algorithm (defaults of d3rlpy 2.7.0 otherwise) with the project's observation and action units."""
     d3rlpy = _require_d3rlpy()
-    from d3rlpy.preprocessing import MinMaxActionScaler, StandardObservationScaler
-
-    obs_scaler = StandardObservationScaler(
+    obs_scaler = d3rlpy.preprocessing.StandardObservationScaler(
         mean=np.asarray(normalization.obs_mean, dtype=np.float32),
         std=np.asarray(normalization.obs_std, dtype=np.float32),
     )
@@ -82,7 +78,7 @@ def make_algo(name: str, normalization: Normalization, *, batch_size: int = 256)
     high = np.asarray(normalization.action_high, dtype=np.float32)
     # The project maps a constant action dimension to 0 with a unit half-range; d3rlpy would divide by zero.
     high = np.where(high - low < 1e-6, low + 2.0, high)
-    act_scaler = MinMaxActionScaler(minimum=low, maximum=high)
+    act_scaler = d3rlpy.preprocessing.MinMaxActionScaler(minimum=low, maximum=high)
     common = {"observation_scaler": obs_scaler, "action_scaler": act_scaler, "batch_size": batch_size}
     if name == "iql":
         config = d3rlpy.algos.IQLConfig(**common)

@@ -27,6 +27,7 @@ import torch
 from trainer.algos import Algorithm
 from trainer.config import TrainConfig
 from trainer.data.transitions import Transitions
+from trainer.figures import pyplot
 from trainer.langevin import uniform_init
 
 SUMMARY_FILE = "summary.json"
@@ -197,10 +198,7 @@ def summarize(
 
 
 def plot_curve(rows: list[dict[str, Any]], path: Path, summary: Summary) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     panels = [("loss", "training loss")]
     if "check_accuracy" in summary.check_last:

@@ -46,6 +46,7 @@ def threads_for(config_threads: int, width: int, processes: int = 1) -> tuple[in
 
 def use_default_threads(config: Any) -> int:
     """Set torch's thread count for running (not training) a run's networks by the same rule; returns it."""
+    # torch only here: the command line reads this module's defaults while it parses.
     import torch
 
     threads, _ = threads_for(config.threads, net_width(config))

@@ -22,6 +22,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The environments (gymnasium, minari) only once the command runs: `trainer --help` builds every parser.
     from trainer.datagen.didactic import generate_didactic
 
     path = generate_didactic(args.out, episodes=args.episodes, noise=args.noise, seed=args.seed)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+from trainer.datagen.kitchen import DEFAULT_NOISE, VARIANTS, generate_kitchen
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    from trainer.datagen.kitchen import DEFAULT_NOISE, VARIANTS
-
     parser = subparsers.add_parser(
         "kitchen",
         help="FrankaKitchen-v1 (microwave, kettle, light switch, slide cabinet) from a scripted IK controller",
@@ -35,8 +35,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.datagen.kitchen import generate_kitchen
-
     path = generate_kitchen(
         args.out, variant=args.variant, episodes=args.episodes, noise=args.noise, seed=args.seed
     )

@@ -42,6 +42,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The environments (gymnasium, minari) only once the command runs: `trainer --help` builds every parser.
     from trainer.datagen.leftmost import DEFAULT_NOISE, LeftmostSpec, generate_leftmost
 
     spec = LeftmostSpec(dim=args.dim, delta=args.delta, goal_radius=args.radius)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+from trainer.datagen.pointmaze import MAZES, VARIANTS, generate_pointmaze
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    from trainer.datagen.pointmaze import MAZES, VARIANTS
-
     parser = subparsers.add_parser(
         "pointmaze",
         help="PointMaze (UMaze, Medium) from a BFS waypoint planner and a PD controller",
@@ -28,8 +28,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.datagen.pointmaze import generate_pointmaze
-
     path = generate_pointmaze(
         args.out,
         maze=args.maze,

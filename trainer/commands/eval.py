@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from clients.policy import add_sampler_arguments, sampler_arguments
+from trainer.threads import use_default_threads
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -34,9 +35,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
+    from trainer.diagnostics import diagnose, plot_energy_over_return
     from trainer.evaluate import evaluate
     from trainer.run import load_policy
-    from trainer.threads import use_default_threads
 
     policy = load_policy(args.run)
     use_default_threads(policy.config)
@@ -51,8 +53,6 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or args.run / "eval.json"
     payload, summary = json.loads(report.to_json()), report.summary()
     if not args.no_diagnostics and policy.algorithm.uses_return and policy.config.algo != "rvs-target":
-        from trainer.diagnostics import diagnose, plot_energy_over_return
-
         diagnostics = diagnose(policy)
         payload["diagnostics"] = summary["diagnostics"] = diagnostics
         curves = diagnostics["energy_over_return"]

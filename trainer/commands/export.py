@@ -40,7 +40,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.export import DEFAULT_OPSET, export_policy, parity_error
+    # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
+    from trainer.export import DEFAULT_OPSET, export_policy, parity_error, validate_precisions
     from trainer.run import load_policy
 
     if args.out.exists() and not args.force:
@@ -55,8 +56,6 @@ def run(args: argparse.Namespace) -> int:
         error = parity_error(policy, path)
         print(f"max relative error against the training module (B in 1, 7; N in 1, 16): {error:.2e}")
     if args.precision:
-        from trainer.export import validate_precisions
-
         checks, failed = validate_precisions(policy, path, args.precision)
         for check in checks:
             print(

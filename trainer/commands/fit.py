@@ -17,6 +17,7 @@ from trainer.config import (
     preset,
     read_config_file,
 )
+from trainer.threads import THREADS_RULE
 
 # What `trainer fit` writes into a run folder; --force removes these (and nothing else) before a fresh run.
 RUN_FILES = (
@@ -56,8 +57,6 @@ def presets_table() -> str:
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    from trainer.threads import THREADS_RULE
-
     parser = subparsers.add_parser(
         "fit",
         help="train a policy on an offline dataset",
@@ -167,10 +166,12 @@ def check_run_folder(out: Path, *, resume: bool, force: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
+    from trainer.fit import DistributedContext, fit, run_device
     from trainer.precision import resolve_precision
+    from trainer.summary import CURVE_FILE
 
     config = resolve_config(args)
-    from trainer.fit import DistributedContext, fit, run_device
 
     device = run_device(config, DistributedContext.from_env())  # a device this machine lacks: one sentence
     if device.type == "cpu":
@@ -178,8 +179,6 @@ def run(args: argparse.Namespace) -> int:
     check_run_folder(args.out, resume=args.resume, force=args.force)
 
     trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet, precision=args.precision)
-    from trainer.summary import CURVE_FILE
-
     if trainer.summary is not None:  # under torchrun, rank 0 alone
         # The first summary line ("trained ... into RUN") is fit()'s log line; the learning check follows.
         for line in trainer.summary.lines()[1:]:

@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from trainer.config import _deep_update, read_config_file
+from trainer.experiments.core import QUICK_HELP, results_dir
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    from trainer.experiments.core import QUICK_HELP
-
     parser = subparsers.add_parser(
         "didactic",
         help="the four-goal room of the paper's section 3.2 (Figure 2)",
@@ -40,7 +41,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.experiments.core import results_dir
+    # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
     from trainer.experiments.didactic import QUICK_ROLLOUTS, DidacticConfig, run_didactic, write_doc
 
     docs_dir = args.docs / "didactic"
@@ -62,9 +63,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-
-    from trainer.config import _deep_update, read_config_file
-
     overrides: dict = {}
     if args.config is not None:
         overrides = read_config_file(args.config)

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from trainer.commands.common import add_list
+from trainer.experiments.robotic.configuration import DatasetSpec
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -46,8 +47,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
     from trainer.experiments.kitchen_model import KitchenModelConfig, run_kitchen_model
-    from trainer.experiments.robotic.configuration import DatasetSpec
 
     network = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
     cfg = KitchenModelConfig(

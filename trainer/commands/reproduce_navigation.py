@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from trainer.commands.common import add_list
+from trainer.experiments.core import QUICK_HELP
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    from trainer.experiments.core import QUICK_HELP
-
     parser = subparsers.add_parser(
         "navigation",
         help="the left-most-goal navigation task: IRvS vs RvS vs BC on delta, D and epsilon (section 5.1)",
@@ -65,8 +65,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
+    # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
     from trainer.experiments.navigation.configuration import NavigationConfig, quick_config
     from trainer.experiments.navigation.pipeline import run_navigation
     from trainer.experiments.navigation.report import write_doc

@@ -9,7 +9,13 @@ import os
 from pathlib import Path
 
 from trainer.commands.common import add_list
-from trainer.experiments.robotic.configuration import D3RLPY_ALGOS, PROJECT_ALGOS, RoboticConfig
+from trainer.experiments.robotic.configuration import (
+    ABLATION_DATASETS,
+    ABLATION_FILE,
+    D3RLPY_ALGOS,
+    PROJECT_ALGOS,
+    RoboticConfig,
+)
 
 # The methods --algos may name (the configuration imports no torch, so the command line is checked without it).
 METHODS = PROJECT_ALGOS + D3RLPY_ALGOS
@@ -100,6 +106,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch and MuJoCo only once the command runs (here and below): `trainer --help` builds every parser.
     from trainer.experiments.robotic.data import check_kitchen_controller
     from trainer.experiments.robotic.graph import run_robotic
     from trainer.experiments.robotic.report import write_doc, write_results_json
@@ -141,8 +148,6 @@ def run(args: argparse.Namespace) -> int:
             )
         config.curve_fractions = fractions
     if args.ablation and not args.datasets:
-        from trainer.experiments.robotic.ablation import ABLATION_DATASETS
-
         args.datasets = list(ABLATION_DATASETS)
     if args.datasets:
         wanted = list(args.datasets)
@@ -182,8 +187,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _ablation(folder: Path) -> dict | None:
-    from trainer.experiments.robotic.ablation import ABLATION_FILE
-
     file = folder / ABLATION_FILE
     return json.loads(file.read_text()) if file.is_file() else None
 
@@ -191,7 +194,8 @@ def _ablation(folder: Path) -> dict | None:
 def _run_ablation(args: argparse.Namespace, config, command: str, page: Path, folder: Path) -> int:
     """The ablation on the chosen datasets; its JSON after every row, then the page (when the comparison's
     results are there to render it from)."""
-    from trainer.experiments.robotic.ablation import ABLATION_FILE, run_ablation
+    # torch and MuJoCo: as in run.
+    from trainer.experiments.robotic.ablation import run_ablation
     from trainer.experiments.robotic.data import generate
     from trainer.experiments.robotic.report import write_doc
 
@@ -217,6 +221,7 @@ def _run_ablation(args: argparse.Namespace, config, command: str, page: Path, fo
 
 
 def _export(results: dict, out: Path | None, work: Path) -> None:
+    # torch: as in run.
     from trainer.experiments.robotic.protocol import export_kitchen
 
     if out is None:

@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import h5py
+import minari
 import numpy as np
 
 from service.protocol.observations import flatten_dict_keys, flatten_observations
@@ -103,8 +105,6 @@ def _find_minari_data_dir(path: Path) -> Path:
 
 
 def load_minari_path(path: Path, source: str) -> OfflineDataset:
-    import minari
-
     data_dir = _find_minari_data_dir(path)
     try:
         dataset = minari.MinariDataset(str(data_dir))
@@ -114,8 +114,6 @@ def load_minari_path(path: Path, source: str) -> OfflineDataset:
 
 
 def load_minari_id(dataset_id: str) -> OfflineDataset:
-    import minari
-
     root = os.environ.get("MINARI_DATASETS_PATH", str(Path.home() / ".minari" / "datasets"))
     try:
         dataset = minari.load_dataset(dataset_id, download=False)
@@ -196,8 +194,6 @@ def _known_reference(dataset_id: str) -> tuple[float | None, float | None]:
 def load_d4rl_hdf5(path: Path) -> OfflineDataset:
     """A D4RL-style file: flat arrays `observations`, `actions`, `rewards`, `terminals`, `timeouts`; episodes end
     where a terminal or a timeout is set (the last one ends wherever the arrays end)."""
-    import h5py
-
     try:
         handle = h5py.File(path, "r")
     except OSError as exc:

@@ -10,10 +10,12 @@ a test holds the vectorised roll-out equal to stepping the gymnasium environment
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from clients.envs import LEFTMOST_GOAL, make_env
@@ -112,10 +114,6 @@ def write_d4rl_hdf5(path: Path, records: list[EpisodeRecord], spec: LeftmostSpec
     """The same episodes as one D4RL-style HDF5 file (flat arrays; episodes end at a terminal or a timeout).
     Minari keeps one HDF5 group per episode, which makes 100,000 one- or two-step episodes slow to write and to
     read back (about 30 s each way per 20,000 here); the flat file loads in seconds."""
-    import json
-
-    import h5py
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(path, "w") as handle:

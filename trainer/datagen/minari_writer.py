@@ -11,7 +11,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+import minari
 import numpy as np
+from minari.data_collector import EpisodeBuffer
+
+from clients.envs import make_env
 
 
 @dataclass
@@ -66,12 +71,6 @@ def write_minari_dataset(
 ) -> Path:
     """Write `records`; `out` is a folder (the dataset lands in it, under `default_id`) or a Minari id.
     Returns the dataset's folder (the one holding data/)."""
-    import gymnasium as gym
-    import minari
-    from minari.data_collector import EpisodeBuffer
-
-    from clients.envs import make_env
-
     if not records:
         raise ValueError("no episodes to write")
     folder = is_folder_target(out)

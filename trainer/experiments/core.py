@@ -33,6 +33,7 @@ import resource
 import string
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,8 @@ def run_dir_for(config: TrainConfig, work: Path, label: str) -> Path:
 
 def is_finished(run_dir: Path, config: TrainConfig) -> bool:
     """Whether `run_dir` holds a finished run of exactly `config`."""
+    # torch (here and in cached_fit) only where a run is read or trained: the command line imports this module
+    # while it parses (QUICK_HELP), and the results and page helpers need no torch.
     import torch
 
     from trainer.run import CHECKPOINT_FILE, CONFIG_FILE
@@ -100,6 +103,7 @@ def is_finished(run_dir: Path, config: TrainConfig) -> bool:
 def cached_fit(config: TrainConfig, run_dir: Path, *, progress: bool = False) -> dict[str, float]:
     """Train `config` into `run_dir` unless it is finished there (resuming a partial run); returns the recorded
     {"wall_seconds", "cpu_seconds"} of the training (summed over resumed pieces)."""
+    # torch: as in is_finished.
     from trainer.fit import fit
     from trainer.run import CHECKPOINT_FILE, CONFIG_FILE
 
@@ -255,8 +259,6 @@ def run_graph(tasks: Iterable[Task], jobs: int = 1) -> None:
             task = ready.pop()
             ready.extend(task.then(task.fn(*task.args)))
         return
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
     # Spawned workers: a clean interpreter each (no inherited torch thread pools). A task is handed to the pool
     # only when a process is free, so the choice of what runs next is made then, among everything ready.
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:

@@ -22,6 +22,7 @@ import torch
 
 from clients.envs.four_goal_room import GOAL_REWARDS, GOALS
 from trainer.config import TrainConfig, merge, preset
+from trainer.datagen.didactic import generate_didactic
 from trainer.diagnostics import diagnose, plot_energy_over_return
 from trainer.evaluate import evaluate
 from trainer.experiments.core import (
@@ -35,6 +36,7 @@ from trainer.experiments.core import (
     save_results,
 )
 from trainer.experiments.report import claims_table
+from trainer.figures import pyplot
 from trainer.run import TrainedPolicy, load_policy
 
 log = logging.getLogger(__name__)
@@ -94,8 +96,6 @@ def run_didactic(
     work: Path, docs_dir: Path, config: DidacticConfig, *, progress: bool = True, command: str = ""
 ) -> dict[str, Any]:
     """Data, the (cached) training run, rollouts and panels; writes `docs_dir/didactic.json` and the PNGs."""
-    from trainer.datagen.didactic import generate_didactic
-
     work, docs_dir = Path(work), Path(docs_dir)
     work.mkdir(parents=True, exist_ok=True)
     docs_dir.mkdir(parents=True, exist_ok=True)
@@ -198,10 +198,7 @@ def _tilted_density(energy: np.ndarray, gs: np.ndarray, eta_inv: float) -> np.nd
 
 def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> dict[str, list[float]]:
     """Figure 2 (i) policy over the room, (ii) p(G | s0) tilted, (iii) joint over (action angle, G)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     norm = policy.normalization
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
@@ -282,10 +279,7 @@ def plot_panels(policy: TrainedPolicy, setting: DidacticSetting, path: Path) -> 
 
 
 def plot_learning_curve(metrics_file: Path, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
     rows = [

@@ -22,12 +22,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from trainer.config import TrainConfig, merge, without_placement
 from trainer.experiments.core import mean_and_se, payload_key
+from trainer.experiments.kitchen_model_report import write_page
 from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
 from trainer.experiments.robotic.data import generate
 from trainer.experiments.robotic.protocol import evaluate_cached, machine, pick_eta
+from trainer.export import export_policy
+from trainer.fit import Trainer
+from trainer.run import CHECKPOINT_FILE, CONFIG_FILE, DATASET_FILE, load_policy, save_json
 
 log = logging.getLogger(__name__)
 
@@ -95,11 +100,6 @@ def _snapshot_name(fraction: float) -> str:
 
 def train_long(cfg: KitchenModelConfig, config: TrainConfig, work: Path) -> dict[str, Any]:
     """Train (or go on with, or find) the long run; its folder is keyed by everything the fit depends on."""
-    import torch
-
-    from trainer.fit import Trainer
-    from trainer.run import CHECKPOINT_FILE, CONFIG_FILE, DATASET_FILE, save_json
-
     payload = {
         "train": without_placement(config.to_dict()),
         "cpu_seconds": cfg.cpu_seconds,
@@ -209,8 +209,6 @@ def run_kitchen_model(
     cfg: KitchenModelConfig, work: Path, docs: Path, out: Path | None, command: str
 ) -> dict[str, Any]:
     """The whole run: data, the long fit, selection, the test, the export and the page."""
-    from trainer.experiments.kitchen_model_report import write_page
-
     work = Path(work)
     started_wall, started_cpu = time.time(), time.process_time()
     path, data_cpu = generate(cfg.dataset, work / "data")
@@ -253,9 +251,6 @@ def run_kitchen_model(
 
 def export(results: dict, fit: dict, choice: dict, cfg: KitchenModelConfig, out: Path) -> Path:
     """The chosen snapshot to `out`, its card's sampler the evaluated one and its `evaluation` the record."""
-    from trainer.export import export_policy
-    from trainer.run import load_policy
-
     policy = load_policy(Path(fit["run_dir"]) / _snapshot_name(choice["fraction"]))
     policy.config.inference = policy.config.inference.replace(
         **cfg.inference_settings(), eta_inv=choice["eta_inv"]

@@ -6,16 +6,14 @@ from pathlib import Path
 from typing import Any
 
 from trainer.experiments.core import markdown_table, render, save_results
+from trainer.figures import pyplot
 
 PAGE = "kitchen-model.md"
 
 
 def plot_selection(results: dict[str, Any], path: Path) -> Path:
     """Selection mean tasks per episode against the CPU hours of each snapshot, one line per eta_inv."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     table = results["selection"]["table"]
     hours = [row["cpu_seconds"] / 3600 for row in table]

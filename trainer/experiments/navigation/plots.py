@@ -14,6 +14,7 @@ from trainer.datagen.leftmost import LeftmostSpec
 from trainer.evaluate import act_raw, policy_spec
 from trainer.experiments.navigation.configuration import LABELS
 from trainer.experiments.navigation.protocol import Navigation
+from trainer.figures import pyplot
 from trainer.run import TrainedPolicy
 
 
@@ -50,10 +51,7 @@ def rollout_paths(
 
 def plot_trajectories(nav: Navigation, path: Path) -> dict[str, Any]:
     """Paper Figure 4b: IRvS and RvS from the same starts towards two goals a hair apart in x (delta = 1e-4)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     config = nav.config
     spec = LeftmostSpec(dim=2, delta=config.trajectory_delta)
@@ -110,10 +108,7 @@ def plot_trajectories(nav: Navigation, path: Path) -> dict[str, Any]:
 
 def plot_success(results: dict[str, dict[str, Any]], path: Path) -> None:
     """Paper Figure 4c: success rate against epsilon, D and delta (mean +- std over seeds)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     titles = {
         "radius": ("extrapolation: test goal radius epsilon (train 0.1)", None),

@@ -24,9 +24,6 @@ from trainer.experiments.robotic.protocol import fit_cached, machine, selection_
 
 log = logging.getLogger(__name__)
 
-ABLATION_FILE = "ablation.json"
-# The datasets the ablation runs on unless told otherwise.
-ABLATION_DATASETS = ("pointmaze-umaze-mixed",)
 # The tilt a row is scored at (a row may name others): 3, the protocol's pick for IRvS on PointMaze so far (its
 # selection scores at 1, 3 and 10 lay within 7 of each other, at 0 less than half). One tilt keeps a row's
 # rollouts (each costs about half of a training budget) affordable on a shared CPU.

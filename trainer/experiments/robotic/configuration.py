@@ -33,6 +33,10 @@ LABELS = {
 # SELECTION_SEED_BASE + i; the two ranges never meet (and neither meets the data's seeds, 0 .. episodes).
 TEST_SEED_BASE = 100_000
 SELECTION_SEED_BASE = 900_000
+# The ablation's results file (beside results.json) and the datasets it runs on unless told otherwise
+# (`trainer.experiments.robotic.ablation`; here so the command line reads them without torch).
+ABLATION_FILE = "ablation.json"
+ABLATION_DATASETS = ("pointmaze-umaze-mixed",)
 # How eta_inv can be picked from its selection returns (`RoboticConfig.selection_rule`, `pick_eta`).
 SELECTION_RULES = ("best", "one_se")
 

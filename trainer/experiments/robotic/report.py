@@ -14,6 +14,7 @@ from trainer.experiments.report import claims_table
 from trainer.experiments.robotic.ablation import ablation_section
 from trainer.experiments.robotic.configuration import LABELS, SELECTION_SEED_BASE, TEST_SEED_BASE
 from trainer.experiments.robotic.protocol import best_kitchen_irvs
+from trainer.figures import pyplot
 
 # How the page says each selection rule picks.
 _RULE_TEXT = {
@@ -72,10 +73,7 @@ def claims(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
 
 def plot_curves(results: dict[str, Any], folder: Path) -> list[Path]:
     """One PNG per dataset: normalised score against training CPU seconds, every method on one axis."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     files = []
     for name, methods in cells(results).items():
