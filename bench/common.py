@@ -15,7 +15,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
+import onnx
+import onnxruntime
+import onnxruntime as ort
+from onnx import TensorProto, helper
+
+from service.protocol.normalization import Normalization
+from service.protocol.sampler import SamplerSpec
+from trainer.config import NetworkConfig, TrainConfig
 
 # FrankaKitchen's sizes: 59-D observations, 9-D joint-velocity actions.
 OBS_DIM, ACT_DIM = 59, 9
@@ -34,12 +43,11 @@ def build_policy(
     spectral_norm: bool = True,
 ):
     """An untrained (random-weight) policy of the given size; speed does not depend on the weights."""
+    # torch only where a benchmark builds a model (here and in export_bench_model): the serving benchmarks and
+    # their service processes import this module and never need it.
     import torch
 
-    from service.protocol.normalization import Normalization
-    from service.protocol.sampler import SamplerSpec
     from trainer.algos import build_algorithm
-    from trainer.config import NetworkConfig, TrainConfig
     from trainer.run import DatasetInfo, TrainedPolicy
 
     torch.manual_seed(seed)
@@ -68,6 +76,7 @@ def build_policy(
 
 
 def export_bench_model(out: Path, width: int, depth: int, **kwargs: Any) -> Path:
+    # torch: see build_policy.
     from trainer.export import export_policy
 
     return export_policy(build_policy(width, depth, **kwargs), out)
@@ -77,10 +86,6 @@ def gemm_roofline(
     threads: int, m: int = 4096, k: int = 2048, n: int = 2048, repeats: int = 3
 ) -> dict[str, float]:
     """fp32 GFLOP/s of numpy's and ONNX Runtime's GEMM on [m, k] x [k, n] (best of `repeats`)."""
-    import onnx
-    import onnxruntime as ort
-    from onnx import TensorProto, helper
-
     rng = np.random.default_rng(0)
     a = rng.standard_normal((m, k), dtype=np.float32)
     b = rng.standard_normal((k, n), dtype=np.float32)
@@ -113,8 +118,6 @@ def gemm_roofline(
 
 
 def machine() -> dict[str, Any]:
-    import onnxruntime
-
     return {
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
@@ -214,8 +217,6 @@ class ServiceProcess:
 
     def __init__(self, model: Path, *args: str, capture: bool = False, root: Path | None = None) -> None:
         """`root`: run the service of another checkout of the project (a before/after comparison)."""
-        import httpx
-
         root = root or Path(__file__).resolve().parents[1]
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"

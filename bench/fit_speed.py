@@ -20,6 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from bench.common import cpu_flags, machine, print_table, write_json
+from trainer.config import merge, preset
+from trainer.datagen.leftmost import LeftmostSpec, generate_leftmost
+from trainer.fit import Trainer
 
 ALGOS = ("irvs", "rvs", "bc")
 
@@ -37,9 +40,6 @@ def _vector_flags() -> list[str]:
 
 
 def build_trainers(algos: list[str], dataset: str, work: Path) -> dict[str, Any]:
-    from trainer.config import merge, preset
-    from trainer.fit import Trainer
-
     trainers = {}
     for algo in algos:
         config = merge(preset("cpu"), {"algo": algo, "dataset": dataset, "threads": 1, "device": "cpu"})
@@ -91,8 +91,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(
             f"--algos from {', '.join(ALGOS)} (got {unknown or algos}); --steps, --repeats, --episodes >= 1"
         )
-
-    from trainer.datagen.leftmost import LeftmostSpec, generate_leftmost
 
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="fit-speed-") as tmp:

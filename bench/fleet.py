@@ -49,9 +49,14 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import ServiceProcess, cpu_flags, free_port, machine, write_json
+from bench.common import ServiceProcess, cpu_flags, export_bench_model, free_port, machine, write_json
 from bench.fleet_report import print_summary, print_trials, search_n_max, success_comparison, trial_row
 from bench.fleet_robots import GroupSpec, LiveSpec
+from clients.envs import make_env
+from clients.http import HttpPolicy
+from clients.rollout import RolloutSettings, run_episodes
+from service.model import load_model
+from trainer.data.loaders import load_offline_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,8 +103,6 @@ class ServedModel:
 
 
 def _card(path: Path) -> dict[str, Any]:
-    from service.model import load_model
-
     return load_model(path).card.model_dump(mode="json")
 
 
@@ -118,7 +121,7 @@ def prepare_model(name: str, args: argparse.Namespace, work: Path) -> ServedMode
 def _export_paper_net(path: Path, kitchen: dict[str, Any]) -> None:
     """The paper's 512x8 energy net (spectral norm) on the kitchen model's sizes, untrained, at 64 chains and 5
     steps; int8 checked by the exporter's own precision check on random states and recorded where it passes."""
-    from bench.common import export_bench_model
+    # torch only where the 512x8 net is made: the fleet's other models are read, not built.
     from trainer.export import check_precision, record_precisions
 
     tmp = path.with_suffix(".part.onnx")
@@ -134,16 +137,12 @@ def _export_paper_net(path: Path, kitchen: dict[str, Any]) -> None:
 def _auto_choice(path: Path, args: argparse.Namespace) -> str:
     """What --precision resolves to on this machine, loaded as the service loads it (auto times its
     candidates at load; the service's own choice is logged at its start)."""
-    from service.model import load_model
-
     model = load_model(path, threads=args.threads, precision=args.precision)
     return f"{model.precision} ({model.precision_reason})"
 
 
 def replay_observations(args: argparse.Namespace, card: dict[str, Any], work: Path) -> Path:
     """[episodes, T, obs_dim] observations of a kitchen dataset, in the card's key order, as a .npy."""
-    from trainer.data.loaders import load_offline_dataset
-
     source = args.dataset
     if source is None:
         folder = work / "kitchen-replay"
@@ -304,9 +303,6 @@ class Fleet:
 
     def reference(self) -> list[dict[str, Any]]:
         """One robot served cold at the card's settings, alone: the episode runner, one request per step."""
-        from clients.http import HttpPolicy
-        from clients.rollout import RolloutSettings, run_episodes
-
         a, card = self.args, self.model.card
         rollout = RolloutSettings(
             episodes=a.live_episodes, seed=a.live_seed, progress=False, transport="http"
@@ -317,8 +313,6 @@ class Fleet:
 
 
 def _episode_limit(card: dict[str, Any]) -> int:
-    from clients.envs import make_env
-
     env = make_env(card["env_id"], **(card.get("env_kwargs") or {}))
     try:
         return int(getattr(env.spec, "max_episode_steps", None) or 1000)

@@ -25,12 +25,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from bench.common import cpu_seconds
 from clients.controller import ControllerConfig, ControllerStats, FixedRateController
 from clients.errors import PolicyError
+from clients.http import HttpPolicy
+from clients.local import LocalPolicy
 from clients.policy import ActResult, Policy
 from clients.rollout import request_seed
+from clients.zenoh_policy import ZenohPolicy
+from service.protocol.zenoh_config import zenoh_config
 
 # Kinds of policy a robot asks: the service over HTTP or Zenoh, or a sampler in the robot's own process.
 KINDS = ("http", "zenoh-stream", "zenoh-query", "ort", "torch")
@@ -176,15 +181,8 @@ def build_policy(spec: GroupSpec, shared: dict[str, Any]) -> Policy:
     """One robot's policy of the group's kind (Zenoh robots share one session of this process: `shared`)."""
     timeout = max(1.0, 4 * spec.period)
     if spec.kind == "http":
-        from clients.http import HttpPolicy
-
         return HttpPolicy(spec.url or "", timeout=timeout, deadline=timeout)
     if spec.kind.startswith("zenoh"):
-        import zenoh
-
-        from clients.zenoh_policy import ZenohPolicy
-        from service.protocol.zenoh_config import zenoh_config
-
         if "zenoh" not in shared:
             shared["zenoh"] = zenoh.open(zenoh_config(connect=[spec.zenoh_connect or ""]))
         mode = "stream" if spec.kind == "zenoh-stream" else "query"
@@ -192,9 +190,8 @@ def build_policy(spec: GroupSpec, shared: dict[str, Any]) -> Policy:
             spec.model_name or "", mode=mode, session=shared["zenoh"], timeout=timeout, deadline=timeout
         )
     if spec.kind == "ort":
-        from clients.local import LocalPolicy
-
         return LocalPolicy(spec.model_path or "", threads=1, precision=spec.precision)
+    # torch only in the processes of torch robots.
     from bench.fleet_torch import torch_policy
 
     return torch_policy(spec.torch_net or {})

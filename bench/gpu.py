@@ -23,8 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnxruntime as ort
+import torch
 
 from bench.common import OBS_DIM, cpu_flags, export_bench_model, machine, print_table, write_json
+from service.model import load_model
+from service.protocol.host import available_cores
+from service.sampler import Sampler
+from trainer.config import merge, preset
+from trainer.datagen.didactic import generate_didactic
+from trainer.fit import Trainer
 
 DEFAULT_SIZES = "1x64,16x64,64x64,64x512"
 # Dense (no sparsity) fp32 and TF32 peaks in TFLOP/s from NVIDIA's datasheets, by a substring of the device name.
@@ -38,9 +46,6 @@ DATASHEET_TFLOPS: dict[str, dict[str, float]] = {
 
 def what_is_here() -> dict[str, Any]:
     """What this machine offers: torch's CUDA device (or why none) and ONNX Runtime's providers."""
-    import onnxruntime as ort
-    import torch
-
     providers = ort.get_available_providers()
     found: dict[str, Any] = {
         "torch": torch.__version__,
@@ -62,8 +67,6 @@ def datasheet_peak(name: str) -> dict[str, float] | None:
 
 def gemm_tflops(size: int = 8192, repeats: int = 5) -> dict[str, float]:
     """Best fp32 and TF32 [size]^3 torch matmul rates on the GPU, in TFLOP/s."""
-    import torch
-
     a = torch.randn(size, size, device="cuda")
     b = torch.randn(size, size, device="cuda")
     rates = {}
@@ -87,11 +90,6 @@ def gemm_tflops(size: int = 8192, repeats: int = 5) -> dict[str, float]:
 
 def train_speed(dataset: str, device: str, steps: int, warmup: int, work: Path) -> dict[str, Any]:
     """Steps/s of the paper preset's training step on `device` (after `warmup` steps)."""
-    import torch
-
-    from service.protocol.host import available_cores
-    from trainer.config import merge, preset
-    from trainer.fit import Trainer
 
     # The CPU side gets every core it may use (the width rule would give the 512-wide net 2 threads).
     threads = available_cores() if device == "cpu" else 0
@@ -123,9 +121,6 @@ def serve_speed(
     model_path: Path, device: str, sizes: list[tuple[int, int]], steps: int, rounds: int
 ) -> list[dict[str, Any]]:
     """Best time of a `steps`-step sampler call at each BxN on `device`, over `rounds` rounds."""
-    from service.model import load_model
-    from service.sampler import Sampler
-
     sampler = Sampler(load_model(model_path, device=device))
     flops = sampler.flops_per_chain_step()
     assert flops is not None
@@ -183,8 +178,6 @@ def main(argv: list[str] | None = None) -> int:
         training: list[dict[str, Any]] = []
         skipped: list[str] = []
         if here["torch_gpu"] is not None:
-            from trainer.datagen.didactic import generate_didactic
-
             report["gemm_tflops"] = gemm_tflops()
             report["datasheet_tflops"] = datasheet_peak(here["torch_gpu"])
             dataset = str(generate_didactic(str(work / "data"), episodes=200, seed=0, progress=False))

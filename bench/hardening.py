@@ -217,6 +217,7 @@ def drain(model: Path, obs_dim: int, requests: int, drain_s: float) -> dict:
 
 
 def triton_equal(model: Path, obs_dim: int) -> dict:
+    # tritonclient (the dev extra) only for this check.
     import tritonclient.http as triton
 
     svc = ServiceProcess(model, "--no-zenoh", capture=True)
@@ -236,6 +237,7 @@ def triton_equal(model: Path, obs_dim: int) -> dict:
 def kserve_equal(model: Path, obs_dim: int) -> dict:
     """The kserve Python client (InferenceRESTClient, v2, default binary tensors) against /act, same seed; the
     client runs in its own folder's interpreter path (tests/service/kserve_client.py)."""
+    # tests/ is no installed package: only this check needs its helper, which installs the kserve client apart.
     from tests.service import kserve_client
 
     try:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import zenoh
 
 from bench.common import (
     ServiceProcess,
@@ -34,6 +35,10 @@ from bench.common import (
     read_http_response,
     write_json,
 )
+from service.model import load_model
+from service.protocol.keys import ZenohKeys
+from service.protocol.zenoh_config import zenoh_config
+from service.sampler import Sampler
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,9 +57,6 @@ def median_ms(call, repeats: int) -> float:
 def in_process_reference(model: Path, threads: int, body: dict) -> tuple[float, float]:
     """One request's sampler time (same threads, same settings), and the per-row time inside a 64-row call:
     their ratio is what merging can gain at most (the batching ceiling)."""
-    from service.model import load_model
-    from service.sampler import Sampler
-
     sampler = Sampler(load_model(model, threads=threads))
     obs = np.asarray(body["observations"], dtype=np.float32)
     merged = np.repeat(obs, 64, axis=0)
@@ -129,10 +131,6 @@ async def _http_load(url: httpx.URL, body: bytes, concurrency: int, total: int) 
 
 
 def zenoh_load(endpoint: str, name: str, body: dict, concurrency: int, total: int) -> dict[str, float]:
-    import zenoh
-
-    from service.protocol.keys import ZenohKeys
-    from service.protocol.zenoh_config import zenoh_config
 
     session = zenoh.open(zenoh_config(connect=[endpoint]))
     payload = json.dumps(body)

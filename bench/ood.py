@@ -19,13 +19,15 @@ import os
 from pathlib import Path
 
 import numpy as np
+import onnx
 
 from bench.common import cpu_flags, machine, print_table, write_json
+from service.model import read_card
+from trainer.data.loaders import load_offline_dataset
+from trainer.ood import chosen_energies
 
 
 def dataset_states(path: str, count: int, seed: int) -> np.ndarray:
-    from trainer.data.loaders import load_offline_dataset
-
     obs = np.concatenate([e.observations for e in load_offline_dataset(path).episodes]).astype(np.float32)
     rng = np.random.default_rng(seed)
     return obs[rng.choice(len(obs), size=min(count, len(obs)), replace=False)]
@@ -59,11 +61,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1, help="seed of the state draw and the sampler")
     parser.add_argument("--json", type=Path, default=Path("bench/results/ood.json"))
     args = parser.parse_args(argv)
-
-    import onnx
-
-    from service.model import read_card
-    from trainer.ood import chosen_energies
 
     card = read_card(onnx.load(str(args.model)), args.model)
     quantiles = card.energy_quantiles

@@ -20,8 +20,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from bench.common import cpu_flags, export_bench_model, machine, print_table, write_json
 from bench.sampler import OBS_DIM, Contender, best_times
+from service.model import load_model
+from service.sampler import Sampler
 
 DEFAULT_SIZES = "1x64,16x64,64x64"
 PRECISIONS = ("fp32", "bf16", "int8")
@@ -32,12 +36,7 @@ TARGET_BF16 = {"16x64": 3.0, "64x64": 3.0}
 def _precision_worker(conn, model_path: str, precision: str, threads: int, clock: str) -> None:
     """(batch, chains, steps) in, seconds of one full sampler call out: wall time, or the CPU time of every
     thread of this process (`--clock cpu`: what the call cost, whatever else the machine runs)."""
-    import numpy as np
-
     try:
-        from service.model import load_model
-        from service.sampler import Sampler
-
         model = load_model(model_path, threads=threads, precision=precision)
         conn.send((model.precision, model.engine.runtime if model.engine else "none", model.precision_reason))
         sampler = Sampler(model)

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import cpu_flags, machine, print_table, write_json
+from clients.local import LocalPolicy
+from clients.rollout import RolloutSettings, run_episodes
 
 
 def _ints(text: str) -> list[int]:
@@ -45,9 +47,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate-rounds", type=int, default=3)
     parser.add_argument("--json", type=Path, default=Path("bench/results/quality.json"))
     args = parser.parse_args(argv)
-
-    from clients.local import LocalPolicy
-    from clients.rollout import RolloutSettings, run_episodes
 
     precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
     grid = list(itertools.product(_ints(args.steps), _ints(args.chains)))

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import OBS_DIM, export_bench_model, machine, print_table, write_json
+from service.model import load_model
+from service.sampler import MIN_TILED_ROWS, Sampler
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,9 +34,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", type=Path, default=Path("bench/results/tiles.json"))
     args = parser.parse_args(argv)
-
-    from service.model import load_model
-    from service.sampler import MIN_TILED_ROWS, Sampler
 
     with tempfile.TemporaryDirectory() as tmp:
         model = load_model(

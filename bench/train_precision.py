@@ -16,7 +16,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
+
 from bench.common import cpu_flags, machine, print_table, write_json
+from trainer.config import merge, preset
+from trainer.datagen.didactic import generate_didactic
+from trainer.fit import Trainer
+from trainer.precision import resolve_precision
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,20 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=Path("bench/results/train-precision.json"))
     args = parser.parse_args(argv)
 
-    from trainer.precision import resolve_precision
-
     flags = cpu_flags()
     try:
         resolve_precision("bf16")
     except ValueError as exc:
         print(f"nothing to compare on this machine: {exc} (CPU flags: {' '.join(flags) or 'none'})")
         return 0
-
-    import torch
-
-    from trainer.config import merge, preset
-    from trainer.datagen.didactic import generate_didactic
-    from trainer.fit import Trainer
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
