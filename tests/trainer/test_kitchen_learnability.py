@@ -1,0 +1,63 @@
+"""The kitchen checks: the noisy scripted controller does all four tasks on seeded evaluation starts, and the
+learnability check runs end to end (data, BC fit, roll-outs, per-phase errors), cached, on a tiny budget."""
+
+from __future__ import annotations
+
+import json
+
+from trainer.datagen.kitchen import COMPLETE_ORDER
+from trainer.experiments.kitchen_learnability import (
+    LearnabilityConfig,
+    controller_check,
+    main,
+    run,
+    table,
+)
+
+
+def test_noisy_controller_does_all_four_tasks() -> None:
+    report = controller_check(2, seed=50_000, noise=0.05)
+    assert report["episodes"] == 2 and report["noise"] == 0.05
+    assert report["all_four_rate"] == 1.0 and report["mean_tasks"] == 4.0
+    assert set(report["per_task_rate"]) == set(COMPLETE_ORDER)
+    # The env ends an episode once all four are done, inside its 280-step limit.
+    assert report["max_steps"] < 280
+    # The same seeds give the same episodes (each episode's noise has its own generator).
+    assert controller_check(1, seed=50_001, noise=0.05)["tasks"] == report["tasks"][1:]
+
+
+def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
+    cfg = LearnabilityConfig(
+        data_episodes=2, eval_episodes=2, heldout_episodes=1, steps=40, width=32, depth=2, batch_size=64
+    )
+    result = run(cfg, tmp_path).to_dict()
+    assert result["controller"]["episodes"] == result["bc"]["episodes"] == 2
+    assert result["fit"]["steps"] == 40 and result["data"]["episodes"] == 2
+    assert result["ratio"] == result["bc"]["mean_tasks"] / result["controller"]["mean_tasks"]
+    assert result["passes"] == (result["ratio"] >= 0.9)
+    # Every held-out step falls in some controller phase; the phases of the first task are among them.
+    phases = result["phases"]
+    assert phases["all"]["steps"] == sum(row["steps"] for name, row in phases.items() if name != "all")
+    assert any(name.startswith("microwave:") for name in phases)
+    assert "| BC 32x2, 40 steps |" in table(result)
+    # A second run finds the data and the fit in the work folder.
+    fit_file = next((tmp_path / "runs").glob("bc-*/fit.json"))
+    stamp = fit_file.stat().st_mtime_ns
+    out = tmp_path / "result.json"
+    args = ["--work", str(tmp_path), "--out", str(out), "--data-episodes", "2", "--eval-episodes", "2"]
+    args += [
+        "--heldout-episodes",
+        "0",
+        "--steps",
+        "40",
+        "--width",
+        "32",
+        "--depth",
+        "2",
+        "--batch-size",
+        "64",
+    ]
+    assert main(args) == 0
+    assert fit_file.stat().st_mtime_ns == stamp
+    again = json.loads(out.read_text())
+    assert again["bc"]["tasks"] == result["bc"]["tasks"] and again["phases"] == {}

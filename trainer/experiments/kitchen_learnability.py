@@ -1,0 +1,355 @@
+"""The kitchen data's two checks (issue 31): can the scripted controller do the kitchen, and can a policy that
+sees only the observation learn it from the data?
+
+1. **Controller check.** The scripted controller with the data's action noise (`DEFAULT_NOISE`) on seeded
+   evaluation starts (`irvs/FrankaKitchen-v1` with the data's reset noise, the env's 280-step limit): how often it
+   completes all four tasks, each task's rate, the mean number of tasks and of steps.
+2. **Learnability.** BC (`trainer fit --algo bc`: the project's own trainer, `trainer/algos/explicit.py`) trained on
+   `complete` data, rolled out (`trainer.evaluate`, the clients' episode runner) on the same evaluation seeds,
+   which are disjoint from the data's. The bar: BC's tasks per episode are at least `bar` (0.9) of the noisy
+   controller's. Beside it, where BC goes wrong: its action error against the controller's noise-free action on
+   held-out episodes (seeds disjoint from both), by controller phase.
+
+    python -m trainer.experiments.kitchen_learnability --work WORK [--out docs/results/kitchen-data.json]
+
+writes the JSON result and prints the tables of docs/results/kitchen-data.md. The data and the fit are cached under
+WORK, keyed by what they depend on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS_ELEMENT_GOALS
+
+from clients.console import progress as progress_bar
+from service.protocol.observations import flatten_observations
+from trainer.config import merge, preset
+from trainer.datagen.kitchen import (
+    COMPLETE_ORDER,
+    default_id,
+    generate_kitchen,
+    make_kitchen_env,
+    run_episode,
+)
+from trainer.evaluate import act_raw, evaluate, policy_spec
+from trainer.fit import fit
+from trainer.run import load_policy
+
+log = logging.getLogger(__name__)
+
+# Where the checks start their episodes: the data's env seeds are data_seed * 1_000_003 + i (generate_kitchen),
+# so with data seed 0 and fewer than this many episodes the evaluation and held-out seeds are never the data's.
+EVAL_SEED = 50_000
+HELDOUT_SEED = 60_000
+
+
+@dataclass
+class LearnabilityConfig:
+    # `complete` episodes BC trains on, and the seed of their plans, noise and resets.
+    data_episodes: int = 300
+    data_seed: int = 0
+    # Evaluation episodes (env seeds eval_seed ..), shared by the controller and BC.
+    eval_episodes: int = 50
+    eval_seed: int = EVAL_SEED
+    # Held-out controller episodes for the per-phase action error (env seeds heldout_seed ..).
+    heldout_episodes: int = 10
+    heldout_seed: int = HELDOUT_SEED
+    # Std of the controller's action noise, in the data and in the controller check.
+    noise: float = 0.05
+    # BC's budget: an MLP width x depth, Adam at a constant learning rate (no decay: the budget is the steps).
+    width: int = 256
+    depth: int = 4
+    steps: int = 30_000
+    batch_size: int = 256
+    lr: float = 1e-3
+    train_seed: int = 0
+    # Torch threads of the fit (1: the CPU seconds on the page are one core's).
+    threads: int = 1
+    # BC's tasks per episode over the controller's, at least.
+    bar: float = 0.9
+
+    def bc_overrides(self, dataset: str) -> dict[str, Any]:
+        """The trainer config keys BC trains with (over the cpu preset)."""
+        return {
+            "algo": "bc",
+            "dataset": dataset,
+            "seed": self.train_seed,
+            "threads": self.threads,
+            "network": {"width": self.width, "depth": self.depth},
+            "optim": {
+                "lr": self.lr,
+                "lr_decay": 1.0,
+                "batch_size": self.batch_size,
+                "steps": self.steps,
+            },
+            # No checkpoints on the way: the fit is cached whole.
+            "checkpoint_every": self.steps,
+            "log_every": max(self.steps // 20, 1),
+        }
+
+
+# ------------------------------------------------------------------------------------------ controller check
+def controller_check(
+    episodes: int, *, seed: int = EVAL_SEED, noise: float = 0.05, progress: bool = False
+) -> dict[str, Any]:
+    """The scripted controller with N(0, noise^2) action noise on env seeds seed .. seed + episodes - 1, each run
+    until the env ends it (all four tasks, or its step limit), as evaluation runs a policy."""
+    env = make_kitchen_env()
+    started = time.process_time()
+    rows = []
+    for index in progress_bar(range(episodes), desc="kitchen controller", disable=not progress):
+        # The noise of each episode has its own generator, so any one episode can be replayed alone.
+        rng = np.random.default_rng([seed, index])
+        record = run_episode(env, list(COMPLETE_ORDER), seed + index, rng, noise=noise, to_limit=True)
+        done_at = {
+            task: step for task in COMPLETE_ORDER if (step := completion_step(record, task)) is not None
+        }
+        rows.append(
+            {
+                "seed": seed + index,
+                "tasks": float(record.rewards.sum()),
+                "steps": len(record.actions),
+                **done_at,
+            }
+        )
+    env.close()
+    tasks = np.array([r["tasks"] for r in rows])
+    return {
+        "episodes": episodes,
+        "seed": seed,
+        "noise": noise,
+        "all_four_rate": float(np.mean(tasks == 4)),
+        "mean_tasks": float(tasks.mean()),
+        "tasks": tasks.tolist(),
+        "per_task_rate": {t: float(np.mean([t in r for r in rows])) for t in COMPLETE_ORDER},
+        "mean_steps": float(np.mean([r["steps"] for r in rows])),
+        "max_steps": int(np.max([r["steps"] for r in rows])),
+        "cpu_seconds": time.process_time() - started,
+    }
+
+
+def completion_step(record: Any, task: str) -> int | None:
+    """The first step at which `task` is within the env's bonus distance of its goal (None: never)."""
+    achieved = np.asarray(record.observations["achieved_goal"][task])[1:]
+    hits = np.flatnonzero(np.linalg.norm(achieved - OBS_ELEMENT_GOALS[task], axis=1) < BONUS_THRESH)
+    return int(hits[0]) + 1 if len(hits) else None
+
+
+# ---------------------------------------------------------------------------------------------- data and fit
+def _key(payload: Any) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def cached_data(cfg: LearnabilityConfig, work: Path) -> tuple[Path, float]:
+    """The `complete` dataset under WORK (made once per episodes/seed/noise and data version); (path, CPU s)."""
+    spec = {
+        "episodes": cfg.data_episodes,
+        "seed": cfg.data_seed,
+        "noise": cfg.noise,
+        "id": default_id("complete"),
+    }
+    folder = work / "data" / f"complete-{_key(spec)}"
+    stamp = folder / "made.json"
+    if stamp.is_file():
+        made = json.loads(stamp.read_text())
+        return Path(made["path"]), float(made["cpu_seconds"])
+    started = time.process_time()
+    path = generate_kitchen(
+        str(folder / "dataset"),
+        variant="complete",
+        episodes=cfg.data_episodes,
+        noise=cfg.noise,
+        seed=cfg.data_seed,
+        progress=False,
+    )
+    cpu = time.process_time() - started
+    stamp.write_text(json.dumps({"spec": spec, "path": str(path), "cpu_seconds": cpu}, indent=2) + "\n")
+    return path, cpu
+
+
+def cached_fit(cfg: LearnabilityConfig, dataset: Path, work: Path) -> dict[str, Any]:
+    """BC on `dataset` (trained once per config); its run folder, steps and CPU seconds."""
+    config = merge(preset("cpu"), cfg.bc_overrides(str(dataset)))
+    run_dir = work / "runs" / f"bc-{_key(config.to_dict())}"
+    done = run_dir / "fit.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    torch.set_num_threads(cfg.threads)
+    started = time.process_time()
+    fit(config, run_dir, progress=False)
+    info = {
+        "run_dir": str(run_dir),
+        "steps": config.optim.steps,
+        "cpu_seconds": time.process_time() - started,
+        "config": config.to_dict(),
+    }
+    done.write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+# ---------------------------------------------------------------------------------------------- evaluations
+def evaluate_bc(run_dir: Path, episodes: int, seed: int) -> dict[str, Any]:
+    """Roll BC out on env seeds seed .. seed + episodes - 1 (the clients' runner, all episodes in lockstep)."""
+    started = time.process_time()
+    report = evaluate(load_policy(run_dir), episodes=episodes, seed=seed, parallel=episodes, progress=False)
+    tasks = np.array([r.total_return for r in report.results])
+    return {
+        "episodes": episodes,
+        "seed": seed,
+        "mean_tasks": float(tasks.mean()),
+        "all_four_rate": float(np.mean(tasks == 4)),
+        "tasks": tasks.tolist(),
+        "mean_steps": report.mean_steps,
+        "cpu_seconds": time.process_time() - started,
+    }
+
+
+def phase_errors(run_dir: Path, episodes: int, seed: int, noise: float) -> dict[str, dict[str, float]]:
+    """BC's mean absolute action error against the controller's noise-free action, by controller phase, on
+    `episodes` held-out noisy controller episodes (env seeds seed ..): where BC and the demonstrator part ways."""
+    policy = load_policy(run_dir)
+    spec = policy_spec(policy)
+    keys = policy.dataset.obs_keys
+    env = make_kitchen_env()
+    observations, clean, phases = [], [], []
+
+    def record(_: int, controller: Any) -> None:
+        command = controller.command()
+        clean.append(controller.ik.action(command.pos, command.rot, command.finger))
+        phases.append(command.phase)
+
+    for index in range(episodes):
+        rng = np.random.default_rng([seed, index])
+        episode = run_episode(
+            env, list(COMPLETE_ORDER), seed + index, rng, noise=noise, to_limit=True, on_step=record
+        )
+        # The observations the actions were taken in (Minari's last one has no action).
+        observations.append(flatten_observations(episode.observations, keys)[: len(episode.actions)])
+    env.close()
+    with torch.no_grad():
+        predicted, _ = act_raw(policy, np.concatenate(observations), spec, None)
+    error = np.abs(predicted - np.clip(np.asarray(clean), -1.0, 1.0)).mean(axis=1)
+    names = np.asarray(phases)
+    out = {}
+    for name in sorted(set(phases), key=phases.index):
+        picked = error[names == name]
+        out[name] = {"steps": int(len(picked)), "mean_abs_error": float(picked.mean())}
+    out["all"] = {"steps": int(len(error)), "mean_abs_error": float(error.mean())}
+    return out
+
+
+# --------------------------------------------------------------------------------------------------- the run
+@dataclass
+class LearnabilityResult:
+    config: dict[str, Any]
+    controller: dict[str, Any]
+    bc: dict[str, Any]
+    fit: dict[str, Any]
+    data: dict[str, Any]
+    phases: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def ratio(self) -> float:
+        return self.bc["mean_tasks"] / max(self.controller["mean_tasks"], 1e-9)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["ratio"] = self.ratio
+        out["passes"] = bool(self.ratio >= self.config["bar"])
+        return out
+
+
+def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
+    """Both checks, with the data and the fit cached under `work`."""
+    work.mkdir(parents=True, exist_ok=True)
+    controller = controller_check(cfg.eval_episodes, seed=cfg.eval_seed, noise=cfg.noise)
+    log.info(
+        "controller: %.2f tasks per episode, all four in %.0f%%",
+        controller["mean_tasks"],
+        100 * controller["all_four_rate"],
+    )
+    dataset, data_cpu = cached_data(cfg, work)
+    fit_info = cached_fit(cfg, dataset, work)
+    run_dir = Path(fit_info["run_dir"])
+    bc = evaluate_bc(run_dir, cfg.eval_episodes, cfg.eval_seed)
+    phases = (
+        phase_errors(run_dir, cfg.heldout_episodes, cfg.heldout_seed, cfg.noise)
+        if cfg.heldout_episodes
+        else {}
+    )
+    data = {"path": str(dataset), "episodes": cfg.data_episodes, "cpu_seconds": data_cpu}
+    fit_summary = {k: v for k, v in fit_info.items() if k != "config"}
+    return LearnabilityResult(asdict(cfg), controller, bc, fit_summary, data, phases)
+
+
+def table(result: dict[str, Any]) -> str:
+    """The checks as a markdown table (one row each for the controller and BC) and the per-phase errors."""
+    cfg, c, bc = result["config"], result["controller"], result["bc"]
+    lines = [
+        "| policy | episodes | tasks per episode | all four | mean steps |",
+        "| --- | --- | --- | --- | --- |",
+        f"| scripted controller (noise {cfg['noise']:g}) | {c['episodes']} | {c['mean_tasks']:.2f} | "
+        f"{c['all_four_rate']:.0%} | {c['mean_steps']:.0f} |",
+        f"| BC {cfg['width']}x{cfg['depth']}, {result['fit']['steps']} steps | {bc['episodes']} | "
+        f"{bc['mean_tasks']:.2f} ({result['ratio']:.0%} of the controller's) | {bc['all_four_rate']:.0%} | "
+        f"{bc['mean_steps']:.0f} |",
+    ]
+    if result.get("phases"):
+        lines += [
+            "",
+            "| controller phase | held-out steps | BC's mean abs action error |",
+            "| --- | --- | --- |",
+        ]
+        for name, row in result["phases"].items():
+            lines.append(f"| {name} | {row['steps']} | {row['mean_abs_error']:.4f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m trainer.experiments.kitchen_learnability",
+        description="The kitchen controller check and BC's learnability check on complete data (issue 31).",
+    )
+    defaults = LearnabilityConfig()
+    parser.add_argument("--work", required=True, help="folder for the cached data and fit")
+    parser.add_argument("--out", default=None, help="write the JSON result here")
+    for name in (
+        "data_episodes",
+        "eval_episodes",
+        "heldout_episodes",
+        "steps",
+        "width",
+        "depth",
+        "batch_size",
+    ):
+        parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
+    parser.add_argument("--lr", type=float, default=defaults.lr)
+    parser.add_argument("--noise", type=float, default=defaults.noise)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    cfg = LearnabilityConfig(**{k: v for k, v in vars(args).items() if k not in ("work", "out")})
+    started = time.time()
+    result = run(cfg, Path(args.work)).to_dict()
+    result["wall_seconds"] = time.time() - started
+    given = sys.argv[1:] if argv is None else argv
+    result["command"] = " ".join(["python -m trainer.experiments.kitchen_learnability", *given])
+    print(table(result))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
