@@ -63,6 +63,22 @@ class DeadlineExceeded(ServiceError):
     status = 504
 
 
+def _too_short(others: float, own: float, deadline_s: float) -> str:
+    """Why a deadline cannot be met, naming what takes the time: the queue ahead, or the request's own first
+    step (then waiting does not help: a longer deadline or less work per step does)."""
+    if own >= others:
+        return (
+            f"this request's own first Langevin step and answer take about {own:.3f} s"
+            + (f" (after {others:.3f} s of work queued ahead)" if others > 0.0005 else "")
+            + f", more than its deadline ({deadline_s:.3f} s); give a longer deadline_ms or fewer rows or "
+            "chains (num_samples)"
+        )
+    return (
+        f"the queue's estimated wait ({others:.3f} s of work ahead, then {own:.3f} s for this request's first "
+        f"step) exceeds the request's deadline ({deadline_s:.3f} s); retry later or on another replica"
+    )
+
+
 class DeadlineTooShort(Overloaded):
     """The queue's estimated wait (with this request's own work) exceeds its deadline: refused at once with 429
     and Retry-After (the load is too high for this caller's deadline, not a fault of the server)."""
@@ -282,10 +298,10 @@ class Batcher:
             left = min(left, self._due - now)
         return max(left, 0.0)
 
-    def _admit_deadline_job_locked(self, job: Job) -> float:
-        """Seconds before a job with a deadline could have its first step and answer: the call in progress, the
-        queue's work when the job cannot join the next call (no room in max_batch), a step and the final
-        selection, the answer reserve. Its full work does not count: the sampler stops its chains at the
+    def _admit_deadline_job_locked(self, job: Job) -> tuple[float, float]:
+        """Seconds before a job with a deadline could have its first step and answer, in two parts: the wait
+        for others (the call in progress, the queue's work when the job cannot join the next call: no room in
+        max_batch) and its own (a step and the final selection, the answer reserve). Its full work does not count: the sampler stops its chains at the
         deadline. When the call in progress has a deadline and would end too late for this job, it is brought
         forward so that the two share the time left (its own jobs get fewer steps, still answered in time)."""
         assert self._rate and job.deadline is not None
@@ -302,8 +318,7 @@ class Batcher:
             # Halfway to the job's latest start: the call in progress and this job share the time left (with
             # the latest start itself, calls behind one another would alternate between long and one step).
             self._due = min(self._due, now + 0.5 * (latest_start - now))
-            wait = self._running_left_locked(now, margin=1.5) + ahead + need
-        return wait
+        return self._running_left_locked(now, margin=1.5) + ahead, need
 
     # ------------------------------------------------------------------------------------------- intake
 
@@ -333,14 +348,12 @@ class Batcher:
                     retry_after_s=self.retry_after_s,
                 )
             if deadline is not None:
-                wait = self._admit_deadline_job_locked(job) if self._rate else 0.0
+                others, own = self._admit_deadline_job_locked(job) if self._rate else (0.0, 0.0)
                 # Room for the worker's hand-off (1 ms).
-                if job.arrived + wait + 0.001 > deadline:
+                if job.arrived + others + own + 0.001 > deadline:
                     self._reject("deadline")
                     raise DeadlineTooShort(
-                        f"the queue's estimated wait ({wait:.3f} s to this request's first step) exceeds the request's "
-                        f"deadline ({deadline - job.arrived:.3f} s); retry later or on another replica",
-                        retry_after_s=self.retry_after_s,
+                        _too_short(others, own, deadline - job.arrived), retry_after_s=self.retry_after_s
                     )
             self._pending += 1
             self._pending_rows += job.rows

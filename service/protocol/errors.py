@@ -22,11 +22,14 @@ def validation_message(
     msg = str(first.get("msg", "invalid value")).removeprefix("Value error, ")
     if first.get("type") == "json_invalid":
         return "the request is not valid JSON; send a JSON object"
+    if model is None:
+        model = ActRequest
     if first.get("type") == "missing" and loc:
         return f"{'.'.join(loc)} is required"
+    if first.get("type") == "missing":  # the body itself: an empty request
+        required = [name for name, field in model.model_fields.items() if field.is_required()]
+        return f"the request is empty; send a JSON object with {', '.join(required)}"
     if first.get("type") == "extra_forbidden" and loc:
-        if model is None:
-            model = ActRequest
         return f"unknown field {'.'.join(loc)!r}; allowed fields are {', '.join(_wire_order(model))}"
     if not loc and first.get("type") in ("model_attributes_type", "dict_type"):
         return "the request body must be a JSON object; send it with Content-Type: application/json"

@@ -253,9 +253,19 @@ def test_a_deadline_shorter_than_the_estimated_wait_is_refused_at_once(sampler):
         assert batcher.estimated_wait_s() == 0.0  # nothing measured yet
         batcher.submit(_obs(1), SPEC, work=1000.0).future.result(timeout=120)
         assert batcher.rate is not None and batcher.rate > 0
-        with pytest.raises(Overloaded, match="estimated wait") as refused:
+        # Nothing queued: what the deadline cannot hold is the request's own first step, and the answer says so.
+        with pytest.raises(Overloaded, match="own first Langevin step") as refused:
             batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + 1e-9)
         assert refused.value.status == 429 and "Retry-After" in refused.value.headers
+        assert "queue" not in str(refused.value)
+        # Behind a long call, the queue's wait is what exceeds it.
+        step_s = 1000.0 / batcher.rate
+        long = batcher.submit(_obs(1), LONG, work=1000.0 * (4096 * 1001) / (4 * 6))
+        while not long.running and not long.future.done():
+            time.sleep(0.001)
+        with pytest.raises(Overloaded, match="the queue's estimated wait") as refused:
+            batcher.submit(_obs(1), SPEC, work=1000.0, deadline=time.monotonic() + 20 * step_s + 0.05)
+        batcher.abandon(long)
         # Without a deadline the same job is taken.
         assert batcher.submit(_obs(1), SPEC, work=1000.0).future.result(timeout=120).result.actions.shape == (
             1,

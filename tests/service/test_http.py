@@ -151,6 +151,7 @@ BAD_ACT = [
     ({"observations": [[0.0, 1.0]], "temperature": 1}, 422, "unknown field 'temperature'"),
     ({"obs": [[0.0, 1.0]]}, 422, "observations is required"),
     ("{not json", 422, "not valid JSON"),
+    ("", 422, "the request is empty; send a JSON object with observations"),
 ]
 
 
