@@ -140,9 +140,21 @@ def build_card(policy: TrainedPolicy, evaluation: dict[str, Any] | None = None) 
         env_kwargs=info.env_kwargs,
         ref_min_score=info.ref_min_score,
         ref_max_score=info.ref_max_score,
-        training=TrainingInfo(steps=policy.step, seed=config.seed, config=config.to_dict()),
+        training=TrainingInfo(
+            steps=policy.step, seed=config.seed, config=portable_config(config.to_dict(), info.dataset_id)
+        ),
         evaluation=evaluation,
     )
+
+
+def portable_config(config: dict[str, Any], dataset_id: str | None) -> dict[str, Any]:
+    """The training config as a card carries it to other machines: a dataset given as a path (where the data
+    lay on the training machine) is recorded by its dataset id, or the folder's name; a Minari id stays."""
+    dataset = str(config.get("dataset", ""))
+    path = Path(dataset).expanduser()
+    if dataset and (path.is_absolute() or path.exists()):
+        config = {**config, "dataset": dataset_id or path.name}
+    return config
 
 
 def folded_copy(policy: TrainedPolicy) -> Algorithm:

@@ -150,7 +150,11 @@ def test_card_records_the_run(tiny_runs, tiny_models):
         assert (card.action_low, card.action_high) == (list(norm.action_low), list(norm.action_high))
         assert card.training.steps == policy.step == 20
         assert card.training.seed == policy.config.seed
-        assert card.training.config == policy.config.to_dict()
+        # Everything as trained, but the dataset by its id: the training machine's path stays there.
+        trained = policy.config.to_dict()
+        assert Path(trained["dataset"]).is_absolute()
+        assert card.training.config == {**trained, "dataset": policy.dataset.dataset_id}
+        assert str(Path(trained["dataset"]).parent) not in json.dumps(card.model_dump(mode="json"))
         assert card.dataset_id == policy.dataset.dataset_id
         assert card.env_id == "irvs/FourGoalRoom-v0"
         assert card.created_at
