@@ -32,3 +32,8 @@ class PolicyTimeoutError(PolicyError, TimeoutError):
 
 class PolicyConnectionError(PolicyError, ConnectionError):
     """The service could not be reached."""
+
+
+class NotAServiceError(PolicyError, ValueError):
+    """The URL answers, but not as irvs-service does (a 404 for /readyz): the wrong URL, not a service to wait
+    for."""

@@ -19,7 +19,13 @@ from typing import Any
 
 import httpx
 
-from clients.errors import PolicyConnectionError, PolicyTimeoutError, ServiceBusyError, ServiceError
+from clients.errors import (
+    NotAServiceError,
+    PolicyConnectionError,
+    PolicyTimeoutError,
+    ServiceBusyError,
+    ServiceError,
+)
 from clients.policy import ActResult, SamplerSettings, build_request, error_message, parse_response
 
 # Wait before retrying a 503 that carries no Retry-After, and before retrying a refused connection.
@@ -274,6 +280,8 @@ class HttpPolicy(_HttpClient):
                 status = self._client.get("/readyz", timeout=max(0.1, min(self.config.timeout, remaining)))
                 if status.status_code == 200:
                     return
+                if status.status_code in (404, 405):
+                    raise NotAServiceError(_not_a_service(self.config.url, status.status_code))
                 seen = f"/readyz answered {status.status_code}"
             except httpx.TransportError as exc:
                 seen = str(exc) or type(exc).__name__
@@ -291,6 +299,17 @@ class HttpPolicy(_HttpClient):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _not_a_service(url: str, status: int) -> str:
+    """A wrong base URL in one sentence, with the likely right one when the URL has a path."""
+    parts = httpx.URL(url)
+    base = f"{parts.scheme}://{parts.netloc.decode()}"
+    hint = f" (try {base})" if parts.path not in ("", "/") else ""
+    return (
+        f"{url}/readyz answered {status}, so no irvs-service answers at {url}; pass the service's base URL, "
+        f"e.g. http://127.0.0.1:8000{hint}"
+    )
 
 
 class AsyncHttpPolicy(_HttpClient):

@@ -189,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     policy = None
     try:
         settings = sampler_arguments(args)  # checked before anything connects
+        if args.env:
+            from clients.envs import check_env_id
+
+            check_env_id(args.env)
         policy, transport = _open_policy(args)
         card = _wait_and_card(policy, args)
         env_id = args.env or card.get("env_id")
@@ -213,12 +217,12 @@ def main(argv: list[str] | None = None) -> int:
             rollout,
             on_episode=None if args.quiet else lambda stats: tqdm.write(_row(stats)),
         )
+    except (ValueError, KeyError, FileNotFoundError) as exc:  # a wrong URL (NotAServiceError) included
+        print(_error(exc), file=sys.stderr)
+        return 2
     except PolicyError as exc:
         print(_error(exc), file=sys.stderr)
         return 1
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        print(_error(exc), file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("irvs-sim: interrupted", file=sys.stderr)
         return 130

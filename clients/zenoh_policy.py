@@ -26,7 +26,7 @@ import zenoh
 from clients.errors import PolicyConnectionError, PolicyTimeoutError, ServiceBusyError, ServiceError
 from clients.http import DEFAULT_RETRY_S, MAX_BACKOFF_S
 from clients.policy import ActResult, SamplerSettings, build_request, error_message, parse_response
-from service.protocol.keys import ZenohKeys, check_name
+from service.protocol.keys import ZenohKeys, check_endpoint, check_name
 from service.protocol.zenoh_config import zenoh_config
 
 log = logging.getLogger(__name__)
@@ -55,6 +55,8 @@ class ZenohClientConfig:
         if self.mode not in ("stream", "query"):
             raise ValueError(f"mode must be 'stream' or 'query', got {self.mode!r}")
         check_name(self.name)
+        for endpoint in [*self.connect, *self.listen]:
+            check_endpoint(endpoint)
         if self.client_id:
             check_name(self.client_id, "client id")
         if self.timeout <= 0 or self.deadline <= 0:

@@ -382,6 +382,7 @@ def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> 
         "host": settings.host,
         "port": settings.port,
         "log_level": settings.log_level,
+        "access_log": settings.access_log,
         "loop": "service.server:TurnClockLoop",
         "http": _guarded_protocol(settings),
         "timeout_keep_alive": max(int(round(settings.keep_alive_s)), 1),

@@ -10,7 +10,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.protocol.card import ENERGY_QUANTILE_LEVELS
-from service.protocol.keys import check_name
+from service.protocol.keys import check_endpoint, check_name
 
 
 class ServiceSettings(BaseSettings):
@@ -231,6 +231,11 @@ class ServiceSettings(BaseSettings):
     log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
         default="info", description="how much the log says"
     )
+    access_log: bool = Field(
+        default=False,
+        description="one log line per HTTP request (uvicorn's access log); off by default: /metrics counts "
+        "requests, and a line each would flood the terminal a client shares and the log under load",
+    )
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -274,6 +279,11 @@ class ServiceSettings(BaseSettings):
         if isinstance(value, str):
             return [part.strip() for part in value.split(",") if part.strip()]
         return value
+
+    @field_validator("zenoh_listen", "zenoh_connect")
+    @classmethod
+    def _usable_endpoints(cls, value: list[str]) -> list[str]:
+        return [check_endpoint(endpoint) for endpoint in value]
 
     @property
     def served_name(self) -> str:

@@ -50,6 +50,7 @@ from trainer.run import (
     DatasetInfo,
     save_json,
 )
+from trainer.run_folder import check_resumable
 from trainer.schedule import LearningRateSchedule
 from trainer.summary import Check, read_metrics, summarize
 from trainer.threads import net_width, threads_for
@@ -304,8 +305,7 @@ class Trainer:
 
     def resume(self) -> None:
         path = self.run_dir / CHECKPOINT_FILE
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: {path} does not exist; start the run without --resume")
+        check_resumable(self.run_dir)
         saved = TrainConfig.load(self.run_dir / CONFIG_FILE).to_dict()
         current = self.config.to_dict()
         saved["optim"].pop("steps")

@@ -15,10 +15,11 @@ from trainer.algos import Algorithm, build_algorithm
 from trainer.config import TrainConfig
 from trainer.data.loaders import OfflineDataset
 
-CONFIG_FILE = "config.json"
-DATASET_FILE = "dataset.json"
-METRICS_FILE = "metrics.jsonl"
-CHECKPOINT_FILE = "checkpoint.pt"
+# The run folder's file names live with its rules (torch-free); importers here keep their names.
+from trainer.run_folder import CHECKPOINT_FILE as CHECKPOINT_FILE
+from trainer.run_folder import CONFIG_FILE as CONFIG_FILE
+from trainer.run_folder import DATASET_FILE as DATASET_FILE
+from trainer.run_folder import METRICS_FILE as METRICS_FILE
 
 
 @dataclass

@@ -37,8 +37,9 @@ def register_envs() -> None:
         )
 
 
-def make_env(env_id: str, **kwargs: object) -> gym.Env:
-    """gym.make with the irvs and gymnasium-robotics environments registered first."""
+def check_env_id(env_id: str) -> None:
+    """Raise ValueError (one sentence, gymnasium's own reason in it) unless `env_id` names a registered
+    environment, the irvs and gymnasium-robotics ones included; cheap enough to ask before anything connects."""
     register_envs()
     if not env_id.startswith("irvs/"):
         try:
@@ -48,6 +49,20 @@ def make_env(env_id: str, **kwargs: object) -> gym.Env:
             gym.register_envs(gymnasium_robotics)
         except ImportError:
             pass
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as exc:
+        reason = str(exc).strip().rstrip(".").replace("\n", " ")
+        raise ValueError(
+            f"unknown environment {env_id!r}: {reason}; pass --env with a registered gymnasium id such as "
+            f"{FOUR_GOAL_ROOM} or {KITCHEN}"
+        ) from None
+
+
+def make_env(env_id: str, **kwargs: object) -> gym.Env:
+    """gym.make with the irvs and gymnasium-robotics environments registered first; an unknown id is a
+    ValueError."""
+    check_env_id(env_id)
     return gym.make(env_id, **kwargs)
 
 

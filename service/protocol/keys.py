@@ -1,4 +1,4 @@
-"""The model-name rule and the Zenoh key expressions of a served model (the service declares on them, every
+"""The model-name rule, the Zenoh endpoint rule and the Zenoh key expressions of a served model (the service
 client addresses them; nothing else spells a key).
 
     irvs/<name>/obs/<client>    a sim or robot publishes an ActRequest (JSON, the HTTP /act schema)
@@ -71,3 +71,34 @@ class ZenohKeys:
     def client_of(self, key: str) -> str:
         """The client id in an obs key the service received a sample on."""
         return str(key).rsplit("/", 1)[-1]
+
+
+# Zenoh's link protocols (an endpoint is <protocol>/<address>[?<metadata>][#<config>]).
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+# Those whose address is host:port.
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(endpoint: str) -> str:
+    """`endpoint` if Zenoh can use it, else ValueError in one sentence (Zenoh's own refusal is a line of Rust
+    source paths)."""
+    protocol, slash, rest = endpoint.partition("/")
+    if not slash:
+        hint = f"; write tcp/{endpoint}" if ":" in endpoint else ", e.g. tcp/127.0.0.1:7447"
+        raise ValueError(f"Zenoh endpoint {endpoint!r} names no protocol{hint}")
+    if protocol not in PROTOCOLS:
+        raise ValueError(
+            f"Zenoh endpoint {endpoint!r} has protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}, "
+            "e.g. tcp/127.0.0.1:7447"
+        )
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if protocol in _HOST_PORT:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host or not port.isdigit() or int(port) > 65535:
+            raise ValueError(
+                f"Zenoh endpoint {endpoint!r} needs host:port after {protocol}/ with a port from 0 to 65535, "
+                f"e.g. {protocol}/127.0.0.1:7447"
+            )
+    elif not address:
+        raise ValueError(f"Zenoh endpoint {endpoint!r} has no address after {protocol}/")
+    return endpoint

@@ -9,6 +9,8 @@ from collections.abc import Sequence
 
 import zenoh
 
+from service.protocol.keys import check_endpoint
+
 
 def zenoh_config(
     connect: Sequence[str] | None = None,
@@ -16,6 +18,8 @@ def zenoh_config(
     base: zenoh.Config | None = None,
 ) -> zenoh.Config:
     """`base`: a config read from a file (access control, TLS, ...) that these settings are applied on."""
+    for endpoint in [*(connect or ()), *(listen or ())]:
+        check_endpoint(endpoint)
     config = base if base is not None else zenoh.Config()
     config.insert_json5("mode", json.dumps("peer"))
     if connect:

@@ -36,10 +36,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
+    from clients.envs import check_env_id
     from trainer.diagnostics import diagnose, plot_energy_over_return
     from trainer.evaluate import evaluate
     from trainer.run import load_policy
 
+    if args.env:
+        check_env_id(args.env)  # before the run loads
     policy = load_policy(args.run)
     use_default_threads(policy.config)
     report = evaluate(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -17,19 +18,8 @@ from trainer.config import (
     preset,
     read_config_file,
 )
+from trainer.run_folder import check_run_folder
 from trainer.threads import THREADS_RULE
-
-# What `trainer fit` writes into a run folder; --force removes these (and nothing else) before a fresh run.
-RUN_FILES = (
-    "config.json",
-    "dataset.json",
-    "metrics.jsonl",
-    "checkpoint.pt",
-    "checkpoint.tmp",
-    "summary.json",
-    "learning-curve.png",
-    "eval.json",
-)
 
 
 def _flat(raw: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -148,23 +138,6 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
     return merge(config, cli)
 
 
-def check_run_folder(out: Path, *, resume: bool, force: bool) -> None:
-    """Refuse to start a fresh run over an earlier one unless --force (which removes its run files)."""
-    if resume or not out.exists():
-        return
-    if not out.is_dir():
-        raise NotADirectoryError(f"--out {out} exists and is not a folder")
-    if not any(out.iterdir()):
-        return
-    if not force:
-        raise FileExistsError(
-            f"--out {out} already holds files; pass --resume to continue its run, --force to start afresh there, "
-            "or choose a new --out"
-        )
-    for name in RUN_FILES:
-        (out / name).unlink(missing_ok=True)
-
-
 def run(args: argparse.Namespace) -> int:
     # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
     from trainer.fit import DistributedContext, fit, run_device
@@ -172,13 +145,21 @@ def run(args: argparse.Namespace) -> int:
     from trainer.summary import CURVE_FILE
 
     config = resolve_config(args)
+    check_run_folder(args.out, resume=args.resume, force=args.force)  # before anything loads or logs
 
     device = run_device(config, DistributedContext.from_env())  # a device this machine lacks: one sentence
     if device.type == "cpu":
         resolve_precision(args.precision)  # bf16 on a CPU without it: one sentence, no run folder
-    check_run_folder(args.out, resume=args.resume, force=args.force)
-
-    trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet, precision=args.precision)
+    created = not args.out.exists()
+    try:
+        trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet, precision=args.precision)
+    except BaseException:
+        # A run that failed before writing anything (an unreadable dataset, Ctrl-C at once) leaves no empty
+        # folder behind: the next try would find --out as it was.
+        if created and args.out.is_dir() and not any(args.out.iterdir()):
+            with contextlib.suppress(OSError):  # another rank (torchrun) removed it first
+                args.out.rmdir()
+        raise
     if trainer.summary is not None:  # under torchrun, rank 0 alone
         # The first summary line ("trained ... into RUN") is fit()'s log line; the learning check follows.
         for line in trainer.summary.lines()[1:]:
