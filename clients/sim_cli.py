@@ -190,9 +190,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = sampler_arguments(args)  # checked before anything connects
         if args.env:
+            # gymnasium (and MuJoCo behind gymnasium-robotics) only once an id is to be checked.
             from clients.envs import check_env_id
 
-            check_env_id(args.env)
+            check_env_id(args.env)  # before anything connects
         policy, transport = _open_policy(args)
         card = _wait_and_card(policy, args)
         env_id = args.env or card.get("env_id")
