@@ -7,7 +7,8 @@ import json
 
 from trainer.cli import main
 from trainer.experiments.core import results_dir
-from trainer.experiments.didactic import DidacticConfig, run_didactic
+from trainer.experiments.didactic.configuration import DidacticConfig
+from trainer.experiments.didactic.protocol import run_didactic
 
 
 def test_didactic_pipeline_caches_its_run_and_renders_from_results(tmp_path):

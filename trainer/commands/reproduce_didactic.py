@@ -7,6 +7,7 @@ from pathlib import Path
 
 from trainer.config import _deep_update, read_config_file
 from trainer.experiments.core import QUICK_HELP, results_dir
+from trainer.experiments.didactic.configuration import QUICK_ROLLOUTS, DidacticConfig
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -42,7 +43,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # torch (and the environments) only once the command runs: `trainer --help` builds every parser.
-    from trainer.experiments.didactic import QUICK_ROLLOUTS, DidacticConfig, run_didactic, write_doc
+    from trainer.experiments.didactic.protocol import run_didactic
+    from trainer.experiments.didactic.report import write_doc
 
     docs_dir = args.docs / "didactic"
     if not args.doc_only:
