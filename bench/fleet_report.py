@@ -24,6 +24,7 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
     misses = sum(s["misses"] for s in stats)
     latencies = np.asarray([x for robot in robots for x in robot["latencies_ms"]], dtype=np.float64)
     steps = np.asarray([x for robot in robots for x in robot["steps"] if x is not None], dtype=np.float64)
+    timings = np.asarray([t for robot in robots for t in robot.get("timings", [])], dtype=np.float64)
     service_cpu = [g["service_cpu_s"] for g in groups if g.get("service_cpu_s") is not None]
     own_cpu = sum(g["own_cpu_s"] for g in groups)
     return {
@@ -46,10 +47,22 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         else None,
         # The robots' own processes: the load generator, or (samplers in each robot's process) the sampling.
         "robot_cpu_ms_per_action": 1000 * own_cpu / latencies.size if latencies.size else None,
+        # The service's own account of its answers: time queued, the sampler call, rows merged into it.
+        **_service_timings(timings),
         "window_s": max((g["window_s"] for g in groups), default=0.0),
         "stopped_early": any(g.get("stopped_early") for g in groups),
         "period_ms": 1000 * period_s,
         "passed": ticks > 0 and misses == 0,
+    }
+
+
+def _service_timings(timings: np.ndarray) -> dict[str, float | None]:
+    if not timings.size:
+        return {"queue_ms_p50": None, "sampler_ms_p50": None, "rows_per_call_p50": None}
+    return {
+        "queue_ms_p50": float(np.percentile(timings[:, 0], 50)),
+        "sampler_ms_p50": float(np.percentile(timings[:, 1], 50)),
+        "rows_per_call_p50": float(np.percentile(timings[:, 2], 50)),
     }
 
 
@@ -142,7 +155,8 @@ def _cell(value: Any, digits: int = 1) -> str:
 
 
 TRIAL_HEADERS = [
-    "contender", "N", "ticks", "misses", "late", "errors", "< min steps", "p50 ms", "p99 ms", "steps/action",
+    "contender", "N", "ticks", "misses", "late", "errors", "< min steps", "p50 ms", "p99 ms", "queue ms p50",
+    "sampler ms p50", "rows/call p50", "steps/action",
     "service CPU ms/action", "robot CPU ms/action", "window s", "load 1-min", "no miss",
 ]  # fmt: skip
 
@@ -151,7 +165,8 @@ def trial_cells(name: str, row: dict[str, Any]) -> list[str]:
     steps = "-" if row["steps_mean"] is None else f"{row['steps_mean']:.1f} [min {row['steps_min']}]"
     return [
         name, str(row["robots"]), str(row["ticks"]), str(row["misses"]), str(row["late"]), str(row["errors"]),
-        str(row["too_few_steps"]), _cell(row["p50_ms"]), _cell(row["p99_ms"]), steps,
+        str(row["too_few_steps"]), _cell(row["p50_ms"]), _cell(row["p99_ms"]), _cell(row["queue_ms_p50"]),
+        _cell(row["sampler_ms_p50"]), _cell(row["rows_per_call_p50"]), steps,
         _cell(row["service_cpu_ms_per_action"], 2), _cell(row["robot_cpu_ms_per_action"], 2),
         _cell(row["window_s"]) + (" (stopped at a miss)" if row["stopped_early"] else ""),
         _cell(row.get("load_start"), 2), "yes" if row["passed"] else "no",

@@ -109,6 +109,8 @@ class Meter:
     # Per answer (in time or late): round trip ms and the Langevin steps its sampler call ran (None: unknown).
     latencies_ms: list[float] = field(default_factory=list)
     steps: list[int | None] = field(default_factory=list)
+    # Per answer from the service: [queue_ms, sampler_ms, batch_rows] (its `timing`; empty in-process).
+    timings: list[list[float]] = field(default_factory=list)
     too_few_steps: int = 0
 
 
@@ -133,6 +135,9 @@ class MeteredPolicy:
         with self._lock:
             self.meter.latencies_ms.append(round(result.latency_ms, 3))
             self.meter.steps.append(steps)
+            timing = result.timing
+            if "batch_rows" in timing:
+                self.meter.timings.append([timing["queue_ms"], timing["sampler_ms"], timing["batch_rows"]])
             if steps is not None and steps < self.min_steps:
                 self.meter.too_few_steps += 1
                 raise TooFewSteps(f"the answer ran {steps} Langevin steps, fewer than {self.min_steps}")
@@ -219,6 +224,8 @@ class RobotResult:
     too_few_steps: int
     # Live robots: one record per episode.
     episodes: list[dict[str, Any]] = field(default_factory=list)
+    # Per answer from the service: [queue_ms, sampler_ms, batch_rows].
+    timings: list[list[float]] = field(default_factory=list)
 
 
 def make_controller(
@@ -251,7 +258,9 @@ def _run_replay(
         controller.run(duration_s=spec.duration_s, stop=stop)
         stats = controller.stats.summary()
     meter = policy.meter
-    return RobotResult(robot.index, stats, meter.latencies_ms, meter.steps, meter.too_few_steps)
+    return RobotResult(
+        robot.index, stats, meter.latencies_ms, meter.steps, meter.too_few_steps, timings=meter.timings
+    )
 
 
 def _settings(spec: GroupSpec) -> dict[str, Any]:
