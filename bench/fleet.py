@@ -258,7 +258,8 @@ class Fleet:
             url=service.url if service else None, zenoh_connect=f"tcp/127.0.0.1:{self.zenoh_port}",
             model_name=self.model.path.stem, model_path=str(self.model.path), precision=a.precision,
             torch_net={**self.model.net, "steps": settings["steps"]},
-            service_pid=service.proc.pid if service else None, fail_fast_s=a.fail_fast_s,
+            service_pid=service.proc.pid if service else None, act_dim=self.model.card["act_dim"],
+            fail_fast_s=a.fail_fast_s,
             run_id=uuid.uuid4().hex[:8], seed=a.seed,
         )  # fmt: skip
         return replace(spec, **changes)

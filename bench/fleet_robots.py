@@ -81,6 +81,8 @@ class GroupSpec:
     torch_net: dict[str, Any] | None = None
     # The service process whose CPU time is read over the window (None: none, or not on this machine).
     service_pid: int | None = None
+    # The model's action dimension (the controller's fallback actions).
+    act_dim: int = 1
     # Stop the whole group once a miss happened and the window has run this long (0: run it all).
     fail_fast_s: float = 0.0
     # Prefix of session ids, unique per run.
@@ -203,16 +205,13 @@ def build_policy(spec: GroupSpec, shared: dict[str, Any]) -> Policy:
 
 
 def warm_up(policy: MeteredPolicy, obs: np.ndarray, spec: GroupSpec) -> int:
-    """A few calls before the start, so nothing is loaded or planned during the window; the action dimension
-    (from an answer)."""
-    act_dim = 0
+    """A few calls before the start, so nothing is loaded or planned during the window (an answer refused as
+    too short, or an error, counts for nothing here); the action dimension, the model's."""
     for _ in range(3):
         with contextlib.suppress(PolicyError):
-            act_dim = int(policy.infer(obs[None], **_settings(spec)).actions.shape[1])
+            policy.infer(obs[None], **_settings(spec))
     policy.restart()
-    if not act_dim:
-        raise RuntimeError(f"no answer from the {spec.kind} policy during the warm-up")
-    return act_dim
+    return spec.act_dim
 
 
 @dataclass

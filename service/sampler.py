@@ -437,7 +437,11 @@ class Sampler:
             if should_stop is not None and should_stop():
                 raise SamplingStopped(k)
             limit = due()
-            if limit is not None and last + buf.step_seconds * (1 + _FINAL_COST) > limit:
+            # The first step is judged by the typical step time, the later ones by the slowest recent: a call
+            # that runs no step answers with chains nobody refined (a miss for a robot, as a late answer is),
+            # and after one stall the slowest-recent guard made that the rule for the calls behind it.
+            guard = (buf.typical_step_seconds or buf.step_seconds) if k == 0 else buf.step_seconds
+            if limit is not None and last + guard * (1 + _FINAL_COST) > limit:
                 steps_run = k
                 if k == 0:
                     # Only steps re-measure the guard: after one stall, every later call at this shape and

@@ -99,9 +99,10 @@ class StallingClock(CountingClock):
 
 
 def test_one_stalled_step_does_not_stop_every_later_call_before_its_first_step(sampler):
-    """The deadline guard is the slowest recent step, and only steps re-measure it: a call it stops before any
-    step halves it toward the typical step, so after one stall the calls at that shape step again, and still
-    only as many steps as fit."""
+    """The deadline guard of every step but the first is the slowest recent step (only steps re-measure it);
+    the first is judged by the typical step, so right after one stall a call still runs one step (an answer
+    with none is a miss for a robot), and the calls behind it step on as the guard decays; never more steps
+    than fit."""
     spec = SamplerSpec(steps=STEPS, num_samples=8)
     obs = _obs(sampler)
     sampler.clock = StallingClock(stall_at=STEPS // 2, stall=200.0)
@@ -111,8 +112,8 @@ def test_one_stalled_step_does_not_stop_every_later_call_before_its_first_step(s
         clock = CountingClock()
         sampler.clock = clock
         runs.append(sampler.sample(obs, spec, seed=i, deadline=20.0).steps)
-    assert runs[0] == 0  # right after the stall nothing seems to fit
-    assert max(runs) > 0 and runs[-1] > 0  # and the guard comes back within a few calls
+    assert runs[0] == 1  # right after the stall only the first step seems to fit
+    assert min(runs) >= 1 and runs[-1] > runs[0]  # and the guard comes back within a few calls
     assert all(steps <= 19 for steps in runs)  # never more steps than fit (one unit each, one left to select)
 
 
