@@ -10,57 +10,29 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS_ELEMENT_GOALS
 
-from clients.console import progress as progress_bar
 from trainer.data.loaders import load_offline_dataset, summarize
-from trainer.datagen.kitchen import COMPLETE_ORDER, generate_kitchen, make_kitchen_env, run_episode
+from trainer.datagen.kitchen import DEFAULT_NOISE, generate_kitchen
 from trainer.datagen.pointmaze import generate_pointmaze
+from trainer.experiments.kitchen_learnability import controller_check
 from trainer.experiments.robotic.configuration import DatasetSpec, NotCached
 
 
 def check_kitchen_controller(episodes: int = 50, *, progress: bool = True) -> dict[str, Any]:
-    """Run the scripted controller without action noise from `episodes` seeded (reset-noise) starts; report how
-    often it completes all four tasks within the env's 280-step limit, per-task rates and steps."""
-    env = make_kitchen_env()
-    rng = np.random.default_rng(0)
-    started = time.process_time()
-    rows = []
-    for seed in progress_bar(range(episodes), desc="kitchen controller", disable=not progress):
-        record = run_episode(env, list(COMPLETE_ORDER), seed, rng, noise=0.0)
-        done_at = {}
-        for task in COMPLETE_ORDER:
-            goal_hits = _task_completion_step(record, task)
-            if goal_hits is not None:
-                done_at[task] = goal_hits
-        rows.append(
-            {"seed": seed, "tasks": float(record.rewards.sum()), "steps": len(record.actions), **done_at}
-        )
-    env.close()
-    tasks = np.array([r["tasks"] for r in rows])
-    return {
-        "episodes": episodes,
-        "all_four_rate": float(np.mean(tasks == 4)),
-        "mean_tasks": float(tasks.mean()),
-        "per_task_rate": {t: float(np.mean([t in r for r in rows])) for t in COMPLETE_ORDER},
-        "mean_steps": float(np.mean([r["steps"] for r in rows])),
-        "max_steps": int(np.max([r["steps"] for r in rows])),
-        "cpu_seconds": time.process_time() - started,
-    }
-
-
-def _task_completion_step(record: Any, task: str) -> int | None:
-    achieved = np.asarray(record.observations["achieved_goal"][task])[1:]
-    hits = np.flatnonzero(np.linalg.norm(achieved - OBS_ELEMENT_GOALS[task], axis=1) < BONUS_THRESH)
-    return int(hits[0]) + 1 if len(hits) else None
+    """The scripted controller with the data's action noise from `episodes` seeded (reset-noise) starts (seeds
+    0 ..): how often it completes all four tasks within the env's 280-step limit, per-task rates and steps
+    (`trainer.experiments.kitchen_learnability.controller_check`)."""
+    return controller_check(episodes, seed=0, noise=DEFAULT_NOISE, progress=progress)
 
 
 # ---------------------------------------------------------------------------------------------- datasets
 # Per kind of dataset: bump when a generator changes what it writes, so cached datasets of that kind are made
-# again (kitchen 3: partial and mixed replace target tasks by other objects).
-DATA_VERSION = {"pointmaze": 2, "kitchen": 3}
-# Bump when the scripted kitchen controller's target tasks change, so its check runs again.
-CONTROLLER_VERSION = 2
+# again (kitchen 4: the Markov controller, other objects worked; 3: partial and mixed replace target tasks by
+# other objects).
+DATA_VERSION = {"pointmaze": 2, "kitchen": 4}
+# Bump when the scripted kitchen controller or its check changes, so the check runs again (3: the Markov
+# controller, checked with the data's action noise).
+CONTROLLER_VERSION = 3
 
 
 def generate(

@@ -305,7 +305,8 @@ def _controller_section(results: dict[str, Any]) -> list[str]:
     return [
         "## Scripted kitchen controller",
         "",
-        f"{c['episodes']} seeded episodes (reset noise as above, no action noise, 280-step limit): all four "
+        f"{c['episodes']} seeded episodes (reset noise as above, the data's action noise σ {c.get('noise', 0):g}, "
+        "280-step limit; `python -m trainer.experiments.kitchen_learnability` for BC's learnability check): all four "
         f"tasks in **{c['all_four_rate']:.0%}**; per task: {per_task}; mean length {c['mean_steps']:.0f} steps "
         f"(longest {c['max_steps']}).",
         "",
