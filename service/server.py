@@ -177,6 +177,9 @@ class GuardedProtocol(HttpToolsProtocol):
         # Bytes of the head now arriving (0 between requests), and whether one has begun and not completed.
         self._head_bytes = 0
         self._in_head = False
+        # In the read being parsed: heads completed, and body bytes since the last of them.
+        self._heads_read = 0
+        self._body_since_head = 0
         # When the data now being parsed was read, and when the request now parsed began (its first bytes).
         self._turns: TurnClockSelector | None = getattr(self.loop, "turns", None)
         self._read_at = self._readable_since()
@@ -242,15 +245,27 @@ class GuardedProtocol(HttpToolsProtocol):
         if self._refused or self.parser is None:
             return
         self._read_at = self._readable_since()
-        if self.waiting_since is not None:
-            self._head_bytes += len(data)
+        carried = self._head_bytes if self._in_head else 0
+        self._heads_read = 0
+        self._body_since_head = 0
         super().data_received(data)
         if self.transport.is_closing():
             return
-        if self._in_head and self._head_bytes > self.max_header_bytes:
-            # Still no complete head, and already over the bound: every byte so far was head.
-            self.send_400_response("head too large")
-            return
+        if self._in_head:
+            # The head now arriving is incomplete (the parser keeps a header it has not finished): its bytes so
+            # far are what came after the last head this read completed, less that request's body, or else the
+            # whole read on top of what earlier reads carried. Counting the whole read when it also held
+            # complete requests turned deep pipelining into a false 400.
+            if self._heads_read:
+                tail = len(data) - (data.rfind(b"\r\n\r\n") + 4) - self._body_since_head
+                self._head_bytes = max(tail, 0)
+            else:
+                self._head_bytes = carried + len(data)
+            if self._head_bytes > self.max_header_bytes:
+                self.send_400_response("head too large")
+                return
+        else:
+            self._head_bytes = 0
         if self.cycle is not None and not self.cycle.response_complete:
             # A request is in progress: its body has its own deadline (BodyLimitMiddleware).
             self.waiting_since = None
@@ -281,8 +296,14 @@ class GuardedProtocol(HttpToolsProtocol):
         if self._head_size > self.max_header_bytes:
             raise httptools.HttpParserError("head too large")
 
+    def on_body(self, body: bytes) -> None:
+        self._body_since_head += len(body)
+        super().on_body(body)
+
     def on_headers_complete(self) -> None:
         self._in_head = False
+        self._heads_read += 1
+        self._body_since_head = 0
         cycle = self.cycle
         super().on_headers_complete()
         if self.cycle is not None and self.cycle is not cycle:

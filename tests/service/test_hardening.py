@@ -300,3 +300,12 @@ def test_a_client_that_leaves_mid_body_is_counted_499_never_500(irvs_server):
     with irvs_server.client() as client:
         text = client.get("/metrics").text
     assert 'status="500"' not in text, [line for line in text.splitlines() if 'status="500"' in line]
+
+
+@pytest.mark.parametrize("count", [3000, 4000])
+def test_deep_pipelining_is_served_without_a_false_head_too_large(irvs_server, count):
+    request = b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n"
+    with socket.create_connection(("127.0.0.1", irvs_server.settings.port)) as sock:
+        sock.sendall(request * count + b"GET /healthz HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
+        raw = _recv_all(sock)
+    assert raw.count(b"HTTP/1.1 200 ") == count + 1 and b" 400 " not in raw, raw[:300]
