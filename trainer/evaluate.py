@@ -79,10 +79,12 @@ def evaluate(
     parallel: int = 64,
     progress: bool = True,
     reset_options: dict[str, Any] | None = None,
+    record_paths: bool = False,
     **sampler_overrides: Any,
 ) -> RolloutReport:
     """Roll out `episodes` episodes (seeds seed, seed+1, ...) with at most `parallel` envs alive at once. The
-    report's `settings` are the sampler settings in force (the run's, with the overrides)."""
+    report's `settings` are the sampler settings in force (the run's, with the overrides); `record_paths`: each
+    episode's result keeps its path (the first two observation coordinates of every step)."""
     env_id = env_id or policy.dataset.env_id
     if env_id is None:
         raise ValueError("the run's dataset records no environment; pass --env with a gymnasium id")
@@ -94,6 +96,7 @@ def evaluate(
         parallel=parallel,
         transport="trainer",
         reset_options=reset_options,
+        record_paths=record_paths,
         progress=progress,
         sampler={
             "eta_inv": spec.eta_inv,

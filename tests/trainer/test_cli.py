@@ -179,3 +179,10 @@ def test_third_party_notices_and_warnings_only_with_verbose(verbose):
         assert "the env checker" in done.stderr
     else:
         assert done.stderr == ""
+
+
+def test_an_unknown_ablation_set_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["reproduce", "robotic", "--ablation", "--ablation-set", "nope"])
+    assert exc.value.code == EXIT_USAGE
+    assert "invalid choice: 'nope' (choose from 'shared', 'pointmaze-medium')" in capsys.readouterr().err

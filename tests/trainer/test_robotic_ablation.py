@@ -5,13 +5,16 @@ the protocol's IRvS, and the page's section comes from the JSON."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from trainer.experiments.robotic.ablation import AblationRow, ablation_section, run_ablation
+from trainer.experiments.robotic.ablation import ablation_section, plot_set_paths, run_ablation
+from trainer.experiments.robotic.ablation_rows import AblationRow, AblationSet
 from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
 from trainer.experiments.robotic.data import generate
+from trainer.experiments.robotic.maze_paths import OUTCOMES
 from trainer.experiments.robotic.protocol import fit_cached
 from trainer.experiments.robotic.report import write_doc
 
@@ -26,9 +29,8 @@ def _config(**changes) -> RoboticConfig:
     spec = DatasetSpec("pm-tiny", "pointmaze", "mixed", 3)
     # No per-method inference settings unless a test gives them: the shared row is then the protocol's.
     changes.setdefault("method_inference", {})
-    return RoboticConfig(
-        datasets=[spec], algos=("irvs",), cpu_seconds=0.3, curve_fractions=(), selection_episodes=2, **changes
-    )
+    changes.setdefault("curve_fractions", ())
+    return RoboticConfig(datasets=[spec], algos=("irvs",), cpu_seconds=0.3, selection_episodes=2, **changes)
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +126,66 @@ def test_a_dataset_kinds_own_settings_reach_only_its_datasets_and_the_page(data,
     results = {"config": config.to_dict(), "machine": "m", "rows": [], "datasets": {}, "command": "c"}
     page = write_doc(results, tmp_path / "robotic.md", command="c").read_text()
     assert "IRvS's own settings on the pointmaze datasets" in page and '"cumulative"' in page
+
+
+def test_a_set_on_several_seeds_with_a_budget_row_paths_and_plots(tmp_path, data) -> None:
+    """A set over the protocol's IRvS settings on two selection-only seeds, in two processes: the inference row
+    scores the protocol row's fits (each trained once), the budget row trains for twice the CPU seconds and is
+    scored at its saved half too, every evaluation keeps its paths and says what its episodes did."""
+    work = tmp_path / "work"
+    config = _config(curve_fractions=(0.5,), method_inference={"irvs": {"num_samples": 4}}, jobs=2)
+    spec, path = data
+    rows = (
+        AblationRow("protocol", "the protocol's"),
+        AblationRow("inference 3 steps", "3 inference steps", sampler={"steps": 3}),
+        AblationRow("2x budget", "twice the budget", budget=2.0, fractions=(0.5,), seeds=(101,)),
+    )
+    chosen = AblationSet(
+        "a test", rows, (spec.name,), seeds=(100, 101), base="protocol", paths=True, plots=("protocol",)
+    )
+    out = run_ablation(config, [(spec, path)], work, ablation=chosen, command="c")
+    assert [(r["name"], r["seed"]) for r in out["rows"]] == [
+        ("protocol", 100),
+        ("protocol", 101),
+        ("inference 3 steps", 100),
+        ("inference 3 steps", 101),
+        ("2x budget", 101),
+    ]
+    protocol, inference, budget = out["rows"][:2], out["rows"][2:4], out["rows"][4]
+    assert [r["is_protocol"] for r in out["rows"]] == [True, True, False, False, False]
+    # The protocol's inference settings are the base's; the row's own go over them.
+    assert (
+        inference[0]["run_dir"] == protocol[0]["run_dir"]
+        and inference[1]["run_dir"] == protocol[1]["run_dir"]
+    )
+    assert protocol[0]["run_dir"] != protocol[1]["run_dir"]
+    assert budget["budget_cpu_seconds"] == 0.6 and budget["run_dir"] != protocol[1]["run_dir"]
+    (half,) = budget["points"]
+    assert (
+        half["fraction"] == 0.5
+        and half["steps"] < budget["steps"]
+        and set(half["selection_returns"]) == {"3"}
+    )
+    for row in out["rows"]:
+        assert sum(row["outcomes"]["3"].values()) == 2 and set(row["outcomes"]["3"]) == set(OUTCOMES)
+    evals = [json.loads(f.read_text()) for f in (work / "evals").iterdir()]
+    assert all(len(e["paths"]) == 2 and len(e["paths"][0][0]) == 2 for e in evals)
+    (png,) = plot_set_paths(config, [(spec, path)], work, chosen, tmp_path / "docs")
+    assert png.name == "pm-tiny-protocol-paths.png" and png.stat().st_size > 0
+    text = "\n".join(ablation_section(json.loads(json.dumps(out))))
+    assert "selection-only training seeds 100, 101" in text and "seeds' returns at the best" in text
+    assert "Rows scored along their budget" in text
+    # Nothing is trained or rolled out again.
+    again = run_ablation(replace(config, jobs=1), [(spec, path)], work, ablation=chosen, command="c")
+    assert again["rows"] == out["rows"]
+
+
+def test_a_row_scores_only_saved_fractions(tmp_path, data) -> None:
+    spec, path = data
+    row = AblationRow("early", "scored early", fractions=(0.25,))
+    with pytest.raises(ValueError, match=r"scores fractions \[0.25\] that fits do not save"):
+        run_ablation(_config(), [(spec, path)], tmp_path, ablation=AblationSet("t", (row,), (spec.name,)))
+    with pytest.raises(ValueError, match="budget must be > 0"):
+        AblationRow("none", "no budget", budget=0.0)
+    with pytest.raises(ValueError, match="base must be one of shared, protocol"):
+        AblationSet("t", (row,), (spec.name,), base="other")

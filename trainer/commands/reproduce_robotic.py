@@ -9,8 +9,8 @@ import os
 from pathlib import Path
 
 from trainer.commands.common import add_list
+from trainer.experiments.robotic.ablation_rows import ABLATION_SETS
 from trainer.experiments.robotic.configuration import (
-    ABLATION_DATASETS,
     ABLATION_FILE,
     D3RLPY_ALGOS,
     PROJECT_ALGOS,
@@ -101,6 +101,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "for the budget and scored on the selection episodes (--datasets default: pointmaze-umaze-mixed); "
         "writes docs/results/robotic/ablation.json and the page's ablation section",
     )
+    parser.add_argument(
+        "--ablation-set",
+        default="shared",
+        choices=tuple(ABLATION_SETS),
+        help="with --ablation: which set of rows (trainer/experiments/robotic/ablation_rows.py): "
+        "'shared' (default: one change to the settings every method shares, on the selection seed) or "
+        "'pointmaze-medium' (IRvS's protocol settings on pointmaze-medium-mixed, six selection-only seeds, with "
+        "path plots; writes docs/results/robotic/ablation-pointmaze-medium.json and its PNGs)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)
 
@@ -148,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
             )
         config.curve_fractions = fractions
     if args.ablation and not args.datasets:
-        args.datasets = list(ABLATION_DATASETS)
+        args.datasets = list(ABLATION_SETS[args.ablation_set].datasets)
     if args.datasets:
         wanted = list(args.datasets)
         unknown = sorted(set(wanted) - {d.name for d in config.datasets})
@@ -192,24 +201,33 @@ def _ablation(folder: Path) -> dict | None:
 
 
 def _run_ablation(args: argparse.Namespace, config, command: str, page: Path, folder: Path) -> int:
-    """The ablation on the chosen datasets; its JSON after every row, then the page (when the comparison's
-    results are there to render it from)."""
+    """The ablation set on the chosen datasets; its JSON after every cell, then its path plots (a set that keeps
+    paths) and the page (the shared set, when the comparison's results are there to render it from)."""
     # torch and MuJoCo: as in run.
-    from trainer.experiments.robotic.ablation import run_ablation
+    from trainer.experiments.robotic.ablation import ablation_section, plot_set_paths, run_ablation
     from trainer.experiments.robotic.data import generate
     from trainer.experiments.robotic.report import write_doc
 
+    chosen = ABLATION_SETS[args.ablation_set]
     datasets = [
         (spec, generate(spec, args.work / "data", progress=not args.quiet, cached_only=config.cached_only)[0])
         for spec in config.datasets
     ]
     folder.mkdir(parents=True, exist_ok=True)
+    out = folder / chosen.file
 
     def write(ablation: dict) -> None:
-        (folder / ABLATION_FILE).write_text(json.dumps(ablation, indent=1) + "\n")
+        out.write_text(json.dumps(ablation, indent=1) + "\n")
 
-    ablation = run_ablation(config, datasets, args.work, command=command, on_row=write)
+    ablation = run_ablation(config, datasets, args.work, ablation=chosen, command=command, on_row=write)
     write(ablation)
+    if chosen.paths:
+        for written in plot_set_paths(config, datasets, args.work, chosen, folder):
+            print(f"wrote {written}")
+    if chosen.file != ABLATION_FILE:
+        print("\n".join(ablation_section(ablation, config.cpu_seconds)))
+        print(f"wrote {out}")
+        return 0
     results_file = folder / "results.json"
     if results_file.is_file():
         results = json.loads(results_file.read_text())
@@ -250,4 +268,6 @@ def _command(args: argparse.Namespace) -> str:
         parts.append("--skip-controller")
     if args.ablation:
         parts.append("--ablation")
+        if args.ablation_set != "shared":
+            parts.append(f"--ablation-set {args.ablation_set}")
     return " ".join(parts)

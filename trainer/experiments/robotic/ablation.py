@@ -1,142 +1,144 @@
 """The ablation of IRvS's settings in the robotic protocol: which setting holds IRvS back at the protocol's CPU
 budget.
 
-Every row is IRvS on the protocol's selection seed with one change to the settings every project method shares
-(`RoboticConfig.train`), trained for the protocol's CPU seconds (so a costlier setting gets fewer steps) and scored
-by mean return on the protocol's selection episodes (never the test ones) at each eta_inv of the row. Rows with
-only inference changes reuse the fit of the row with the same training settings. `trainer reproduce robotic
---ablation` writes `docs/results/robotic/ablation.json`; the robotic page renders it (`ablation_section`).
+Every row is IRvS with one change, trained on selection-only training seeds for the protocol's CPU seconds (so a
+costlier setting gets fewer steps; a row may ask for a multiple of the budget, to see where the curve flattens)
+and scored by mean return on the protocol's selection episodes (never the test ones) at each eta_inv of the row.
+Rows with only inference changes score the fit of the row with the same training settings. A set of rows
+(`ABLATION_SETS`) says what its rows change (the settings every project method shares, or IRvS's own protocol
+settings), on which datasets and seeds; `trainer reproduce robotic --ablation [--ablation-set NAME]` writes its
+JSON under `docs/results/robotic/` (the shared set: `ablation.json`, which the robotic page renders with
+`ablation_section`). The (row, seed) cells run as one task graph over `--jobs` processes, each fit once.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from trainer.config import TrainConfig, merge
-from trainer.experiments.core import markdown_table, mean_and_se, relative_path
+from trainer.datagen.pointmaze import MAZES
+from trainer.experiments.core import Task, markdown_table, mean_and_se, relative_path, run_graph
+from trainer.experiments.robotic.ablation_rows import ABLATION_SETS, AblationRow, AblationSet
 from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
+from trainer.experiments.robotic.maze_paths import (
+    Maze,
+    episode_outcomes,
+    load_maze,
+    outcome_counts,
+    plot_paths,
+)
 from trainer.experiments.robotic.protocol import fit_cached, machine, selection_evaluation
 
 log = logging.getLogger(__name__)
 
-# The tilt a row is scored at (a row may name others): 3, the protocol's pick for IRvS on PointMaze so far (its
-# selection scores at 1, 3 and 10 lay within 7 of each other, at 0 less than half). One tilt keeps a row's
-# rollouts (each costs about half of a training budget) affordable on a shared CPU.
-ABLATION_ETAS = (3.0,)
+
+def row_config(
+    cfg: RoboticConfig,
+    row: AblationRow,
+    dataset: Path,
+    seed: int | None = None,
+    base: str = "shared",
+    kind: str | None = None,
+) -> TrainConfig:
+    """IRvS on a selection seed (default: the protocol's): the base settings with the row's change."""
+    seed = cfg.selection_seed if seed is None else seed
+    if base == "protocol":
+        return merge(cfg.train_config("irvs", dataset, seed, kind), row.train)
+    return merge(cfg.shared_config("irvs", dataset, seed), row.train)
 
 
-@dataclass(frozen=True)
-class AblationRow:
-    # The table's name for the row and what it changes, in words.
-    name: str
-    what: str
-    # Overrides of the shared settings (nested, as `trainer.config.merge` takes them); empty: the shared ones.
-    train: dict[str, Any] = field(default_factory=dict)
-    # Inference settings at evaluation only (SamplerSpec fields).
-    sampler: dict[str, Any] = field(default_factory=dict)
-    # The eta_inv values the row is scored at.
-    etas: tuple[float, ...] = ABLATION_ETAS
+def row_sampler(cfg: RoboticConfig, row: AblationRow, base: str = "shared") -> dict[str, Any]:
+    """The inference settings a row is scored with: the base's with the row's over them."""
+    own = (cfg.inference_for("irvs") or {}) if base == "protocol" else {}
+    return {**own, **row.sampler}
 
 
-# In the order they run (the cheapest and most telling first), so a stopped run has the important rows.
-ABLATION_ROWS: tuple[AblationRow, ...] = (
-    AblationRow(
-        "shared settings",
-        "the settings every project method shares (128x2 net, batch 128, 8 counter-examples from 10-step "
-        "chains, inference 32 chains x 20 steps, G min-max scaled)",
-    ),
-    AblationRow(
-        "percentile return scaling",
-        "G's 2nd and 98th percentiles map to -1 and 1 (the shared settings: min and max), G beyond them clipped",
-        train={"data": {"return_scaling": "percentile"}},
-    ),
-    AblationRow(
-        "percentile return scaling, 64 inference chains",
-        "G scaled by percentiles (the row above) and 64 inference chains, the paper's count (the shared "
-        "settings: 32); same fit as the row above",
-        train={"data": {"return_scaling": "percentile"}},
-        sampler={"num_samples": 64},
-    ),
-    AblationRow(
-        "3-step counter-example chains",
-        "counter-examples from 3-step Langevin chains (cheaper steps: more of them in the budget)",
-        train={"ebm": {"train_sampler": {"steps": 3}}},
-    ),
-    AblationRow(
-        "uniform counter-examples",
-        "32 counter-examples drawn uniformly in the box, no Langevin (IBC's derivative-free counter-examples)",
-        train={"ebm": {"num_counter_examples": 32, "train_sampler": {"steps": 0}}},
-    ),
-    AblationRow("lr 3e-3", "Adam learning rate 0.003 (decay as shared)", train={"optim": {"lr": 3e-3}}),
-    AblationRow(
-        "inference 50 steps",
-        "inference chains of 50 Langevin steps (same fit as the shared settings)",
-        sampler={"steps": 50},
-    ),
-    AblationRow("256x2 net", "a 256-wide energy net (costlier steps)", train={"network": {"width": 256}}),
-    AblationRow(
-        "cumulative return",
-        "G = the return-to-go summed, not averaged over the remaining steps",
-        train={"data": {"return_definition": "cumulative"}},
-    ),
-    AblationRow(
-        "weight average",
-        "the model is the moving average of the weights (decay 0.998, about the last 500 steps), not the last "
-        "step's weights",
-        train={"optim": {"ema_decay": 0.998}},
-    ),
-    AblationRow(
-        "counter-examples at the positive's G",
-        "4 of the 8 counter-examples keep the positive's G and move only the action (the shared settings: all 8 "
-        "move a and G from uniform starts)",
-        train={"ebm": {"conditional_counter_examples": 4}},
-    ),
-    AblationRow(
-        "inference 128 chains",
-        "128 inference chains (same fit as the shared settings)",
-        sampler={"num_samples": 128},
-    ),
-)
+def row_fit(
+    cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationRow, work: Path, seed: int, base: str
+) -> dict[str, Any]:
+    """Fit (or find) a row's run on one seed, for the row's multiple of the protocol's budget."""
+    unsaved = sorted(set(row.fractions) - set(cfg.curve_fractions))
+    if unsaved:
+        raise ValueError(
+            f"row {row.name!r} scores fractions {unsaved} that fits do not save (the protocol's curve fractions: "
+            f"{list(cfg.curve_fractions)})"
+        )
+    train = row_config(cfg, row, dataset, seed, base, spec.kind)
+    budget = replace(cfg, cpu_seconds=cfg.cpu_seconds * row.budget)
+    return fit_cached(budget, spec.name, dataset, "irvs", seed, work, train=train)
 
 
-def row_config(cfg: RoboticConfig, row: AblationRow, dataset: Path) -> TrainConfig:
-    """IRvS on the selection seed: the shared settings with the row's change."""
-    return merge(cfg.shared_config("irvs", dataset, cfg.selection_seed), row.train)
+def run_row(
+    cfg: RoboticConfig,
+    spec: DatasetSpec,
+    dataset: Path,
+    row: AblationRow,
+    work: Path,
+    *,
+    seed: int | None = None,
+    base: str = "shared",
+    paths: bool = False,
+) -> dict:
+    """Fit (or find) one row's run on one seed and score it on the selection episodes at each of its eta_inv
+    values (and its earlier saved fractions, when it names some)."""
+    seed = cfg.selection_seed if seed is None else seed
+    fit = row_fit(cfg, spec, dataset, row, work, seed, base)
+    sampler = row_sampler(cfg, row, base)
+    cpu = 0.0
 
+    outcomes: dict[str, dict[str, int]] = {}
+    maze = episode_maze(spec, cfg) if paths and spec.kind == "pointmaze" else None
 
-def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationRow, work: Path) -> dict:
-    """Fit (or find) one row's run and score it on the selection episodes at each of its eta_inv values."""
-    train = row_config(cfg, row, dataset)
-    fit = fit_cached(cfg, spec.name, dataset, "irvs", cfg.selection_seed, work, train=train)
-    scores, errors, cpu = {}, {}, 0.0
-    for eta in row.etas:
-        got = selection_evaluation(fit, eta, cfg, work, sampler=row.sampler)
-        # Standard error over the selection episodes (one training seed: seed-to-seed spread is not in it).
-        scores[f"{eta:g}"], errors[f"{eta:g}"] = mean_and_se(got["returns"])
-        cpu += got["eval_cpu_seconds"]
+    def scored(fraction: float) -> tuple[dict[str, float], dict[str, float], dict[str, list[float]]]:
+        nonlocal cpu
+        scores, errors, returns = {}, {}, {}
+        for eta in row.etas:
+            got = selection_evaluation(fit, eta, cfg, work, sampler=sampler, fraction=fraction, paths=paths)
+            # Standard error over the selection episodes (one training run: seed-to-seed spread is not in it).
+            scores[f"{eta:g}"], errors[f"{eta:g}"] = mean_and_se(got["returns"])
+            returns[f"{eta:g}"] = got["returns"]
+            cpu += got["eval_cpu_seconds"]
+            if maze is not None and fraction == 1.0:
+                outcomes[f"{eta:g}"] = outcome_counts(episode_outcomes(got, maze))
+        return scores, errors, returns
+
+    scores, errors, returns = scored(1.0)
+    points = []
+    for point in fit["points"]:
+        if point["fraction"] in row.fractions:
+            at, at_se, _ = scored(point["fraction"])
+            points.append({**point, "selection_returns": at, "selection_se": at_se})
     best = max(scores, key=lambda k: scores[k])  # ties: the first listed
+    train = row_config(cfg, row, dataset, seed, base, spec.kind)
     return {
         "dataset": spec.name,
         "name": row.name,
         "what": row.what,
         "train": row.train,
         "sampler": row.sampler,
+        "seed": seed,
+        "budget": row.budget,
         # The row whose training and inference settings are the protocol's IRvS settings
-        # (RoboticConfig.method_train and method_inference).
-        "is_protocol": train.to_dict()
-        == cfg.train_config("irvs", dataset, cfg.selection_seed, spec.kind).to_dict()
-        and row.sampler == (cfg.inference_for("irvs") or {}),
+        # (RoboticConfig.method_train and method_inference) at the protocol's budget.
+        "is_protocol": train.to_dict() == cfg.train_config("irvs", dataset, seed, spec.kind).to_dict()
+        and sampler == (cfg.inference_for("irvs") or {})
+        and row.budget == 1.0,
         "steps": fit["steps"],
         "samples": fit["samples"],
-        "budget_cpu_seconds": cfg.cpu_seconds,
+        "budget_cpu_seconds": fit["budget_cpu_seconds"],
         "final_metrics": fit.get("final_metrics", {}),
         "selection_returns": scores,
         "selection_se": errors,
+        "episode_returns": returns,
+        # What the episodes did (a set that keeps paths, on PointMaze), per eta_inv.
+        "outcomes": outcomes,
+        "points": points,
         "best_eta_inv": float(best),
         "best_return": scores[best],
         "best_se": errors[best],
@@ -145,39 +147,143 @@ def run_row(cfg: RoboticConfig, spec: DatasetSpec, dataset: Path, row: AblationR
     }
 
 
+def _cell(
+    cfg: RoboticConfig,
+    spec: DatasetSpec,
+    dataset: Path,
+    row: AblationRow,
+    work: Path,
+    seed: int,
+    base: str,
+    paths: bool,
+) -> dict:
+    """`run_row` as a task (positional arguments)."""
+    return run_row(cfg, spec, dataset, row, work, seed=seed, base=base, paths=paths)
+
+
 def run_ablation(
     cfg: RoboticConfig,
     datasets: list[tuple[DatasetSpec, Path]],
     work: Path,
     *,
-    rows: tuple[AblationRow, ...] = ABLATION_ROWS,
+    rows: tuple[AblationRow, ...] | None = None,
+    ablation: AblationSet | None = None,
     command: str = "",
     on_row: Any = None,
 ) -> dict[str, Any]:
-    """Every row on every dataset, in order; `on_row(results)` after each (so a stopped run keeps its rows)."""
+    """Every row of `ablation` (default: the shared set; `rows` replaces its rows) on every dataset and seed,
+    `cfg.jobs` at a time; `on_row(results)` after each cell (so a stopped run keeps what it measured). The cells
+    of one fit run one after another (the first trains it, the others find it), the results in the rows' order."""
+    ablation = ablation or ABLATION_SETS["shared"]
+    rows = ablation.rows if rows is None else rows
+    seeds = ablation.seeds or (cfg.selection_seed,)
     started = time.perf_counter()
     out: dict[str, Any] = {
         "command": command,
         "machine": machine(),
+        "what": ablation.what,
+        "base": ablation.base,
         "load_average": [],
         "selection_seed": cfg.selection_seed,
+        "seeds": list(seeds),
         "selection_episodes": cfg.selection_episodes,
         "selection_env_seeds": [SELECTION_SEED_BASE, SELECTION_SEED_BASE + cfg.selection_episodes - 1],
         "budget_cpu_seconds": cfg.cpu_seconds,
         "planned": [row.name for row in rows],
         "rows": [],
     }
-    for spec, path in datasets:
-        for row in rows:
-            out["rows"].append(run_row(cfg, spec, path, row, work))
-            out["load_average"].append([round(x, 2) for x in os.getloadavg()])
-            out["wall_seconds"] = time.perf_counter() - started
-            done = out["rows"][-1]
-            log.info("ablation %s %s: %.2f at eta_inv %g", spec.name, row.name, done["best_return"],
-                     done["best_eta_inv"])  # fmt: skip
-            if on_row is not None:
-                on_row(out)
+    plan = [(spec, path, row, seed) for spec, path in datasets for row in rows for seed in row.seeds or seeds]
+    done: dict[int, dict[str, Any]] = {}
+    # Cells that share a fit (same dataset, seed, budget and training settings) run in a chain, in plan order.
+    chains: dict[str, list[int]] = {}
+    for index, (spec, path, row, seed) in enumerate(plan):
+        train = row_config(cfg, row, path, seed, ablation.base, spec.kind).to_dict()
+        chains.setdefault(json.dumps([spec.name, seed, row.budget, train], sort_keys=True), []).append(index)
+    after = {chain[i]: chain[i + 1] for chain in chains.values() for i in range(len(chain) - 1)}
+
+    def task(index: int) -> Task:
+        spec, path, row, seed = plan[index]
+        args = (cfg, spec, path, row, work, seed, ablation.base, ablation.paths)
+        return Task(_cell, args, lambda got: finished(index, got))
+
+    def finished(index: int, got: dict[str, Any]) -> list[Task]:
+        done[index] = got
+        out["rows"] = [done[i] for i in sorted(done)]
+        out["load_average"].append([round(x, 2) for x in os.getloadavg()])
+        out["wall_seconds"] = time.perf_counter() - started
+        log.info(
+            "ablation %s %s seed %d: %.2f at eta_inv %g",
+            *(got[key] for key in ("dataset", "name", "seed", "best_return", "best_eta_inv")),
+        )
+        if on_row is not None:
+            on_row(out)
+        return [task(after[index])] if index in after else []
+
+    heads = sorted(chain[0] for chain in chains.values())
+    run_graph([task(index) for index in heads], cfg.jobs)
     return out
+
+
+def episode_maze(spec: DatasetSpec, cfg: RoboticConfig) -> Maze:
+    """The maze of a PointMaze dataset and the goals of the selection episodes."""
+    return load_maze(MAZES[spec.maze], SELECTION_SEED_BASE, cfg.selection_episodes)
+
+
+def plot_set_paths(
+    cfg: RoboticConfig,
+    datasets: list[tuple[DatasetSpec, Path]],
+    work: Path,
+    ablation: AblationSet,
+    folder: Path,
+) -> list[Path]:
+    """For each of the set's plotted rows and PointMaze datasets, one PNG of the selection episodes' paths with a
+    panel per seed, at the row's first eta_inv: `<folder>/<dataset>-<row>-paths.png`."""
+    written = []
+    for spec, path in datasets:
+        if spec.kind != "pointmaze":
+            continue
+        maze = episode_maze(spec, cfg)
+        for row in (r for r in ablation.rows if r.name in ablation.plots):
+            eta, panels = row.etas[0], []
+            for seed in row.seeds or ablation.seeds or (cfg.selection_seed,):
+                fit = row_fit(cfg, spec, path, row, work, seed, ablation.base)
+                sampler = row_sampler(cfg, row, ablation.base)
+                got = selection_evaluation(fit, eta, cfg, work, sampler=sampler, paths=True)
+                panels.append((f"seed {seed}: return {got['mean_return']:.0f}", got))
+            slug = "-".join(row.name.lower().replace(",", " ").split())
+            written.append(plot_paths(panels, maze, folder / f"{spec.name}-{slug}-paths.png"))
+    return written
+
+
+def grouped(ablation: dict[str, Any]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """The cells of each (dataset, row), in the rows' order."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for cell in ablation["rows"]:
+        groups.setdefault((cell["dataset"], cell["name"]), []).append(cell)
+    return groups
+
+
+def row_summary(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """A row over its seeds: per eta_inv the mean of the seeds' selection returns and its standard error (over
+    the seeds; with one seed, over its episodes), the best eta_inv, and the seeds' returns there."""
+    etas = list(dict.fromkeys(k for c in cells for k in c["selection_returns"]))
+    means, errors = {}, {}
+    for eta in etas:
+        values = [c["selection_returns"][eta] for c in cells if eta in c["selection_returns"]]
+        means[eta], errors[eta] = mean_and_se(values)
+        if len(values) == 1:
+            errors[eta] = next(c["selection_se"][eta] for c in cells if eta in c["selection_se"])
+    best = max(etas, key=lambda k: means[k])  # ties: the first listed
+    return {
+        "seeds": [c["seed"] for c in cells],
+        "selection_returns": means,
+        "selection_se": errors,
+        "best_eta_inv": float(best),
+        "best_return": means[best],
+        "best_se": errors[best],
+        "per_seed": [c["selection_returns"].get(best) for c in cells],
+        "steps": sum(c["steps"] for c in cells) / len(cells),
+    }
 
 
 def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: float | None = None) -> list[str]:
@@ -186,21 +292,6 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
     lines = ["## Ablation of the IRvS settings (selection seed, selection episodes)", ""]
     if ablation is None or not ablation["rows"]:
         return [*lines, "Not run yet (`trainer reproduce robotic --ablation`).", ""]
-    etas = sorted({float(k) for r in ablation["rows"] for k in r["selection_returns"]})
-    header = ["dataset", "row", "what it changes", "steps", *[f"eta_inv={e:g}" for e in etas]]
-    header += ["best (± SE over episodes)", "InfoNCE / positive lowest (last 50 steps)"]
-    table = []
-    for r in ablation["rows"]:
-        m = r["final_metrics"]
-        cells = [r["selection_returns"].get(f"{e:g}") for e in etas]
-        name = f"**{r['name']}** (the protocol's IRvS settings)" if r["is_protocol"] else r["name"]
-        table.append(
-            [r["dataset"], name, r["what"], r["steps"]]
-            + ["-" if c is None else f"{c:.1f}" for c in cells]
-            + [f"{r['best_return']:.1f} ± {r['best_se']:.1f} (eta_inv {r['best_eta_inv']:g})"]
-            + [f"{m['infonce']:.3f} / {m['pos_is_lowest']:.2f}" if "infonce" in m else "-"]
-        )
-    loads = ablation["load_average"]
     budget = ablation["budget_cpu_seconds"]
     if protocol_cpu_seconds is None or budget == protocol_cpu_seconds:
         against = "the protocol's budget: a costlier setting gets fewer steps"
@@ -209,23 +300,97 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
             f"{budget / protocol_cpu_seconds:.2g}x the budget of this page's comparison, {protocol_cpu_seconds:g} "
             "CPU seconds; a costlier setting gets fewer steps"
         )
+    seeds = ablation.get("seeds") or [ablation["selection_seed"]]
+    which = (
+        f"the selection seed ({seeds[0]})"
+        if len(seeds) == 1
+        else f"selection-only training seeds {', '.join(map(str, seeds))}"
+    )
+    spread = (
+        "The standard error is over episodes of one training run, so it leaves out the seed-to-seed spread."
+        if len(seeds) == 1
+        else "A row's value is the mean over its seeds of each seed's mean over the episodes, ± the standard error "
+        "over the seeds; the seeds' own values are listed at the best eta_inv."
+    )
     done = {r["name"] for r in ablation["rows"]}
     missing = [name for name in ablation.get("planned", []) if name not in done]
+    loads = ablation["load_average"]
     lines += [
         f"Produced by `{ablation['command']}` (machine: {ablation['machine']}; 1-minute load average "
-        f"{min(x[0] for x in loads):.1f} to {max(x[0] for x in loads):.1f} while it ran). Each row is IRvS on the "
-        f"selection seed ({ablation['selection_seed']}) with one change to the shared settings, trained for "
-        f"{budget:g} CPU seconds ({against}) and scored by mean return over the {ablation['selection_episodes']} selection episodes (env "
-        f"seeds {ablation['selection_env_seeds'][0]}+, never the test episodes) at each eta_inv; - is a tilt the "
-        "row was not scored at. The standard error is over episodes of one training run, so it leaves out the "
-        "seed-to-seed spread. The inference rows score the shared settings' fit (the same steps).",
+        f"{min(x[0] for x in loads):.1f} to {max(x[0] for x in loads):.1f} while it ran). Each row is IRvS on "
+        f"{which} with one change to the "
+        f"{'protocol' if ablation.get('base') == 'protocol' else 'shared'} settings, trained for {budget:g} CPU "
+        f"seconds ({against}) and scored by mean return over the {ablation['selection_episodes']} selection "
+        f"episodes (env seeds {ablation['selection_env_seeds'][0]}+, never the test episodes) at each eta_inv; - "
+        f"is a tilt the row was not scored at. {spread} The inference rows score the fit of the row with their "
+        "training settings (the same steps).",
         "",
-        *markdown_table(header, table),
+        *ablation_table(ablation),
         "",
     ]
+    lines += budget_table(ablation)
     if missing:
         lines += [
             f"Rows not run yet (the same command runs them, reusing the rows above): {', '.join(missing)}.",
             "",
         ]
     return lines
+
+
+def ablation_table(ablation: dict[str, Any]) -> list[str]:
+    """One line per (dataset, row): its returns per eta_inv over its seeds, the best, the fit's last metrics."""
+    groups = grouped(ablation)
+    etas = sorted({float(k) for r in ablation["rows"] for k in r["selection_returns"]})
+    several = any(len(cells) > 1 for cells in groups.values())
+    header = ["dataset", "row", "what it changes", "steps", *[f"eta_inv={e:g}" for e in etas]]
+    header += [f"best (± SE over {'seeds' if several else 'episodes'})"]
+    header += ["seeds' returns at the best"] if several else []
+    header += ["InfoNCE / positive lowest (last 50 steps)"]
+    table = []
+    for (dataset, name), cells in groups.items():
+        summary = row_summary(cells)
+        metrics = [c["final_metrics"] for c in cells if "infonce" in c["final_metrics"]]
+        values = [summary["selection_returns"].get(f"{e:g}") for e in etas]
+        label = f"**{name}** (the protocol's IRvS settings)" if all(c["is_protocol"] for c in cells) else name
+        table.append(
+            [dataset, label, cells[0]["what"], f"{summary['steps']:.0f}"]
+            + ["-" if v is None else f"{v:.1f}" for v in values]
+            + [
+                f"{summary['best_return']:.1f} ± {summary['best_se']:.1f} (eta_inv {summary['best_eta_inv']:g})"
+            ]
+            + ([" / ".join(f"{v:.0f}" for v in summary["per_seed"])] if several else [])
+            + [
+                f"{sum(m['infonce'] for m in metrics) / len(metrics):.3f} / "
+                f"{sum(m['pos_is_lowest'] for m in metrics) / len(metrics):.2f}"
+                if metrics
+                else "-"
+            ]
+        )
+    return markdown_table(header, table)
+
+
+def budget_table(ablation: dict[str, Any]) -> list[str]:
+    """The rows scored at earlier fractions of their budget (where the curve flattens): one line per point."""
+    table = []
+    for (dataset, name), cells in grouped(ablation).items():
+        for cell in cells:
+            if not cell["points"]:
+                continue
+            end = {key: cell[key] for key in ("steps", "selection_returns", "selection_se")}
+            for point in [*cell["points"], {**end, "cpu_seconds": cell["budget_cpu_seconds"]}]:
+                got = ", ".join(
+                    f"{point['selection_returns'][k]:.1f} ± {point['selection_se'][k]:.1f} (eta_inv {k})"
+                    for k in point["selection_returns"]
+                )
+                table.append(
+                    [dataset, name, cell["seed"], f"{point['cpu_seconds']:.0f}", point["steps"], got]
+                )
+    if not table:
+        return []
+    header = ["dataset", "row", "seed", "CPU s", "steps", "selection return (± SE over episodes)"]
+    return [
+        "Rows scored along their budget (the models saved on the way):",
+        "",
+        *markdown_table(header, table),
+        "",
+    ]

@@ -159,9 +159,11 @@ def evaluate_cached(
     work: Path,
     cached_only: bool = False,
     sampler: dict[str, Any] | None = None,
+    paths: bool = False,
 ) -> dict[str, Any]:
     """Roll out one saved model on env seeds seed .. seed + episodes - 1 (cached). `sampler`: inference
-    settings other than the run's own (SamplerSpec fields, e.g. steps, num_samples)."""
+    settings other than the run's own (SamplerSpec fields, e.g. steps, num_samples); `paths`: keep each
+    episode's path (the first two observation coordinates of every step, PointMaze's position) in `paths`."""
     payload: dict[str, Any] = {
         "run": fit["run_dir"],
         "fraction": fraction,
@@ -172,6 +174,8 @@ def evaluate_cached(
     if sampler:
         # Only when set, so the evaluations of the runs' own settings keep their keys.
         payload["sampler"] = dict(sorted(sampler.items()))
+    if paths:
+        payload["paths"] = True
     file = work / "evals" / f"{payload_key(payload)}.json"
     if file.is_file():
         return json.loads(file.read_text())
@@ -181,7 +185,15 @@ def evaluate_cached(
     policy = _load(fit, fraction)
     overrides = {**(sampler or {}), **({} if eta_inv is None else {"eta_inv": eta_inv})}
     started = time.process_time()
-    report = evaluate(policy, episodes=episodes, seed=seed, parallel=episodes, progress=False, **overrides)
+    report = evaluate(
+        policy,
+        episodes=episodes,
+        seed=seed,
+        parallel=episodes,
+        progress=False,
+        record_paths=paths,
+        **overrides,
+    )
     returns = [r.total_return for r in report.results]
     out = {
         **payload,
@@ -191,24 +203,37 @@ def evaluate_cached(
         "returns": returns,
         "eval_cpu_seconds": time.process_time() - started,
     }
+    if paths:
+        # Millimetres are enough for a plot, and keep the file small (20 episodes of 600 steps: ~250 kB).
+        out["paths"] = [np.round(np.asarray(r.path), 3).tolist() for r in report.results]
+        out["successes"] = [bool(r.success) for r in report.results]
     file.parent.mkdir(parents=True, exist_ok=True)
     file.write_text(json.dumps(out) + "\n")
     return out
 
 
 def selection_evaluation(
-    fit: dict, eta: float, cfg: RoboticConfig, work: Path, sampler: dict | None = None
+    fit: dict,
+    eta: float,
+    cfg: RoboticConfig,
+    work: Path,
+    sampler: dict | None = None,
+    *,
+    fraction: float = 1.0,
+    paths: bool = False,
 ) -> dict:
-    """A fit's (cached) evaluation on the selection episodes (never the test ones) at one tilt."""
+    """A fit's (cached) evaluation on the selection episodes (never the test ones) at one tilt; `fraction`: the
+    model saved at that fraction of the budget (one of the fit's points)."""
     return evaluate_cached(
         fit,
-        1.0,
+        fraction,
         seed=SELECTION_SEED_BASE,
         episodes=cfg.selection_episodes,
         eta_inv=eta,
         work=work,
         cached_only=cfg.cached_only,
         sampler=sampler,
+        paths=paths,
     )
 
 
