@@ -33,6 +33,8 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         "misses": misses,
         "late": sum(s["late_dropped"] for s in stats),
         "errors": sum(s["errors"] for s in stats),
+        # Failed requests by the service's status (429: refused, its deadline too short for the queue) or type.
+        "errors_by_kind": _merged([robot.get("errors", {}) for robot in robots]),
         "too_few_steps": sum(robot["too_few_steps"] for robot in robots),
         "overruns": sum(s["overruns"] for s in stats),
         "p50_ms": float(np.percentile(latencies, 50)) if latencies.size else None,
@@ -54,6 +56,14 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         "period_ms": 1000 * period_s,
         "passed": ticks > 0 and misses == 0,
     }
+
+
+def _merged(counts: list[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for count in counts:
+        for key, value in count.items():
+            out[key] = out.get(key, 0) + value
+    return dict(sorted(out.items()))
 
 
 def _service_timings(timings: np.ndarray) -> dict[str, float | None]:
@@ -164,13 +174,19 @@ TRIAL_HEADERS = [
 def trial_cells(name: str, row: dict[str, Any]) -> list[str]:
     steps = "-" if row["steps_mean"] is None else f"{row['steps_mean']:.1f} [min {row['steps_min']}]"
     return [
-        name, str(row["robots"]), str(row["ticks"]), str(row["misses"]), str(row["late"]), str(row["errors"]),
+        name, str(row["robots"]), str(row["ticks"]), str(row["misses"]), str(row["late"]), _errors(row),
         str(row["too_few_steps"]), _cell(row["p50_ms"]), _cell(row["p99_ms"]), _cell(row["queue_ms_p50"]),
         _cell(row["sampler_ms_p50"]), _cell(row["rows_per_call_p50"]), steps,
         _cell(row["service_cpu_ms_per_action"], 2), _cell(row["robot_cpu_ms_per_action"], 2),
         _cell(row["window_s"]) + (" (stopped at a miss)" if row["stopped_early"] else ""),
         _cell(row.get("load_start"), 2), "yes" if row["passed"] else "no",
     ]  # fmt: skip
+
+
+def _errors(row: dict[str, Any]) -> str:
+    kinds = row.get("errors_by_kind") or {}
+    detail = ", ".join(f"{n} x {kind}" for kind, n in kinds.items())
+    return f"{row['errors']} ({detail})" if detail else str(row["errors"])
 
 
 def print_trials(trials: list[tuple[str, dict[str, Any]]]) -> None:

@@ -114,6 +114,8 @@ class Meter:
     # Per answer from the service: [queue_ms, sampler_ms, batch_rows] (its `timing`; empty in-process).
     timings: list[list[float]] = field(default_factory=list)
     too_few_steps: int = 0
+    # Failed requests by what failed: the service's status (e.g. "429"), else the error's type.
+    errors: dict[str, int] = field(default_factory=dict)
 
 
 class MeteredPolicy:
@@ -130,7 +132,14 @@ class MeteredPolicy:
         self._lock = threading.Lock()
 
     def infer(self, observations: Any, **settings: Any) -> ActResult:
-        result = self.policy.infer(observations, **settings, **self.robot.request_settings())
+        try:
+            result = self.policy.infer(observations, **settings, **self.robot.request_settings())
+        except PolicyError as exc:
+            status = getattr(exc, "status", None)
+            kind = str(status) if status is not None else type(exc).__name__
+            with self._lock:
+                self.meter.errors[kind] = self.meter.errors.get(kind, 0) + 1
+            raise
         steps = result.timing.get("steps")
         # In-process torch answers do not say; they always run the steps they were asked.
         steps = int(steps) if steps is not None else settings.get("steps") or self.default_steps
@@ -225,6 +234,8 @@ class RobotResult:
     episodes: list[dict[str, Any]] = field(default_factory=list)
     # Per answer from the service: [queue_ms, sampler_ms, batch_rows].
     timings: list[list[float]] = field(default_factory=list)
+    # Failed requests by the service's status or the error's type.
+    errors: dict[str, int] = field(default_factory=dict)
 
 
 def make_controller(
@@ -258,7 +269,13 @@ def _run_replay(
         stats = controller.stats.summary()
     meter = policy.meter
     return RobotResult(
-        robot.index, stats, meter.latencies_ms, meter.steps, meter.too_few_steps, timings=meter.timings
+        robot.index,
+        stats,
+        meter.latencies_ms,
+        meter.steps,
+        meter.too_few_steps,
+        timings=meter.timings,
+        errors=meter.errors,
     )
 
 

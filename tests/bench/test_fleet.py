@@ -62,6 +62,10 @@ def test_trial_row_counts_misses_and_cpu_per_action() -> None:
     short = {**clean, "robots": [_robot(10, 1, [10.0] * 10, [20] * 9 + [0], too_few=1)]}
     row = trial_row([clean, short], 0.08)
     assert not row["passed"] and row["misses"] == 1 and row["too_few_steps"] == 1 and row["steps_min"] == 0
+    # Refused requests are misses, counted by status.
+    refused = {**clean, "robots": [{**_robot(10, 2, [10.0] * 8, [20] * 8), "errors": {"429": 2}}] * 2}
+    row = trial_row([refused], 0.08)
+    assert row["misses"] == 4 and row["errors_by_kind"] == {"429": 4} and not row["passed"]
 
 
 def test_success_comparison_pairs_seeds() -> None:
