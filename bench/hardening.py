@@ -198,8 +198,9 @@ def drain(model: Path, obs_dim: int, requests: int, drain_s: float) -> dict:
     with httpx.Client(base_url=svc.url, timeout=5) as client:
         while time.monotonic() < deadline:  # every request queued (or answered) but the one in the sampler
             text = client.get("/metrics").text
-            depth = float(
-                next(line.split()[1] for line in text.splitlines() if line.startswith("irvs_queue_depth "))
+            # Summed over the versions served (the gauge is labelled by model and version).
+            depth = sum(
+                float(line.split()[-1]) for line in text.splitlines() if line.startswith("irvs_queue_depth{")
             )
             with lock:
                 if depth + len(codes) >= requests - 1:

@@ -21,13 +21,15 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import OPEN_PATHS, ApiKeyMiddleware
 from service.errors import ServiceError, error_json
-from service.model import ServedModel, load_model
+from service.hooks import MODEL_KEY
+from service.metrics import ServiceMetrics
+from service.model import ServedModel
 from service.protocol.errors import validation_message
 from service.protocol.schemas import ErrorResponse, InferRequest
+from service.repository.manager import ModelRepository, RepositorySettings
 from service.routes import act, docs, health, kserve
-from service.runtime import Runtime
 from service.settings import ServiceSettings
-from service.zenoh_channel import ZenohChannel
+from service.zenoh_channel import ZenohChannels
 
 logger = logging.getLogger(__name__)
 
@@ -35,56 +37,53 @@ logger = logging.getLogger(__name__)
 def create_app(
     settings: ServiceSettings, model: ServedModel | None = None, zenoh_session: object | None = None
 ) -> FastAPI:
-    """The app for one model. Pass `model` when it is already loaded (the CLI checks it before any port opens)
-    and `zenoh_session` when the Zenoh session is already open (the CLI opens it before the HTTP server)."""
+    """The app for a model repository (`--model-repository`) or one model (`--model`, a repository of one). Pass
+    `model` when that one file is already loaded (the CLI checks it before any port opens) and `zenoh_session`
+    when the Zenoh session is already open (the CLI opens it before the HTTP server)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        served = (
-            model
-            if model is not None
-            else load_model(
-                settings.model, threads=settings.threads, precision=settings.precision, device=settings.device
-            )
+        preloaded = (
+            {settings.served_name: model} if model is not None and settings.model is not None else None
         )
-        runtime = Runtime(served, settings)
-        app.state.runtime = runtime
-        runtime.start()
-        channel = None
+        repository = ModelRepository(
+            RepositorySettings.from_service(settings),
+            settings,
+            metrics=app.state.metrics,
+            preloaded=preloaded,
+        )
+        app.state.repository = repository
+        channels = None
         if not settings.no_zenoh:
-            channel = ZenohChannel(
-                runtime,
-                listen=settings.zenoh_listen,
-                connect=settings.zenoh_connect,
-                session=zenoh_session,  # type: ignore[arg-type]
-            )
-            channel.start()
-        app.state.zenoh = channel
+            channels = ZenohChannels(repository, settings, session=zenoh_session)  # type: ignore[arg-type]
+            channels.open()
+        # Each version loads, is checked and warmed up before it takes requests (/readyz is 503 until then).
+        await asyncio.to_thread(repository.start)
+        app.state.zenoh = channels
         logger.info(
-            "serving %s (%s) with max batch %d rows, max delay %.1f ms",
-            runtime.name,
-            served.card.algorithm,
+            "serving %s with max batch %d rows, max delay %.1f ms (model-control mode %s)",
+            ", ".join(repository.serving()) or "no model yet",
             settings.max_batch,
             settings.max_delay_ms,
+            settings.model_control_mode,
         )
         try:
             yield
         finally:
             # Order matters: no new Zenoh requests, answer everything queued (HTTP and Zenoh) by the one drain
             # deadline (503 past it), then close Zenoh.
-            if channel is not None:
-                channel.stop_intake()
-            drained = await asyncio.to_thread(runtime.stop)
-            if channel is not None:
-                channel.close()
-            app.state.dropped = runtime.batcher.dropped
+            if channels is not None:
+                channels.stop_intake()
+            drained = await asyncio.to_thread(repository.stop)
+            if channels is not None:
+                channels.close()
+            app.state.dropped = repository.dropped
             if drained:
-                logger.info("stopped %s: every accepted request was served", runtime.name)
+                logger.info("stopped: every accepted request was served")
             else:
                 logger.error(
-                    "stopped %s: %d accepted requests were answered 503 at the drain deadline (%.1f s)",
-                    runtime.name,
-                    runtime.batcher.dropped,
+                    "stopped: %d accepted requests were answered 503 at the drain deadline (%.1f s)",
+                    repository.dropped,
                     settings.drain_timeout_s,
                 )
 
@@ -98,6 +97,8 @@ def create_app(
     )
     app.state.settings = settings
     app.state.dropped = 0
+    app.state.metrics = ServiceMetrics()
+    app.state.repository = None
     routers = [health.router, act.router, kserve.router, docs.router]
     for router in routers:
         app.include_router(router)
@@ -160,10 +161,14 @@ def _install_openapi(app: FastAPI, settings: ServiceSettings, model: ServedModel
             for name, sub in schema.pop("$defs", {}).items():
                 schemas.setdefault(name, sub)
             schemas.setdefault(kind.__name__, schema)
-        runtime = getattr(app.state, "runtime", None)
-        runtime_card = (
-            model.card if model is not None else runtime.model.card if runtime is not None else None
-        )
+        # As served when the document is first asked for: the models with a ready version, and the one model's
+        # shape when there is one.
+        repository = app.state.repository
+        serving = repository.serving() if repository is not None else []
+        names = serving or [settings.served_name]
+        one = repository.runtime(serving[0]) if len(serving) == 1 else None
+        runtime_card = model.card if model is not None else one.model.card if one is not None else None
+        versions = [str(v) for v in repository.ready_versions(serving[0])] if one is not None else ["1"]
         if runtime_card is not None:
             names = (
                 ["action"]
@@ -216,9 +221,9 @@ def _install_openapi(app: FastAPI, settings: ServiceSettings, model: ServedModel
                     operation["security"] = [{"bearer": []}]
                 for parameter in operation.get("parameters", []):
                     if parameter.get("in") == "path" and parameter.get("name") == "name":
-                        parameter["schema"] = {"type": "string", "enum": [settings.served_name]}
+                        parameter["schema"] = {"type": "string", "enum": names}
                     if parameter.get("in") == "path" and parameter.get("name") == "model_version":
-                        parameter["schema"] = {"type": "string", "enum": ["1"]}
+                        parameter["schema"] = {"type": "string", "enum": versions}
         app.openapi_schema = doc
         return doc
 
@@ -348,11 +353,13 @@ class MetricsMiddleware:
             raise
         finally:
             app = scope.get("app")
-            runtime = getattr(app.state, "runtime", None) if app is not None else None
-            if runtime is not None:
+            metrics = getattr(app.state, "metrics", None) if app is not None else None
+            if metrics is not None:
                 route = scope.get("route")
                 endpoint = getattr(route, "path", None) or _route_template(app, scope)
-                runtime.metrics.observe_request(endpoint, status, time.perf_counter() - start)
+                # The model and version that answered (set where a request was routed to one).
+                model, version = scope.get(MODEL_KEY, ("", ""))
+                metrics.observe_request(endpoint, status, time.perf_counter() - start, model, version)
 
 
 def _route_template(app: FastAPI, scope: Scope) -> str:

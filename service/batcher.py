@@ -39,10 +39,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from service.errors import Overloaded, ServiceError
-from service.metrics import ServiceMetrics
+from service.metrics import VersionMetrics
 from service.protocol.sampler import SamplerSpec
 from service.sampler import Sampler, SampleResult, SamplingStopped, Segment, segment_for
 from service.sessions import SessionStore
+from service.turns import Turns
 
 logger = logging.getLogger(__name__)
 
@@ -146,9 +147,10 @@ class Batcher:
         max_delay_s: float,
         queue_limit: int,
         deadline_window: float = 0.0,
-        metrics: ServiceMetrics | None = None,
+        metrics: VersionMetrics | None = None,
         retry_after_s: int = 1,
         sessions: SessionStore | None = None,
+        turns: Turns | None = None,
     ) -> None:
         if max_batch < 1 or queue_limit < 1 or max_delay_s < 0:
             raise ValueError(
@@ -164,6 +166,8 @@ class Batcher:
         self.retry_after_s = retry_after_s
         # Kept chains of client sessions (None: sessions are ignored, every request starts cold).
         self.sessions = sessions
+        # The CPU budget shared with other loaded versions' batchers (None: this batcher's calls alone).
+        self.turns = turns
         # Seconds an answer takes from the worker to its caller (the HTTP side measures it: `observe_answer`):
         # a call with a deadline stops its chains this much earlier, so the answer, not the sampler, meets it.
         self.answer_reserve_s = 0.0
@@ -533,6 +537,13 @@ class Batcher:
                 self._due = None
 
     def _serve_group(self, jobs: list[Job]) -> None:
+        if self.turns is None:
+            self._serve_turn(jobs)
+            return
+        with self.turns:
+            self._serve_turn(jobs)
+
+    def _serve_turn(self, jobs: list[Job]) -> None:
         start = time.monotonic()
 
         def should_stop() -> bool:

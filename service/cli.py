@@ -27,6 +27,7 @@ from service.app import create_app
 from service.backends import DeviceUnavailable
 from service.inspect import main_inspect
 from service.model import ModelContractError, load_model
+from service.protocol.repository import scan_repository
 from service.server import Server, server_config
 from service.settings import ServiceSettings
 from service.zenoh_channel import ZenohStartError, open_session
@@ -35,7 +36,8 @@ SUBCOMMANDS = {"inspect": "check a model file against the contract and print its
 
 EXIT_CODES = (
     "exit codes: 0 stopped with every accepted request served; 1 could not start serving (a port in use, Zenoh "
-    "failed to open); 2 usage or model error (no --model, a missing or invalid model file, a bad value); 3 "
+    "failed to open); 2 usage or model error (no --model or --model-repository, a missing or invalid model file, "
+    "a repository that is not a folder, a bad value); 3 "
     "stopped, but accepted requests were answered 503 at the drain deadline"
 )
 EXIT_OK, EXIT_START, EXIT_USAGE, EXIT_DROPPED = 0, 1, 2, 3
@@ -121,10 +123,9 @@ def _settings(args: argparse.Namespace) -> ServiceSettings:
         return ServiceSettings(**given)
     except ValidationError as exc:
         first = exc.errors()[0]
-        field = ".".join(str(p) for p in first["loc"]) or "settings"
+        field = ".".join(str(p) for p in first["loc"])
         message = str(first["msg"]).removeprefix("Value error, ")
-        if first["type"] == "missing" and field == "model":
-            message = "a model is required: pass --model PATH or set IRVS_MODEL"
+        if not field:  # a rule across settings says which flags it is about
             raise UsageError(message) from None
         raise UsageError(f"--{field.replace('_', '-')}: {message}") from None
 
@@ -169,12 +170,17 @@ def serve(argv: list[str]) -> int:
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
 
-    # Check the model before any port opens: a bad file exits 2 with one sentence.
+    # Check the model before any port opens: a bad file exits 2 with one sentence. A repository's folder is
+    # checked here too; its models load in the app's startup, each failure recorded in the index.
+    model = None
     try:
-        model = load_model(
-            settings.model, threads=settings.threads, precision=settings.precision, device=settings.device
-        )
-    except (ModelContractError, DeviceUnavailable) as exc:
+        if settings.model is not None:
+            model = load_model(
+                settings.model, threads=settings.threads, precision=settings.precision, device=settings.device
+            )
+        else:
+            scan_repository(settings.model_repository)
+    except (ModelContractError, DeviceUnavailable, ValueError) as exc:
         return _error(str(exc), EXIT_USAGE)
     try:
         sock = _bind(settings.host, settings.port)

@@ -1,5 +1,5 @@
 """What the HTTP server (`service/server.py`) shares with the app and its routes, in a module of its own so that
-neither imports the other: the ASGI scope key of a request's arrival time and the first step of a graceful stop."""
+neither imports the other: the ASGI scope keys a request carries and the first step of a graceful stop."""
 
 from __future__ import annotations
 
@@ -8,19 +8,21 @@ from typing import TYPE_CHECKING
 from fastapi import FastAPI
 
 if TYPE_CHECKING:
-    from service.runtime import Runtime
+    from service.repository.manager import ModelRepository
 
 # ASGI scope key: time.monotonic() from when the request's first bytes were readable (`TurnClockSelector`; a
 # deadline counts from there, not from when the handler got to it after parsing and validation).
 RECEIVED_KEY = "irvs.received"
+# ASGI scope key: (model name, version) of the runtime a request was routed to (the metrics label it by them).
+MODEL_KEY = "irvs.model"
 
 
 def request_stop(app: FastAPI) -> None:
     """First step of a graceful stop (SIGTERM): close intake so new work is refused while queued work finishes,
     and start the one drain deadline (--drain-timeout-s) by which everything accepted is answered."""
-    runtime: Runtime | None = getattr(app.state, "runtime", None)
-    if runtime is not None:
-        runtime.begin_drain()
+    repository: ModelRepository | None = getattr(app.state, "repository", None)
+    if repository is not None:
+        repository.begin_drain()
     channel = getattr(app.state, "zenoh", None)
     if channel is not None:
         channel.stop_intake()

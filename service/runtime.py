@@ -16,7 +16,7 @@ from pydantic import ValidationError
 
 from service.batcher import Batcher, BatchOutput, ClientGone, Job
 from service.errors import BadRequest
-from service.metrics import ServiceMetrics
+from service.metrics import ServiceMetrics, VersionMetrics
 from service.model import ServedModel
 from service.protocol.errors import validation_message
 from service.protocol.sampler import SamplerSettings, SamplerSpec
@@ -24,6 +24,7 @@ from service.protocol.schemas import ActRequest, ActResponse, Timing
 from service.sampler import Sampler, SampleResult
 from service.sessions import SessionConfig, SessionStore
 from service.settings import ServiceSettings
+from service.turns import Turns
 
 logger = logging.getLogger(__name__)
 
@@ -33,13 +34,25 @@ MAX_DEADLINE_MS = 3.6e6
 
 
 class Runtime:
-    """Everything one served model needs at request time (built in the app's lifespan)."""
+    """Everything one served model version needs at request time (built by the model repository). `name` and
+    `version` default to the settings' served name and 1; `metrics` to a registry of its own; `turns` is the CPU
+    budget its sampler calls share with the other loaded versions (None: its own)."""
 
-    def __init__(self, model: ServedModel, settings: ServiceSettings) -> None:
+    def __init__(
+        self,
+        model: ServedModel,
+        settings: ServiceSettings,
+        *,
+        name: str | None = None,
+        version: int = 1,
+        metrics: ServiceMetrics | None = None,
+        turns: Turns | None = None,
+    ) -> None:
         self.model = model
         self.settings = settings
-        self.name = settings.served_name
-        self.metrics = ServiceMetrics()
+        self.name = name or settings.served_name
+        self.version = version
+        self.metrics: VersionMetrics = (metrics or ServiceMetrics()).version(self.name, version)
         self.sampler = Sampler(model)
         self.defaults = self.sampler.default_spec
         # Kept chains of client sessions (energy models, --session-mb > 0); without it a session id starts cold.
@@ -63,6 +76,7 @@ class Runtime:
             metrics=self.metrics,
             retry_after_s=settings.retry_after_s,
             sessions=self.sessions,
+            turns=turns,
         )
         self.ready = False
         # FLOPs of one chain for one Langevin step (energy models with a recorded net size), else None.
@@ -84,7 +98,12 @@ class Runtime:
         start = time.perf_counter()
         # With its work, so the throughput is measured before the first request's deadline is judged.
         self.batcher.submit(obs, self.defaults, seed=0, work=self.work(1, self.defaults)).future.result()
-        logger.info("warm-up call of %s took %.1f ms", self.name, 1000 * (time.perf_counter() - start))
+        logger.info(
+            "warm-up call of %s version %d took %.1f ms",
+            self.name,
+            self.version,
+            1000 * (time.perf_counter() - start),
+        )
         self.ready = True
 
     def begin_drain(self) -> None:
@@ -253,6 +272,7 @@ class Runtime:
             energies=None if result.energies is None else result.energies.tolist(),
             ood=self.ood(result.energies),
             model=self.name,
+            version=self.version,
             timing=Timing(
                 queue_ms=round(1000 * out.queue_s, 3),
                 sampler_ms=round(1000 * out.sampler_s, 3),
@@ -262,20 +282,6 @@ class Runtime:
             ),
             id=request_id,
         )
-
-    async def act(
-        self,
-        request: ActRequest,
-        receive: Callable[[], Awaitable[dict[str, Any]]] | None = None,
-        received: float | None = None,
-    ) -> tuple[ActResponse, float | None]:
-        """The HTTP path: await the batcher without blocking the event loop. `received`: when the request's
-        first bytes were readable (its deadline counts from there). Returns the answer and, for a request with
-        a deadline, when its sampler call finished: the caller reports `answer_sent(finished)` once the answer
-        has been handed to the socket."""
-        job = self.submit_act(request, received)
-        out = await self.wait(job, receive)
-        return self.act_response(out, request.id), (None if job.deadline is None else out.finished)
 
     def answer_sent(self, finished: float) -> None:
         """A deadline answer has been handed to the socket: its way from the worker (the event loop's turns

@@ -11,6 +11,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.protocol.card import ENERGY_QUANTILE_LEVELS
 from service.protocol.keys import check_endpoint, check_name
+from service.repository.policy import VersionPolicy
 
 
 class ServiceSettings(BaseSettings):
@@ -20,11 +21,65 @@ class ServiceSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="IRVS_", extra="forbid")
 
-    model: Path = Field(
-        description="ONNX file written by `trainer export`", json_schema_extra={"metavar": "FILE"}
+    model: Path | None = Field(
+        default=None,
+        description="ONNX file written by `trainer export`, served as version 1 of one model (or --model-repository)",
+        json_schema_extra={"metavar": "FILE"},
     )
     name: str | None = Field(
         default=None, description="served model name in URLs and Zenoh keys; none: the model file's stem"
+    )
+    # The model repository: service.repository (layout: service.protocol.repository).
+    model_repository: Path | None = Field(
+        default=None,
+        description="a folder of models in Triton's layout (DIR/NAME/VERSION/model.onnx, DIR/NAME/config.json) "
+        "and/or flat NAME.onnx files (version 1), each model served under its name (instead of --model)",
+        json_schema_extra={"metavar": "DIR"},
+    )
+    model_control_mode: Literal["none", "poll", "explicit"] = Field(
+        default="none",
+        description="none: load what the repository holds at start, nothing after (load/unload calls refused); "
+        "poll: follow the folder every --repository-poll-s and take load/unload calls (a model unloaded by a call "
+        "stays unloaded until a load call); explicit: load only what load calls (and --load-model) name",
+    )
+    repository_poll_s: float = Field(
+        default=1.0,
+        gt=0,
+        description="seconds between looks at the repository folder (--model-control-mode poll)",
+        json_schema_extra={"metavar": "S"},
+    )
+    repository_settle_s: float = Field(
+        default=0.5,
+        ge=0,
+        description="a new model file is loaded once it has not changed for this long (a copy in progress is "
+        "left alone)",
+        json_schema_extra={"metavar": "S"},
+    )
+    version_policy: str = Field(
+        default="latest:1",
+        description="versions served of a model whose config.json does not say: latest, latest:N, all, or "
+        "specific:V1,V2 (Triton's version_policy)",
+        json_schema_extra={"metavar": "POLICY"},
+    )
+    load_model: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="with --model-control-mode explicit: a model loaded at start ('*': every one)",
+        json_schema_extra={"metavar": "NAME"},
+    )
+    max_models: int | None = Field(
+        default=None,
+        ge=1,
+        description="most models with a loaded version at once; a load past it is refused with the reason; "
+        "none: no bound",
+        json_schema_extra={"metavar": "N"},
+    )
+    max_model_mb: float | None = Field(
+        default=None,
+        gt=0,
+        description="most memory the loaded versions' graphs may take (the model file's size per engine that "
+        "holds its weights); a load past it is refused with the reason, and a swap holds both versions until "
+        "the old one has drained; none: no bound",
+        json_schema_extra={"metavar": "MB"},
     )
     host: str = Field(default="127.0.0.1", description="HTTP bind address (loopback unless told otherwise)")
     port: int = Field(default=8000, ge=0, le=65535, description="HTTP port")
@@ -245,10 +300,40 @@ class ServiceSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _resolve_name(self) -> ServiceSettings:
+        if (self.model is None) == (self.model_repository is None):
+            raise ValueError(
+                "a model is required: pass --model FILE or --model-repository DIR (or set IRVS_MODEL or "
+                "IRVS_MODEL_REPOSITORY)"
+                if self.model is None
+                else "pass --model FILE or --model-repository DIR, not both"
+            )
+        if self.model is None:
+            if self.name is not None:
+                raise ValueError(
+                    "--name names the one model of --model; a repository's models are named by it"
+                )
+            return self
         if self.name is None:
             self.name = self.model.stem
         check_name(self.name, hint="pass --name with a name that does; ")
         return self
+
+    @field_validator("version_policy")
+    @classmethod
+    def _policy(cls, value: str) -> str:
+        return str(VersionPolicy.parse(value))
+
+    @field_validator("load_model", mode="before")
+    @classmethod
+    def _split_names(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+    @field_validator("load_model")
+    @classmethod
+    def _names(cls, value: list[str]) -> list[str]:
+        return [name if name == "*" else check_name(name) for name in value]
 
     @field_validator("ood_quantile")
     @classmethod
@@ -287,4 +372,5 @@ class ServiceSettings(BaseSettings):
 
     @property
     def served_name(self) -> str:
-        return self.name or self.model.stem
+        """The one model's name (--model); "" for a repository."""
+        return self.name or (self.model.stem if self.model is not None else "")

@@ -27,6 +27,7 @@ from service.protocol.errors import validation_message
 from service.protocol.keys import MAX_PAYLOAD_BYTES, ZenohKeys
 from service.protocol.schemas import ActRequest, ErrorResponse
 from service.protocol.zenoh_config import zenoh_config
+from service.repository.manager import ModelRepository
 from service.runtime import Runtime
 
 logger = logging.getLogger(__name__)
@@ -188,46 +189,40 @@ def _request_id(payload: bytes | None) -> str | None:
 
 
 class ZenohChannel:
+    """One model's keys (`irvs/<name>/...`) on the service's Zenoh session. A request goes to the version its
+    payload names (default: the newest ready one) through the repository, as an HTTP request does; the answer
+    names the version that served it."""
+
     def __init__(
-        self,
-        runtime: Runtime,
-        *,
-        listen: list[str],
-        connect: list[str],
-        session: zenoh.Session | None = None,
+        self, repository: ModelRepository, name: str, session: zenoh.Session, max_body_bytes: int
     ) -> None:
-        """`session`: one already opened (the CLI opens it before the HTTP server starts, so a busy port is one
-        line); otherwise start() opens it."""
-        self.runtime = runtime
-        self.listen, self.connect = listen, connect
-        self.keys = ZenohKeys(runtime.name)
+        self.repository = repository
+        self.name = name
+        self.keys = ZenohKeys(name)
         self.session: zenoh.Session | None = session
+        self.max_body_bytes = max_body_bytes
+        self.metrics = repository.metrics
         self._subscriber = None
         self._queryable = None
         self._card_queryable = None
-        # The card never changes while the model is served: serialised once.
-        self._card_json = runtime.model.card.model_dump_json()
         self._lock = threading.Lock()
         self._open = False
 
     def start(self) -> None:
-        if self.session is None:
-            self.session = open_session(self.runtime.settings)
+        assert self.session is not None
         self._subscriber = self.session.declare_subscriber(self.keys.all_obs, self._on_sample)
         self._queryable = self.session.declare_queryable(self.keys.query, self._on_query)
         self._card_queryable = self.session.declare_queryable(self.keys.model, self._on_card_query)
         self._open = True
         logger.info(
-            "zenoh: subscribed to %s, queryables on %s and %s (listen %s, connect %s)",
+            "zenoh: subscribed to %s, queryables on %s and %s",
             self.keys.all_obs,
             self.keys.query,
             self.keys.model,
-            self.listen or "default",
-            self.connect or "default",
         )
 
     def stop_intake(self) -> None:
-        """Undeclare the subscriber and the queryable: new messages are no longer taken; answers still go out."""
+        """Undeclare the subscriber and the queryables: new messages are no longer taken; answers still go out."""
         with self._lock:
             if not self._open:
                 return
@@ -239,39 +234,56 @@ class ZenohChannel:
                     except zenoh.ZError:
                         logger.warning("zenoh: could not undeclare %s", entity)
 
-    def close(self) -> None:
-        self.stop_intake()
-        if self.session is not None:
-            self.session.close()
-            self.session = None
-
     # ------------------------------------------------------------------------------------------ handlers
+
+    def _submit(self, payload: bytes | None) -> tuple[Runtime, ActRequest, Future]:
+        """Parse and queue a payload on the version it asks for; ServiceError saying why not."""
+        request = parse_request(payload, self.max_body_bytes)
+        if request.model not in (None, self.name):
+            raise BadRequest(
+                f"this key serves model {self.name!r} but the payload names {request.model!r}; publish on "
+                f"{ZenohKeys(request.model).root}/... or leave 'model' out"
+            )
+        runtime, job = self.repository.submit(self.name, request.version, lambda rt: rt.submit_act(request))
+        return runtime, request, job.future
+
+    def _observe(self, endpoint: str, status: int, start: float, runtime: Runtime | None = None) -> None:
+        version = runtime.version if runtime is not None else ""
+        self.metrics.observe_request(endpoint, status, time.perf_counter() - start, self.name, version)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         start = time.perf_counter()
         client = self.keys.client_of(str(sample.key_expr))
         payload = sample.payload.to_bytes()
         try:
-            request = parse_request(payload, self.runtime.settings.max_body_bytes)
-            future = self.runtime.submit_act(request).future
+            runtime, request, future = self._submit(payload)
         except ServiceError as exc:
             self._publish_error(client, exc, _request_id(payload), start)
             return
-        future.add_done_callback(lambda fut: self._publish_answer(client, request, fut, start))
+        future.add_done_callback(lambda fut: self._publish_answer(client, runtime, request, fut, start))
 
-    def _publish_answer(self, client: str, request: ActRequest, future: Future, start: float) -> None:
+    def _publish_answer(
+        self, client: str, runtime: Runtime, request: ActRequest, future: Future, start: float
+    ) -> None:
         try:
-            body = self.runtime.act_response(future.result(), request.id).model_dump_json()
+            body = runtime.act_response(future.result(), request.id).model_dump_json()
         except Exception as exc:  # the sampler failed: the client still gets one answer
-            self._publish_error(client, _as_service_error(exc), request.id, start)
+            self._publish_error(client, _as_service_error(exc), request.id, start, runtime)
             return
         self._put(self.keys.act(client), body)
-        self.runtime.metrics.observe_request("zenoh:obs", 200, time.perf_counter() - start)
+        self._observe("zenoh:obs", 200, start, runtime)
 
-    def _publish_error(self, client: str, exc: ServiceError, request_id: str | None, start: float) -> None:
+    def _publish_error(
+        self,
+        client: str,
+        exc: ServiceError,
+        request_id: str | None,
+        start: float,
+        runtime: Runtime | None = None,
+    ) -> None:
         body = ErrorResponse(error=exc.message, status=exc.status, id=request_id).model_dump_json()
         self._put(self.keys.error(client), body)
-        self.runtime.metrics.observe_request("zenoh:obs", exc.status, time.perf_counter() - start)
+        self._observe("zenoh:obs", exc.status, start, runtime)
 
     def _put(self, key: str, body: str) -> None:
         session = self.session
@@ -287,28 +299,37 @@ class ZenohChannel:
         start = time.perf_counter()
         payload = query.payload.to_bytes() if query.payload is not None else None
         try:
-            request = parse_request(payload, self.runtime.settings.max_body_bytes)
-            future = self.runtime.submit_act(request).future
+            runtime, request, future = self._submit(payload)
         except ServiceError as exc:
             self._reply_error(query, exc, _request_id(payload), start)
             return
-        future.add_done_callback(lambda fut: self._reply(query, request, fut, start))
+        future.add_done_callback(lambda fut: self._reply(query, runtime, request, fut, start))
 
     def _on_card_query(self, query: zenoh.Query) -> None:
+        """The card of the newest ready version, or of the version a payload `{"version": N}` names."""
         start = time.perf_counter()
+        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            query.reply(query.key_expr, self._card_json, encoding=zenoh.Encoding.APPLICATION_JSON)
+            runtime = self.repository.runtime(self.name, _card_version(payload))
+            card = runtime.model.card.model_dump_json()
+        except ServiceError as exc:
+            self._reply_error(query, exc, None, start, endpoint="zenoh:model")
+            return
+        try:
+            query.reply(query.key_expr, card, encoding=zenoh.Encoding.APPLICATION_JSON)
         except zenoh.ZError:
             logger.exception("zenoh: could not reply to a query on %s", query.key_expr)
         finally:
             query.drop()
-        self.runtime.metrics.observe_request("zenoh:model", 200, time.perf_counter() - start)
+        self._observe("zenoh:model", 200, start, runtime)
 
-    def _reply(self, query: zenoh.Query, request: ActRequest, future: Future, start: float) -> None:
+    def _reply(
+        self, query: zenoh.Query, runtime: Runtime, request: ActRequest, future: Future, start: float
+    ) -> None:
         try:
-            body = self.runtime.act_response(future.result(), request.id).model_dump_json()
+            body = runtime.act_response(future.result(), request.id).model_dump_json()
         except Exception as exc:
-            self._reply_error(query, _as_service_error(exc), request.id, start)
+            self._reply_error(query, _as_service_error(exc), request.id, start, runtime=runtime)
             return
         try:
             query.reply(query.key_expr, body, encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -316,10 +337,16 @@ class ZenohChannel:
             logger.exception("zenoh: could not reply to a query on %s", query.key_expr)
         finally:
             query.drop()
-        self.runtime.metrics.observe_request("zenoh:query", 200, time.perf_counter() - start)
+        self._observe("zenoh:query", 200, start, runtime)
 
     def _reply_error(
-        self, query: zenoh.Query, exc: ServiceError, request_id: str | None, start: float
+        self,
+        query: zenoh.Query,
+        exc: ServiceError,
+        request_id: str | None,
+        start: float,
+        runtime: Runtime | None = None,
+        endpoint: str = "zenoh:query",
     ) -> None:
         body = ErrorResponse(error=exc.message, status=exc.status, id=request_id).model_dump_json()
         try:
@@ -328,7 +355,75 @@ class ZenohChannel:
             logger.exception("zenoh: could not send an error reply on %s", query.key_expr)
         finally:
             query.drop()
-        self.runtime.metrics.observe_request("zenoh:query", exc.status, time.perf_counter() - start)
+        self._observe(endpoint, exc.status, start, runtime)
+
+
+def _card_version(payload: bytes) -> int | None:
+    """The version a card query asks for: none (the newest ready one) or `{"version": N}`."""
+    if not payload.strip():
+        return None
+    try:
+        raw = json.loads(payload)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        raw = None
+    version = raw.get("version") if isinstance(raw, dict) and set(raw) <= {"version"} else "bad"
+    if version is not None and (isinstance(version, bool) or not isinstance(version, int) or version < 1):
+        raise BadRequest('a card query takes no payload or {"version": N} with N >= 1')
+    return version
+
+
+class ZenohChannels:
+    """The service's Zenoh side: one session, and a `ZenohChannel` for every model while it has a version that
+    takes requests (declared when its first version is ready, undeclared when its last one retires)."""
+
+    def __init__(self, repository: ModelRepository, settings, session: zenoh.Session | None = None) -> None:
+        """`session`: one already opened (the CLI opens it before the HTTP server starts, so a busy port is one
+        line); otherwise `open()` opens it."""
+        self.repository = repository
+        self.settings = settings
+        self.session = session
+        self.channels: dict[str, ZenohChannel] = {}
+        self._lock = threading.Lock()
+        self._open = False
+
+    def open(self) -> None:
+        if self.session is None:
+            self.session = open_session(self.settings)
+        logger.info(
+            "zenoh: listen %s, connect %s",
+            self.settings.zenoh_listen or "default",
+            self.settings.zenoh_connect or "default",
+        )
+        self._open = True
+        self.repository.listeners.append(self._changed)
+        for name in self.repository.serving():
+            self._changed(name, True)
+
+    def _changed(self, name: str, serving: bool) -> None:
+        with self._lock:
+            if serving and self._open and name not in self.channels:
+                assert self.session is not None
+                channel = ZenohChannel(self.repository, name, self.session, self.settings.max_body_bytes)
+                channel.start()
+                self.channels[name] = channel
+            elif not serving and name in self.channels:
+                self.channels.pop(name).stop_intake()
+
+    def stop_intake(self) -> None:
+        """No new messages on any model's keys; answers to accepted ones still go out."""
+        with self._lock:
+            self._open = False
+            channels = list(self.channels.values())
+        for channel in channels:
+            channel.stop_intake()
+
+    def close(self) -> None:
+        self.stop_intake()
+        if self.session is not None:
+            for channel in self.channels.values():
+                channel.session = None
+            self.session.close()
+            self.session = None
 
 
 def _as_service_error(exc: BaseException) -> ServiceError:

@@ -11,6 +11,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator
 
+from service.protocol.keys import NAME_PATTERN
 from service.protocol.sampler import SamplerSettings
 
 
@@ -27,6 +28,10 @@ class ActRequest(SamplerSettings):
     )
     # Echoed in the answer so a pub-sub client can match answers to requests.
     id: str | None = Field(default=None, max_length=256)
+    # The model to ask (a service serving one model takes requests without it; over Zenoh the key names it) and
+    # its version (default: the newest ready one).
+    model: str | None = Field(default=None, pattern=f"^{NAME_PATTERN.pattern}$", max_length=256)
+    version: int | None = Field(default=None, ge=1, le=2**63 - 1)
 
     @field_validator("observations")
     @classmethod
@@ -68,6 +73,8 @@ class ActResponse(BaseModel):
     # (irvs-service --ood-quantile); None when the model card records no quantiles or the flag is off.
     ood: list[bool] | None = None
     model: str
+    # The version that served the request (None only from services older than the model repository).
+    version: int | None = None
     timing: Timing
     id: str | None = None
 

@@ -20,14 +20,19 @@ class ModelState(StrEnum):
 @dataclass(frozen=True)
 class VersionStatus:
     name: str
-    version: int
+    # None for a problem of the model as a whole (a name clash in the folder, a bad config.json).
+    version: int | None
     state: ModelState
     # One line; empty when READY.
     reason: str = ""
 
     def index_entry(self) -> dict[str, str]:
         """The entry of the KServe v2 repository index (Triton's form: the version as a string)."""
-        entry = {"name": self.name, "version": str(self.version), "state": str(self.state)}
+        entry = {
+            "name": self.name,
+            "version": "" if self.version is None else str(self.version),
+            "state": str(self.state),
+        }
         if self.reason:
             entry["reason"] = self.reason
         return entry

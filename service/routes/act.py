@@ -6,16 +6,17 @@ from collections.abc import Callable
 from functools import partial
 from typing import Any
 
-from fastapi import APIRouter, Header, Request, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 from pydantic import TypeAdapter, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import ServiceError, error_json
-from service.hooks import RECEIVED_KEY
+from service.hooks import MODEL_KEY, RECEIVED_KEY
+from service.protocol.keys import NAME_PATTERN
 from service.protocol.sampler import SESSION_ID_SCHEMA, SessionId
 from service.protocol.schemas import ActRequest, ActResponse, ErrorResponse
-from service.routes.deps import RuntimeDep
-from service.runtime import Runtime
+from service.repository.manager import ModelRepository
+from service.routes.deps import RepositoryDep
 
 # The header a client may name its warm-start session with instead of the body's `session` (the body wins).
 SESSION_HEADER = "X-Session-Id"
@@ -26,11 +27,16 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in (
         (401, "missing or wrong API key"),
+        (404, "no such model or version is served here, or none of its versions is ready"),
         (408, "the request body did not arrive within --body-timeout-s"),
         (413, "request body too large"),
-        (422, "observations, sampler settings or the work they ask for cannot be served as sent"),
+        (
+            422,
+            "observations, sampler settings or the work they ask for cannot be served as sent (also: no `model` "
+            "on a service that serves several)",
+        ),
         (429, "the queue's estimated wait exceeds deadline_ms; retry after Retry-After seconds"),
-        (503, "queue full or shutting down; retry after Retry-After seconds"),
+        (503, "queue full, the model still loading, or shutting down; retry after Retry-After seconds"),
         (504, "deadline_ms passed before the request was served"),
     )
 }
@@ -55,21 +61,26 @@ async def act(
         description="Warm-start session id for the whole batch, as the body's `session` (the body wins).",
     ),
 ) -> Response:
-    return await _answer(request.app.state.runtime, body, session_header, request.scope, request.receive)
+    return await _answer(request.app.state.repository, body, session_header, request.scope, request.receive)
 
 
 async def _answer(
-    runtime: Runtime, body: ActRequest, session: str | None, scope: Scope, receive: Receive
+    repository: ModelRepository, body: ActRequest, session: str | None, scope: Scope, receive: Receive
 ) -> Response:
-    """The answer to a validated request (both paths: the route and `ActFastPath`)."""
+    """The answer to a validated request (both paths: the route and `ActFastPath`): queued on the version its
+    `model` and `version` pick (the newest ready one by default), answered by that version."""
     if session is not None and body.session is None:
         body.session = session
+    received = scope.get(RECEIVED_KEY)
+    runtime, job = repository.submit(body.model, body.version, lambda rt: rt.submit_act(body, received))
+    scope[MODEL_KEY] = (runtime.name, runtime.version)
     # With the ASGI receive, a client that disconnects abandons its job (dropped before it runs).
-    answer, finished = await runtime.act(body, receive, scope.get(RECEIVED_KEY))
-    # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again.
-    return _SentAnswer(
-        answer.model_dump_json(), None if finished is None else partial(runtime.answer_sent, finished)
-    )
+    out = await runtime.wait(job, receive)
+    answer = runtime.act_response(out, body.id)
+    # Already a validated ActResponse: serialise it once instead of having FastAPI validate it again. A deadline
+    # answer reports when it has left (the batcher's answer reserve).
+    sent = None if job.deadline is None else partial(runtime.answer_sent, out.finished)
+    return _SentAnswer(answer.model_dump_json(), sent)
 
 
 class _SentAnswer(Response):
@@ -132,15 +143,26 @@ class ActFastPath:
             await self.app(scope, replay, send)
             return
         try:
-            response = await _answer(scope["app"].state.runtime, request, session, scope, receive)
+            response = await _answer(scope["app"].state.repository, request, session, scope, receive)
         except ServiceError as exc:
             response = error_json(exc.status, exc.message, exc.headers)
         await response(scope, receive, send)
 
 
-@router.get("/v1/model", tags=["model"], summary="The served model's card", responses={401: ERRORS[401]})
-async def model_card(runtime: RuntimeDep) -> dict[str, Any]:
-    return runtime.model.card.model_dump(mode="json")
+@router.get(
+    "/v1/model",
+    tags=["model"],
+    summary="A served model's card (the one model's, or the one `model` and `version` name)",
+    responses={code: ERRORS[code] for code in (401, 404, 422, 503)},
+)
+async def model_card(
+    repository: RepositoryDep,
+    model: str | None = Query(
+        None, pattern=f"^{NAME_PATTERN.pattern}$", description="the model (needed when several are served)"
+    ),
+    version: int | None = Query(None, ge=1, description="its version (default: the newest ready one)"),
+) -> dict[str, Any]:
+    return repository.runtime(model, version).model.card.model_dump(mode="json")
 
 
 @router.get(
@@ -153,5 +175,6 @@ async def model_card(runtime: RuntimeDep) -> dict[str, Any]:
         401: ERRORS[401],
     },
 )
-async def metrics(runtime: RuntimeDep) -> Response:
-    return Response(runtime.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+async def metrics(request: Request) -> Response:
+    rendered = request.app.state.metrics.render()
+    return Response(rendered, media_type="text/plain; version=0.0.4; charset=utf-8")

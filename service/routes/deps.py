@@ -1,4 +1,4 @@
-"""Shared request dependencies: the runtime on app.state (the API key is `service.auth`'s middleware)."""
+"""Shared request dependencies: the model repository on app.state (the API key is `service.auth`'s middleware)."""
 
 from __future__ import annotations
 
@@ -6,12 +6,12 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from service.runtime import Runtime
+from service.repository.manager import ModelRepository
 
 
 # Async dependencies: FastAPI would run plain `def` ones in a thread pool, two thread hops per request.
-async def get_runtime(request: Request) -> Runtime:
-    return request.app.state.runtime
+async def get_repository(request: Request) -> ModelRepository:
+    return request.app.state.repository
 
 
-RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+RepositoryDep = Annotated[ModelRepository, Depends(get_repository)]

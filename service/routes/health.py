@@ -5,16 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from service.routes.deps import RuntimeDep
+from service.routes.deps import RepositoryDep
 
 router = APIRouter(tags=["health"])
-
-
-def _ready_response(runtime) -> JSONResponse:
-    ok, why = runtime.readiness()
-    if ok:
-        return JSONResponse({"status": "ready", "model": runtime.name})
-    return JSONResponse({"status": why, "model": runtime.name}, status_code=503)
 
 
 @router.get("/healthz", summary="The process is alive and its event loop answers")
@@ -24,24 +17,36 @@ async def healthz() -> dict[str, str]:
 
 @router.get(
     "/readyz",
-    summary="The model is loaded, a warm-up call is done, intake is open and the queue's estimated wait is "
-    "within --max-queue-wait-s",
+    summary="Every model with a ready version is loaded, warmed up, open for requests and within "
+    "--max-queue-wait-s of estimated queue wait (at least one model)",
     responses={
         503: {
-            "description": "warming up, draining, or busy (the status says which)",
+            "description": "loading, draining, busy, or no model ready (the status says which)",
             "content": {
                 "application/json": {
                     "schema": {
                         "type": "object",
-                        "properties": {"status": {"type": "string"}, "model": {"type": "string"}},
+                        "properties": {
+                            "status": {"type": "string"},
+                            "model": {"type": "string"},
+                            "models": {"type": "array", "items": {"type": "string"}},
+                        },
                     }
                 }
             },
         }
     },
 )
-async def readyz(runtime: RuntimeDep) -> JSONResponse:
-    return _ready_response(runtime)
+async def readyz(repository: RepositoryDep) -> JSONResponse:
+    ok, why = repository.readiness()
+    serving = repository.serving()
+    # `model`: the one served model's name (a service of one, as before the repository); `models`: all of them.
+    body = {
+        "status": "ready" if ok else why,
+        "model": serving[0] if len(serving) == 1 else "",
+        "models": serving,
+    }
+    return JSONResponse(body, status_code=200 if ok else 503)
 
 
 @router.get("/v2/health/live", summary="KServe v2 liveness")
@@ -63,6 +68,6 @@ async def v2_live() -> dict[str, bool]:
         }
     },
 )
-async def v2_ready(runtime: RuntimeDep) -> JSONResponse:
-    ok, _ = runtime.readiness()
+async def v2_ready(repository: RepositoryDep) -> JSONResponse:
+    ok, _ = repository.readiness()
     return JSONResponse({"ready": ok}, status_code=200 if ok else 503)

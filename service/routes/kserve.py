@@ -14,6 +14,7 @@ ready), a Triton-style model config and the repository index.
 
 from __future__ import annotations
 
+import asyncio
 import json
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
@@ -23,8 +24,12 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
+from service.batcher import Job
 from service.errors import BadRequest, NotFound
+from service.hooks import MODEL_KEY
 from service.protocol.errors import validation_message
+from service.protocol.keys import check_name
+from service.protocol.repository import version_number
 from service.protocol.sampler import SamplerSettings
 from service.protocol.schemas import (
     ErrorResponse,
@@ -33,12 +38,12 @@ from service.protocol.schemas import (
     ModelMetadata,
     TensorMetadata,
 )
-from service.routes.deps import RuntimeDep
+from service.repository.manager import LoadRefused, ModelRepository
+from service.routes.deps import RepositoryDep
 from service.runtime import Runtime
 
 router = APIRouter(prefix="/v2", tags=["kserve-v2"])
 
-MODEL_VERSION = "1"
 HEADER_LENGTH = "Inference-Header-Content-Length"
 EXTENSIONS = ["binary_tensor_data", "model_repository", "model_configuration"]
 # Datatypes accepted for `obs` (converted to float32) and their numpy types for binary data (little-endian).
@@ -76,11 +81,18 @@ def _package_version() -> str:
         return "unknown"
 
 
-def _check_name(runtime: Runtime, name: str, model_version: str | None = None) -> None:
-    if name != runtime.name:
-        raise NotFound(f"model {name!r} is not served here; this service serves {runtime.name!r}")
-    if model_version not in (None, "", MODEL_VERSION):
-        raise NotFound(f"model {name!r} has version {MODEL_VERSION!r} only, not {model_version!r}")
+def _version(name: str, model_version: str | None) -> int | None:
+    """The version a path names (none or "": the newest ready one); NotFound for one that is no version."""
+    if model_version in (None, ""):
+        return None
+    number = version_number(model_version)
+    if number is None:
+        raise NotFound(f"model {name!r} has no version {model_version!r}; versions are integers >= 1")
+    return number
+
+
+def _target(repository: ModelRepository, name: str, model_version: str | None = None) -> Runtime:
+    return repository.runtime(name, _version(name, model_version))
 
 
 def _output_names(runtime: Runtime) -> list[str]:
@@ -101,12 +113,12 @@ async def server_metadata() -> dict:
     return {"name": "irvs-service", "version": _package_version(), "extensions": EXTENSIONS}
 
 
-def _metadata(runtime: Runtime) -> ModelMetadata:
+def _metadata(runtime: Runtime, versions: list[int]) -> ModelMetadata:
     card = runtime.model.card
     shapes = _output_shapes(runtime)
     return ModelMetadata(
         name=runtime.name,
-        versions=[MODEL_VERSION],
+        versions=[str(v) for v in versions],
         platform=f"irvs-{card.algorithm}",
         inputs=[TensorMetadata(name="obs", datatype="FP32", shape=[-1, card.obs_dim])],
         outputs=[TensorMetadata(name=n, datatype="FP32", shape=shapes[n]) for n in _output_names(runtime)],
@@ -114,35 +126,43 @@ def _metadata(runtime: Runtime) -> ModelMetadata:
 
 
 @router.get(
-    "/models/{name}", response_model=ModelMetadata, summary="Model metadata", responses=_errors(401, 404)
+    "/models/{name}", response_model=ModelMetadata, summary="Model metadata", responses=_errors(401, 404, 503)
 )
-async def model_metadata(name: str, runtime: RuntimeDep) -> ModelMetadata:
-    _check_name(runtime, name)
-    return _metadata(runtime)
+async def model_metadata(name: str, repository: RepositoryDep) -> ModelMetadata:
+    return _metadata(_target(repository, name), repository.ready_versions(name))
 
 
 @router.get(
     "/models/{name}/versions/{model_version}",
     response_model=ModelMetadata,
     summary="Model metadata (one version)",
-    responses=_errors(401, 404),
+    responses=_errors(401, 404, 503),
 )
-async def model_version_metadata(name: str, model_version: str, runtime: RuntimeDep) -> ModelMetadata:
-    _check_name(runtime, name, model_version)
-    return _metadata(runtime)
+async def model_version_metadata(name: str, model_version: str, repository: RepositoryDep) -> ModelMetadata:
+    runtime = _target(repository, name, model_version)
+    return _metadata(runtime, [runtime.version])
 
 
-async def _ready(runtime: Runtime) -> JSONResponse:
-    ok, _ = runtime.readiness()
-    return JSONResponse({"name": runtime.name, "ready": ok}, status_code=200 if ok else 503)
+def _ready(repository: ModelRepository, name: str, model_version: str | None = None) -> JSONResponse:
+    """200 when that model (its newest ready version, or the version named) takes requests now, else 503; 404
+    for a model the repository does not hold."""
+    version = _version(name, model_version)
+    if name not in repository.names():
+        raise NotFound(f"model {name!r} is not in this service's repository")
+    ok, why = repository.readiness(name, version)
+    body: dict[str, Any] = {"name": name, "ready": ok}
+    if version is not None:
+        body["version"] = str(version)
+    if not ok:
+        body["reason"] = why
+    return JSONResponse(body, status_code=200 if ok else 503)
 
 
 @router.get(
     "/models/{name}/ready", summary="Model readiness (503 while not ready)", responses=_errors(401, 404, 503)
 )
-async def model_ready(name: str, runtime: RuntimeDep) -> JSONResponse:
-    _check_name(runtime, name)
-    return await _ready(runtime)
+async def model_ready(name: str, repository: RepositoryDep) -> JSONResponse:
+    return _ready(repository, name)
 
 
 @router.get(
@@ -150,54 +170,145 @@ async def model_ready(name: str, runtime: RuntimeDep) -> JSONResponse:
     summary="Model readiness, one version (503 while not ready)",
     responses=_errors(401, 404, 503),
 )
-async def model_version_ready(name: str, model_version: str, runtime: RuntimeDep) -> JSONResponse:
-    _check_name(runtime, name, model_version)
-    return await _ready(runtime)
+async def model_version_ready(name: str, model_version: str, repository: RepositoryDep) -> JSONResponse:
+    return _ready(repository, name, model_version)
 
 
-def _config(runtime: Runtime) -> dict[str, Any]:
+def _config(repository: ModelRepository, runtime: Runtime) -> dict[str, Any]:
     shapes = _output_shapes(runtime)
+    settings = runtime.settings
     return {
         "name": runtime.name,
-        "platform": _metadata(runtime).platform,
+        "platform": _metadata(runtime, [runtime.version]).platform,
         "backend": "irvs",
-        "version_policy": {"latest": {"num_versions": 1}},
+        "version_policy": repository.version_policy(runtime.name).to_triton(),
+        "dynamic_batching": {
+            "max_queue_delay_microseconds": round(settings.max_delay_ms * 1000),
+            "default_queue_policy": {"max_queue_size": settings.queue_limit},
+        },
         # Shapes carry the batch axis themselves (no implicit batch dimension).
         "max_batch_size": 0,
         "input": [{"name": "obs", "data_type": "TYPE_FP32", "dims": [-1, runtime.model.card.obs_dim]}],
         "output": [{"name": n, "data_type": "TYPE_FP32", "dims": shapes[n]} for n in _output_names(runtime)],
         "parameters": {
-            "max_batch_rows": {"string_value": str(runtime.settings.max_batch)},
+            "max_batch_rows": {"string_value": str(settings.max_batch)},
+            "max_work_gflop": {"string_value": f"{settings.max_work_gflop:g}"},
             "sampler_settings": {"string_value": ", ".join(SamplerSettings.model_fields)},
         },
     }
 
 
 @router.get(
-    "/models/{name}/config", summary="Model configuration (Triton style)", responses=_errors(401, 404)
+    "/models/{name}/config", summary="Model configuration (Triton style)", responses=_errors(401, 404, 503)
 )
-async def model_config(name: str, runtime: RuntimeDep) -> dict[str, Any]:
-    _check_name(runtime, name)
-    return _config(runtime)
+async def model_config(name: str, repository: RepositoryDep) -> dict[str, Any]:
+    return _config(repository, _target(repository, name))
 
 
 @router.get(
     "/models/{name}/versions/{model_version}/config",
     summary="Model configuration, one version",
-    responses=_errors(401, 404),
+    responses=_errors(401, 404, 503),
 )
-async def model_version_config(name: str, model_version: str, runtime: RuntimeDep) -> dict[str, Any]:
-    _check_name(runtime, name, model_version)
-    return _config(runtime)
+async def model_version_config(name: str, model_version: str, repository: RepositoryDep) -> dict[str, Any]:
+    return _config(repository, _target(repository, name, model_version))
 
 
-@router.post("/repository/index", summary="Model repository index", responses=_errors(401, 422))
-async def repository_index(runtime: RuntimeDep) -> list[dict[str, str]]:
-    ok, why = runtime.readiness()
-    entry = {"name": runtime.name, "version": MODEL_VERSION, "state": "READY" if ok else "UNAVAILABLE"}
-    if not ok:
-        entry["reason"] = why
-    return [entry]
+LOAD_REFUSED = (
+    "the call cannot be done: model-control mode none, a model not in the repository, or no version of it "
+    "loaded (the message says why; the repository index has each version's reason)"
+)
+
+
+async def _json_body(request: Request) -> dict[str, Any]:
+    """A repository call's body: empty (as tritonclient sends for the index) or a JSON object."""
+    body = await request.body()
+    if not body.strip():
+        return {}
+    try:
+        raw = json.loads(body)
+    except (ValueError, RecursionError):
+        raise BadRequest(
+            "the request body is not valid JSON (UTF-8); send a JSON object or nothing"
+        ) from None
+    if not isinstance(raw, dict):
+        raise BadRequest("the request body must be a JSON object")
+    return raw
+
+
+@router.post(
+    "/repository/index",
+    summary="Model repository index: every model and version with its state (READY, UNAVAILABLE, LOADING, "
+    "UNLOADING) and the reason",
+    responses=_errors(401, 422),
+)
+async def repository_index(request: Request, repository: RepositoryDep) -> list[dict[str, str]]:
+    body = await _json_body(request)
+    ready = body.get("ready", False)
+    if set(body) - {"ready"} or not isinstance(ready, bool):
+        raise BadRequest("the index request may hold only 'ready' (true: READY versions only)")
+    return [row.index_entry() for row in repository.index(ready_only=ready)]
+
+
+def _load_config(body: dict[str, Any]) -> str | None:
+    parameters = body.get("parameters") or {}
+    if set(body) - {"parameters"} or not isinstance(parameters, dict):
+        raise BadRequest(
+            "a load request may hold only 'parameters' (with 'config': Triton's JSON model configuration)"
+        )
+    files = sorted(key for key in parameters if key.startswith("file:"))
+    if files:
+        raise LoadRefused(
+            f"model files cannot be sent with a load call ({files[0]}); put them in the repository "
+            "(`trainer export --repository DIR --name NAME`) and load by name"
+        )
+    unknown = sorted(set(parameters) - {"config"})
+    if unknown:
+        raise BadRequest(f"unknown load parameters {unknown}; a load call takes 'config'")
+    config = parameters.get("config")
+    if config is not None and not isinstance(config, str):
+        raise BadRequest("parameters.config must be a string holding the model configuration as JSON")
+    return config
+
+
+@router.post(
+    "/repository/models/{name}/load",
+    summary="Load or reload a model from the repository: every version its policy names is loaded, checked and "
+    "warmed up, then takes requests; versions it no longer names answer what they accepted, then unload",
+    responses={**_errors(401, 422, 503), 409: {"model": ErrorResponse, "description": LOAD_REFUSED}},
+)
+async def repository_load(name: str, request: Request, repository: RepositoryDep) -> Response:
+    check = _named(name)
+    config = _load_config(await _json_body(request))
+    await asyncio.to_thread(repository.load, check, config)
+    return Response(status_code=200)
+
+
+@router.post(
+    "/repository/models/{name}/unload",
+    summary="Unload a model: it takes no new requests at once; each version answers what it accepted, then "
+    "unloads (in mode poll it stays unloaded until a load call names it)",
+    responses={**_errors(401, 422, 503), 409: {"model": ErrorResponse, "description": LOAD_REFUSED}},
+)
+async def repository_unload(name: str, request: Request, repository: RepositoryDep) -> Response:
+    check = _named(name)
+    body = await _json_body(request)
+    parameters = body.get("parameters") or {}
+    if (
+        set(body) - {"parameters"}
+        or not isinstance(parameters, dict)
+        or set(parameters) - {"unload_dependents"}
+    ):
+        raise BadRequest("an unload request may hold only parameters.unload_dependents")
+    await asyncio.to_thread(repository.unload, check)
+    return Response(status_code=200)
+
+
+def _named(name: str) -> str:
+    try:
+        return check_name(name)
+    except ValueError as exc:
+        raise BadRequest(str(exc)) from None
 
 
 # ------------------------------------------------------------------------------------------------ infer
@@ -418,9 +529,8 @@ def _wanted(runtime: Runtime, request: InferRequest, binary_default: bool) -> li
         }
     },
 )
-async def infer(name: str, request: Request, runtime: RuntimeDep) -> Response:
-    _check_name(runtime, name)
-    return await _infer(request, runtime)
+async def infer(name: str, request: Request, repository: RepositoryDep) -> Response:
+    return await _infer(request, repository, name, None)
 
 
 @router.post(
@@ -441,19 +551,27 @@ async def infer(name: str, request: Request, runtime: RuntimeDep) -> Response:
         }
     },
 )
-async def infer_version(name: str, model_version: str, request: Request, runtime: RuntimeDep) -> Response:
-    _check_name(runtime, name, model_version)
-    return await _infer(request, runtime)
+async def infer_version(
+    name: str, model_version: str, request: Request, repository: RepositoryDep
+) -> Response:
+    return await _infer(request, repository, name, _version(name, model_version))
 
 
-async def _infer(request: Request, runtime: Runtime) -> Response:
+async def _infer(request: Request, repository: ModelRepository, name: str, version: int | None) -> Response:
     header, binary = _split_body(await request.body(), request.headers.get(HEADER_LENGTH))
     infer_request = _parse_header(header)
     parameters = infer_request.parameters or {}
     settings, deadline_ms = _settings(parameters)
-    wanted = _wanted(runtime, infer_request, bool(parameters.get("binary_data_output") or False))
-    obs = _observations(runtime, infer_request, binary)
-    job = runtime.submit(obs, settings, deadline_ms=deadline_ms)
+    binary_default = bool(parameters.get("binary_data_output") or False)
+
+    def queue(runtime: Runtime) -> tuple[list[tuple[str, bool]], Job]:
+        # Outputs and the shape check are the chosen version's; it takes the job before the routes can change.
+        wanted = _wanted(runtime, infer_request, binary_default)
+        obs = _observations(runtime, infer_request, binary)
+        return wanted, runtime.submit(obs, settings, deadline_ms=deadline_ms)
+
+    runtime, (wanted, job) = repository.submit(name, version, queue)
+    request.scope[MODEL_KEY] = (runtime.name, runtime.version)
     out = await runtime.wait(job, request.receive)
     result = runtime.checked(out.result)
     values = {"action": result.actions, "return": result.returns, "energy": result.energies}
@@ -471,7 +589,7 @@ async def _infer(request: Request, runtime: Runtime) -> Response:
         outputs.append(tensor)
     answer = {
         "model_name": runtime.name,
-        "model_version": MODEL_VERSION,
+        "model_version": str(runtime.version),
         "parameters": {
             "queue_ms": round(1000 * out.queue_s, 3),
             "sampler_ms": round(1000 * out.sampler_s, 3),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import re
 import threading
 import time
 
@@ -14,6 +13,7 @@ from clients.errors import PolicyTimeoutError, ServiceBusyError, ServiceError
 from clients.http import AsyncHttpPolicy, HttpPolicy
 from tests.clients.conftest import API_KEY, RunningService
 from tests.loopback import loopback_client
+from tests.prometheus import metric
 
 OBS = np.zeros((1, 2), dtype=np.float32)
 
@@ -38,8 +38,7 @@ def _refused(service: RunningService) -> float:
     """503s for a full queue so far (a counter: the tests below read it before and after a call)."""
     with loopback_client(headers=HEADERS, timeout=LIMIT_S) as client:
         text = client.get(f"{service.url}/metrics").text
-    match = re.search(r'^irvs_rejected_total\{reason="queue_full"\} ([0-9.e+]+)$', text, re.MULTILINE)
-    return float(match.group(1)) if match else 0.0
+    return metric(text, "irvs_rejected_total", reason="queue_full")
 
 
 def _hold(service: RunningService, seed: int) -> threading.Thread:

@@ -63,7 +63,8 @@ class LiveServer:
 
     @property
     def runtime(self):
-        return self.app.state.runtime
+        """The runtime of the one model served (its newest ready version)."""
+        return self.app.state.repository.runtime()
 
     def client(self, **kwargs: Any) -> httpx.Client:
         return loopback_client(base_url=self.url, timeout=120, **kwargs)

@@ -27,7 +27,9 @@ def _obs(rows: int) -> np.ndarray:
 
 
 def test_concurrent_jobs_merge_up_to_max_batch_and_each_gets_its_rows(sampler):
-    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.2, queue_limit=100, metrics=ServiceMetrics())
+    batcher = Batcher(
+        sampler, max_batch=8, max_delay_s=0.2, queue_limit=100, metrics=ServiceMetrics().version("m", 1)
+    )
     batcher.accept()
     futures = [batcher.submit(_obs(3), SPEC, seed=i).future for i in range(5)]
     batcher.start()
@@ -58,7 +60,9 @@ def test_different_sampler_settings_are_served_by_separate_calls(sampler):
 
 
 def test_full_queue_refuses_at_once_and_stop_drains_what_was_accepted(sampler):
-    batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=3, metrics=ServiceMetrics())
+    batcher = Batcher(
+        sampler, max_batch=1, max_delay_s=0.0, queue_limit=3, metrics=ServiceMetrics().version("m", 1)
+    )
     # Intake open, worker not started: nothing is taken, so the bound is exact.
     batcher.accept()
     futures = [batcher.submit(_obs(1), SPEC).future for _ in range(3)]
@@ -130,7 +134,9 @@ LONG = SamplerSpec(steps=1000, num_samples=4096)
 def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_still_runs(sampler):
     from service.batcher import ClientGone, DeadlineExceeded
 
-    batcher = Batcher(sampler, max_batch=8, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
+    batcher = Batcher(
+        sampler, max_batch=8, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics().version("m", 1)
+    )
     batcher.start()
     try:
         long = batcher.submit(_obs(8), LONG, seed=0)  # 8 x 4096 chains x 1001 steps
@@ -146,8 +152,8 @@ def test_a_deadline_passing_in_the_queue_is_answered_504_while_the_call_ahead_st
     finally:
         batcher.stop()
     text = batcher.metrics.render().decode()
-    assert 'irvs_dropped_total{reason="deadline"} 1.0' in text
-    assert 'irvs_dropped_total{reason="client_gone"} 1.0' in text
+    assert 'irvs_dropped_total{model="m",reason="deadline",version="1"} 1.0' in text
+    assert 'irvs_dropped_total{model="m",reason="client_gone",version="1"} 1.0' in text
 
 
 def test_the_sampler_stops_between_steps_when_asked(sampler):
@@ -167,7 +173,9 @@ def test_the_sampler_stops_between_steps_when_asked(sampler):
 
 
 def test_the_drain_deadline_answers_every_accepted_job_503_and_counts_it(sampler):
-    batcher = Batcher(sampler, max_batch=1, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics())
+    batcher = Batcher(
+        sampler, max_batch=1, max_delay_s=0.0, queue_limit=10, metrics=ServiceMetrics().version("m", 1)
+    )
     batcher.start()
     jobs = [batcher.submit(_obs(1), LONG, seed=i) for i in range(4)]
     assert not batcher.stop(timeout_s=0.01)
@@ -175,7 +183,7 @@ def test_the_drain_deadline_answers_every_accepted_job_503_and_counts_it(sampler
         with pytest.raises(Overloaded, match="shutting down"):
             job.future.result(timeout=120)
     assert batcher.dropped == 4
-    assert 'irvs_dropped_total{reason="drain"} 4.0' in batcher.metrics.render().decode()
+    assert 'irvs_dropped_total{model="m",reason="drain",version="1"} 4.0' in batcher.metrics.render().decode()
 
 
 def test_a_deadline_job_is_admitted_on_its_first_step_and_the_rate_counts_the_steps_run(sampler):

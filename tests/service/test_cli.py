@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -16,6 +15,7 @@ from pathlib import Path
 import httpx
 
 from tests.loopback import loopback_client
+from tests.prometheus import has_metric, metric
 from tests.service.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -69,7 +69,8 @@ def _wait_ready(proc: subprocess.Popen, url: str, limit_s: float = 180.0) -> Non
 
 def _queue_depth(client: httpx.Client, url: str) -> float:
     text = client.get(f"{url}/metrics").text
-    return float(re.search(r"^irvs_queue_depth ([0-9.]+)$", text, re.MULTILINE).group(1))
+    assert has_metric(text, "irvs_queue_depth"), "irvs_queue_depth not in /metrics"
+    return metric(text, "irvs_queue_depth")
 
 
 REFUSED = -1  # a connection refused after SIGTERM (the request was never accepted)

@@ -87,7 +87,7 @@ def test_every_flag_left_out_leaves_the_settings_default(no_irvs_env):
     assert vars(args) == {"model": "m.onnx"}
     assert _settings(args) == ServiceSettings(model=Path("m.onnx"))
     for name, field in ServiceSettings.model_fields.items():
-        if not field.is_required() and name != "name":
+        if not field.is_required() and name not in ("name", "model"):
             assert getattr(_settings(args), name) == field.get_default(call_default_factory=True), name
 
 

@@ -12,6 +12,7 @@ import time
 import httpx
 import pytest
 
+from tests.prometheus import metric
 from tests.service.conftest import live_server
 
 # The small request (64 rows, 4096 chains, 1000 steps) that used to hold a server for half an hour.
@@ -41,9 +42,7 @@ def _json_body(raw: bytes) -> tuple[int, dict]:
 
 
 def _metric(text: str, name: str, **labels: str) -> float:
-    inner = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    match = re.search(rf"^{re.escape(name)}{{{re.escape(inner)}}} ([0-9.e+-]+)$", text, re.MULTILINE)
-    return float(match.group(1)) if match else 0.0
+    return metric(text, name, **labels)
 
 
 def _wait_until(predicate, limit_s: float = 180.0, every_s: float = 0.02) -> bool:

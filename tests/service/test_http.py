@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import re
 import threading
 import time
 
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 
 from service.protocol.card import ModelCard
+from tests.prometheus import has_metric, metric
 from tests.service.conftest import live_server
 
 
@@ -22,9 +22,8 @@ def _obs(card: ModelCard, rows: int, seed: int = 0) -> list[list[float]]:
 
 
 def _metric(text: str, name: str) -> float:
-    match = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.MULTILINE)
-    assert match, f"{name} not in /metrics"
-    return float(match.group(1))
+    assert has_metric(text, name), f"{name} not in /metrics"
+    return metric(text, name)
 
 
 @pytest.mark.parametrize("algo", ["irvs", "ibc", "bc", "rvs", "rvs-target"])
@@ -91,7 +90,14 @@ def test_64_concurrent_requests_are_all_answered_and_merged(irvs_server):
     calls = _metric(text, "irvs_batch_requests_count") - before
     # 64 requests (+1 alone) took fewer sampler calls than requests.
     assert calls < 40, f"64 concurrent requests took {calls} sampler calls"
-    assert 'irvs_requests_total{endpoint="/act",status="200"}' in text
+    assert has_metric(
+        text,
+        "irvs_requests_total",
+        endpoint="/act",
+        status="200",
+        model=irvs_server.runtime.name,
+        version="1",
+    )
     assert "irvs_queue_depth" in text and "irvs_sampler_seconds_bucket" in text
 
 
@@ -227,7 +233,7 @@ def test_queue_limit_answers_503_with_retry_after_at_once(tiny_models):
         assert order.index(503) < len(order) - 1 - order[::-1].index(200), order
         with server.client() as client:
             assert client.post("/act", json={"observations": _obs(card, 1)}).status_code == 200
-            assert 'irvs_rejected_total{reason="queue_full"}' in client.get("/metrics").text
+            assert has_metric(client.get("/metrics").text, "irvs_rejected_total", reason="queue_full")
 
 
 def test_api_key_guards_everything_but_health(tiny_models):
