@@ -15,6 +15,7 @@ from torch.nn.utils import parametrize
 from service.model import load_model
 from service.protocol.card import CARD_KEY
 from service.protocol.normalization import Normalization
+from service.protocol.repository import scan_repository
 from service.protocol.sampler import SamplerSpec
 from trainer.algos import build_algorithm
 from trainer.cli import main as trainer_main
@@ -186,6 +187,29 @@ def test_trainer_export_command(tiny_runs, tmp_path, capsys):
     assert load_model(out).card.algorithm == "ibc"
     error = float(capsys.readouterr().out.strip().rsplit(" ", 1)[-1])
     assert 0 <= error < 1e-4
+
+
+def test_trainer_export_writes_the_next_version_into_a_repository(tiny_runs, tmp_path, capsys):
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    for version in (1, 2):
+        assert (
+            trainer_main(["export", str(tiny_runs["irvs"]), "--repository", str(repo), "--name", "room"]) == 0
+        )
+        path = repo / "room" / str(version) / "model.onnx"
+        assert load_model(path).card.algorithm == "irvs"
+        assert f"(model room, version {version})" in capsys.readouterr().out
+    # Nothing but the version folders: the hidden folder each was written in is gone.
+    assert sorted(p.name for p in (repo / "room").iterdir()) == ["1", "2"]
+    assert sorted(scan_repository(repo)["room"].versions) == [1, 2]
+    # The run folder's name by default; names follow the model-name rule; --name only with --repository.
+    assert trainer_main(["export", str(tiny_runs["bc"]), "--repository", str(repo)]) == 0
+    assert list(scan_repository(repo)[tiny_runs["bc"].name].versions) == [1]
+    assert trainer_main(["export", str(tiny_runs["bc"]), "--repository", str(repo), "--name", "a b"]) == 2
+    assert "cannot be used in URLs" in capsys.readouterr().err
+    assert trainer_main(["export", str(tiny_runs["bc"]), "-o", str(tmp_path / "m.onnx"), "--name", "x"]) == 2
+    assert trainer_main(["export", str(tiny_runs["bc"]), "--repository", str(tmp_path / "none")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
 
 
 def test_trainer_export_refuses_a_folder_without_a_run(tmp_path, capsys):

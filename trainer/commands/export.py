@@ -6,6 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from service.protocol.keys import check_name
+from service.protocol.repository import publish_version
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -17,7 +20,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "The model card (JSON in metadata_props['irvs']) records units, sampler defaults and provenance.",
     )
     parser.add_argument("run", type=Path, help="run folder written by `trainer fit`")
-    parser.add_argument("-o", "--out", type=Path, required=True, help="ONNX file to write")
+    target = parser.add_mutually_exclusive_group(required=True)
+    target.add_argument("-o", "--out", type=Path, help="ONNX file to write")
+    target.add_argument(
+        "--repository",
+        type=Path,
+        metavar="DIR",
+        help="write the next version of --name into this model repository (DIR/NAME/N/model.onnx, N one past "
+        "the largest version there): written and checked in a hidden folder, then renamed into place, so an "
+        "irvs-service following DIR (--model-control-mode poll) never sees half a file",
+    )
+    parser.add_argument("--name", help="the model's name in --repository (default: the run folder's name)")
     parser.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument(
@@ -44,19 +57,38 @@ def run(args: argparse.Namespace) -> int:
     from trainer.export import DEFAULT_OPSET, export_policy, parity_error, validate_precisions
     from trainer.run import load_policy
 
-    if args.out.exists() and not args.force:
+    if args.repository is None and args.name is not None:
+        raise ValueError("--name names the model in --repository; with -o the file's name is the model's")
+    if args.out is not None and args.out.exists() and not args.force:
         raise FileExistsError(f"{args.out} exists; pass --force to overwrite it or choose another -o")
     policy = load_policy(args.run)
-    path = export_policy(policy, args.out, opset=args.opset or DEFAULT_OPSET)
+    checks, failed = [], []
+
+    def write(out: Path) -> Path:
+        # Everything that writes the file (the export, the precisions its card records) happens before a
+        # repository version is renamed into place.
+        written = export_policy(policy, out, opset=args.opset or DEFAULT_OPSET)
+        if args.precision:
+            found = validate_precisions(policy, written, args.precision)
+            checks.extend(found[0])
+            failed.extend(found[1])
+        return written
+
+    if args.repository is not None:
+        name = check_name(args.name or args.run.resolve().name, hint="pass --name with a name that does; ")
+        path = publish_version(args.repository, name, write)
+        where = f"{path} (model {name}, version {path.parent.name})"
+    else:
+        path = write(args.out)
+        where = str(path)
     print(
-        f"exported {policy.config.algo} ({policy.step} steps) from {args.run} to {path} "
+        f"exported {policy.config.algo} ({policy.step} steps) from {args.run} to {where} "
         f"({path.stat().st_size / 1e6:.2f} MB)"
     )
     if args.check:
         error = parity_error(policy, path)
         print(f"max relative error against the training module (B in 1, 7; N in 1, 16): {error:.2e}")
     if args.precision:
-        checks, failed = validate_precisions(policy, path, args.precision)
         for check in checks:
             print(
                 f"{check.precision} recorded ({check.runtime}, CPU {check.cpu}): ranking agreement "
