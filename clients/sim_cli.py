@@ -71,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--api-key", default=os.environ.get("IRVS_API_KEY"), help="bearer key (default $IRVS_API_KEY)"
     )
     parser.add_argument(
+        "--zenoh-user",
+        metavar="USER",
+        help="log in to Zenoh as USER, with $IRVS_ZENOH_PASSWORD as the password, else the API key (a service "
+        "run with --zenoh-require-login and an API key, as the image is, takes user irvs with the key)",
+    )
+    parser.add_argument(
         "--timeout", type=float, default=10.0, help="seconds to wait for one answer (default 10)"
     )
     parser.add_argument(
@@ -129,8 +135,14 @@ def _open_policy(args: argparse.Namespace) -> tuple[Any, str]:
         raise ValueError(
             "--zenoh needs --name (the served model name: irvs-service --name, or the file's stem)"
         )
+    login = None
+    if args.zenoh_user:
+        password = os.environ.get("IRVS_ZENOH_PASSWORD") or args.api_key
+        if not password:
+            raise ValueError("--zenoh-user needs a password: set IRVS_ZENOH_PASSWORD, or pass --api-key")
+        login = (args.zenoh_user, password)
     return ZenohPolicy(
-        args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout
+        args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout, login=login
     ), f"zenoh-{args.mode}"
 
 

@@ -94,7 +94,10 @@ class ZenohPolicy:
         deadline: float = 30.0,
         settings: SamplerSettings | None = None,
         session: zenoh.Session | None = None,
+        login: tuple[str, str] | None = None,
     ) -> None:
+        """`login`: (user, password) for a service or router that requires Zenoh's usrpwd auth (a service run
+        with --zenoh-require-login and an API key takes user `irvs` with the key)."""
         connect = [connect] if isinstance(connect, str) else list(connect or [])
         listen = [listen] if isinstance(listen, str) else list(listen or [])
         self.config = ZenohClientConfig(
@@ -103,7 +106,7 @@ class ZenohPolicy:
         self.settings = settings or SamplerSettings()
         self._own_session = session is None
         self._session: zenoh.Session | None = (
-            session if session is not None else zenoh.open(zenoh_config(connect=connect, listen=listen))
+            session if session is not None else zenoh.open(zenoh_config(connect, listen, login=login))
         )
         self._lock = threading.Lock()
         self._seq = 0

@@ -48,7 +48,13 @@ def service_zenoh_config(settings) -> Iterator[tuple[zenoh.Config, bool]]:
     session inside the `with`: with --zenoh-require-login the users file holding the API key exists only until
     then (Zenoh reads it once, when the session opens)."""
     base = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config is not None else None
-    config = zenoh_config(connect=settings.zenoh_connect, listen=settings.zenoh_listen, base=base)
+    # Credentials only when asked for: a session that presents them cannot join a router that has no users
+    # file, so logging in to the service's own listener does not make the service log in anywhere.
+    user, password = settings.zenoh_user, settings.zenoh_password
+    login = None if user is None else (user, password.get_secret_value() if password is not None else "")
+    config = zenoh_config(
+        connect=settings.zenoh_connect, listen=settings.zenoh_listen, base=base, login=login
+    )
     by_key = (
         settings.zenoh_users_file is None and settings.zenoh_require_login and settings.api_key is not None
     )
@@ -59,13 +65,6 @@ def service_zenoh_config(settings) -> Iterator[tuple[zenoh.Config, bool]]:
     ) as users_file:
         if users_file is not None:
             config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
-        # Credentials only when asked for: a session that presents them cannot join a router that has no users
-        # file, so logging in to the service's own listener does not make the service log in anywhere.
-        user, password = settings.zenoh_user, settings.zenoh_password
-        if user is not None:
-            secret = password.get_secret_value() if password is not None else ""
-            config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-            config.insert_json5("transport/auth/usrpwd/password", json.dumps(secret))
         for key, path in (
             ("listen_certificate", settings.zenoh_tls_cert),
             ("listen_private_key", settings.zenoh_tls_key),

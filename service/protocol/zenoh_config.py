@@ -16,8 +16,10 @@ def zenoh_config(
     connect: Sequence[str] | None = None,
     listen: Sequence[str] | None = None,
     base: zenoh.Config | None = None,
+    login: tuple[str, str] | None = None,
 ) -> zenoh.Config:
-    """`base`: a config read from a file (access control, TLS, ...) that these settings are applied on."""
+    """`base`: a config read from a file (access control, TLS, ...) that these settings are applied on.
+    `login`: (user, password) this session presents to peers and routers that require Zenoh's usrpwd auth."""
     for endpoint in [*(connect or ()), *(listen or ())]:
         check_endpoint(endpoint)
     config = base if base is not None else zenoh.Config()
@@ -28,4 +30,8 @@ def zenoh_config(
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect or listen:
         config.insert_json5("scouting/multicast/enabled", "false")
+    if login is not None:
+        user, password = login
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return config

@@ -151,3 +151,25 @@ def test_a_refused_key_says_how_to_pass_one(
     assert main(["--server", busy_service.url, "--episodes", "1", "--quiet", "--wait", "5"]) == 1
     err = capsys.readouterr().err
     assert "401" in err and "--api-key" in err and "IRVS_API_KEY" in err
+
+
+def test_zenoh_login_with_the_api_key(
+    tiny_models: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A service that requires a Zenoh login (the image's --zenoh-require-login with an API key): irvs-sim
+    without credentials finds no service; with --zenoh-user irvs and the key it runs its episodes."""
+    with start_service(
+        tiny_models["irvs"], tmp_path, "--api-key", "s3cret", "--zenoh-require-login"
+    ) as running:
+        zenoh = ["--zenoh", running.zenoh, "--name", running.name, "--episodes", "1", "--quiet"]
+        assert main([*zenoh, "--wait", "3", "--out", str(tmp_path / "refused.json")]) == 1
+        capsys.readouterr()
+        assert main([*zenoh, "--zenoh-user", "irvs", "--api-key", "wrong", "--wait", "3"]) == 1
+        out = tmp_path / "in.json"
+        assert (
+            main([*zenoh, "--zenoh-user", "irvs", "--api-key", "s3cret", "--wait", "60", "--out", str(out)])
+            == 0
+        )
+        assert json.loads(out.read_text())["episodes"] == 1
+    assert main(["--zenoh", "tcp/127.0.0.1:1", "--name", "m", "--zenoh-user", "irvs", "--api-key", ""]) == 2
+    assert "--zenoh-user needs a password" in capsys.readouterr().err
