@@ -1,19 +1,22 @@
 # irvs on one host: the service, a Zenoh router between it and its clients, and a sim client.
 #   mkdir -p models reports && trainer export runs/kitchen-irvs -o models/kitchen.onnx
 #   docker compose -f deploy/compose.yaml up --build
+# Also run by podman-compose 1.0.3 (Debian 12): see docs/deploy.md, and scripts/image for the images offline.
 # The model file is $IRVS_MODEL_NAME.onnx (default kitchen.onnx) in $IRVS_MODELS (default ./models).
 name: irvs
 
 services:
   router:
-    # Keep the router's release in step with the eclipse-zenoh pin in deploy/requirements-service.txt.
-    image: eclipse/zenoh:${ZENOH_VERSION:-1.10.2}
+    # Keep the router's release in step with the eclipse-zenoh pin in deploy/requirements-service.txt. Where
+    # eclipse/zenoh cannot be pulled: ZENOH_ROUTER_IMAGE=irvs-zenoh-router (scripts/image --images router).
+    image: ${ZENOH_ROUTER_IMAGE:-eclipse/zenoh}:${ZENOH_VERSION:-1.10.2}
     command: ["-c", "/etc/zenoh/router.json5"]
     init: true
     volumes:
       - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"
+      # ZENOH_PUBLISH=127.0.0.1:7447 keeps it on this host's loopback.
+      - "${ZENOH_PUBLISH:-7447}:7447"
     restart: unless-stopped
 
   service:
@@ -25,27 +28,26 @@ services:
     environment:
       # The service joins the router; clients anywhere reach it through tcp/<host>:7447.
       IRVS_ZENOH_CONNECT: tcp/router:7447
-    # Optional settings, e.g. IRVS_API_KEY=... (the sim below reads the same file). With a key, Zenoh peers that
-    # connect to the service directly log in as user "irvs" with the key (the image's
-    # IRVS_ZENOH_REQUIRE_LOGIN=1); close the router too with a users file and ACL rules (docs/deploy.md).
-    env_file:
-      - path: irvs.env
-        required: false
+      # Taken from the shell that runs compose when set there, left unset otherwise:
+      #   IRVS_API_KEY=... docker compose -f deploy/compose.yaml up
+      # With a key, Zenoh peers that connect to the service directly log in as user "irvs" with the key (the
+      # image's IRVS_ZENOH_REQUIRE_LOGIN=1); close the router too with a users file and ACL rules (docs/deploy.md).
+      IRVS_API_KEY:
     volumes:
       - ${IRVS_MODELS:-../models}:/models:ro
     ports:
-      - "8000:8000"
+      - "${IRVS_PUBLISH:-8000}:8000"
     read_only: true
+    # The one writable path: temporary files (the Zenoh users file made from the API key).
     tmpfs:
       - /tmp
     # The image's HEALTHCHECK probes liveness (/healthz); here healthy means ready (model loaded, warm-up done),
     # so the sim below starts only once actions can be served.
+    # CMD-SHELL: podman-compose 1.0.3 quotes the CMD form's words wrongly.
     healthcheck:
       test:
-        - CMD
-        - python
-        - -c
-        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"
+        - CMD-SHELL
+        - python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"
       interval: 5s
       timeout: 3s
       start_period: 60s
@@ -69,11 +71,12 @@ services:
       # The card (environment, observation key order, reference scores) comes over Zenoh too: irvs/<name>/model.
       - --episodes
       - "${IRVS_SIM_EPISODES:-10}"
+      # Waiting for the card's queryable is the sim's own readiness gate, for engines that start it without
+      # waiting for the service's health (podman-compose 1.0.3 ignores the condition below).
+      - --wait
+      - "180"
       - --out
       - /reports/sim-report.json
-    env_file:
-      - path: irvs.env
-        required: false
     volumes:
       - ${IRVS_REPORTS:-../reports}:/reports
     read_only: true

@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
-# Re-pin deploy/requirements-service.txt (what the irvs-service image installs) to the versions installed in .venv.
-# Run it after changing the service extra in pyproject.toml; tests/deploy fails while the two disagree.
+# Re-pin deploy/requirements-service.txt (what the irvs-service image installs) and deploy/requirements-sim.txt
+# (what the irvs-sim image installs) to the versions installed in .venv. Run it after changing the service or
+# sim extra in pyproject.toml; tests/deploy fails while the pins and the extras disagree. PYTHON: the environment
+# to pin to (default .venv/bin/python).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
-.venv/bin/python -m pip freeze --exclude-editable >"$tmp/freeze.txt"
-.venv/bin/python -m pip install --dry-run --ignore-installed --quiet --report "$tmp/report.json" \
-  -c "$tmp/freeze.txt" ".[service]"
-.venv/bin/python - "$tmp/report.json" >deploy/requirements-service.txt <<'PY'
+python="${PYTHON:-.venv/bin/python}"
+"$python" -m pip freeze --exclude-editable >"$tmp/freeze.txt"
+for extra in service sim; do
+  "$python" -m pip install --dry-run --ignore-installed --quiet --report "$tmp/$extra.json" \
+    -c "$tmp/freeze.txt" ".[$extra]"
+  "$python" - "$tmp/$extra.json" "$extra" >"deploy/requirements-$extra.txt" <<'PY'
 import json
 import sys
 
@@ -18,9 +22,11 @@ pins = sorted(
     for item in report["install"]
     if item["metadata"]["name"] != "irvs"
 )
-print("# Every package the irvs-service image installs: the service extra of pyproject.toml and what it pulls in,")
+extra = sys.argv[2]
+print(f"# Every package the irvs-{extra} image installs: the {extra} extra of pyproject.toml and what it pulls in,")
 print("# pinned to the versions the test suite runs with. Written by deploy/pin-requirements.sh; do not edit by hand.")
 for name, version in pins:
     print(f"{name}=={version}")
 PY
-echo "wrote deploy/requirements-service.txt"
+  echo "wrote deploy/requirements-$extra.txt"
+done

@@ -83,7 +83,7 @@ def test_three_services_router_service_sim(resolved: dict[str, Any]) -> None:
 def test_router_runs_the_zenoh_image_with_the_repository_config(resolved: dict[str, Any]) -> None:
     router = resolved["services"]["router"]
     image, tag = router["image"].split(":")
-    assert image == "eclipse/zenoh"
+    assert image == "eclipse/zenoh"  # ZENOH_ROUTER_IMAGE=irvs-zenoh-router where it cannot be pulled
     assert tag == _pin("eclipse-zenoh"), "the router's release should match the service's eclipse-zenoh"
     (volume,) = router["volumes"]
     assert Path(volume["source"]) == ROUTER_CONFIG and volume["read_only"]
@@ -102,7 +102,10 @@ def test_service_is_the_image_connected_through_the_router(resolved: dict[str, A
     assert service["environment"]["IRVS_ZENOH_CONNECT"] == "tcp/router:7447"
     assert service["read_only"] is True
     assert "/readyz" in " ".join(service["healthcheck"]["test"])
-    assert service["env_file"] == [{"path": "irvs.env", "required": False}]
+    # The API key comes from the shell that runs compose, unset when it is unset there (a null value: Docker
+    # Compose and podman-compose 1.0.3 both pass it through; the latter rejects env_file's mapping form).
+    assert "IRVS_API_KEY" in service["environment"] and service["environment"]["IRVS_API_KEY"] is None
+    assert "env_file" not in service and service["tmpfs"] == ["/tmp"]
     assert service["ports"] == [8000]
 
 
@@ -119,6 +122,8 @@ def test_sim_client_runs_irvs_sim_over_zenoh_once_the_service_is_ready(resolved:
     # Everything goes through the router, the model card included (the service's irvs/<name>/model queryable).
     assert "--card" not in command and "--server" not in command
     assert sim["depends_on"]["service"]["condition"] == "service_healthy"
+    # podman-compose 1.0.3 ignores that condition: the sim's own wait for the card covers a slow start.
+    assert float(command[command.index("--wait") + 1]) >= 120
     # irvs-sim's own parser accepts the command.
     from clients.sim_cli import build_parser
 
@@ -173,3 +178,62 @@ def test_router_config_routes_a_query_between_two_peers() -> None:
         queryable.undeclare()
         assert replies == [b"ok"]
         assert len(list(router.info.peers_zid())) == 2
+
+
+def test_the_router_image_script_routes_a_query_and_stops_on_sigterm() -> None:
+    """deploy/zenoh/router.py (the irvs-zenoh-router image's entrypoint, with compose's `-c FILE`) on loopback:
+    two peers that know only its endpoint find each other through it; SIGTERM stops it with exit 0."""
+    import signal
+    import subprocess
+    import sys
+
+    from tests.deploy.dockerfile import stages as dockerfile_stages
+
+    router_dockerfile = ROOT / "deploy" / "router.Dockerfile"
+    final = dockerfile_stages(router_dockerfile)[-1]
+    (entrypoint,) = final.all("ENTRYPOINT")
+    (cmd,) = final.all("CMD")
+    assert entrypoint.exec_form() == ["python", "/opt/router/router.py"]
+    assert cmd.exec_form() == resolve(COMPOSE)["services"]["router"]["command"]
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    script = ROOT / "deploy" / "zenoh" / "router.py"
+    router = subprocess.Popen(
+        [sys.executable, str(script), "-c", str(ROUTER_CONFIG), "--listen", endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        from service.protocol.zenoh_config import zenoh_config
+
+        def peer() -> zenoh.Session:
+            return zenoh.open(zenoh_config(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+
+        with peer() as served, peer() as asking:
+            queryable = served.declare_queryable("irvs/probe/act", lambda q: q.reply(q.key_expr, b"ok"))
+            deadline = time.monotonic() + 180  # a hang guard on a loaded machine
+            replies: list[bytes] = []
+            while not replies and time.monotonic() < deadline and router.poll() is None:
+                replies = [
+                    r.ok.payload.to_bytes() for r in asking.get("irvs/probe/act", timeout=10.0) if r.ok
+                ]
+                if not replies:
+                    time.sleep(0.2)
+            queryable.undeclare()
+        assert replies == [b"ok"]
+        router.send_signal(signal.SIGTERM)
+        out, _ = router.communicate(timeout=60)
+        assert router.returncode == 0, out
+        assert "listening on ['" + endpoint + "']" in out
+    finally:
+        if router.poll() is None:
+            router.kill()
+            router.wait()
+    # A config that is not a router's is refused in one line.
+    done = subprocess.run(
+        [sys.executable, str(script), "-c", str(ROUTER_CONFIG.with_name("missing.json5"))],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2 and done.stderr.startswith("zenoh-router: error: cannot read")

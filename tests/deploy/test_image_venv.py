@@ -1,5 +1,6 @@
 """The irvs-service image, checked without a container engine: the build stage of the Dockerfile is replayed
-(its COPY sources and its RUN commands, read from the file) into a fresh virtual environment; torch must not be
+(its COPY sources and its RUN commands, read from the file and run by sh as the image's build runs them, with
+PIP_NO_INDEX=1 as scripts/image builds it) into a fresh virtual environment; torch must not be
 importable there; the image's ENTRYPOINT, ENV and WORKDIR then serve a real exported model, joined to a Zenoh
 router opened from deploy/zenoh/router.json5, until /readyz answers and an action comes back over HTTP and Zenoh.
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -100,9 +102,8 @@ class ImageVenv:
         return self.venv / "bin"
 
 
-def _stage_copy(sources: list[str], dest: str, workdir: Path) -> None:
-    """COPY SRC... DEST of the build context (the repository) into the staged WORKDIR."""
-    target = workdir / dest
+def _stage_copy(sources: list[str], target: Path) -> None:
+    """COPY SRC... DEST of the build context (the repository) into `target`."""
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc")  # as .dockerignore says
     for source in sources:
         path = ROOT / source
@@ -113,48 +114,58 @@ def _stage_copy(sources: list[str], dest: str, workdir: Path) -> None:
             shutil.copy2(path, target / path.name)
 
 
-def _replay_build_stage(venv: Path, src: Path, wheelhouse: Path) -> list[str]:
-    """Run the build stage's instructions here, with /opt/venv -> venv and WORKDIR -> src. Returns a log."""
+def _replay_build_stage(root: Path, wheelhouse: Path) -> list[str]:
+    """Run the build stage's instructions here, as scripts/image builds it (PIP_NO_INDEX=1, build arguments at
+    their defaults), with its absolute paths moved under `root`: /opt/venv, WORKDIR /src, and the COPY
+    destinations (the context's wheelhouse joined by the pinned wheels). Each RUN runs in sh, as in the image,
+    with the venv's bin first on PATH. Returns the RUN commands as run."""
     build = stages()[0]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
-    env.update(build.env())
-    env["PATH"] = f"{venv / 'bin'}:{os.environ['PATH']}"
+    venv = root / "venv"
+    moved = {IMAGE_VENV: str(venv), "/src": str(root / "src"), "/wheels": str(root / "wheels")}
+
+    def move(text: str) -> str:
+        for old, new in moved.items():
+            text = re.sub(rf"(?<![\w/.-]){re.escape(old)}(?=/|\s|$|\")", new, text)
+        return text
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PIP_", "VIRTUAL_ENV", "PYTHONPATH"))}
     env["PIP_CONFIG_FILE"] = os.devnull  # the image's pip has no site configuration either
+    env["PIP_NO_INDEX"] = "1"  # scripts/image's --build-arg: nothing from the network
+    # The base image's `python`: this interpreter (a venv made from a venv is made from its base).
+    shims = root / "bin"
+    shims.mkdir()
+    (shims / "python").symlink_to(sys.executable)
+    env["PATH"] = f"{shims}:/usr/bin:/bin"
     log: list[str] = []
-    workdir: Path | None = None
+    workdir = root
     for instruction in build.instructions:
         if instruction.keyword == "WORKDIR":
-            assert instruction.args == "/src", "the replay maps WORKDIR /src; teach it the new folder"
-            workdir = src
+            workdir = Path(move(instruction.args))
             workdir.mkdir(parents=True, exist_ok=True)
         elif instruction.keyword == "COPY":
-            assert workdir is not None and not instruction.args.startswith("--")
+            assert not instruction.args.startswith("--"), instruction.args
             *sources, dest = instruction.args.split()
-            _stage_copy(sources, dest, workdir)
+            target = Path(move(dest)) if dest.startswith("/") else workdir / dest
+            _stage_copy(sources, target)
+            if dest.rstrip("/") == "/wheels":
+                for wheel in wheelhouse.glob("*.whl"):
+                    shutil.copy2(wheel, target / wheel.name)
+        elif instruction.keyword == "ARG":
+            name, _, default = instruction.args.partition("=")
+            if default:
+                env[name] = default
         elif instruction.keyword == "RUN":
-            for part in instruction.args.split("&&"):
-                words = [w.replace(IMAGE_VENV, str(venv)) for w in shlex.split(part)]
-                if words[:3] == ["python", "-m", "venv"]:
-                    command = [sys.executable, "-m", "venv", *words[3:]]
-                elif words[0] == "pip":
-                    command = [str(venv / "bin" / "python"), "-m", "pip", *words[1:]]
-                    if words[1] == "install":
-                        command += ["--no-index", "--find-links", str(wheelhouse)]
-                elif words[0] == "rm":
-                    for path in words[1:]:
-                        Path(path).unlink()  # a missing file would fail the image build too
-                    log.append(" ".join(words))
-                    continue
-                else:
-                    raise AssertionError(f"the replay does not know this build command: {part.strip()}")
-                done = subprocess.run(
-                    command, cwd=workdir or venv.parent, env=env, capture_output=True, text=True, timeout=900
-                )
-                assert done.returncode == 0, (
-                    f"{shlex.join(words)} failed:\n{done.stdout[-2000:]}{done.stderr[-3000:]}"
-                )
-                log.append(" ".join(words))
-        elif instruction.keyword not in ("ENV", "ARG"):
+            command = move(instruction.args)
+            done = subprocess.run(
+                ["sh", "-c", command], cwd=workdir, env=env, capture_output=True, text=True, timeout=900
+            )
+            assert done.returncode == 0, f"RUN {command} failed:\n{done.stdout[-2000:]}{done.stderr[-3000:]}"
+            log.append(instruction.args)
+        elif instruction.keyword == "ENV":
+            for pair in shlex.split(instruction.args):
+                key, _, value = pair.partition("=")
+                env[key] = move(value).replace("$PATH", env["PATH"])
+        else:
             raise AssertionError(f"the replay does not know {instruction.keyword} in the build stage")
     return log
 
@@ -163,18 +174,20 @@ def _replay_build_stage(venv: Path, src: Path, wheelhouse: Path) -> list[str]:
 def image_venv(tmp_path_factory: pytest.TempPathFactory) -> ImageVenv:
     """The image's /opt/venv, built here once per test session."""
     root = tmp_path_factory.mktemp("image")
-    venv = root / "venv"
-    log = _replay_build_stage(venv, root / "src", _wheelhouse())
-    return ImageVenv(venv=venv, log=log)
+    log = _replay_build_stage(root, _wheelhouse())
+    return ImageVenv(venv=root / "venv", log=log)
 
 
 def test_replay_ran_the_dockerfile_installs(image_venv: ImageVenv) -> None:
-    installs = [line for line in image_venv.log if line.startswith("pip install")]
-    assert installs == [
-        "pip install --no-cache-dir -r deploy/requirements-service.txt",
-        "pip install --no-cache-dir ./[service]",
+    installs = [line for line in image_venv.log if "pip install" in line]
+    assert [line.split("&&")[0].strip() for line in installs[:2]] == [
+        "pip install --no-cache-dir --find-links /wheels -r deploy/requirements-service.txt",
+        'pip install --no-cache-dir --find-links /wheels "./[service]"',
     ], f"the Dockerfile's installs changed; check this test still mirrors them: {installs}"
-    assert "pip check" in image_venv.log
+    assert "pip check" in installs[1]
+    # The last step is the GPU swap, a no-op at the default IRVS_DEVICE=cpu: onnxruntime stays.
+    assert image_venv.log[-1].startswith('if [ "$IRVS_DEVICE" = gpu ]')
+    assert list((image_venv.venv / "lib").glob("python3*/site-packages/onnxruntime/__init__.py"))
 
 
 def test_every_console_script_left_in_the_image_runs(image_venv: ImageVenv) -> None:

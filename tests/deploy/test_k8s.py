@@ -173,9 +173,10 @@ def test_gpu_variant_asks_for_one_gpu_and_serves_cuda_from_the_gpu_image() -> No
     env = {e["name"]: e.get("value") for e in container["env"]}
     assert env["IRVS_DEVICE"] == "cuda"
     assert ServiceSettings(model="/models/kitchen.onnx", device=env["IRVS_DEVICE"]).device == "cuda"
-    # The image the GPU build argument makes (the Dockerfile's venv-gpu stage), at the base's version.
+    # The image the GPU build argument makes (--build-arg IRVS_DEVICE=gpu, read by the build stage), at the
+    # base's version.
     assert container["image"] == base["containers"][0]["image"] + "-gpu"
-    assert "venv-gpu" in {stage.name for stage in stages()}
+    assert any(a.args == "IRVS_DEVICE=cpu" for a in stages()[0].all("ARG"))
     assert {"key": "nvidia.com/gpu", "operator": "Exists", "effect": "NoSchedule"} in gpu["tolerations"]
     # Nothing else moved: the base's pod with the patched fields put back is the GPU pod.
     restored = copy.deepcopy(gpu)
