@@ -43,6 +43,9 @@ class HttpConfig:
     timeout: float = 10.0
     # Limit on a whole infer() call, retries included, seconds.
     deadline: float = 30.0
+    # The model to ask and its version (none: the service's one model, its newest ready version).
+    model: str | None = None
+    version: int | None = None
 
     def __post_init__(self) -> None:
         if not self.url.startswith(("http://", "https://")):
@@ -191,9 +194,11 @@ def _act_call(config: HttpConfig, payload: dict[str, Any]) -> Call:
 
 
 def _card_call(config: HttpConfig) -> Call:
-    """GET /v1/model: the model card as a dict."""
+    """GET /v1/model: the model card (of the model and version asked for) as a dict."""
+    target = {"model": config.model, "version": config.version}
+    query = "&".join(f"{key}={value}" for key, value in target.items() if value is not None)
     try:
-        response = yield _Request("GET", "/v1/model", config.timeout)
+        response = yield _Request("GET", "/v1/model" + (f"?{query}" if query else ""), config.timeout)
     except httpx.TransportError as exc:
         raise _unreachable(config, exc) from None
     return _get_json(response)
@@ -214,8 +219,12 @@ class _HttpClient:
         deadline: float = 30.0,
         settings: SamplerSettings | None = None,
         max_connections: int = 100,
+        model: str | None = None,
+        version: int | None = None,
     ) -> None:
-        self.config = HttpConfig(url.rstrip("/"), api_key, timeout, deadline)
+        """`model` and `version`: what to ask a service with a model repository (none: its one model, the
+        newest ready version)."""
+        self.config = HttpConfig(url.rstrip("/"), api_key, timeout, deadline, model, version)
         self.settings = settings or SamplerSettings()
         # Every connection kept alive: with httpx's default (20 kept) a rollout's 100 threads closed and reopened
         # connections on every step, and such runs failed reading a closed socket ("Bad file descriptor").
@@ -226,7 +235,21 @@ class _HttpClient:
         )
 
     def _act(self, observations: Any, settings: dict[str, Any]) -> Call:
-        return _act_call(self.config, build_request(observations, self.settings.merged(**settings)))
+        payload = build_request(
+            observations,
+            self.settings.merged(**settings),
+            model=self.config.model,
+            version=self.config.version,
+        )
+        return _act_call(self.config, payload)
+
+    @property
+    def _ready_path(self) -> str:
+        """The readiness to wait for: the service's, or the model's (and version's) asked for."""
+        if self.config.model is None:
+            return "/readyz"
+        version = "" if self.config.version is None else f"/versions/{self.config.version}"
+        return f"/v2/models/{self.config.model}{version}/ready"
 
     def reset(self) -> None:
         """Nothing to forget: the service is stateless per request."""
@@ -266,23 +289,29 @@ class HttpPolicy(_HttpClient):
 
     def ready(self) -> bool:
         try:
-            return self._client.get("/readyz", timeout=self.config.timeout).status_code == 200
+            return self._client.get(self._ready_path, timeout=self.config.timeout).status_code == 200
         except httpx.TransportError:
             return False
 
     def wait_ready(self, timeout: float = 30.0) -> None:
-        """Block until /readyz answers 200 (the service is up and warmed up), or raise PolicyConnectionError
-        once `timeout` seconds have passed."""
+        """Block until /readyz answers 200 (the service is up and warmed up; with a model named, until that
+        model's, or version's, readiness does), or raise PolicyConnectionError once `timeout` seconds have
+        passed."""
         end = time.monotonic() + timeout
+        path = self._ready_path
         while True:
             remaining = end - time.monotonic()
+            limit = max(0.1, min(self.config.timeout, remaining))
             try:
-                status = self._client.get("/readyz", timeout=max(0.1, min(self.config.timeout, remaining)))
+                status = self._client.get(path, timeout=limit)
                 if status.status_code == 200:
                     return
-                if status.status_code in (404, 405):
+                # A model not (yet) in the repository is a 404 too: only a server without /readyz is no service.
+                if status.status_code in (404, 405) and (
+                    path == "/readyz" or self._client.get("/readyz", timeout=limit).status_code in (404, 405)
+                ):
                     raise NotAServiceError(_not_a_service(self.config.url, status.status_code))
-                seen = f"/readyz answered {status.status_code}"
+                seen = f"{path} answered {status.status_code}"
             except httpx.TransportError as exc:
                 seen = str(exc) or type(exc).__name__
             if time.monotonic() + 0.1 >= end:

@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from service.protocol.errors import validation_message
+from service.protocol.keys import check_name
 from service.protocol.sampler import REQUEST_LIMITS, SamplerSettings, SamplerSpec
 from service.protocol.schemas import ActRequest, ActResponse
 
@@ -24,6 +25,7 @@ __all__ = [
     "as_observation_batch",
     "build_request",
     "parse_response",
+    "parse_target",
 ]
 
 
@@ -45,6 +47,8 @@ class ActResult:
     id: str | None = None
     # [B] out-of-distribution flags (the chosen energy past the service's --ood-quantile); None without the flag.
     ood: np.ndarray | None = None
+    # The model version that served the request (None from a service without a model repository).
+    version: int | None = None
 
 
 @runtime_checkable
@@ -75,12 +79,20 @@ def as_observation_batch(observations: Any) -> np.ndarray:
 
 
 def build_request(
-    observations: Any, settings: SamplerSettings, request_id: str | None = None
+    observations: Any,
+    settings: SamplerSettings,
+    request_id: str | None = None,
+    *,
+    model: str | None = None,
+    version: int | None = None,
 ) -> dict[str, Any]:
-    """The POST /act (and Zenoh) JSON payload, checked against the service's own schema."""
+    """The POST /act (and Zenoh) JSON payload, checked against the service's own schema; `model` and `version`
+    name what to ask (none: the service's one model, its newest ready version)."""
     batch = as_observation_batch(observations)
     try:
-        request = ActRequest(observations=batch.tolist(), id=request_id, **settings.to_payload())
+        request = ActRequest(
+            observations=batch.tolist(), id=request_id, model=model, version=version, **settings.to_payload()
+        )
     except ValidationError as exc:
         raise ValueError(f"the request would be refused: {validation_message(list(exc.errors()))}") from None
     return request.model_dump(exclude_none=True)
@@ -101,7 +113,19 @@ def parse_response(raw: Any, latency_ms: float = 0.0) -> ActResult:
         latency_ms=latency_ms,
         id=answer.id,
         ood=None if answer.ood is None else np.asarray(answer.ood, dtype=bool),
+        version=answer.version,
     )
+
+
+def parse_target(text: str) -> tuple[str, int | None]:
+    """`NAME` or `NAME:VERSION` (a model and one of its versions) -> (name, version or None)."""
+    name, sep, version = text.partition(":")
+    check_name(name, hint="give NAME or NAME:VERSION with a name that does; ")
+    if not sep:
+        return name, None
+    if not (version.isascii() and version.isdigit()) or int(version) < 1:
+        raise ValueError(f"the version in {text!r} must be an integer >= 1 (NAME:VERSION)")
+    return name, int(version)
 
 
 def error_message(raw: Any) -> str:

@@ -15,7 +15,7 @@ from tqdm import tqdm
 from clients.console import setup_output
 from clients.errors import PolicyConnectionError, PolicyError, ServiceError
 from clients.http import HttpPolicy
-from clients.policy import add_sampler_arguments, error_message, sampler_arguments
+from clients.policy import add_sampler_arguments, error_message, parse_target, sampler_arguments
 from clients.rollout import EpisodeStats, RolloutReport, RolloutSettings, run_episodes
 from clients.sim import plot_paths
 from clients.zenoh_policy import ZenohPolicy
@@ -48,7 +48,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh", metavar="ENDPOINT", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447"
     )
     parser.add_argument("--env", help="gymnasium id (default: the environment recorded in the model card)")
-    parser.add_argument("--name", help="model name over Zenoh (irvs-service --name; the model file's stem)")
+    parser.add_argument(
+        "--model",
+        "--name",
+        dest="model",
+        metavar="NAME[:VERSION]",
+        help="the model to ask and, after a colon, its version (default: the newest ready one): needed over "
+        "Zenoh (the keys irvs/NAME/...) and over HTTP when the service serves several models; NAME is "
+        "irvs-service's --name (the model file's stem) or a repository model's name",
+    )
     parser.add_argument(
         "--mode",
         choices=("stream", "query"),
@@ -129,11 +137,16 @@ def load_card(source: str, api_key: str | None = None, timeout: float = 10.0) ->
 
 def _open_policy(args: argparse.Namespace) -> tuple[Any, str]:
     """(policy, transport label) for the chosen transport."""
+    name, version = parse_target(args.model) if args.model else (None, None)
     if args.server:
-        return HttpPolicy(args.server, api_key=args.api_key, timeout=args.timeout), "http"
-    if not args.name:
+        policy = HttpPolicy(
+            args.server, api_key=args.api_key, timeout=args.timeout, model=name, version=version
+        )
+        return policy, "http"
+    if name is None:
         raise ValueError(
-            "--zenoh needs --name (the served model name: irvs-service --name, or the file's stem)"
+            "--zenoh needs --model NAME[:VERSION] (the served model name: irvs-service --name, the file's stem, "
+            "or a repository model's name)"
         )
     login = None
     if args.zenoh_user:
@@ -142,7 +155,7 @@ def _open_policy(args: argparse.Namespace) -> tuple[Any, str]:
             raise ValueError("--zenoh-user needs a password: set IRVS_ZENOH_PASSWORD, or pass --api-key")
         login = (args.zenoh_user, password)
     return ZenohPolicy(
-        args.name, connect=args.zenoh, mode=args.mode, timeout=args.timeout, login=login
+        name, connect=args.zenoh, mode=args.mode, timeout=args.timeout, login=login, version=version
     ), f"zenoh-{args.mode}"
 
 

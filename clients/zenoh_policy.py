@@ -50,6 +50,8 @@ class ZenohClientConfig:
     timeout: float = 10.0
     # Limit on a whole infer() call (waiting for the service to appear and busy retries included), seconds.
     deadline: float = 30.0
+    # The version to ask (none: the newest ready one).
+    version: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("stream", "query"):
@@ -61,6 +63,8 @@ class ZenohClientConfig:
             check_name(self.client_id, "client id")
         if self.timeout <= 0 or self.deadline <= 0:
             raise ValueError(f"timeout and deadline must be > 0, got {self.timeout}, {self.deadline}")
+        if self.version is not None and self.version < 1:
+            raise ValueError(f"a model version is an integer >= 1, got {self.version}")
 
 
 def _text(payload: zenoh.ZBytes) -> str:
@@ -95,13 +99,15 @@ class ZenohPolicy:
         settings: SamplerSettings | None = None,
         session: zenoh.Session | None = None,
         login: tuple[str, str] | None = None,
+        version: int | None = None,
     ) -> None:
-        """`login`: (user, password) for a service or router that requires Zenoh's usrpwd auth (a service run
+        """`name`: the model (its keys are irvs/<name>/...); `version`: the one to ask (none: the newest ready);
+        `login`: (user, password) for a service or router that requires Zenoh's usrpwd auth (a service run
         with --zenoh-require-login and an API key takes user `irvs` with the key)."""
         connect = [connect] if isinstance(connect, str) else list(connect or [])
         listen = [listen] if isinstance(listen, str) else list(listen or [])
         self.config = ZenohClientConfig(
-            name, connect, listen, mode, client_id or uuid.uuid4().hex[:12], timeout, deadline
+            name, connect, listen, mode, client_id or uuid.uuid4().hex[:12], timeout, deadline, version
         )
         self.settings = settings or SamplerSettings()
         self._own_session = session is None
@@ -157,14 +163,15 @@ class ZenohPolicy:
         tries = 0
         while True:
             tries += 1
+            version = self.config.version
             if self.config.mode == "query":
-                status, raw = self._query(build_request(observations, merged))
+                status, raw = self._query(build_request(observations, merged, version=version))
             else:
                 with self._lock:
                     self._seq += 1
                     request_id = f"{self.client_id}-{self._seq}"
                     status, raw = self._stream(
-                        build_request(observations, merged, request_id), request_id, end
+                        build_request(observations, merged, request_id, version=version), request_id, end
                     )
             if status == "act":
                 try:
@@ -214,14 +221,16 @@ class ZenohPolicy:
             log.debug("dropping a late answer %s on %s", answer_id, self.client_id)
 
     def card(self, wait: float | None = None) -> dict[str, Any]:
-        """The model card as a dict, from irvs/<name>/model. Retries until the service is found on the network
-        (a get before the peers have met reaches nobody) or `wait` seconds (default: the deadline) pass."""
+        """The model card as a dict, from irvs/<name>/model (of the version asked for, else the newest ready).
+        Retries until the service is found on the network (a get before the peers have met reaches nobody) or
+        `wait` seconds (default: the deadline) pass."""
         wait = self.config.deadline if wait is None else wait
         end = time.monotonic() + wait
         key = self.keys.model
+        payload = None if self.config.version is None else json.dumps({"version": self.config.version})
         while True:
             timeout = max(0.05, min(self.config.timeout, end - time.monotonic()))
-            for reply in self._session.get(key, timeout=timeout):
+            for reply in self._session.get(key, payload=payload, timeout=timeout):
                 if reply.ok is None:
                     raise ServiceError(None, f"the card query on {key} failed: {_text(reply.err.payload)}")
                 card = _json_or_text(_text(reply.ok.payload))

@@ -54,7 +54,7 @@ def test_errors_are_one_line_and_a_nonzero_exit(
     service: RunningService, capsys: pytest.CaptureFixture
 ) -> None:
     assert main(["--zenoh", service.zenoh]) == 2
-    assert "--zenoh needs --name" in capsys.readouterr().err
+    assert "--zenoh needs --model" in capsys.readouterr().err
     assert main(["--server", service.url, "--env", "PointMaze_UMaze-v3", "--episodes", "1", "--quiet"]) == 2
     assert "records no obs_keys" in capsys.readouterr().err
     assert main(["--server", f"http://127.0.0.1:{free_port()}", "--quiet", "--wait", "0"]) == 1
