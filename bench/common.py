@@ -4,6 +4,7 @@ the fp32 GEMM roofline, table printing."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import platform
@@ -157,6 +158,23 @@ def cpu_seconds(pid: int, thread: int | None = None) -> float | None:
     except (OSError, IndexError):
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def context_switches(pid: int) -> int | None:
+    """Context switches (voluntary and not) of all a process's threads so far, from /proc (Linux); None where
+    /proc does not tell. Each is a thread going to sleep or being put aside: a wakeup that takes the GIL."""
+    total = 0
+    try:
+        for status in Path(f"/proc/{pid}/task").glob("*/status"):
+            with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                total += sum(
+                    int(line.split()[1])
+                    for line in status.read_text().splitlines()
+                    if "ctxt_switches" in line
+                )
+    except OSError:
+        return None
+    return total
 
 
 def cpu_jiffies() -> tuple[int, int] | None:

@@ -50,8 +50,16 @@ from typing import Any
 import numpy as np
 
 from bench.common import ServiceProcess, cpu_flags, export_bench_model, free_port, machine, write_json
-from bench.fleet_report import print_summary, print_trials, search_n_max, success_comparison, trial_row
+from bench.fleet_report import (
+    markdown,
+    print_summary,
+    print_trials,
+    search_n_max,
+    success_comparison,
+    trial_row,
+)
 from bench.fleet_robots import GroupSpec, LiveSpec
+from clients.console import setup_output
 from clients.envs import make_env
 from clients.http import HttpPolicy
 from clients.rollout import RolloutSettings, run_episodes
@@ -374,6 +382,8 @@ def before_after(fleet: Fleet, args: argparse.Namespace) -> list[dict[str, Any]]
                 "contender": contender, "n": n, "rounds": args.rounds,
                 "before_cpu_ms_per_action": cpu["before"], "after_cpu_ms_per_action": cpu["after"],
                 "cpu_ratio_before_over_after": float(np.mean(cpu["before"]) / max(np.mean(cpu["after"]), 1e-9)),
+                "before_switches_per_action": [r["service_switches_per_action"] for r in runs["before"]],
+                "after_switches_per_action": [r["service_switches_per_action"] for r in runs["after"]],
                 "before_misses": [r["misses"] for r in runs["before"]],
                 "after_misses": [r["misses"] for r in runs["after"]],
                 "before_p99_ms": [r["p99_ms"] for r in runs["before"]],
@@ -382,9 +392,15 @@ def before_after(fleet: Fleet, args: argparse.Namespace) -> list[dict[str, Any]]
             rows.append(row)
             print(f"\n{contender} at N = {n}: service CPU per action before/after "
                   f"{row['cpu_ratio_before_over_after']:.2f}x (before {cpu['before']}, after {cpu['after']}); misses "
-                  f"before {row['before_misses']}, after {row['after_misses']}", flush=True)  # fmt: skip
+                  f"before {row['before_misses']}, after {row['after_misses']}; service context switches per "
+                  f"action before {_rounded(row['before_switches_per_action'])}, after "
+                  f"{_rounded(row['after_switches_per_action'])}", flush=True)  # fmt: skip
     fleet.use_root(None)
     return rows
+
+
+def _rounded(values: list[float | None]) -> list[float | None]:
+    return [None if v is None else round(v, 2) for v in values]
 
 
 def _limit(contender: str, args: argparse.Namespace) -> int:
@@ -452,6 +468,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "project, then from this one, --rounds times in turn (no search, no live episodes)",
     )
     p.add_argument("--rounds", type=int, default=2, help="before/after rounds")
+    p.add_argument(
+        "--render",
+        type=Path,
+        default=None,
+        help="print the docs' tables (markdown) of an earlier run's JSON and exit",
+    )
     p.add_argument("--work", type=Path, default=None, help="folder for data, exports and group files")
     p.add_argument("--json", type=Path, default=Path("bench/results/fleet.json"))
     args = p.parse_args(argv)
@@ -463,19 +485,26 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.render is not None:
+        print(markdown(json.loads(args.render.read_text())))
+        return 0
     work = args.work or Path(tempfile.mkdtemp(prefix="irvs-fleet-"))
     work.mkdir(parents=True, exist_ok=True)
     command = "python -m bench.fleet " + " ".join(sys.argv[1:] if argv is None else argv)
     load_start = os.getloadavg()
     models = [run_model(name, args, work) for name in args.models]
-    write_json(args.json, {
+    report = {
         "benchmark": "fleet", "command": command,
         "machine": {**machine(), "cpu_flags": cpu_flags(), "load_start": load_start, "load_end": os.getloadavg()},
         "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "models": models,
-    })  # fmt: skip
+    }  # fmt: skip
+    write_json(args.json, report)
+    print("\n" + markdown(report))
     return 0
 
 
 if __name__ == "__main__":
+    # The project's log lines, no third-party warnings (gymnasium's environment checker warns on every reset).
+    setup_output()
     raise SystemExit(main())

@@ -47,6 +47,10 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         "service_cpu_ms_per_action": 1000 * sum(service_cpu) / latencies.size
         if service_cpu and latencies.size
         else None,
+        # Context switches of the service's threads (each a wakeup that takes the GIL).
+        "service_switches_per_action": _per_answer(
+            [g.get("service_switches") for g in groups], latencies.size
+        ),
         # The robots' own processes: the load generator, or (samplers in each robot's process) the sampling.
         "robot_cpu_ms_per_action": 1000 * own_cpu / latencies.size if latencies.size else None,
         # The service's own account of its answers: time queued, the sampler call, rows merged into it.
@@ -56,6 +60,11 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         "period_ms": 1000 * period_s,
         "passed": ticks > 0 and misses == 0,
     }
+
+
+def _per_answer(values: list[Any], answers: int) -> float | None:
+    known = [v for v in values if v is not None]
+    return sum(known) / answers if known and answers else None
 
 
 def _merged(counts: list[dict[str, int]]) -> dict[str, int]:
@@ -167,7 +176,8 @@ def _cell(value: Any, digits: int = 1) -> str:
 TRIAL_HEADERS = [
     "contender", "N", "ticks", "misses", "late", "errors", "< min steps", "p50 ms", "p99 ms", "queue ms p50",
     "sampler ms p50", "rows/call p50", "steps/action",
-    "service CPU ms/action", "robot CPU ms/action", "window s", "load 1-min", "no miss",
+    "service CPU ms/action", "service switches/action", "robot CPU ms/action", "window s", "load 1-min",
+    "no miss",
 ]  # fmt: skip
 
 
@@ -177,7 +187,8 @@ def trial_cells(name: str, row: dict[str, Any]) -> list[str]:
         name, str(row["robots"]), str(row["ticks"]), str(row["misses"]), str(row["late"]), _errors(row),
         str(row["too_few_steps"]), _cell(row["p50_ms"]), _cell(row["p99_ms"]), _cell(row["queue_ms_p50"]),
         _cell(row["sampler_ms_p50"]), _cell(row["rows_per_call_p50"]), steps,
-        _cell(row["service_cpu_ms_per_action"], 2), _cell(row["robot_cpu_ms_per_action"], 2),
+        _cell(row["service_cpu_ms_per_action"], 2), _cell(row.get("service_switches_per_action"), 1),
+        _cell(row["robot_cpu_ms_per_action"], 2),
         _cell(row["window_s"]) + (" (stopped at a miss)" if row["stopped_early"] else ""),
         _cell(row.get("load_start"), 2), "yes" if row["passed"] else "no",
     ]  # fmt: skip
@@ -200,3 +211,58 @@ def print_summary(model: str, n_max: dict[str, tuple[int, int | None]], limits: 
         rows.append([name, bound, str(limits[name])])
     print(f"\n{model}: N_max, the most robots with no miss")
     print_table(["contender", "N_max", "searched up to"], rows)
+
+
+def _at(trials: list[dict[str, Any]], contender: str, n: int) -> dict[str, Any] | None:
+    rows = [t for t in trials if t["contender"] == contender and t["robots"] == n]
+    return rows[-1] if rows else None
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """The docs' tables from a run's JSON: per model each contender's N_max with its figures at that N, the
+    service's N_max over the in-process samplers', and the live episodes against the reference."""
+    m = report["machine"]
+    lines = [
+        f"`{report['command']}`",
+        "",
+        f"CPU flags: {' '.join(m['cpu_flags']) or 'none of amx/avx512/avx_vnni'}; {m['cores']} cores; load average "
+        f"(1, 5, 15 min) {', '.join(f'{x:.2f}' for x in m['load_start'])} at the start, "
+        f"{', '.join(f'{x:.2f}' for x in m['load_end'])} at the end.",
+    ]  # fmt: skip
+    for model in report["models"]:
+        sampler = model["card_sampler"]
+        lines += ["", f"**{model['model']}** ({sampler['num_samples']} chains, card steps {sampler['steps']}, "
+                      f"an answer needs {model['min_steps']}+ steps; --precision: {model['precision']})", "",
+                  "| contender | N_max (first miss at) | p50 / p99 ms | steps/action | service CPU ms/action | "
+                  "robot CPU ms/action | load 1-min |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+        n_max = model.get("n_max", {})
+        for name, found in n_max.items():
+            low, high = found["passed"], found["failed"]
+            row = _at(model["trials"], name, low) or {}
+            bound = f"{low} ({high})" if high is not None else f">= {low} (the limit)"
+            steps = row.get("steps_mean")
+            lines.append(
+                f"| {name} | {bound} | {_ms(row.get('p50_ms'))} / {_ms(row.get('p99_ms'))} | "
+                f"{'-' if steps is None else f'{steps:.1f}'} | {_ms(row.get('service_cpu_ms_per_action'))} | "
+                f"{_ms(row.get('robot_cpu_ms_per_action'))} | {_ms(row.get('load_start'))} |"
+            )
+        for service, local in (("http-cold", "ort-cold"), ("http-cold", "torch-cold"), ("http", "ort-warm")):
+            if service in n_max and local in n_max and n_max[local]["passed"]:
+                ratio = n_max[service]["passed"] / n_max[local]["passed"]
+                lines.append(f"\n{service} N_max / {local} N_max: {ratio:.2f}")
+        live = model.get("live")
+        if live:
+            c = live["comparison"]
+            lines.append(
+                f"\nLive episodes at N = {live['n']} (http, sessions): {c['tasks_mean']:.2f} ± {c['tasks_se']:.2f} "
+                f"tasks per episode over {c['episodes']} episodes ({live['trial']['misses']} misses in "
+                f"{live['trial']['ticks']} ticks of the whole fleet); one robot served cold at the card's settings: "
+                f"{c['reference_tasks_mean']:.2f} ± {c['reference_tasks_se']:.2f} over {c['reference_episodes']} "
+                f"(paired difference {c['difference_mean']:+.2f} ± {c['difference_se']:.2f}); within one SE of "
+                f"the reference: {'yes' if c['within_one_se'] else 'no'}."
+            )
+    return "\n".join(lines)

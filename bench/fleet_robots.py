@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bench.common import cpu_seconds
+from bench.common import context_switches, cpu_seconds
 from clients.controller import ControllerConfig, ControllerStats, FixedRateController
 from clients.errors import PolicyError
 from clients.http import HttpPolicy
@@ -314,6 +314,7 @@ def run_group(
         thread.start()
     sleep_until(start + spec.warmup_s)
     begin, own, service = time.time(), _own_cpu(), _service_cpu(spec)
+    switches = context_switches(spec.service_pid) if spec.service_pid else None
     stopped_early = False
     while any(thread.is_alive() for thread in threads):
         threads[0].join(0.25) if threads[0].is_alive() else time.sleep(0.25)
@@ -326,10 +327,12 @@ def run_group(
             stop.set()
             stopped_early = True
     end_service = _service_cpu(spec)
+    end_switches = context_switches(spec.service_pid) if spec.service_pid else None
     window = {
         "window_s": time.time() - begin,
         "own_cpu_s": _own_cpu() - own,
         "service_cpu_s": None if service is None or end_service is None else end_service - service,
+        "service_switches": None if switches is None or end_switches is None else end_switches - switches,
         "stopped_early": stopped_early,
     }
     return [r for r in results if r is not None], window

@@ -100,7 +100,9 @@ def test_an_answer_with_too_few_steps_is_a_miss(tiny_models: dict[str, Path]) ->
     assert policy.meter.steps == [3, 2, 0, 0, 0]
 
 
-def test_fleet_runs_end_to_end(tiny_models: dict[str, Path], tiny_dataset: Path, tmp_path: Path) -> None:
+def test_fleet_runs_end_to_end(
+    tiny_models: dict[str, Path], tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "fleet.json"
     argv = ["--models", "kitchen", "--kitchen-model", str(tiny_models["irvs"]), "--dataset", str(tiny_dataset),
             "--contenders", "http,zenoh,ort-cold,torch-cold", "--n", "2", "--rate-hz", "20", "--duration-s", "1",
@@ -121,3 +123,7 @@ def test_fleet_runs_end_to_end(tiny_models: dict[str, Path], tiny_dataset: Path,
     assert {e["seed"] for e in live["episodes"]} == {e["seed"] for e in live["reference"]}
     assert live["comparison"]["paired_episodes"] == 2
     assert report["machine"]["load_start"] and report["command"].startswith("python -m bench.fleet")
+    assert trials["http"]["service_switches_per_action"] > 0
+    # The docs' tables come from the JSON.
+    assert fleet.main(["--render", str(out)]) == 0
+    assert "Live episodes at N = 2" in capsys.readouterr().out
