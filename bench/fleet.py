@@ -43,6 +43,7 @@ import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -86,7 +87,8 @@ CONTENDERS = {
     "ort-cold": Contender("ort", False, False, False),
     "ort-warm": Contender("ort", True, False, True),
     "torch-cold": Contender("torch", False, False, False),
-    "torch-warm": Contender("torch", True, False, True),
+    # No warm starts in torch: the warm setting's steps from uniform chains.
+    "torch-warm": Contender("torch", False, False, True),
 }
 
 
@@ -228,6 +230,8 @@ class Fleet:
         self.root: Path | None = None
         self.zenoh_port = free_port()
         self.trials: list[tuple[str, dict[str, Any]]] = []
+        # Called after every trial (the run's JSON is rewritten with what is done so far).
+        self.on_trial: Callable[[], None] | None = None
 
     def start_service(self) -> ServiceProcess:
         if self.service is None:
@@ -283,6 +287,8 @@ class Fleet:
         row = {**trial_row(groups, self.period), "load_start": load_start, "load_end": os.getloadavg()[0]}
         self.trials.append((name, row))
         print_trials([(name, row)])
+        if self.on_trial is not None:
+            self.on_trial()
         return row
 
     def n_max(self, name: str) -> tuple[int, int | None]:
@@ -329,10 +335,14 @@ def _episode_limit(card: dict[str, Any]) -> int:
         env.close()
 
 
-def run_model(name: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
+def run_model(
+    name: str, args: argparse.Namespace, work: Path, save: Callable[[dict[str, Any]], None]
+) -> dict[str, Any]:
+    """One model's contenders, searched (or at --n), then its live episodes; `save(partial)` after each trial."""
     model = prepare_model(name, args, work)
     obs_path = replay_observations(args, model.card, work)
     fleet = Fleet(model, args, work, obs_path)
+    fleet.on_trial = lambda: save({"model": name, "trials": [{"contender": c, **r} for c, r in fleet.trials]})
     print(f"\n== {name}: {model.path} ({model.card['width']}x{model.card['depth']}, "
           f"{model.card['sampler']['num_samples']} chains x {model.card['sampler']['steps']} steps; "
           f"--precision {args.precision}: {model.precision})", flush=True)  # fmt: skip
@@ -492,15 +502,26 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     command = "python -m bench.fleet " + " ".join(sys.argv[1:] if argv is None else argv)
     load_start = os.getloadavg()
-    models = [run_model(name, args, work) for name in args.models]
-    report = {
-        "benchmark": "fleet", "command": command,
-        "machine": {**machine(), "cpu_flags": cpu_flags(), "load_start": load_start, "load_end": os.getloadavg()},
-        "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-        "models": models,
-    }  # fmt: skip
-    write_json(args.json, report)
-    print("\n" + markdown(report))
+    models: list[dict[str, Any]] = []
+
+    def report(partial: dict[str, Any] | None = None) -> dict[str, Any]:
+        return {
+            "benchmark": "fleet", "command": command, "complete": partial is None,
+            "machine": {**machine(), "cpu_flags": cpu_flags(), "load_start": load_start,
+                        "load_end": os.getloadavg()},
+            "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+            "models": models + ([partial] if partial is not None else []),
+        }  # fmt: skip
+
+    def save(partial: dict[str, Any]) -> None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report(partial), indent=2) + "\n")
+
+    for name in args.models:
+        models.append(run_model(name, args, work, save))
+    final = report()
+    write_json(args.json, final)
+    print("\n" + markdown(final))
     return 0
 
 

@@ -234,6 +234,9 @@ def markdown(report: dict[str, Any]) -> str:
         f"{', '.join(f'{x:.2f}' for x in m['load_end'])} at the end.",
     ]  # fmt: skip
     for model in report["models"]:
+        if "card_sampler" not in model:  # a model whose run was cut short: its trials only
+            lines += ["", f"**{model['model']}**: the run stopped after {len(model['trials'])} trials"]
+            continue
         sampler = model["card_sampler"]
         lines += ["", f"**{model['model']}** ({sampler['num_samples']} chains, card steps {sampler['steps']}, "
                       f"an answer needs {model['min_steps']}+ steps; --precision: {model['precision']})", "",

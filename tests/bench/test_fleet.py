@@ -105,14 +105,14 @@ def test_fleet_runs_end_to_end(
 ) -> None:
     out = tmp_path / "fleet.json"
     argv = ["--models", "kitchen", "--kitchen-model", str(tiny_models["irvs"]), "--dataset", str(tiny_dataset),
-            "--contenders", "http,zenoh,ort-cold,torch-cold", "--n", "2", "--rate-hz", "20", "--duration-s", "1",
+            "--contenders", "http,zenoh,ort-cold,torch-warm", "--n", "2", "--rate-hz", "20", "--duration-s", "1",
             "--warmup-s", "0.5", "--threads", "1", "--live-episodes", "2", "--live-robots", "1", "--op-n", "2",
             "--work", str(tmp_path / "work"), "--json", str(out)]  # fmt: skip
     assert fleet.main(argv) == 0
     report = json.loads(out.read_text())
     (model,) = report["models"]
     trials = {t["contender"]: t for t in model["trials"]}
-    assert set(trials) == {"http", "zenoh", "ort-cold", "torch-cold"}
+    assert set(trials) == {"http", "zenoh", "ort-cold", "torch-warm"}
     for row in trials.values():
         assert row["robots"] == 2 and row["ticks"] > 0 and row["robot_cpu_ms_per_action"] > 0
     # In-process samplers run the card's steps, every one of them.
