@@ -366,7 +366,10 @@ class Batcher:
             self._queue.put_nowait(job)
             if deadline is not None:
                 heapq.heappush(self._deadlines, (deadline, next(self._seq), job))
-                self._wake.notify_all()
+                # The reaper sleeps until the earliest deadline: only a new earliest one changes that (woken for
+                # every request, it took the GIL from the event loop once or twice per request).
+                if self._deadlines[0][2] is job:
+                    self._wake.notify_all()
         self._set_depth()
         return job
 
@@ -429,6 +432,12 @@ class Batcher:
                     # A running job's deadline is the sampler's to keep (it stops its chains in time).
                     if job in self._live and not job.running:
                         expired.append(job)
+                # Nor do deadlines of jobs answered or running wake the reaper: it sleeps until the first that
+                # is still waiting in the queue.
+                while self._deadlines and (
+                    self._deadlines[0][2] not in self._live or self._deadlines[0][2].running
+                ):
+                    heapq.heappop(self._deadlines)
                 drain_due = (
                     self._drain_deadline is not None and now >= self._drain_deadline and bool(self._live)
                 )
