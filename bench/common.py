@@ -233,15 +233,18 @@ class ServiceProcess:
     `capture` pipes its stdout/stderr (read them after `stop` or `proc.communicate`); otherwise they are inherited.
     """
 
-    def __init__(self, model: Path, *args: str, capture: bool = False, root: Path | None = None) -> None:
-        """`root`: run the service of another checkout of the project (a before/after comparison)."""
+    def __init__(
+        self, model: Path | None, *args: str, capture: bool = False, root: Path | None = None
+    ) -> None:
+        """`model`: the --model file (None: `args` say what to serve, e.g. --model-repository DIR); `root`: run
+        the service of another checkout of the project (a before/after comparison)."""
         root = root or Path(__file__).resolve().parents[1]
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         pipe = subprocess.PIPE if capture else None
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "--model", str(model), "--port", str(self.port),
-             "--log-level", "warning", *args],
+            [sys.executable, "-m", "service.cli", *(["--model", str(model)] if model is not None else []),
+             "--port", str(self.port), "--log-level", "warning", *args],
             cwd=root, stdout=pipe, stderr=pipe, text=True, env={**os.environ, "PYTHONPATH": str(root)},
         )  # fmt: skip
         deadline = time.monotonic() + 120

@@ -2,7 +2,9 @@
 #   mkdir -p models reports && trainer export runs/kitchen-irvs -o models/kitchen.onnx
 #   docker compose -f deploy/compose.yaml up --build
 # Also run by podman-compose 1.0.3 (Debian 12): see docs/deploy.md, and scripts/image for the images offline.
-# The model file is $IRVS_MODEL_NAME.onnx (default kitchen.onnx) in $IRVS_MODELS (default ./models).
+# $IRVS_MODELS (default ./models) is the service's model repository: NAME.onnx files (version 1 of NAME) and
+# NAME/VERSION/model.onnx folders (a new version is served while the service runs: docs/deploy.md). The sim asks
+# for model $IRVS_MODEL_NAME (default kitchen).
 name: irvs
 
 services:
@@ -24,7 +26,7 @@ services:
       context: ..
       dockerfile: Dockerfile
     image: irvs-service:0.1.0
-    command: ["--model", "${IRVS_MODEL_NAME:-kitchen}.onnx"]
+    command: ["--model-repository", "/models", "--model-control-mode", "poll"]
     environment:
       # The service joins the router; clients anywhere reach it through tcp/<host>:7447.
       IRVS_ZENOH_CONNECT: tcp/router:7447
@@ -66,7 +68,7 @@ services:
     command:
       - --zenoh
       - tcp/router:7447
-      - --name
+      - --model
       - ${IRVS_MODEL_NAME:-kitchen}
       # The card (environment, observation key order, reference scores) comes over Zenoh too: irvs/<name>/model.
       - --episodes

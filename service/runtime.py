@@ -96,8 +96,14 @@ class Runtime:
         self.batcher.start()
         obs = np.asarray(self.model.card.obs_mean, dtype=np.float32)[None]
         start = time.perf_counter()
-        # With its work, so the throughput is measured before the first request's deadline is judged.
-        self.batcher.submit(obs, self.defaults, seed=0, work=self.work(1, self.defaults)).future.result()
+        # The warm-up does not wait for a turn behind the calls other loaded versions are serving (a new version
+        # of a busy model would start a whole call later): one row, and nothing else is queued here yet.
+        turns, self.batcher.turns = self.batcher.turns, None
+        try:
+            # With its work, so the throughput is measured before the first request's deadline is judged.
+            self.batcher.submit(obs, self.defaults, seed=0, work=self.work(1, self.defaults)).future.result()
+        finally:
+            self.batcher.turns = turns
         logger.info(
             "warm-up call of %s version %d took %.1f ms",
             self.name,

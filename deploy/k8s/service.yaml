@@ -42,7 +42,9 @@ spec:
         - name: irvs-service
           image: irvs-service:0.1.0
           imagePullPolicy: IfNotPresent
-          args: ["--model", "/models/kitchen.onnx", "--name", "kitchen"]
+          # The volume is a model repository (docs/deploy.md): kitchen.onnx is version 1 of kitchen; a folder
+          # kitchen/VERSION/model.onnx copied in is loaded, warmed up and switched to while the replica serves.
+          args: ["--model-repository", "/models", "--model-control-mode", "poll"]
           env:
             # Replicas join the Zenoh router; robots and sims connect there too.
             - name: IRVS_ZENOH_CONNECT

@@ -468,14 +468,18 @@ class ModelRepository:
         # changing, or whose new file failed, stays a candidate on the runtime it has ("kept": not reloaded).
         candidates: list[int] = []
         kept: set[int] = set()
+        changing: set[int] = set()
         for number, entry in model.versions.items():
             routed = number in model.routes
+            if number not in folder.versions:
+                continue  # its file is gone: retired by the switch below, whatever the policy says
             if self.config.mode == "poll" and self.started and not forced:
                 left = self._settle.left(entry.path, entry.stamp)
                 if left > 0:
                     self._next_look = min(self._next_look, left)
                     if not routed:
                         entry.state, entry.reason = ModelState.UNAVAILABLE, "the file is still changing"
+                        changing.add(number)
                         continue
                     kept.add(number)
             if entry.failed == entry.stamp and not forced:
@@ -496,7 +500,8 @@ class ModelRepository:
                         candidates.remove(number)
                     break
         for entry in model.versions.values():
-            if entry.number not in wanted and entry.failed != entry.stamp and entry.runtime is None:
+            chosen = entry.number in wanted or entry.number in changing
+            if not chosen and entry.failed != entry.stamp and entry.runtime is None:
                 entry.state, entry.reason = (
                     ModelState.UNAVAILABLE,
                     f"not chosen by the version policy ({policy})",

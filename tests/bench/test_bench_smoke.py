@@ -142,3 +142,23 @@ def test_deadline_benchmark_answers_every_request_and_counts_steps(tmp_path: Pat
         assert row["steal_percent"] is None or 0 <= row["steal_percent"] <= 100
     assert report["concurrency"] == 3 and report["slack_ms"] == 5.0
     assert "cpu_flags" in report["machine"] and len(report["machine"]["load_start"]) == 3
+
+
+def test_repository_benchmark_swaps_and_compares_one_model_with_two(tmp_path: Path) -> None:
+    from bench import repository as bench_repository
+
+    out = tmp_path / "repository.json"
+    argv = ["--width", "16", "--depth", "2", "--steps", "2", "--num-samples", "4", "--threads", "1",
+            "--clients", "4", "--swaps", "1", "--gap-s", "1", "--poll-s", "0.2", "--requests", "40",
+            "--rounds", "1", "--json", str(out)]  # fmt: skip
+    assert bench_repository.main(argv) == 0
+    report = json.loads(out.read_text())
+    swaps = report["swaps"]
+    assert (
+        len(swaps["swap_s"]) == 1
+        and swaps["versions_seen"] == [1, 2]
+        and swaps["statuses"] == {"200": swaps["answers"]}
+    )
+    rows = report["throughput"]["rows"]
+    assert [r["models"] for r in rows] == [1, 2] and all(r["requests_per_s"] > 0 for r in rows)
+    assert report["throughput"]["ratio"] > 0 and report["load_average_before"]

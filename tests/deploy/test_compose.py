@@ -94,11 +94,12 @@ def test_router_runs_the_zenoh_image_with_the_repository_config(resolved: dict[s
 def test_service_is_the_image_connected_through_the_router(resolved: dict[str, Any]) -> None:
     service = resolved["services"]["service"]
     assert Path(service["build"]["context"]) == ROOT and service["build"]["dockerfile"] == "Dockerfile"
-    assert service["command"] == ["--model", "kitchen.onnx"]
-    # The model folder is mounted where the image's WORKDIR resolves --model.
+    command = service["command"]
+    assert command == ["--model-repository", "/models", "--model-control-mode", "poll"]
+    # The model folder is mounted read-only where the repository is read (the image's WORKDIR).
     (workdir,) = stages()[-1].all("WORKDIR")
     (models,) = service["volumes"]
-    assert models["target"] == workdir.args and models["read_only"]
+    assert models["target"] == command[1] == workdir.args and models["read_only"]
     assert service["environment"]["IRVS_ZENOH_CONNECT"] == "tcp/router:7447"
     assert service["read_only"] is True
     assert "/readyz" in " ".join(service["healthcheck"]["test"])
@@ -117,8 +118,8 @@ def test_sim_client_runs_irvs_sim_over_zenoh_once_the_service_is_ready(resolved:
     assert entrypoint.exec_form() == ["irvs-sim"]
     command = sim["command"]
     assert command[command.index("--zenoh") + 1] == "tcp/router:7447"
-    # The name the sim asks for is the stem of the model file the service serves.
-    assert command[command.index("--name") + 1] + ".onnx" == resolved["services"]["service"]["command"][1]
+    # The sim asks for a model of the repository by name (kitchen.onnx, or kitchen/VERSION/model.onnx).
+    assert command[command.index("--model") + 1] == "kitchen"
     # Everything goes through the router, the model card included (the service's irvs/<name>/model queryable).
     assert "--card" not in command and "--server" not in command
     assert sim["depends_on"]["service"]["condition"] == "service_healthy"

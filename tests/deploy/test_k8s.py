@@ -119,11 +119,13 @@ def test_service_deployment_probes_limits_and_security(variant: str) -> None:
     # The user is the image's non-root one, so the mounted files and the image agree.
     (user,) = stages()[-1].all("USER")
     assert str(pod["securityContext"]["runAsUser"]) == user.args.split(":")[0]
-    # The model comes read-only from a volume, at the path --model names.
+    # The models come read-only from a volume, the repository --model-repository names (followed: poll).
     mounts = {m["mountPath"]: m for m in container["volumeMounts"]}
-    model_path = Path(container["args"][container["args"].index("--model") + 1])
-    assert mounts[str(model_path.parent)]["readOnly"] is True
-    volume = {v["name"]: v for v in pod["volumes"]}[mounts[str(model_path.parent)]["name"]]
+    args = container["args"]
+    repository = args[args.index("--model-repository") + 1]
+    assert args[args.index("--model-control-mode") + 1] == "poll"
+    assert mounts[repository]["readOnly"] is True
+    volume = {v["name"]: v for v in pod["volumes"]}[mounts[repository]["name"]]
     assert (
         volume["persistentVolumeClaim"]["claimName"]
         == _one("PersistentVolumeClaim", "irvs-models")["metadata"]["name"]

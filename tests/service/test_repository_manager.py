@@ -83,6 +83,16 @@ def test_poll_swaps_to_a_new_version_and_retires_the_old(tmp_path: Path, tiny_mo
         _act(repo, "room", 1)
 
 
+def test_removing_the_newest_version_goes_back_to_the_one_before(tmp_path: Path, tiny_models, make):
+    publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
+    repo = make(tmp_path, mode="poll")
+    newest = publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
+    _until(lambda: repo.runtime("room").version == 2, "version 2 to serve")
+    shutil.rmtree(newest.parent)
+    _until(lambda: repo.runtime("room").version == 1, "version 1 to serve again")
+    _until(lambda: _states(repo, "room") == {1: "READY"}, "version 2 to be forgotten")
+
+
 def test_a_bad_file_is_unavailable_and_the_rest_keep_serving(tmp_path: Path, tiny_models, make):
     publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
     shutil.copyfile(tiny_models["bc"], tmp_path / "bc.onnx")
