@@ -1,15 +1,18 @@
-"""The out-of-distribution flag on held-out states against states of other datasets: its false and true positive
-rates at each quantile level the card records.
+"""The out-of-distribution flag as the service answers it: how often it is raised on states of the training
+distribution (held-out states and the policy's own rollouts: false positives), on far states (true positives),
+and on states of other datasets; the energy check's rates at every quantile level the card records.
 
-    python -m bench.ood --model nav.onnx --held-out ./data/heldout.hdf5 --other ./data/wide.hdf5 \\
-        --json bench/results/ood.json
+    python -m bench.ood --model didactic.onnx --held-out ./data/didactic-heldout --rollouts 20 \\
+        --json bench/results/ood-didactic.json
 
 The held-out states come from a dataset generated like the training data but with another seed (states the
-model never saw, from the same distribution): the fraction flagged there is the false positive rate. The states
-of each --other dataset (same observation space, another distribution) are what the flag should catch: the
-fraction flagged there is its true positive rate. Energies are the chosen action's, as the service answers them
-(fp32, the card's sampler defaults, `trainer.ood.chosen_energies`), with another sampler seed than the card's.
-AUROC: the probability that a random other-dataset state has a higher energy than a random held-out one.
+model never saw, from the same distribution). The rollout states are those the policy itself visits: its own
+episodes in the card's environment, at the card's sampler defaults, through `LocalPolicy` (the service's sampler
+and rule). Far states are held-out states with one coordinate moved --far-sigmas (card) standard deviations
+outside the training range, alternately below and above. The flag is `service.protocol.ood` at irvs-service's
+default `--ood-quantile` and `--ood-sigma` unless given. Energies are the chosen action's, as the service answers
+them (fp32, the card's sampler defaults), with another sampler seed than the card's. AUROC: the probability that
+a random other-dataset state has a higher energy than a random held-out one.
 """
 
 from __future__ import annotations
@@ -17,12 +20,18 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnx
 
 from bench.common import cpu_flags, machine, print_table, write_json
+from clients.local import LocalPolicy
+from clients.rollout import RolloutSettings, run_episodes
 from service.model import read_card
+from service.protocol.card import OOD_LEVELS, ModelCard
+from service.protocol.ood import OodRule
+from service.settings import ServiceSettings
 from trainer.data.loaders import load_offline_dataset
 from trainer.ood import chosen_energies
 
@@ -31,6 +40,19 @@ def dataset_states(path: str, count: int, seed: int) -> np.ndarray:
     obs = np.concatenate([e.observations for e in load_offline_dataset(path).episodes]).astype(np.float32)
     rng = np.random.default_rng(seed)
     return obs[rng.choice(len(obs), size=min(count, len(obs)), replace=False)]
+
+
+def far_states(card: ModelCard, states: np.ndarray, sigmas: float, seed: int) -> np.ndarray:
+    """`states` with one random coordinate each moved `sigmas` standard deviations outside the training range
+    (the card's; from the mean on a card without one), alternately below and above."""
+    rule = OodRule.from_card(card, 0.0, 1.0)
+    assert rule is not None
+    rng = np.random.default_rng(seed)
+    out = states.astype(np.float64)
+    for row in range(len(out)):
+        j = rng.integers(card.obs_dim)
+        out[row, j] = rule.high[j] + sigmas * rule.std[j] if row % 2 else rule.low[j] - sigmas * rule.std[j]
+    return out
 
 
 def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
@@ -46,71 +68,202 @@ def auroc(negatives: np.ndarray, positives: np.ndarray) -> float:
     return float(pos / (len(positives) * len(negatives)))
 
 
+class _Recording:
+    """LocalPolicy behind the policy interface, remembering every observation it was asked about and its flag."""
+
+    def __init__(self, policy: LocalPolicy) -> None:
+        self.policy = policy
+        self.obs: list[np.ndarray] = []
+        self.ood: list[np.ndarray] = []
+
+    def infer(self, observations: Any, **settings: Any):
+        result = self.policy.infer(observations, **settings)
+        self.obs.append(np.asarray(observations, dtype=np.float64))
+        self.ood.append(np.asarray(result.ood, dtype=bool))
+        return result
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+
+def rollout_states(
+    model: Path, card: ModelCard, episodes: int, parallel: int, seed: int, level: float, sigma: float
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The states the policy visits in `episodes` of its own episodes at the card's sampler defaults, and the
+    flag the service's rule gave each; plus the episodes' report (success, return)."""
+    policy = _Recording(LocalPolicy(model, threads=1, ood_quantile=level, ood_sigma=sigma))
+    if not card.env_id:
+        raise SystemExit(f"{model} records no environment: pass --rollouts 0")
+    report = run_episodes(
+        policy,
+        card.env_id,
+        card.model_dump(mode="json"),
+        RolloutSettings(episodes=episodes, seed=seed, parallel=parallel, transport="local", progress=False),
+    )
+    summary = {
+        "episodes": report.episodes,
+        "success_rate": report.success_rate,
+        "mean_return": report.mean_return,
+    }
+    return np.concatenate(policy.obs), np.concatenate(policy.ood), summary
+
+
+def _rates(rule: OodRule, obs: np.ndarray, energies: np.ndarray | None) -> dict[str, Any]:
+    """How often the rule flags `obs` at the card's defaults, and by which check."""
+    distance = rule.distance(obs)
+    by_obs = distance > rule.sigma if rule.sigma else np.zeros(len(obs), dtype=bool)
+    flagged = rule.flags(obs, energies, at_defaults=True)
+    return {
+        "states": len(obs),
+        "flagged": float(flagged.mean()),
+        "by_observation_check": float(by_obs.mean()),
+        "by_energy_check": float((flagged & ~by_obs).mean()),
+        "distance_sigmas": {
+            "p50": float(np.quantile(distance, 0.5)),
+            "p99": float(np.quantile(distance, 0.99)),
+            "max": float(distance.max()),
+        },
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
+    defaults = ServiceSettings.model_fields
     parser = argparse.ArgumentParser(prog="python -m bench.ood", description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--model", type=Path, required=True, help="exported energy model with energy quantiles"
+        "--model", type=Path, required=True, help="exported model (energy quantiles optional)"
     )
     parser.add_argument(
         "--held-out", required=True, help="dataset of the training distribution, another seed"
     )
     parser.add_argument(
-        "--other", action="append", required=True, help="dataset of another distribution (repeatable)"
+        "--other", action="append", default=[], help="dataset of another distribution (repeatable)"
     )
     parser.add_argument("--states", type=int, default=1000, help="states drawn from each dataset")
-    parser.add_argument("--seed", type=int, default=1, help="seed of the state draw and the sampler")
+    parser.add_argument(
+        "--rollouts",
+        type=int,
+        default=20,
+        help="the policy's own episodes in the card's environment (0: none)",
+    )
+    parser.add_argument("--parallel", type=int, default=10, help="environments stepping in lockstep")
+    parser.add_argument(
+        "--far-sigmas", type=float, default=20.0, help="how far outside the training range the far states lie"
+    )
+    parser.add_argument(
+        "--level", type=float, default=defaults["ood_quantile"].default, help="--ood-quantile"
+    )
+    parser.add_argument("--sigma", type=float, default=defaults["ood_sigma"].default, help="--ood-sigma")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the state draws, episodes and sampler")
     parser.add_argument("--json", type=Path, default=Path("bench/results/ood.json"))
     args = parser.parse_args(argv)
 
     card = read_card(onnx.load(str(args.model)), args.model)
+    rule = OodRule.from_card(card, args.level, args.sigma)
+    if rule is None:
+        raise SystemExit("both checks are off (--level 0 --sigma 0): nothing to measure")
     quantiles = card.energy_quantiles
-    if quantiles is None:
-        raise SystemExit(f"{args.model} records no energy quantiles: re-export it with `trainer export`")
     load_start = os.getloadavg()
-    held = chosen_energies(args.model, dataset_states(args.held_out, args.states, args.seed), seed=args.seed)
-    others = {
-        path: chosen_energies(args.model, dataset_states(path, args.states, args.seed), seed=args.seed)
-        for path in args.other
-    }
+
+    def energies(obs: np.ndarray) -> np.ndarray | None:
+        return chosen_energies(args.model, obs, seed=args.seed) if card.is_energy_model else None
+
+    held = dataset_states(args.held_out, args.states, args.seed)
+    far = far_states(card, held, args.far_sigmas, args.seed)
+    very_far = far_states(card, held[:64], 1e6, args.seed + 1)
+    measured = {"held-out": (held, energies(held)), f"far ({args.far_sigmas:g} sigma)": (far, energies(far))}
+    measured["very far (1e6 sigma)"] = (very_far, energies(very_far))
+    others = {path: dataset_states(path, args.states, args.seed) for path in args.other}
+    for path, obs in others.items():
+        measured[path] = (obs, energies(obs))
+    served = {name: _rates(rule, obs, e) for name, (obs, e) in measured.items()}
+    report: dict[str, Any] | None = None
+    if args.rollouts:
+        obs, flags, report = rollout_states(
+            args.model, card, args.rollouts, args.parallel, args.seed, args.level, args.sigma
+        )
+        served["rollouts"] = {**_rates(rule, obs, None), "flagged": float(flags.mean())}
+        served["rollouts"]["by_energy_check"] = (
+            float(flags.mean()) - served["rollouts"]["by_observation_check"]
+        )
     load_end = os.getloadavg()
-    levels = [float(level) for level in quantiles.quantiles]
-    rows, results = [], []
-    for level in levels:
-        threshold = quantiles.threshold(level)
-        entry = {
-            "level": level,
-            "threshold": threshold,
-            "false_positive_rate": float(np.mean(held > threshold)),
-        }
-        entry["true_positive_rate"] = {path: float(np.mean(e > threshold)) for path, e in others.items()}
-        results.append(entry)
-        rows.append([level, threshold, entry["false_positive_rate"], *entry["true_positive_rate"].values()])
-    areas = {path: auroc(held, e) for path, e in others.items()}
+
     flags = cpu_flags()
     print(
-        f"\n{args.model.name}: {len(held)} held-out states ({args.held_out}); card quantiles on "
-        f"{quantiles.states} training states; load average {load_start[0]:.1f} -> {load_end[0]:.1f}; CPU flags: "
-        f"{' '.join(flags) or 'none of amx/avx512/avx_vnni'}"
+        f"\n{args.model.name} (card schema {card.schema_version}, "
+        f"{'observation range' if card.obs_low is not None else 'no observation range: distances from the mean'}"
+        f"): the flag at --ood-quantile {args.level:g} --ood-sigma {args.sigma:g}; load average "
+        f"{load_start[0]:.1f} -> {load_end[0]:.1f}; CPU flags: {' '.join(flags) or 'none of amx/avx512/avx_vnni'}"
     )
     print_table(
-        ["level", "energy", "false positive rate", *(f"TPR {Path(p).name}" for p in args.other)], rows
+        ["states", "count", "flagged", "by observation", "by energy", "distance p99 (sigma)", "max"],
+        [
+            [
+                name,
+                r["states"],
+                r["flagged"],
+                r["by_observation_check"],
+                r["by_energy_check"],
+                r["distance_sigmas"]["p99"],
+                r["distance_sigmas"]["max"],
+            ]
+            for name, r in served.items()
+        ],
     )
-    for path, area in areas.items():
-        print(f"AUROC held-out vs {path}: {area:.3f}")
+    if report is not None:
+        print(
+            f"rollouts: {report['episodes']} episodes, success {report['success_rate']:.0%}, "
+            f"return {report['mean_return']:.3f}"
+        )
+    levels: list[dict[str, Any]] = []
+    if quantiles is not None:
+        held_e = measured["held-out"][1]
+        assert held_e is not None
+        rows = []
+        for level in OOD_LEVELS:
+            entry = {
+                "level": level,
+                "upper": quantiles.threshold(level),
+                "lower": quantiles.threshold(round(1 - level, 6)) if card.schema_version > 1 else None,
+                "false_positive_rate": float(quantiles.flags(held_e, level).mean()),
+                "true_positive_rate": {
+                    path: float(quantiles.flags(measured[path][1], level).mean()) for path in others
+                },
+            }
+            levels.append(entry)
+            rows.append(
+                [level, entry["lower"], entry["upper"], entry["false_positive_rate"]]
+                + list(entry["true_positive_rate"].values())
+            )
+        print("the energy check alone (both tails, at the card's defaults):")
+        print_table(
+            ["level", "lower", "upper", "held-out flagged", *(f"{Path(p).name} flagged" for p in others)],
+            rows,
+        )
+        for path in others:
+            print(f"AUROC of the energy, held-out vs {path}: {auroc(held_e, measured[path][1]):.3f}")
     write_json(
         args.json,
         {
             "benchmark": "ood",
             "machine": {**machine(), "cpu_flags": flags, "load_start": load_start, "load_end": load_end},
             "model": str(args.model),
+            "card_schema": card.schema_version,
+            "observation_range": card.obs_low is not None,
             "held_out": args.held_out,
             "other": args.other,
             "states": args.states,
             "seed": args.seed,
-            "held_out_energy_quantiles": {f"{q:g}": float(np.quantile(held, q)) for q in (0.5, 0.9, 0.99)},
-            "other_energy_medians": {path: float(np.median(e)) for path, e in others.items()},
-            "results": results,
-            "auroc": areas,
+            "level": args.level,
+            "sigma": args.sigma,
+            "far_sigmas": args.far_sigmas,
+            "served": served,
+            "rollouts": report,
+            "energy_levels": levels,
+            "auroc": {
+                path: auroc(measured["held-out"][1], measured[path][1])
+                for path in others
+                if quantiles is not None
+            },
         },
     )
     return 0

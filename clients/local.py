@@ -8,9 +8,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from clients.policy import ActResult, SamplerSettings, as_observation_batch
+from service.protocol.ood import OOD_SIGMA, OodRule
 
 if TYPE_CHECKING:
     from service.sessions import SessionConfig
@@ -26,10 +25,11 @@ class LocalPolicy:
         precision: str = "fp32",
         sessions: SessionConfig | None = None,
         ood_quantile: float | None = None,
+        ood_sigma: float = OOD_SIGMA,
     ) -> None:
         """`sessions`: warm starts for requests with a session id, kept as the service keeps them (default
         settings; a request's session is honoured either way). `ood_quantile`: flag rows out of distribution as
-        `irvs-service --ood-quantile` does (None: no flag)."""
+        `irvs-service --ood-quantile` and `--ood-sigma` do (None: no flag; 0: the observation check alone)."""
         # Here, not at the top: these pull in onnxruntime (the service extra), which the rest of clients avoids.
         from service.model import load_model
         from service.sampler import Sampler
@@ -40,10 +40,10 @@ class LocalPolicy:
         self.settings = settings or SamplerSettings()
         self.name = self.model_path.stem
         self._sessions = SessionStore(sessions or SessionConfig())
-        quantiles = self._sampler.card.energy_quantiles
-        if ood_quantile is not None and quantiles is None:
+        card = self._sampler.card
+        if ood_quantile and card.is_energy_model and card.energy_quantiles is None:
             raise ValueError(f"{self.model_path} records no energy quantiles: re-export it to flag states")
-        self.ood_quantile = ood_quantile
+        self._ood = None if ood_quantile is None else OodRule.from_card(card, ood_quantile, ood_sigma)
 
     def card(self) -> dict[str, Any]:
         """The model card as a dict (the same document GET /v1/model serves)."""
@@ -77,8 +77,14 @@ class LocalPolicy:
             },
             latency_ms=elapsed,
             ood=None
-            if self.ood_quantile is None or out.energies is None
-            else np.asarray(self._sampler.card.energy_quantiles.flags(out.energies, self.ood_quantile)),
+            if self._ood is None
+            else self._ood.flags(
+                obs,
+                out.energies,
+                at_defaults=spec == sampler.default_spec
+                and out.steps >= spec.steps
+                and not any(out.warm_rows or ()),
+            ),
         )
 
     def reset(self) -> None:

@@ -105,6 +105,9 @@ class BatchOutput:
     warm_rows: int | None = None
     # time.monotonic() when the worker handed the answer over (the start of its way back to the caller).
     finished: float = 0.0
+    # The job's observations and sampler settings (what the out-of-distribution flag judges the answer by).
+    obs: np.ndarray | None = None
+    spec: SamplerSpec | None = None
 
 
 @dataclass(eq=False)
@@ -619,7 +622,9 @@ class Batcher:
                 steps=result.steps,
             )
             warm = self._keep(job, result, i)
-            out = BatchOutput(share, start - job.arrived, elapsed, rows, warm, time.monotonic())
+            out = BatchOutput(
+                share, start - job.arrived, elapsed, rows, warm, time.monotonic(), job.obs, job.spec
+            )
             self._finish(job, out)
 
     def _segment(self, job: Job) -> Segment:

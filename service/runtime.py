@@ -19,6 +19,7 @@ from service.errors import BadRequest
 from service.metrics import ServiceMetrics, VersionMetrics
 from service.model import ServedModel
 from service.protocol.errors import validation_message
+from service.protocol.ood import OodRule
 from service.protocol.sampler import SamplerSettings, SamplerSpec
 from service.protocol.schemas import ActRequest, ActResponse, Timing
 from service.sampler import Sampler, SampleResult
@@ -83,9 +84,8 @@ class Runtime:
         self.flops_per_chain_step = (
             self.sampler.flops_per_chain_step() if model.card.is_energy_model else None
         )
-        # The out-of-distribution flag: the card's training energies and the level (None: no quantiles in the card,
-        # or --ood-quantile 0).
-        self.ood_quantiles = model.card.energy_quantiles if settings.ood_quantile else None
+        # The out-of-distribution flag (service.protocol.ood; None: both checks off).
+        self.ood_rule = OodRule.from_card(model.card, settings.ood_quantile, settings.ood_sigma)
         # Set once by begin_drain (SIGTERM): time.monotonic() by which everything accepted is answered.
         self.drain_deadline: float | None = None
 
@@ -264,11 +264,17 @@ class Runtime:
                 )
         return result
 
-    def ood(self, energies: np.ndarray | None) -> list[bool] | None:
-        """Per row: the chosen action's energy beyond the training data's --ood-quantile (None: no flag)."""
-        if energies is None or self.ood_quantiles is None:
+    def ood(self, out: BatchOutput, result: SampleResult) -> list[bool] | None:
+        """Per row of the job: out of distribution (None: the flag is off). The energy check counts only for a
+        call that ran the card's sampler defaults, every step, from cold chains."""
+        if self.ood_rule is None or out.obs is None:
             return None
-        return self.ood_quantiles.flags(energies, self.settings.ood_quantile)
+        at_defaults = (
+            out.spec == self.defaults
+            and (result.steps is None or result.steps >= self.defaults.steps)
+            and not out.warm_rows
+        )
+        return self.ood_rule.flags(out.obs, result.energies, at_defaults).tolist()
 
     def act_response(self, out: BatchOutput, request_id: str | None = None) -> ActResponse:
         result = self.checked(out.result)
@@ -276,7 +282,7 @@ class Runtime:
             actions=result.actions.tolist(),
             returns=None if result.returns is None else result.returns.tolist(),
             energies=None if result.energies is None else result.energies.tolist(),
-            ood=self.ood(result.energies),
+            ood=self.ood(out, result),
             model=self.name,
             version=self.version,
             timing=Timing(

@@ -9,8 +9,9 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.protocol.card import ENERGY_QUANTILE_LEVELS
+from service.protocol.card import OOD_LEVELS
 from service.protocol.keys import check_endpoint, check_name
+from service.protocol.ood import OOD_SIGMA
 from service.repository.policy import VersionPolicy
 
 
@@ -246,14 +247,25 @@ class ServiceSettings(BaseSettings):
         json_schema_extra={"metavar": "FRACTION"},
     )
     ood_quantile: float = Field(
-        default=0.99,
+        # Both tails: 0.995 flags about 1% of the training distribution's states by energy (bench.ood: 1.5% of
+        # held-out didactic states; 0.99 flagged 2.8%).
+        default=0.995,
         ge=0,
         lt=1,
-        description="flag an answer's row out of distribution (`ood`) when its chosen action's energy lies beyond "
-        "this quantile of the training energies the model card records ("
-        + ", ".join(f"{level:g}" for level in ENERGY_QUANTILE_LEVELS)
-        + "); 0: off",
+        description="flag an answer's row out of distribution (`ood`) when, at the card's sampler defaults, its "
+        "chosen action's energy lies above this quantile of the training energies the model card records or "
+        "below the one at 1 - this ("
+        + ", ".join(f"{level:g}" for level in OOD_LEVELS)
+        + "); 0: no energy check",
         json_schema_extra={"metavar": "LEVEL"},
+    )
+    ood_sigma: float = Field(
+        default=OOD_SIGMA,
+        ge=0,
+        description="flag an answer's row out of distribution (`ood`) when an observation coordinate lies more "
+        "than this many standard deviations outside the training data's range (the card's; a card without one: "
+        "from its mean), whatever the energy says; 0: no observation check",
+        json_schema_extra={"metavar": "SIGMAS"},
     )
     header_timeout_s: float = Field(
         default=10.0,
@@ -338,9 +350,9 @@ class ServiceSettings(BaseSettings):
     @field_validator("ood_quantile")
     @classmethod
     def _recorded_level(cls, value: float) -> float:
-        if value and not any(abs(value - level) < 1e-9 for level in ENERGY_QUANTILE_LEVELS):
+        if value and not any(abs(value - level) < 1e-9 for level in OOD_LEVELS):
             raise ValueError(
-                f"must be 0 (off) or a level model cards record: {', '.join(f'{x:g}' for x in ENERGY_QUANTILE_LEVELS)}"
+                f"must be 0 (off) or a level model cards record both tails of: {', '.join(f'{x:g}' for x in OOD_LEVELS)}"
             )
         return value
 

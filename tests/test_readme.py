@@ -166,3 +166,5 @@ def test_readme_blocks_run_as_pasted_in_order(tmp_path):
     assert (work / "runs/didactic-irvs/learning-curve.png").is_file()
     assert (work / "didactic.onnx").is_file() and (work / "paths.png").is_file()
     assert '"actions"' in stdout  # the curl /act answer
+    # ... for a state of the room, at the README's own settings: in distribution.
+    assert '"ood":[false]' in stdout, stdout[-3000:]

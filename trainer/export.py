@@ -25,7 +25,6 @@ from service.backends import openvino_version
 from service.model import load_model, read_card
 from service.protocol.card import (
     CARD_KEY,
-    EnergyQuantiles,
     ModelCard,
     PrecisionCheck,
     ReturnInfo,
@@ -38,6 +37,7 @@ from trainer.algos import Algorithm, build_algorithm
 from trainer.algos.ebm import EnergyPolicy
 from trainer.algos.explicit import BCPolicy, RvSPolicy
 from trainer.data.loaders import load_offline_dataset
+from trainer.fit import split_episodes
 from trainer.models.energy import EnergyNet
 from trainer.models.layers import fold_spectral_norm
 from trainer.ood import QUANTILE_STATES, energy_quantiles
@@ -244,7 +244,7 @@ def export_policy(
         )
     proto = onnx.load(str(tmp))
     proto.producer_name = PRODUCER
-    proto.doc_string = f"irvs {policy.config.algo} policy exported from {policy.run_dir}"
+    proto.doc_string = f"irvs {policy.config.algo} policy exported from run {Path(policy.run_dir).name}"
     card = build_card(policy, evaluation)
     del proto.metadata_props[:]
     entry = proto.metadata_props.add()
@@ -257,8 +257,7 @@ def export_policy(
         tmp.unlink(missing_ok=True)
         raise
     tmp.replace(out)
-    if policy.config.is_energy_model:
-        record_energy_quantiles(policy, out)
+    record_training_statistics(policy, out)
     log.debug(
         "exported %s (%d steps) to %s, %.2f MB",
         policy.config.algo,
@@ -331,12 +330,23 @@ class PrecisionCheckFailed(ValueError):
     """A reduced precision missed its bars; the file was written without recording it."""
 
 
-def dataset_states(policy: TrainedPolicy, count: int = 256, *, seed: int = 0) -> np.ndarray:
-    """`count` observations of the policy's own dataset, drawn without replacement (seeded)."""
+def training_observations(policy: TrainedPolicy) -> np.ndarray:
+    """Every observation of the episodes the policy trained on (its dataset less the held-out episodes of
+    `data.validation_fraction`, split as `trainer fit` split them)."""
     dataset = load_offline_dataset(policy.config.dataset)
-    obs = np.concatenate([e.observations for e in dataset.episodes]).astype(np.float32)
+    train, _ = split_episodes(dataset, policy.config.data.validation_fraction, policy.config.seed)
+    return np.concatenate([e.observations for e in train.episodes]).astype(np.float32)
+
+
+def draw_states(obs: np.ndarray, count: int, *, seed: int = 0) -> np.ndarray:
+    """`count` of `obs`, drawn without replacement (seeded)."""
     rng = np.random.default_rng(seed)
     return obs[rng.choice(len(obs), size=min(count, len(obs)), replace=False)]
+
+
+def dataset_states(policy: TrainedPolicy, count: int = 256, *, seed: int = 0) -> np.ndarray:
+    """`count` observations of the episodes the policy trained on, drawn without replacement (seeded)."""
+    return draw_states(training_observations(policy), count, seed=seed)
 
 
 def check_precision(
@@ -443,22 +453,25 @@ def update_card(path: Path | str, changes: Callable[[ModelCard], dict[str, Any]]
     return card
 
 
-def record_energy_quantiles(policy: TrainedPolicy, path: Path | str) -> EnergyQuantiles | None:
-    """Compute the card's energy quantiles (`trainer.ood`) on the policy's dataset states and write them into the
-    file's card; None (with a warning) when the dataset cannot be read here, so the file serves without the flag."""
+def record_training_statistics(policy: TrainedPolicy, path: Path | str) -> ModelCard | None:
+    """Write the card's observation range (the smallest and largest training observation per coordinate) and,
+    for energy models, its energy quantiles (`trainer.ood`) on training states, for the service's
+    out-of-distribution flag; None (with a warning) when the dataset cannot be read here: the file serves, and
+    the flag measures observations from the card's mean and has no energy check."""
     try:
-        states = dataset_states(policy, QUANTILE_STATES)
+        obs = training_observations(policy)
     except (OSError, ValueError, KeyError) as exc:
         log.warning(
-            "energy quantiles not recorded (the service's out-of-distribution flag stays off for this file): "
-            "cannot read the dataset %s (%s)",
+            "the training observations' range and energy quantiles are not recorded (the out-of-distribution "
+            "flag measures from the card's mean, without an energy check): cannot read the dataset %s (%s)",
             policy.config.dataset,
             exc,
         )
         return None
-    quantiles = energy_quantiles(path, states)
-    update_card(path, lambda card: {"energy_quantiles": quantiles})
-    return quantiles
+    changes: dict[str, Any] = {"obs_low": obs.min(axis=0).tolist(), "obs_high": obs.max(axis=0).tolist()}
+    if policy.config.is_energy_model:
+        changes["energy_quantiles"] = energy_quantiles(path, draw_states(obs, QUANTILE_STATES))
+    return update_card(path, lambda card: changes)
 
 
 def validate_precisions(

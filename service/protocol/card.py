@@ -16,7 +16,10 @@ from service.protocol.normalization import Normalization
 from service.protocol.sampler import SamplerSpec
 
 CARD_KEY = "irvs"
-SCHEMA_VERSION = 1
+# 2: the training observations' range (`obs_low`, `obs_high`) and both tails of the energy quantiles. Cards of
+# version 1 still load: without a range, the out-of-distribution flag measures from the mean.
+SCHEMA_VERSION = 2
+READ_VERSIONS = (1, 2)
 
 AlgorithmName = Literal["irvs", "ibc", "bc", "rvs", "rvs-target"]
 ENERGY_ALGORITHMS = ("irvs", "ibc")
@@ -76,8 +79,13 @@ class PrecisionCheck(BaseModel):
     checked_at: str = Field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
 
 
-# Quantile levels of the training energies a card records (`--ood-quantile` is one of them).
-ENERGY_QUANTILE_LEVELS = (0.5, 0.75, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999)
+# Levels `--ood-quantile` may name: an energy above the quantile at the level, or below the one at 1 - level, is
+# out of distribution.
+OOD_LEVELS = (0.9, 0.95, 0.975, 0.99, 0.995, 0.999)
+# Quantile levels of the training energies a card records: both tails of every OOD level, and the quartiles.
+ENERGY_QUANTILE_LEVELS = tuple(
+    sorted({round(1 - level, 6) for level in OOD_LEVELS} | set(OOD_LEVELS) | {0.25, 0.5, 0.75})
+)
 
 
 class EnergyQuantiles(BaseModel):
@@ -104,9 +112,16 @@ class EnergyQuantiles(BaseModel):
             "of those"
         )
 
-    def flags(self, energies: Any, level: float) -> list[bool]:
-        """Per row: the energy lies beyond the quantile at `level` (out of distribution)."""
-        return (np.asarray(energies, dtype=np.float64) > self.threshold(level)).tolist()
+    def flags(self, energies: Any, level: float) -> np.ndarray:
+        """Per row: the energy lies in either tail, above the quantile at `level` or below the one at 1 - level
+        (a ReLU energy net can fall without bound away from its data, as well as rise). A card of schema 1
+        records the upper levels only: then the upper tail alone."""
+        energies = np.asarray(energies, dtype=np.float64)
+        out = energies > self.threshold(level)
+        lower = [v for k, v in self.quantiles.items() if abs(float(k) - (1 - level)) < 1e-9]
+        if lower:
+            out |= energies < lower[0]
+        return out
 
 
 class ModelCard(BaseModel):
@@ -126,6 +141,10 @@ class ModelCard(BaseModel):
     # Observation standardisation (already inside the graph; recorded for clients and audits).
     obs_mean: list[float]
     obs_std: list[float]
+    # Per coordinate, the smallest and largest raw observation of the training episodes (the out-of-distribution
+    # flag's observation check); None on cards of schema 1.
+    obs_low: list[float] | None = None
+    obs_high: list[float] | None = None
     returns: ReturnInfo | None = None
     sampler: SamplerSpec | None = None
     # Energy-model graph size (for FLOP accounting); None for explicit models.
@@ -150,9 +169,9 @@ class ModelCard(BaseModel):
     @field_validator("schema_version")
     @classmethod
     def _known_version(cls, value: int) -> int:
-        if value != SCHEMA_VERSION:
+        if value not in READ_VERSIONS:
             raise ValueError(
-                f"model card schema version {value} is not supported (this service reads version {SCHEMA_VERSION}); "
+                f"model card schema version {value} is not supported (this service reads versions {_versions()}); "
                 "re-export the model with a matching trainer"
             )
         return value
@@ -167,6 +186,16 @@ class ModelCard(BaseModel):
             raise ValueError(
                 f"observation statistics have {len(self.obs_mean)}/{len(self.obs_std)} entries for obs_dim {self.obs_dim}"
             )
+        if (self.obs_low is None) != (self.obs_high is None):
+            raise ValueError("the observation range needs both obs_low and obs_high, or neither")
+        if self.obs_low is not None and self.obs_high is not None:
+            if len(self.obs_low) != self.obs_dim or len(self.obs_high) != self.obs_dim:
+                raise ValueError(
+                    f"the observation range has {len(self.obs_low)}/{len(self.obs_high)} entries for obs_dim "
+                    f"{self.obs_dim}"
+                )
+            if any(lo > hi for lo, hi in zip(self.obs_low, self.obs_high, strict=True)):
+                raise ValueError("the observation range has a coordinate whose obs_low exceeds its obs_high")
         if self.is_energy_model and self.sampler is None:
             raise ValueError(f"an energy model ({self.algorithm}) needs sampler defaults in its card")
         if self.uses_return and self.returns is None:
@@ -205,10 +234,14 @@ class ModelCard(BaseModel):
     @classmethod
     def from_json(cls, text: str) -> ModelCard:
         raw = json.loads(text)
-        if isinstance(raw, dict) and raw.get("schema_version", SCHEMA_VERSION) != SCHEMA_VERSION:
+        if isinstance(raw, dict) and raw.get("schema_version", SCHEMA_VERSION) not in READ_VERSIONS:
             # Say the version problem alone, not every field a future schema may have changed.
             raise ValueError(
                 f"model card schema version {raw.get('schema_version')} is not supported (this service reads "
-                f"version {SCHEMA_VERSION}); re-export the model with a matching trainer"
+                f"versions {_versions()}); re-export the model with a matching trainer"
             )
         return cls.model_validate(raw)
+
+
+def _versions() -> str:
+    return " and ".join(str(v) for v in READ_VERSIONS)

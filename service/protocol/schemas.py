@@ -69,8 +69,9 @@ class ActResponse(BaseModel):
     returns: list[float] | None = None
     # [B] energies of the selected chains (energy models), else None.
     energies: list[float] | None = None
-    # [B] out of distribution: the energy lies beyond the training energies' quantile the service is set to
-    # (irvs-service --ood-quantile); None when the model card records no quantiles or the flag is off.
+    # [B] out of distribution (service.protocol.ood): an observation coordinate more than --ood-sigma standard
+    # deviations outside the training range, or, at the card's sampler defaults, the energy in either tail of the
+    # training energies (--ood-quantile); None when the flag is off.
     ood: list[bool] | None = None
     model: str
     # The version that served the request (None only from services older than the model repository).

@@ -24,18 +24,31 @@ def test_warm_benchmark_rolls_out_cold_and_warm_over_http(tiny_models, tmp_path:
     assert warm["steps_per_action"] == (4 * 3 + (warm["actions"] - 3)) / warm["actions"]
 
 
-def test_ood_benchmark_rates_every_recorded_level(tiny_models, tiny_dataset, tmp_path: Path) -> None:
+def test_ood_benchmark_rates_the_served_flag_and_every_level(
+    tiny_models, tiny_dataset, tmp_path: Path
+) -> None:
     from bench import ood as bench_ood
+    from service.protocol.card import OOD_LEVELS
 
     out = tmp_path / "ood.json"
     data = str(tiny_dataset)
     argv = ["--model", str(tiny_models["irvs"]), "--held-out", data, "--other", data, "--states", "64",
-            "--json", str(out)]  # fmt: skip
+            "--rollouts", "2", "--parallel", "2", "--json", str(out)]  # fmt: skip
     assert bench_ood.main(argv) == 0
     report = json.loads(out.read_text())
-    assert len(report["results"]) == 8
-    for row in report["results"]:
-        assert 0.0 <= row["false_positive_rate"] <= 1.0
+    served = report["served"]
+    # Every far state is flagged, by the observation check; the training data's states are within its range.
+    assert served["far (20 sigma)"]["flagged"] == served["far (20 sigma)"]["by_observation_check"] == 1.0
+    assert served["very far (1e6 sigma)"]["flagged"] == 1.0
+    assert (
+        served["held-out"]["by_observation_check"] == 0.0
+        and served["held-out"]["distance_sigmas"]["max"] == 0
+    )
+    assert served["rollouts"]["states"] > 0 and 0.0 <= served["rollouts"]["flagged"] <= 1.0
+    assert report["rollouts"]["episodes"] == 2
+    assert [row["level"] for row in report["energy_levels"]] == list(OOD_LEVELS)
+    for row in report["energy_levels"]:
+        assert row["lower"] < row["upper"] and 0.0 <= row["false_positive_rate"] <= 1.0
         # The same states on both sides: the flag fires as often on either.
         assert row["true_positive_rate"][data] == row["false_positive_rate"]
     assert abs(report["auroc"][data] - 0.5) < 1e-9

@@ -96,10 +96,27 @@ def test_a_file_without_a_card_is_refused(tiny_models, tmp_path):
 
 def test_a_card_of_another_schema_version_is_refused(tiny_models, tmp_path):
     path = _with_card(
-        tiny_models["irvs"], tmp_path / "v2.onnx", lambda card: {**card, "schema_version": SCHEMA_VERSION + 1}
+        tiny_models["irvs"],
+        tmp_path / "next.onnx",
+        lambda card: {**card, "schema_version": SCHEMA_VERSION + 1},
     )
-    message = _refused(path, "schema version 2 is not supported")
+    message = _refused(path, f"schema version {SCHEMA_VERSION + 1} is not supported")
     assert "re-export" in message
+
+
+def test_a_card_of_schema_1_still_loads_without_the_observation_range(tiny_models, tmp_path):
+    def first_schema(card: dict) -> dict:
+        old = {k: v for k, v in card.items() if k not in ("obs_low", "obs_high")}
+        levels = {"0.5", "0.75", "0.9", "0.95", "0.975", "0.99", "0.995", "0.999"}  # the upper ones only
+        quantiles = {k: v for k, v in old["energy_quantiles"]["quantiles"].items() if k in levels}
+        return {
+            **old,
+            "schema_version": 1,
+            "energy_quantiles": {**old["energy_quantiles"], "quantiles": quantiles},
+        }
+
+    card = load_model(_with_card(tiny_models["irvs"], tmp_path / "v1.onnx", first_schema), threads=1).card
+    assert card.schema_version == 1 and card.obs_low is None and card.energy_quantiles is not None
 
 
 def test_an_invalid_card_is_refused(tiny_models, tmp_path):
@@ -110,7 +127,17 @@ def test_an_invalid_card_is_refused(tiny_models, tmp_path):
 @pytest.mark.parametrize(
     "algo,edit,match",
     [
-        ("irvs", {"obs_dim": 3, "obs_mean": [0.0] * 3, "obs_std": [1.0] * 3}, "input 'obs' has shape"),
+        (
+            "irvs",
+            {
+                "obs_dim": 3,
+                "obs_mean": [0.0] * 3,
+                "obs_std": [1.0] * 3,
+                "obs_low": [0.0] * 3,
+                "obs_high": [1.0] * 3,
+            },
+            "input 'obs' has shape",
+        ),
         ("ibc", {"act_dim": 1, "action_low": [-1.0], "action_high": [1.0]}, "input 'action' has shape"),
         # An IBC graph under an IRvS card: the return input is missing.
         (
@@ -145,7 +172,7 @@ def test_inspect_prints_card_and_signature(tiny_models, capsys):
     assert "algorithm  irvs" in text
     assert "input  action         float32 [batch, chains, 2]" in text
     assert "output grad_ret       float32 [batch, chains, 1]" in text
-    assert '"schema_version": 1' in text
+    assert f'"schema_version": {SCHEMA_VERSION}' in text
     assert service_main(["inspect", str(tiny_models["rvs"])]) == 0
     out = capsys.readouterr().out
     assert "input  eta_inv        float32 [1]" in out and '"algorithm": "rvs"' in out
