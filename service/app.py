@@ -21,7 +21,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import OPEN_PATHS, ApiKeyMiddleware
 from service.errors import ServiceError, error_json
-from service.hooks import MODEL_KEY
+from service.hooks import CLOSED_STATUS_KEY, MODEL_KEY
+from service.logs import RateLimitedLog
 from service.metrics import ServiceMetrics
 from service.model import ServedModel
 from service.protocol.errors import validation_message
@@ -32,6 +33,7 @@ from service.settings import ServiceSettings
 from service.zenoh_channel import ZenohChannels
 
 logger = logging.getLogger(__name__)
+_errors = RateLimitedLog(logger)
 
 
 def create_app(
@@ -139,7 +141,13 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        logger.exception("unexpected error on %s %s", request.method, request.url.path)
+        # With its traceback, once per 10 s for each kind: a request that fails every time must not fill the log.
+        _errors(
+            f"{type(exc).__name__} {request.method}",
+            logging.ERROR,
+            f"unexpected error on {request.method} {request.url.path}",
+            exc_info=exc,
+        )
         return error_json(500, "internal error while serving the request; the server log has the details")
 
 
@@ -352,6 +360,9 @@ class MetricsMiddleware:
                 status = 500
             raise
         finally:
+            if status == CLIENT_GONE:
+                # Unless the server answered it itself and closed the connection (service.server).
+                status = scope.get(CLOSED_STATUS_KEY, CLIENT_GONE)
             app = scope.get("app")
             metrics = getattr(app.state, "metrics", None) if app is not None else None
             if metrics is not None:

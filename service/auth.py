@@ -12,13 +12,11 @@ import json
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.hooks import PROBE_PATHS
+
 # Liveness and readiness probes, and the API docs, answer without a key (orchestrators probe without one).
-OPEN_PATHS = frozenset(
+OPEN_PATHS = PROBE_PATHS | frozenset(
     {
-        "/healthz",
-        "/readyz",
-        "/v2/health/live",
-        "/v2/health/ready",
         "/docs",
         "/docs/oauth2-redirect",
         "/redoc",

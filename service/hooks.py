@@ -1,5 +1,6 @@
 """What the HTTP server (`service/server.py`) shares with the app and its routes, in a module of its own so that
-neither imports the other: the ASGI scope keys a request carries and the first step of a graceful stop."""
+neither imports the other: the ASGI scope keys a request carries, the probe paths, and the first step of a
+graceful stop."""
 
 from __future__ import annotations
 
@@ -15,6 +16,12 @@ if TYPE_CHECKING:
 RECEIVED_KEY = "irvs.received"
 # ASGI scope key: (model name, version) of the runtime a request was routed to (the metrics label it by them).
 MODEL_KEY = "irvs.model"
+# ASGI scope key: the status the server itself answered a request with before closing its connection (its body
+# too slow, or evicted to make room), so the metrics count that status rather than a client that left.
+CLOSED_STATUS_KEY = "irvs.closed_status"
+# The liveness and readiness probes: never behind the API key, and the only requests a connection taken from the
+# server's probe reserve may make.
+PROBE_PATHS = frozenset({"/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"})
 
 
 def request_stop(app: FastAPI) -> None:

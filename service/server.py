@@ -26,6 +26,7 @@ import resource
 import selectors
 import threading
 import time
+from collections import OrderedDict
 from types import FrameType
 from typing import Any
 
@@ -34,15 +35,20 @@ import uvicorn
 from fastapi import FastAPI
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from service.hooks import RECEIVED_KEY, request_stop
+from service.hooks import CLOSED_STATUS_KEY, PROBE_PATHS, RECEIVED_KEY, request_stop
+from service.logs import RateLimitedLog
 from service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
-# At most one line per this many seconds for each kind of noisy event.
-LOG_EVERY_S = 10.0
-# File descriptors kept for everything that is not an HTTP connection (model, Zenoh, logs, the listener).
-_FD_RESERVE = 64
+# Connections past --max-connections a health probe may still use when every connection is busy with a request
+# (each takes one GET of a probe path; anything else there gets 503).
+PROBE_RESERVE = 16
+# File descriptors kept for everything that is not an HTTP connection (model, Zenoh, logs, the listener, the
+# probe reserve).
+_FD_RESERVE = 64 + PROBE_RESERVE
+# A request body's first seconds do not count against --min-body-rate (a client's first packets, slow start).
+BODY_GRACE_S = 2.0
 
 
 def _raw_json_response(status: int, reason: str, message: str, extra: str = "") -> bytes:
@@ -52,28 +58,6 @@ def _raw_json_response(status: int, reason: str, message: str, extra: str = "") 
         f"connection: close\r\n{extra}\r\n"
     ).encode()
     return head + body
-
-
-class RateLimitedLog:
-    """Log a recurring event once per `every_s`, saying how many were suppressed in between."""
-
-    def __init__(self, log: logging.Logger, every_s: float = LOG_EVERY_S) -> None:
-        self.log, self.every_s = log, every_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def __call__(self, key: str, level: int, message: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(key, float("-inf")) < self.every_s:
-                self._suppressed[key] = self._suppressed.get(key, 0) + 1
-                return
-            self._last[key] = now
-            suppressed = self._suppressed.pop(key, 0)
-        if suppressed:
-            message += f" ({suppressed} more in the last {self.every_s:g} s)"
-        self.log.log(level, message)
 
 
 _noisy = RateLimitedLog(logger)
@@ -171,6 +155,24 @@ class GuardedProtocol(HttpToolsProtocol):
     header_timeout_s = 10.0
     max_connections = 1000
     max_header_bytes = 16 * 1024
+    min_body_rate = 1024.0
+
+    # Per server (a fresh class per `_guarded_protocol`): the connections that may be closed to make room, oldest
+    # first (idle, still sending a head, or still sending a body: every one that has not sent a request in full),
+    # those of the probe reserve apart, and how many connections hold reserve places.
+    _waiting: OrderedDict[GuardedProtocol, None] = OrderedDict()
+    _waiting_reserve: OrderedDict[GuardedProtocol, None] = OrderedDict()
+    _reserve_count = 0
+
+    def _mark_waiting(self) -> None:
+        """From now on this connection waits (its place in the eviction order: last)."""
+        queue = type(self)._waiting_reserve if self._probe_only else type(self)._waiting
+        queue.pop(self, None)
+        queue[self] = None
+
+    def _unmark_waiting(self) -> None:
+        type(self)._waiting.pop(self, None)
+        type(self)._waiting_reserve.pop(self, None)
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         self._head_timer: asyncio.TimerHandle | None = None
@@ -187,8 +189,16 @@ class GuardedProtocol(HttpToolsProtocol):
         self._refused = False
         # When this connection started waiting for a request (None while one is in progress).
         self.waiting_since: float | None = time.monotonic()
+        # While a request's body is arriving: when its head completed (loop time), its bytes so far and the
+        # timer that checks the body keeps up --min-body-rate.
+        self._body_since: float | None = None
+        self._body_bytes = 0
+        self._body_timer: asyncio.TimerHandle | None = None
+        # Admitted into the probe reserve (every connection busy, none to evict): health probes only.
+        self._probe_only = False
+        self._not_a_probe = False
         super().connection_made(transport)
-        if len(self.connections) > self.max_connections and not self._evict_one():
+        if not self._admitted():
             self._refused = True
             _noisy(
                 "refused",
@@ -207,29 +217,52 @@ class GuardedProtocol(HttpToolsProtocol):
             return
         self._arm_head_timer()
 
-    def _evict_one(self) -> bool:
-        oldest: GuardedProtocol | None = None
-        for conn in self.connections:
-            if conn is self or not isinstance(conn, GuardedProtocol) or conn.waiting_since is None:
+    def _admitted(self) -> bool:
+        """Room for this new connection: under the bound, or made by closing one that waits (`_evict_oldest`), or
+        else a place in the probe reserve (health probes only; when that is full too, made by closing a reserve
+        connection that has not sent its probe yet). False: every connection is busy with a request."""
+        cls = type(self)
+        if len(self.connections) - cls._reserve_count <= self.max_connections or self._evict_oldest(
+            cls._waiting
+        ):
+            self._mark_waiting()
+            return True
+        if cls._reserve_count < PROBE_RESERVE or self._evict_oldest(cls._waiting_reserve):
+            self._probe_only = True
+            cls._reserve_count += 1
+            self._mark_waiting()
+            return True
+        return False
+
+    def _evict_oldest(self, queue: OrderedDict[GuardedProtocol, None]) -> bool:
+        """Close the connection of `queue` that has waited longest without a request it sent in full, to make room
+        for a new one; False when there is none."""
+        while queue:
+            oldest, _ = queue.popitem(last=False)
+            if oldest is self or oldest.transport is None:
                 continue
-            if conn.transport is None or conn.transport.is_closing():
-                continue
-            if oldest is None or conn.waiting_since < oldest.waiting_since:  # type: ignore[operator]
-                oldest = conn
-        if oldest is None:
-            return False
-        _noisy(
-            "evict",
-            logging.WARNING,
-            f"{self.max_connections} connections open: closing the longest-waiting one without a request",
-        )
-        oldest.close_waiting()
-        return True
+            if oldest.transport.is_closing():
+                return True  # on its way out already: its place is the room
+            _noisy(
+                "evict",
+                logging.WARNING,
+                f"{self.max_connections} connections open: closing the one that has waited longest without a "
+                "complete request",
+            )
+            oldest.close_waiting()
+            return True
+        return False
 
     def close_waiting(self) -> None:
-        """Close a connection that has no request in progress (answering 408 if it sent part of a head)."""
+        """Close a connection that has no request in full (answering 408 if it sent part of a head or body)."""
         self._cancel_head_timer()
         if self.transport.is_closing():
+            return
+        if self._body_since is not None:
+            self._close_body(
+                f"the request body did not arrive in time: the server has {self.max_connections} connections open "
+                "and closed the one that had waited longest"
+            )
             return
         if self._head_bytes:
             self.transport.write(
@@ -240,6 +273,47 @@ class GuardedProtocol(HttpToolsProtocol):
                 )
             )
         self.transport.close()
+
+    def _close_body(self, message: str) -> None:
+        """Answer a request whose body is still arriving with 408 and close its connection; the app, waiting on
+        the body, sees the disconnect, and the metrics count the 408."""
+        self._cancel_body_timer()
+        self._body_since = None
+        if self.cycle is not None:
+            self.cycle.scope[CLOSED_STATUS_KEY] = 408  # type: ignore[index]
+        self.transport.write(_raw_json_response(408, "Request Timeout", message))
+        self.transport.close()
+
+    def _arm_body_timer(self) -> None:
+        """Check the body again when, with nothing more arriving, it would fall below --min-body-rate."""
+        self._cancel_body_timer()
+        if not self.min_body_rate or self._body_since is None:
+            return
+        due = self._body_since + BODY_GRACE_S + self._body_bytes / self.min_body_rate
+        self._body_timer = self.loop.call_at(max(due, self.loop.time()) + 0.001, self._check_body_rate)
+
+    def _cancel_body_timer(self) -> None:
+        if self._body_timer is not None:
+            self._body_timer.cancel()
+            self._body_timer = None
+
+    def _check_body_rate(self) -> None:
+        self._body_timer = None
+        if self._body_since is None or self.transport.is_closing():
+            return
+        elapsed = self.loop.time() - self._body_since
+        if self._body_bytes < self.min_body_rate * (elapsed - BODY_GRACE_S):
+            _noisy(
+                "slow-body",
+                logging.WARNING,
+                f"closing a connection whose request body arrives at under {self.min_body_rate:g} bytes/s",
+            )
+            self._close_body(
+                f"the request body arrived at {self._body_bytes / elapsed:.0f} bytes/s, under the "
+                f"{self.min_body_rate:g} bytes/s the server needs (--min-body-rate); send it at once"
+            )
+            return
+        self._arm_body_timer()
 
     def data_received(self, data: bytes) -> None:
         if self._refused or self.parser is None:
@@ -298,12 +372,24 @@ class GuardedProtocol(HttpToolsProtocol):
 
     def on_body(self, body: bytes) -> None:
         self._body_since_head += len(body)
+        self._body_bytes += len(body)
         super().on_body(body)
 
     def on_headers_complete(self) -> None:
         self._in_head = False
         self._heads_read += 1
         self._body_since_head = 0
+        if self._probe_only:
+            path = (self.url or b"").split(b"?", 1)[0].decode("latin-1")
+            if self.parser.get_method() != b"GET" or path not in PROBE_PATHS:
+                self._not_a_probe = True
+                raise httptools.HttpParserError("not a probe")
+        # Until the message completes, its body is arriving (no body: it completes in this same read); it waits,
+        # for eviction, from now.
+        self._body_since = self.loop.time()
+        self._body_bytes = 0
+        self._arm_body_timer()
+        self._mark_waiting()
         cycle = self.cycle
         super().on_headers_complete()
         if self.cycle is not None and self.cycle is not cycle:
@@ -317,15 +403,28 @@ class GuardedProtocol(HttpToolsProtocol):
             self.cycle.transport.flush()  # an answer completed in this turn is sent before the close
         super().shutdown()
 
+    def on_message_complete(self) -> None:
+        # Sent in full: it is served, never evicted, until its answer is complete.
+        self._body_since = None
+        self._cancel_body_timer()
+        self._unmark_waiting()
+        super().on_message_complete()
+
     def on_response_complete(self) -> None:
         super().on_response_complete()
         if not self.transport.is_closing() and (self.cycle is None or self.cycle.response_complete):
             # Idle on a keep-alive connection: uvicorn's keep-alive timer runs; a new head starts the head timer.
             self.waiting_since = time.monotonic()
             self._head_bytes = 0
+            self._mark_waiting()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_head_timer()
+        self._cancel_body_timer()
+        self._unmark_waiting()
+        if self._probe_only:
+            self._probe_only = False
+            type(self)._reserve_count -= 1
         super().connection_lost(exc)
 
     def _arm_head_timer(self) -> None:
@@ -348,6 +447,18 @@ class GuardedProtocol(HttpToolsProtocol):
 
     def send_400_response(self, msg: str) -> None:
         self._cancel_head_timer()
+        if self._not_a_probe:
+            self.transport.write(
+                _raw_json_response(
+                    503,
+                    "Service Unavailable",
+                    f"the server has {self.max_connections} connections busy with requests; retry shortly (its "
+                    "reserve takes health probes only)",
+                    "retry-after: 1\r\n",
+                )
+            )
+            self.transport.close()
+            return
         self.transport.write(
             _raw_json_response(
                 400,
@@ -367,6 +478,10 @@ def _guarded_protocol(settings: ServiceSettings) -> type[GuardedProtocol]:
             "header_timeout_s": settings.header_timeout_s,
             "max_connections": settings.max_connections,
             "max_header_bytes": settings.max_header_bytes,
+            "min_body_rate": settings.min_body_rate,
+            "_waiting": OrderedDict(),
+            "_waiting_reserve": OrderedDict(),
+            "_reserve_count": 0,
         },
     )
 

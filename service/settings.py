@@ -276,6 +276,13 @@ class ServiceSettings(BaseSettings):
     body_timeout_s: float = Field(
         default=30.0, gt=0, description="seconds to send the request body", json_schema_extra={"metavar": "S"}
     )
+    min_body_rate: float = Field(
+        default=1024.0,
+        ge=0,
+        description="bytes per second a request body must keep up after its first 2 s, or 408 and the "
+        "connection closed (a body sent a byte at a time holds a connection for nothing); 0: no bound",
+        json_schema_extra={"metavar": "BYTES_PER_S"},
+    )
     keep_alive_s: float = Field(
         default=5.0,
         gt=0,

@@ -3,6 +3,7 @@ slow and silent connections, malformed heads, readiness under load, metrics labe
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -308,3 +309,122 @@ def test_deep_pipelining_is_served_without_a_false_head_too_large(irvs_server, c
         sock.sendall(request * count + b"GET /healthz HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n")
         raw = _recv_all(sock)
     assert raw.count(b"HTTP/1.1 200 ") == count + 1 and b" 400 " not in raw, raw[:300]
+
+
+def _slow_body(port: int) -> socket.socket:
+    """A connection that sent a head promising 100 kB of body, and one byte of it."""
+    sock = socket.create_connection(("127.0.0.1", port))
+    sock.sendall(
+        b"POST /act HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: 100000\r\n\r\n{"
+    )
+    return sock
+
+
+def test_connections_still_sending_their_body_are_evicted_for_probes(tiny_models):
+    # Far more slow bodies than the bound, no rate bound and long timeouts: eviction alone keeps probes in.
+    with live_server(
+        tiny_models["irvs"], max_connections=32, body_timeout_s=300.0, min_body_rate=0
+    ) as server:
+        port = server.settings.port
+        flood = [_slow_body(port) for _ in range(100)]
+        try:
+            with server.client() as client:
+                for path in ("/healthz", "/readyz") * 10:
+                    resp = client.get(path, headers={"connection": "close"})
+                    assert resp.status_code == 200, (path, resp.text)
+            assert len(server.server.server_state.connections) <= 32 + 1
+            answers = []
+            for sock in flood[:60]:
+                sock.setblocking(False)
+                with contextlib.suppress(BlockingIOError, ConnectionResetError):
+                    answers.append(sock.recv(4096))
+            evicted = [a for a in answers if a.startswith(b"HTTP/1.1 408")]
+            assert evicted and all(b"closed the one that had waited longest" in a for a in evicted)
+        finally:
+            for sock in flood:
+                sock.close()
+        with server.client() as client:
+            text = client.get("/metrics").text
+        assert _metric(text, "irvs_requests_total", endpoint="/act", status="408") >= len(evicted)
+        assert 'status="500"' not in text
+
+
+def test_a_body_slower_than_the_minimum_rate_gets_408(tiny_models):
+    with live_server(tiny_models["irvs"], min_body_rate=1024.0) as server:
+        with _slow_body(server.settings.port) as sock:
+            sock.settimeout(120)
+            start = time.monotonic()
+            data = b""
+            try:
+                while not data:
+                    sock.sendall(b" ")  # a byte a second: far under 1 kB/s
+                    try:
+                        sock.settimeout(1.0)
+                        data = sock.recv(4096)
+                    except TimeoutError:
+                        pass
+                    assert time.monotonic() - start < 120
+            except (BrokenPipeError, ConnectionResetError):
+                data = _recv_all(sock)
+            status, body = _json_body(data + _recv_all(sock))
+            assert (
+                status == 408
+                and "under the 1024 bytes/s" in body["error"]
+                and "--min-body-rate" in body["error"]
+            )
+        with server.client() as client:
+            # A body sent at once is served as ever.
+            assert client.post("/act", json={"observations": [[0.0, 0.0]]}).status_code == 200
+            text = client.get("/metrics").text
+        assert _metric(text, "irvs_requests_total", endpoint="/act", status="408") == 1.0
+
+
+def test_when_every_connection_is_busy_the_reserve_still_takes_probes(tiny_models):
+    with live_server(tiny_models["irvs"], max_connections=8, max_batch=1) as server:
+        port = server.settings.port
+        body = json.dumps(LONG).encode()
+        busy = []
+        try:
+            for _ in range(8):
+                sock = socket.create_connection(("127.0.0.1", port))
+                sock.sendall(
+                    b"POST /act HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n"
+                    + f"content-length: {len(body)}\r\n\r\n".encode()
+                    + body
+                )
+                busy.append(sock)
+            # All eight sent in full and wait for the sampler: none may be evicted.
+            assert _wait_until(lambda: server.runtime.batcher.depth + 1 >= 8)
+            for path in ("/healthz", "/readyz", "/v2/health/live"):
+                with socket.create_connection(("127.0.0.1", port)) as probe:
+                    probe.sendall(f"GET {path} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n".encode())
+                    raw = _recv_all(probe)
+                    assert raw.startswith(b"HTTP/1.1 200") or path == "/readyz", raw[:200]
+                    assert b" 503 " not in raw.split(b"\r\n")[0] or path == "/readyz"  # readyz may say busy
+            with socket.create_connection(("127.0.0.1", port)) as other:
+                other.sendall(b"GET /v1/model HTTP/1.1\r\nhost: x\r\n\r\n")
+                status, answer = _json_body(_recv_all(other))
+                assert status == 503 and "health probes only" in answer["error"]
+        finally:
+            for sock in busy:
+                sock.close()
+
+
+def test_a_flood_leaves_a_few_log_lines_not_one_per_connection(tiny_models, caplog):
+    with (
+        caplog.at_level("INFO"),
+        live_server(tiny_models["irvs"], max_connections=16, min_body_rate=0) as server,
+    ):
+        port = server.settings.port
+        for _ in range(100):
+            with socket.create_connection(("127.0.0.1", port)) as sock:
+                sock.sendall(b"GARBAGE\x00\r\n\r\n")
+                _recv_all(sock)
+        flood = [_slow_body(port) for _ in range(100)]  # evictions, one after another
+        for sock in flood:
+            sock.close()
+        with server.client() as client:
+            assert client.get("/healthz").status_code == 200
+    lines = [r for r in caplog.records if r.name.startswith(("service", "uvicorn")) and r.levelno >= 30]
+    # Each kind at most once per 10 s, process-wide (an earlier test may have used this interval's line).
+    assert len(lines) <= 10, [r.getMessage() for r in lines]
