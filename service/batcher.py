@@ -154,6 +154,7 @@ class Batcher:
         retry_after_s: int = 1,
         sessions: SessionStore | None = None,
         turns: Turns | None = None,
+        max_queued_s: float | None = None,
     ) -> None:
         if max_batch < 1 or queue_limit < 1 or max_delay_s < 0:
             raise ValueError(
@@ -171,6 +172,9 @@ class Batcher:
         self.sessions = sessions
         # The CPU budget shared with other loaded versions' batchers (None: this batcher's calls alone).
         self.turns = turns
+        # The most seconds of work (at the measured rate) the queue admits; a job that would take it past is
+        # refused with 503 unless the queue is empty (None: no cap).
+        self.max_queued_s = max_queued_s
         # Seconds an answer takes from the worker to its caller (the HTTP side measures it: `observe_answer`):
         # a call with a deadline stops its chains this much earlier, so the answer, not the sampler, meets it.
         self.answer_reserve_s = 0.0
@@ -354,6 +358,16 @@ class Batcher:
                     f"the request queue is full ({self.queue_limit} waiting); retry after {self.retry_after_s} s",
                     retry_after_s=self.retry_after_s,
                 )
+            if self.max_queued_s is not None and self._rate and self._pending:
+                queued = self._pending_work / self._rate
+                if queued + work / self._rate > self.max_queued_s:
+                    self._reject("queued_work")
+                    raise Overloaded(
+                        f"the queue holds {queued:,.1f} s of work, and this request's {work / self._rate:,.1f} s "
+                        f"would take it past {self.max_queued_s:g} s (--max-queued-work-s); retry after "
+                        f"{self.retry_after_s} s or on another replica",
+                        retry_after_s=self.retry_after_s,
+                    )
             if deadline is not None:
                 others, own = self._admit_deadline_job_locked(job) if self._rate else (0.0, 0.0)
                 # Room for the worker's hand-off (1 ms).

@@ -57,7 +57,7 @@ class ServiceMetrics:
         )
         self.rejected = Counter(
             "irvs_rejected_total",
-            "Requests refused at once, by reason (queue_full, draining, deadline: the estimated wait exceeds it, work: over the per-request budget).",
+            "Requests refused at once, by reason (queue_full, draining, deadline: the estimated wait exceeds it, work: over a per-request budget, queued_work: the queue holds --max-queued-work-s of work).",
             [*VERSION_LABELS, "reason"],
             registry=self.registry,
         )

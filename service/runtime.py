@@ -15,6 +15,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from service.batcher import Batcher, BatchOutput, ClientGone, Job
+from service.cost import CostModel, calibrate
 from service.errors import BadRequest
 from service.metrics import ServiceMetrics, VersionMetrics
 from service.model import ServedModel
@@ -78,12 +79,15 @@ class Runtime:
             retry_after_s=settings.retry_after_s,
             sessions=self.sessions,
             turns=turns,
+            max_queued_s=settings.max_queued_work_s,
         )
         self.ready = False
         # FLOPs of one chain for one Langevin step (energy models with a recorded net size), else None.
         self.flops_per_chain_step = (
             self.sampler.flops_per_chain_step() if model.card.is_energy_model else None
         )
+        # Seconds a request costs here, measured in start() (energy models with a net size; else work is rows).
+        self.cost: CostModel | None = None
         # The out-of-distribution flag (service.protocol.ood; None: both checks off).
         self.ood_rule = OodRule.from_card(model.card, settings.ood_quantile, settings.ood_sigma)
         # Set once by begin_drain (SIGTERM): time.monotonic() by which everything accepted is answered.
@@ -92,7 +96,10 @@ class Runtime:
     # ---------------------------------------------------------------------------------------- lifecycle
 
     def start(self) -> None:
-        """Start the worker and make one warm-up call (allocates buffers, lets ORT plan its kernels)."""
+        """Measure what a request costs here (energy models: `service.cost`), start the worker and make one
+        warm-up call through it (allocates buffers, sets the throughput the queue's wait is judged by)."""
+        if self.flops_per_chain_step is not None:
+            self.cost = calibrate(self.sampler, self.defaults, self.settings.max_batch)
         self.batcher.start()
         obs = np.asarray(self.model.card.obs_mean, dtype=np.float32)[None]
         start = time.perf_counter()
@@ -181,23 +188,42 @@ class Runtime:
             raise BadRequest("observations hold NaN or Inf; send finite numbers only")
         return obs
 
-    def work(self, rows: int, spec: SamplerSpec) -> float:
-        """The batcher's cost of a request: FLOPs (rows x chains x (steps + 1) x FLOPs per chain-step) for energy
-        models with a known net size, else its rows."""
+    def flops(self, rows: int, spec: SamplerSpec) -> float | None:
+        """FLOPs of a request (rows x chains x (steps + 1) x FLOPs per chain-step), None without a net size."""
         if self.flops_per_chain_step is None:
-            return float(rows)
+            return None
         return rows * spec.num_samples * (spec.steps + 1) * self.flops_per_chain_step
 
+    def work(self, rows: int, spec: SamplerSpec) -> float:
+        """The batcher's cost of a request: its seconds alone on this machine (`service.cost`, energy models with
+        a known net size), else its rows."""
+        flops = self.flops(rows, spec)
+        if flops is None or self.cost is None:
+            return float(rows)
+        return self.cost.seconds(flops, spec.steps + 1)
+
     def check_budget(self, rows: int, spec: SamplerSpec) -> float:
-        work = self.work(rows, spec)
-        if self.flops_per_chain_step is not None and work > self.settings.max_work_gflop * 1e9:
+        """The request's work, or BadRequest when it is over either per-request budget: --max-work-gflop, and
+        --max-work-s of its estimated seconds here."""
+        flops, work = self.flops(rows, spec), self.work(rows, spec)
+        shape = f"{rows} rows x {spec.num_samples} chains x {spec.steps + 1} steps"
+        if flops is not None and flops > self.settings.max_work_gflop * 1e9:
             self.metrics.rejected.labels("work").inc()
             raise BadRequest(
-                f"this request asks for {work / 1e9:,.0f} GFLOP of sampling ({rows} rows x {spec.num_samples} "
-                f"chains x {spec.steps + 1} steps x {self.flops_per_chain_step / 1e6:.3g} MFLOP per chain-step), "
-                f"over the per-request budget of {self.settings.max_work_gflop:,.0f} GFLOP (--max-work-gflop); "
-                "send fewer rows, chains (num_samples) or steps"
+                f"this request asks for {flops / 1e9:,.0f} GFLOP of sampling ({shape} x "
+                f"{self.flops_per_chain_step / 1e6:.3g} MFLOP per chain-step), over the per-request budget of "
+                f"{self.settings.max_work_gflop:,.0f} GFLOP (--max-work-gflop); send fewer rows, chains "
+                "(num_samples) or steps"
             )
+        if self.cost is not None:
+            seconds = work / (self.batcher.rate or 1.0)
+            if seconds > self.settings.max_work_s:
+                self.metrics.rejected.labels("work").inc()
+                raise BadRequest(
+                    f"this request would take about {seconds:,.1f} s of sampling on this service ({shape}), over "
+                    f"the per-request budget of {self.settings.max_work_s:g} s (--max-work-s); send fewer rows, "
+                    "chains (num_samples) or steps"
+                )
         return work
 
     def submit(

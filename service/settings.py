@@ -217,6 +217,20 @@ class ServiceSettings(BaseSettings):
         "chain-step (from the card's net size); past it 422. The default request of any preset is far below",
         json_schema_extra={"metavar": "GFLOP"},
     )
+    max_work_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="largest sampling work one request may ask for in seconds on this service (its rows, "
+        "chains and steps at the per-evaluation overhead and FLOP rate measured at start-up); past it 422",
+        json_schema_extra={"metavar": "S"},
+    )
+    max_queued_work_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="most seconds of work the queue holds (at the measured rate); a request that would take it "
+        "past is answered 503 with Retry-After (a lone request is always queued)",
+        json_schema_extra={"metavar": "S"},
+    )
     max_queue_wait_s: float = Field(
         default=10.0,
         gt=0,

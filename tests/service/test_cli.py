@@ -142,7 +142,7 @@ def test_sigterm_with_64_heavy_requests_in_flight_answers_each_200_or_503_and_co
     port = free_port()
     proc = _start(
         "--model", str(tiny_models["irvs"]), "--port", str(port), "--no-zenoh", "--max-batch", "1",
-        "--threads", "1", "--drain-timeout-s", "1",
+        "--threads", "1", "--drain-timeout-s", "1", "--max-queued-work-s", "3600",  # all 64 queue up
     )  # fmt: skip
     url = f"http://127.0.0.1:{port}"
     heavy = {"observations": [[0.0, 0.0]], "num_samples": 2048, "steps": 500}

@@ -13,6 +13,7 @@ import time
 import httpx
 import pytest
 
+from service.protocol.sampler import SamplerSettings
 from tests.prometheus import metric
 from tests.service.conftest import live_server
 
@@ -147,7 +148,9 @@ def test_slow_heads_and_bodies_get_a_json_408_and_silent_sockets_are_closed(tiny
 
 def test_readyz_says_busy_while_the_estimated_wait_exceeds_the_bound(tiny_models):
     with (
-        live_server(tiny_models["irvs"], max_batch=1, max_queue_wait_s=0.001) as server,
+        live_server(
+            tiny_models["irvs"], max_batch=1, max_queue_wait_s=0.001, max_queued_work_s=3600
+        ) as server,
         server.client() as c,
     ):
         assert c.get("/readyz").status_code == 200
@@ -380,7 +383,7 @@ def test_a_body_slower_than_the_minimum_rate_gets_408(tiny_models):
 
 
 def test_when_every_connection_is_busy_the_reserve_still_takes_probes(tiny_models):
-    with live_server(tiny_models["irvs"], max_connections=8, max_batch=1) as server:
+    with live_server(tiny_models["irvs"], max_connections=8, max_batch=1, max_queued_work_s=3600) as server:
         port = server.settings.port
         body = json.dumps(LONG).encode()
         busy = []
@@ -428,3 +431,46 @@ def test_a_flood_leaves_a_few_log_lines_not_one_per_connection(tiny_models, capl
     lines = [r for r in caplog.records if r.name.startswith(("service", "uvicorn")) and r.levelno >= 30]
     # Each kind at most once per 10 s, process-wide (an earlier test may have used this interval's line).
     assert len(lines) <= 10, [r.getMessage() for r in lines]
+
+
+def test_a_fresh_service_estimates_a_large_request_near_what_it_takes(tiny_models):
+    # One row at the defaults was all a fresh service had measured: its rate priced a large block far too high.
+    with live_server(tiny_models["irvs"], max_batch=64) as server:
+        runtime = server.runtime
+        spec = SamplerSettings(num_samples=512, steps=100)
+        job = runtime.submit(runtime.observations([[0.0, 0.0]] * 64), spec)
+        assert _wait_until(lambda: job.running or job.future.done(), every_s=0.001)
+        estimate = runtime.batcher.estimated_wait_s()
+        took = job.future.result(timeout=600).sampler_s
+    assert 0.2 < estimate / took < 5.0, (estimate, took)
+
+
+def test_a_request_over_the_seconds_budget_is_refused_naming_it(tiny_models):
+    with live_server(tiny_models["irvs"], max_work_s=2.0) as server, server.client() as client:
+        resp = client.post("/act", json=HEAVY)
+        assert resp.status_code == 422
+        message = resp.json()["error"]
+        assert "--max-work-s" in message and "s of sampling on this service" in message, message
+        assert client.post("/act", json={"observations": [[0.0, 0.0]]}).status_code == 200
+
+
+def test_the_queue_admits_work_up_to_its_cap_and_a_lone_request_always(tiny_models):
+    with (
+        live_server(tiny_models["irvs"], max_batch=1, max_queued_work_s=1e-3) as server,
+        server.client() as client,
+    ):
+        runtime = server.runtime
+        running = runtime.submit(runtime.observations([[0.0, 0.0]]), _overrides(LONG))
+        assert _wait_until(lambda: running.running or running.future.done(), every_s=0.001)
+        waiting = runtime.submit(runtime.observations([[0.0, 0.0]]), _overrides(LONG))  # alone in the queue
+        try:
+            resp = client.post("/act", json={"observations": [[0.0, 0.0]], "num_samples": 64, "steps": 50})
+            assert resp.status_code == 503 and resp.headers["retry-after"] == "1"
+            assert "the queue holds" in resp.json()["error"] and "--max-queued-work-s" in resp.json()["error"]
+            assert _metric(client.get("/metrics").text, "irvs_rejected_total", reason="queued_work") == 1.0
+        finally:
+            for job in (running, waiting):
+                runtime.batcher.abandon(job)
+        assert _wait_until(
+            lambda: client.post("/act", json={"observations": [[0.0, 0.0]]}).status_code == 200
+        )
