@@ -32,6 +32,9 @@ def test_schemathesis_checks_all_finds_nothing(tiny_models, tmp_path):
                 # A hang guard, not a speed bar: schemathesis' 10 s default failed heavy (2,000+ chain) requests
                 # on a loaded 2-core machine.
                 "--request-timeout", "120",
+                # Its response-time check is a speed bar (10 s by default, failed by one 2,400-chain request on a
+                # loaded machine): here only a hang guard, as the timeout above.
+                "--max-response-time", "120",
             ],
             capture_output=True, text=True, timeout=900, cwd=tmp_path,
         )  # fmt: skip
