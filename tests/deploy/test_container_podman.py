@@ -163,7 +163,7 @@ def test_irvs_sim_over_http(served: Served, tmp_path: Path) -> None:
 
 
 def test_irvs_sim_over_zenoh_logs_in(served: Served, tmp_path: Path) -> None:
-    zenoh = ["--zenoh", served.zenoh, "--name", "kitchen"]
+    zenoh = ["--zenoh", served.zenoh, "--model", "kitchen"]
     # The image's Zenoh login is on: without credentials the sim finds no service.
     refused = _sim(tmp_path, "anonymous", *zenoh, "--wait", "5")
     assert refused.returncode == 1, refused.stdout + refused.stderr
