@@ -126,7 +126,37 @@ def _rates(rule: OodRule, obs: np.ndarray, energies: np.ndarray | None) -> dict[
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _energy_levels(card: Any, quantiles: Any, measured: dict, others: dict) -> list[dict[str, Any]]:
+    """The energy check alone at each of OOD_LEVELS: its thresholds and rates (printed and returned)."""
+    held_e = measured["held-out"][1]
+    assert held_e is not None
+    levels: list[dict[str, Any]] = []
+    rows = []
+    for level in OOD_LEVELS:
+        entry = {
+            "level": level,
+            "upper": quantiles.threshold(level),
+            "lower": quantiles.threshold(round(1 - level, 6)) if card.schema_version > 1 else None,
+            "false_positive_rate": float(quantiles.flags(held_e, level).mean()),
+            "true_positive_rate": {
+                path: float(quantiles.flags(measured[path][1], level).mean()) for path in others
+            },
+        }
+        levels.append(entry)
+        rows.append(
+            [level, entry["lower"], entry["upper"], entry["false_positive_rate"]]
+            + list(entry["true_positive_rate"].values())
+        )
+    print("the energy check alone (both tails, at the card's defaults):")
+    print_table(
+        ["level", "lower", "upper", "held-out flagged", *(f"{Path(p).name} flagged" for p in others)], rows
+    )
+    for path in others:
+        print(f"AUROC of the energy, held-out vs {path}: {auroc(held_e, measured[path][1]):.3f}")
+    return levels
+
+
+def _parser() -> argparse.ArgumentParser:
     defaults = ServiceSettings.model_fields
     parser = argparse.ArgumentParser(prog="python -m bench.ood", description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -155,7 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sigma", type=float, default=defaults["ood_sigma"].default, help="--ood-sigma")
     parser.add_argument("--seed", type=int, default=1, help="seed of the state draws, episodes and sampler")
     parser.add_argument("--json", type=Path, default=Path("bench/results/ood.json"))
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
 
     card = read_card(onnx.load(str(args.model)), args.model)
     rule = OodRule.from_card(card, args.level, args.sigma)
@@ -214,33 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             f"rollouts: {report['episodes']} episodes, success {report['success_rate']:.0%}, "
             f"return {report['mean_return']:.3f}"
         )
-    levels: list[dict[str, Any]] = []
-    if quantiles is not None:
-        held_e = measured["held-out"][1]
-        assert held_e is not None
-        rows = []
-        for level in OOD_LEVELS:
-            entry = {
-                "level": level,
-                "upper": quantiles.threshold(level),
-                "lower": quantiles.threshold(round(1 - level, 6)) if card.schema_version > 1 else None,
-                "false_positive_rate": float(quantiles.flags(held_e, level).mean()),
-                "true_positive_rate": {
-                    path: float(quantiles.flags(measured[path][1], level).mean()) for path in others
-                },
-            }
-            levels.append(entry)
-            rows.append(
-                [level, entry["lower"], entry["upper"], entry["false_positive_rate"]]
-                + list(entry["true_positive_rate"].values())
-            )
-        print("the energy check alone (both tails, at the card's defaults):")
-        print_table(
-            ["level", "lower", "upper", "held-out flagged", *(f"{Path(p).name} flagged" for p in others)],
-            rows,
-        )
-        for path in others:
-            print(f"AUROC of the energy, held-out vs {path}: {auroc(held_e, measured[path][1]):.3f}")
+    levels = _energy_levels(card, quantiles, measured, others) if quantiles is not None else []
     write_json(
         args.json,
         {
