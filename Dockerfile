@@ -61,15 +61,17 @@ ENV PATH=/opt/venv/bin:$PATH \
     TMPDIR=/tmp \
     IRVS_HOST=0.0.0.0 \
     IRVS_PORT=8000 \
+    IRVS_HEALTH_PORT=8001 \
     IRVS_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
     IRVS_ZENOH_REQUIRE_LOGIN=1
 # `--model kitchen.onnx` resolves against the folder mounted here.
 WORKDIR /models
 USER 10001:10001
-EXPOSE 8000/tcp 7447/tcp
-# Neither base has curl; the venv's Python asks /healthz on whatever IRVS_PORT says.
+EXPOSE 8000/tcp 8001/tcp 7447/tcp
+# Neither base has curl; the venv's Python asks /healthz on the probes' own port (IRVS_HEALTH_PORT: no flood on
+# the main port delays it), else on IRVS_PORT.
 HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('IRVS_PORT', '8000') + '/healthz', timeout=2)"]
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + (os.environ.get('IRVS_HEALTH_PORT') or os.environ.get('IRVS_PORT', '8000')) + '/healthz', timeout=2)"]
 # SIGTERM drains (docs/deploy.md): give the container a stop timeout above --drain-timeout-s (30 s).
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["irvs-service"]

@@ -40,16 +40,17 @@ services:
     ports:
       - "${IRVS_PUBLISH:-8000}:8000"
     read_only: true
-    # The one writable path: temporary files (the Zenoh users file made from the API key).
+    # The one writable path: temporary files.
     tmpfs:
       - /tmp
     # The image's HEALTHCHECK probes liveness (/healthz); here healthy means ready (model loaded, warm-up done),
-    # so the sim below starts only once actions can be served.
+    # so the sim below starts only once actions can be served. Both ask the probes' own port (the image's
+    # IRVS_HEALTH_PORT=8001), which no traffic on 8000 can starve; it is not published.
     # CMD-SHELL: podman-compose 1.0.3 quotes the CMD form's words wrongly.
     healthcheck:
       test:
         - CMD-SHELL
-        - python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"
+        - python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/readyz', timeout=2)"
       interval: 5s
       timeout: 3s
       start_period: 60s

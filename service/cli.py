@@ -27,6 +27,7 @@ from service.app import create_app
 from service.backends import DeviceUnavailable
 from service.inspect import main_inspect
 from service.model import ModelContractError, load_model
+from service.probes import ProbeListener, bind_probe_port
 from service.protocol.repository import scan_repository
 from service.server import Server, server_config
 from service.settings import ServiceSettings
@@ -186,15 +187,25 @@ def serve(argv: list[str]) -> int:
         sock = _bind(settings.host, settings.port)
     except OSError as exc:
         return _error(str(exc), EXIT_START)
+    probe_sock = None
+    if settings.health_port is not None:
+        try:
+            probe_sock = bind_probe_port(settings.host, settings.health_port)
+        except OSError as exc:
+            sock.close()
+            return _error(str(exc), EXIT_START)
     session = None
     if not settings.no_zenoh:
         try:
             session = open_session(settings)
         except ZenohStartError as exc:
             sock.close()
+            if probe_sock is not None:
+                probe_sock.close()
             return _error(str(exc), EXIT_START)
     app = create_app(settings, model, zenoh_session=session)
-    server = Server(server_config(app, settings), freeze_gc=True)
+    probes = None if probe_sock is None else ProbeListener(app, settings, probe_sock)
+    server = Server(server_config(app, settings), freeze_gc=True, probes=probes)
     # uvicorn re-raises the signal it stopped on once it has shut down; the exit code is ours to give.
     signal.signal(signal.SIGTERM, lambda *_: None)
     signal.signal(signal.SIGINT, lambda *_: None)

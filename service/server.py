@@ -28,7 +28,7 @@ import threading
 import time
 from collections import OrderedDict
 from types import FrameType
-from typing import Any
+from typing import Any, Protocol
 
 import httptools
 import uvicorn
@@ -157,7 +157,7 @@ class GuardedProtocol(HttpToolsProtocol):
     max_header_bytes = 16 * 1024
     min_body_rate = 1024.0
 
-    # Per server (a fresh class per `_guarded_protocol`): the connections that may be closed to make room, oldest
+    # Per server (a fresh class per `guarded_protocol`): the connections that may be closed to make room, oldest
     # first (idle, still sending a head, or still sending a body: every one that has not sent a request in full),
     # those of the probe reserve apart, and how many connections hold reserve places.
     _waiting: OrderedDict[GuardedProtocol, None] = OrderedDict()
@@ -470,7 +470,7 @@ class GuardedProtocol(HttpToolsProtocol):
         self.transport.close()
 
 
-def _guarded_protocol(settings: ServiceSettings) -> type[GuardedProtocol]:
+def guarded_protocol(settings: ServiceSettings) -> type[GuardedProtocol]:
     return type(
         "ServiceHttpProtocol",
         (GuardedProtocol,),
@@ -520,7 +520,7 @@ def server_config(app: FastAPI, settings: ServiceSettings, **overrides: Any) -> 
         "log_level": settings.log_level,
         "access_log": settings.access_log,
         "loop": "service.server:TurnClockLoop",
-        "http": _guarded_protocol(settings),
+        "http": guarded_protocol(settings),
         "timeout_keep_alive": max(int(round(settings.keep_alive_s)), 1),
         "timeout_graceful_shutdown": int(settings.drain_timeout_s) + 2,
         "server_header": False,
@@ -542,18 +542,29 @@ def _loop_exception_handler(loop: asyncio.AbstractEventLoop, context: dict[str, 
     loop.default_exception_handler(context)
 
 
+class Probes(Protocol):
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+
 class Server(uvicorn.Server):
     """uvicorn's server; SIGTERM/SIGINT also closes intake at once (readiness, Zenoh, the batcher's drain
     deadline), off the signal handler, which must not take locks."""
 
-    def __init__(self, config: uvicorn.Config, freeze_gc: bool = False) -> None:
+    def __init__(self, config: uvicorn.Config, freeze_gc: bool = False, probes: Probes | None = None) -> None:
+        """`probes`: the health probes' own listener (`service.probes.ProbeListener`, --health-port), started once
+        the app has started and stopped with the server."""
         super().__init__(config)
         self.freeze_gc = freeze_gc
+        self.probes = probes
         logging.getLogger("uvicorn.error").addFilter(_RateLimitFilter())
 
     async def startup(self, sockets: list | None = None) -> None:
         asyncio.get_running_loop().set_exception_handler(_loop_exception_handler)
         await super().startup(sockets)
+        if self.probes is not None and self.started:
+            self.probes.start()
         if self.freeze_gc:
             # What startup built (the model, the app, the imported libraries: ~5x10^4 objects) lives as long as
             # the process. Left tracked, every full collection walks it holding the GIL: 15-50 ms pauses of the
@@ -561,6 +572,13 @@ class Server(uvicorn.Server):
             # for a process that is the service alone (`irvs-service`): frozen cycles are never collected.
             gc.collect()
             gc.freeze()
+
+    async def shutdown(self, sockets: list | None = None) -> None:
+        try:
+            await super().shutdown(sockets)
+        finally:
+            if self.probes is not None:
+                self.probes.stop()
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         if not self.should_exit:

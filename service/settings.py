@@ -84,6 +84,16 @@ class ServiceSettings(BaseSettings):
     )
     host: str = Field(default="127.0.0.1", description="HTTP bind address (loopback unless told otherwise)")
     port: int = Field(default=8000, ge=0, le=65535, description="HTTP port")
+    health_port: int | None = Field(
+        default=None,
+        ge=0,
+        le=65535,
+        description="a second HTTP port for the health probes alone (/healthz, /readyz, /v2/health/live, "
+        "/v2/health/ready), served on a thread and socket of their own, so no flood on the main port delays "
+        "them (the image and manifests probe 8001); none: the probes answer on the main port only (they always "
+        "do there too)",
+        json_schema_extra={"metavar": "PORT"},
+    )
     zenoh_listen: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447; none: Zenoh's defaults (peer mode)",

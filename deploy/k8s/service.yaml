@@ -70,6 +70,11 @@ spec:
             - name: http
               containerPort: 8000
               protocol: TCP
+            # The health probes' own listener (the image's IRVS_HEALTH_PORT): no traffic on http can starve it;
+            # the Service does not route to it.
+            - name: probes
+              containerPort: 8001
+              protocol: TCP
             - name: zenoh
               containerPort: 7447
               protocol: TCP
@@ -77,20 +82,20 @@ spec:
           startupProbe:
             httpGet:
               path: /healthz
-              port: http
+              port: probes
             periodSeconds: 2
             failureThreshold: 60
           readinessProbe:
             httpGet:
               path: /readyz
-              port: http
+              port: probes
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
             httpGet:
               path: /healthz
-              port: http
+              port: probes
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3

@@ -103,6 +103,7 @@ def test_service_is_the_image_connected_through_the_router(resolved: dict[str, A
     assert service["environment"]["IRVS_ZENOH_CONNECT"] == "tcp/router:7447"
     assert service["read_only"] is True
     assert "/readyz" in " ".join(service["healthcheck"]["test"])
+    assert "127.0.0.1:8001/readyz" in " ".join(service["healthcheck"]["test"])  # the probes' own port
     # The API key comes from the shell that runs compose, unset when it is unset there (a null value: Docker
     # Compose and podman-compose 1.0.3 both pass it through; the latter rejects env_file's mapping form).
     assert "IRVS_API_KEY" in service["environment"] and service["environment"]["IRVS_API_KEY"] is None

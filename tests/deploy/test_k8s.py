@@ -110,6 +110,14 @@ def test_service_deployment_probes_limits_and_security(variant: str) -> None:
     (container,) = pod["containers"]
     assert container["readinessProbe"]["httpGet"]["path"] == "/readyz"
     assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
+    # Every probe asks the probes' own listener: the image's IRVS_HEALTH_PORT, which no traffic can starve.
+    ports = {p["name"]: p["containerPort"] for p in container["ports"]}
+    health_port = next(
+        value for env in stages()[-1].all("ENV") for value in _env_values(env.args, "IRVS_HEALTH_PORT")
+    )
+    assert ports["probes"] == int(health_port) != ports["http"]
+    for kind in ("startupProbe", "readinessProbe", "livenessProbe"):
+        assert container[kind]["httpGet"]["port"] == "probes", kind
     resources = {"cpu", "memory"} | ({"nvidia.com/gpu"} if variant == "gpu" else set())
     assert set(container["resources"]["requests"]) == set(container["resources"]["limits"]) == resources
     security = container["securityContext"]
@@ -195,3 +203,8 @@ def test_the_overlay_patcher_refuses_a_path_the_base_lacks() -> None:
     document = copy.deepcopy(_one("Deployment", "irvs-service"))
     with pytest.raises(AssertionError, match="which the base lacks"):
         _json_patch(document, {"op": "replace", "path": "/spec/template/spec/nodeName", "value": "x"})
+
+
+def _env_values(args: str, name: str) -> list[str]:
+    """The value(s) an ENV instruction gives `name` (`ENV A=1 \\ B=2` form)."""
+    return [part.split("=", 1)[1] for part in args.replace("\\", " ").split() if part.startswith(f"{name}=")]

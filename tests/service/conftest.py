@@ -14,6 +14,7 @@ import httpx
 import pytest
 
 from service.app import create_app
+from service.probes import ProbeListener
 from service.server import Server, server_config
 from service.settings import ServiceSettings
 from tests.loopback import loopback_client
@@ -44,8 +45,10 @@ class LiveServer:
         self.settings = settings
         self.app = create_app(settings)
         self.url = f"http://127.0.0.1:{settings.port}"
-        # The service's own server settings (guarded protocol, timeouts, connection bound), as the CLI uses them.
-        self.server = Server(server_config(self.app, settings, log_level="warning"))
+        # The service's own server settings (guarded protocol, timeouts, connection bound), as the CLI uses them;
+        # with a health port, the probes' own listener too.
+        self.probes = ProbeListener(self.app, settings) if settings.health_port is not None else None
+        self.server = Server(server_config(self.app, settings, log_level="warning"), probes=self.probes)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def start(self) -> LiveServer:

@@ -71,7 +71,7 @@ def test_a_request_over_the_work_budget_is_refused_naming_the_budget(tiny_models
 
 
 def test_a_client_that_disconnects_has_its_job_dropped_and_the_next_request_is_served(tiny_models):
-    with live_server(tiny_models["irvs"], max_batch=1) as server, server.client() as client:
+    with live_server(tiny_models["irvs"], max_batch=1, max_work_s=3600) as server, server.client() as client:
         body = json.dumps(LONG).encode()
         sock = socket.create_connection(("127.0.0.1", server.settings.port))
         sock.sendall(
@@ -149,7 +149,7 @@ def test_slow_heads_and_bodies_get_a_json_408_and_silent_sockets_are_closed(tiny
 def test_readyz_says_busy_while_the_estimated_wait_exceeds_the_bound(tiny_models):
     with (
         live_server(
-            tiny_models["irvs"], max_batch=1, max_queue_wait_s=0.001, max_queued_work_s=3600
+            tiny_models["irvs"], max_batch=1, max_queue_wait_s=0.001, max_work_s=3600, max_queued_work_s=3600
         ) as server,
         server.client() as c,
     ):
@@ -383,7 +383,9 @@ def test_a_body_slower_than_the_minimum_rate_gets_408(tiny_models):
 
 
 def test_when_every_connection_is_busy_the_reserve_still_takes_probes(tiny_models):
-    with live_server(tiny_models["irvs"], max_connections=8, max_batch=1, max_queued_work_s=3600) as server:
+    with live_server(
+        tiny_models["irvs"], max_connections=8, max_batch=1, max_work_s=3600, max_queued_work_s=3600
+    ) as server:
         port = server.settings.port
         body = json.dumps(LONG).encode()
         busy = []
@@ -456,7 +458,7 @@ def test_a_request_over_the_seconds_budget_is_refused_naming_it(tiny_models):
 
 def test_the_queue_admits_work_up_to_its_cap_and_a_lone_request_always(tiny_models):
     with (
-        live_server(tiny_models["irvs"], max_batch=1, max_queued_work_s=1e-3) as server,
+        live_server(tiny_models["irvs"], max_batch=1, max_work_s=3600, max_queued_work_s=1e-3) as server,
         server.client() as client,
     ):
         runtime = server.runtime
@@ -474,3 +476,28 @@ def test_the_queue_admits_work_up_to_its_cap_and_a_lone_request_always(tiny_mode
         assert _wait_until(
             lambda: client.post("/act", json={"observations": [[0.0, 0.0]]}).status_code == 200
         )
+
+
+def test_the_health_port_answers_the_probes_alone_and_follows_readiness(tiny_models):
+    from tests.service.conftest import free_port
+
+    probe_port = free_port()
+    with live_server(tiny_models["irvs"], health_port=probe_port) as server:
+        url = f"http://127.0.0.1:{probe_port}"
+        with httpx.Client(base_url=url, timeout=30) as probes:
+            assert probes.get("/healthz").json() == {"status": "alive"}
+            assert (
+                probes.get("/readyz").status_code == 200 and probes.get("/v2/health/ready").status_code == 200
+            )
+            assert probes.get("/v2/health/live").json() == {"live": True}
+            # Nothing else is served there.
+            assert probes.post("/act", json={"observations": [[0.0, 0.0]]}).status_code in (404, 405)
+            assert probes.get("/metrics").status_code == 404
+            # A slow head there is closed quickly (2 s), and probes go on meanwhile.
+            with socket.create_connection(("127.0.0.1", probe_port)) as slow:
+                slow.sendall(b"GET /healthz HTTP/1.1\r\nhost: x\r\n")
+                assert probes.get("/healthz").status_code == 200
+                status, _ = _json_body(_recv_all(slow, 60))
+                assert status == 408
+            server.runtime.begin_drain()  # readiness follows the service: 503 once it drains
+            assert probes.get("/readyz").status_code == 503
