@@ -35,6 +35,7 @@ import httpx
 from bench.common import (
     ServiceProcess,
     cpu_flags,
+    cpu_seconds,
     export_bench_model,
     machine,
     print_table,
@@ -58,9 +59,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--swaps", type=int, default=5, help="versions published in the swap run (default 5)")
     parser.add_argument("--gap-s", type=float, default=3.0, help="seconds between two publishes (default 3)")
     parser.add_argument(
-        "--requests", type=int, default=4000, help="requests per throughput measurement (default 4000)"
+        "--requests", type=int, default=2000, help="requests per throughput measurement (default 2000)"
     )
-    parser.add_argument("--rounds", type=int, default=2, help="one-model / two-model rounds (default 2)")
+    parser.add_argument("--rounds", type=int, default=4, help="one-model / two-model rounds (default 4)")
     parser.add_argument("--threads", type=int, help="the service's --threads (default: every usable core)")
     # The model's size; the defaults are the README's didactic model (the cpu preset).
     parser.add_argument("--width", type=int, default=128)
@@ -188,18 +189,24 @@ def _requests_per_s(root: Path, models: list[str], args: argparse.Namespace) -> 
     service = _service(root, args)
     try:
         Load(service.url, models, args.clients, total=2 * args.clients).start().join()  # warm the path
+        cpu_before = cpu_seconds(service.proc.pid)
         load = Load(service.url, models, args.clients, total=args.requests).start()
         load.join()
+        cpu_after = cpu_seconds(service.proc.pid)
     finally:
         service.stop()
     bad = sum(1 for _, status, _ in load.answers if status != 200)
     if bad:
         raise RuntimeError(f"{bad} answers were not 200 at saturation: {load.errors[:3]}")
+    cpu = None if cpu_before is None or cpu_after is None else cpu_after - cpu_before
     return {
         "models": len(models),
         "requests": len(load.answers),
         "seconds": load.finished - load.started,
         "requests_per_s": len(load.answers) / (load.finished - load.started),
+        # The service process's CPU seconds per answer: what the work costs, whatever share of the cores other
+        # jobs on the machine left it.
+        "service_cpu_ms_per_request": None if cpu is None else 1000 * cpu / len(load.answers),
     }
 
 
@@ -223,12 +230,17 @@ def measure_throughput(model: Path, work: Path, args: argparse.Namespace) -> dic
         r["seconds"] for r in rows if r["models"] == 2
     )
     ratios = [rows[i + 1]["requests_per_s"] / rows[i]["requests_per_s"] for i in range(0, len(rows), 2)]
+    cpu = {n: [r["service_cpu_ms_per_request"] for r in rows if r["models"] == n] for n in (1, 2)}
+    known = all(v is not None for values in cpu.values() for v in values)
     return {
         "rows": rows,
         "one_model_requests_per_s": alone,
         "two_models_requests_per_s": mixed,
         "ratio": mixed / alone,
         "ratio_per_round": ratios,
+        "ratio_per_round_median": statistics.median(ratios),
+        # Requests per service CPU second, two models over one: the ratio at saturation on cores of its own.
+        "cpu_ratio": statistics.mean(cpu[1]) / statistics.mean(cpu[2]) if known else None,
         "bar": 0.85,
     }
 
@@ -261,12 +273,17 @@ def main(argv: list[str] | None = None) -> int:
         f"\nthroughput at saturation ({args.clients} clients, {args.requests} one-row requests per measurement)"
     )
     print_table(
-        ["round", "models", "requests/s"],
-        [[r["round"], r["models"], r["requests_per_s"]] for r in throughput["rows"]],
+        ["round", "models", "requests/s", "service CPU ms/request"],
+        [
+            [r["round"], r["models"], r["requests_per_s"], r["service_cpu_ms_per_request"]]
+            for r in throughput["rows"]
+        ],
     )
     print(
-        f"two models / one model: {throughput['ratio']:.3f} (per round {', '.join(f'{r:.3f}' for r in throughput['ratio_per_round'])}; "
-        f"bar {throughput['bar']}); load average {load_before[0]:.2f} before, {load_after[0]:.2f} after; CPU flags "
+        f"two models / one model: {throughput['ratio']:.3f} requests/s (per round "
+        f"{', '.join(f'{r:.3f}' for r in throughput['ratio_per_round'])}; bar {throughput['bar']}), "
+        f"{throughput['cpu_ratio'] or float('nan'):.3f} requests per service CPU second; "
+        f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after; CPU flags "
         f"{' '.join(cpu_flags()) or 'none of the bf16/int8 ones'}"
     )
     ok = (

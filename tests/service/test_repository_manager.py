@@ -93,6 +93,41 @@ def test_removing_the_newest_version_goes_back_to_the_one_before(tmp_path: Path,
     _until(lambda: _states(repo, "room") == {1: "READY"}, "version 2 to be forgotten")
 
 
+def test_a_file_still_being_written_is_left_alone(tmp_path: Path, tiny_models, make):
+    publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
+    repo = make(tmp_path, mode="poll", settle_s=0.5)
+    data = tiny_models["irvs"].read_bytes()
+    target = tmp_path / "room" / "2" / MODEL_FILE
+    target.parent.mkdir()
+    # A slow copy straight into place: a chunk every 0.1 s, never a pause as long as the settle time.
+    chunks = [data[i : i + len(data) // 10 + 1] for i in range(0, len(data), len(data) // 10 + 1)]
+    seen: set[str] = set()
+    with target.open("wb") as out:
+        for chunk in chunks:
+            out.write(chunk)
+            out.flush()
+            seen |= {row.reason for row in repo.index() if row.version == 2}
+            time.sleep(0.1)
+    assert seen <= {"", "the file is still changing"}, seen  # never tried half-written
+    _until(lambda: repo.runtime("room").version == 2, "the finished file to serve")
+
+
+def test_sessions_never_cross_a_version(tmp_path: Path, tiny_models, make):
+    publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
+    repo = make(tmp_path, mode="explicit", load_at_start=("*",))
+    obs = np.zeros((1, 2), dtype=np.float32)
+
+    def warm_rows() -> int | None:
+        settings = SamplerSettings(session="robot-1")
+        _, job = repo.submit("room", None, lambda rt: rt.submit(obs, settings))
+        return job.future.result(LIMIT_S).warm_rows
+
+    assert warm_rows() == 0 and warm_rows() == 1  # the second request starts from the first's chains
+    publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
+    repo.load("room")
+    assert warm_rows() == 0  # version 2 has never seen this session
+
+
 def test_a_bad_file_is_unavailable_and_the_rest_keep_serving(tmp_path: Path, tiny_models, make):
     publish_version(tmp_path, "room", _copy(tiny_models["irvs"]))
     shutil.copyfile(tiny_models["bc"], tmp_path / "bc.onnx")
