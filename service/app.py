@@ -26,6 +26,7 @@ from service.logs import RateLimitedLog
 from service.metrics import ServiceMetrics
 from service.model import ServedModel
 from service.protocol.errors import validation_message
+from service.protocol.keys import NAME_PATTERN
 from service.protocol.schemas import ErrorResponse, InferRequest
 from service.repository.manager import ModelRepository, RepositorySettings
 from service.routes import act, docs, health, kserve
@@ -173,7 +174,8 @@ def _install_openapi(app: FastAPI, settings: ServiceSettings, model: ServedModel
         # shape when there is one.
         repository = app.state.repository
         serving = repository.serving() if repository is not None else []
-        names = serving or [settings.served_name]
+        names = serving or (repository.names() if repository is not None else []) or [settings.served_name]
+        names = [name for name in names if name]
         one = repository.runtime(serving[0]) if len(serving) == 1 else None
         runtime_card = model.card if model is not None else one.model.card if one is not None else None
         versions = [str(v) for v in repository.ready_versions(serving[0])] if one is not None else ["1"]
@@ -229,7 +231,11 @@ def _install_openapi(app: FastAPI, settings: ServiceSettings, model: ServedModel
                     operation["security"] = [{"bearer": []}]
                 for parameter in operation.get("parameters", []):
                     if parameter.get("in") == "path" and parameter.get("name") == "name":
-                        parameter["schema"] = {"type": "string", "enum": names}
+                        parameter["schema"] = (
+                            {"type": "string", "enum": names}
+                            if names
+                            else {"type": "string", "pattern": f"^{NAME_PATTERN.pattern}$"}
+                        )
                     if parameter.get("in") == "path" and parameter.get("name") == "model_version":
                         parameter["schema"] = {"type": "string", "enum": versions}
         app.openapi_schema = doc

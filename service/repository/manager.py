@@ -227,7 +227,8 @@ class ModelRepository:
 
     def serving(self) -> list[str]:
         """Names of the models with a version taking requests."""
-        return sorted(name for name, model in self._models.items() if model.routes)
+        # A copy first: a retired model may be forgotten by its drain thread meanwhile.
+        return sorted(name for name, model in list(self._models.items()) if model.routes)
 
     def names(self) -> list[str]:
         """Every model the repository holds (ready or not)."""
@@ -300,7 +301,7 @@ class ModelRepository:
         )
 
     def _none_ready(self) -> ServiceError:
-        if not self.started or any(m.loading for m in self._models.values()):
+        if not self.started or any(m.loading for m in list(self._models.values())):
             return Overloaded("no model is ready yet (loading); retry shortly", retry_after_s=1)
         return NotFound("no model is ready on this service; the repository index says why")
 
