@@ -2,8 +2,9 @@
 folder's config.json or a load call's `parameters.config` (what tritonclient's `load_model(config=...)` sends).
 
 Read from it: `version_policy`, `dynamic_batching.max_queue_delay_microseconds` (the batching window),
-`dynamic_batching.default_queue_policy.max_queue_size` (the queue limit) and `parameters.max_work_gflop` (the
-per-request work budget). The fields this service's own `/v2/models/{name}/config` writes are accepted and
+`dynamic_batching.default_queue_policy.max_queue_size` (the queue limit) and the work budgets
+`parameters.max_work_gflop`, `parameters.max_work_s` (per request) and `parameters.max_queued_work_s` (the
+queue). The fields this service's own `/v2/models/{name}/config` writes are accepted and
 not read, so a fetched config can be sent back; anything else is refused, so a misspelt key is not ignored.
 """
 
@@ -19,7 +20,8 @@ from service.repository.policy import VersionPolicy
 # Keys our config endpoint writes that describe the model rather than configure it.
 _DESCRIPTIVE = {"name", "platform", "backend", "max_batch_size", "input", "output"}
 _READ = {"version_policy", "dynamic_batching", "parameters"}
-_PARAMETERS_READ = {"max_work_gflop"}
+# Work budgets a model may set for itself (the ServiceSettings fields of the same names).
+_PARAMETERS_READ = {"max_work_gflop", "max_work_s", "max_queued_work_s"}
 _PARAMETERS_DESCRIPTIVE = {"max_batch_rows", "sampler_settings"}
 
 
@@ -28,7 +30,7 @@ class ModelConfig:
     # Versions to serve (None: the service's --version-policy).
     version_policy: VersionPolicy | None = None
     # Service settings this model overrides (ServiceSettings field names: queue_limit, max_delay_ms,
-    # max_work_gflop).
+    # max_work_gflop, max_work_s, max_queued_work_s).
     overrides: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -97,13 +99,13 @@ class ModelConfig:
         unknown = sorted(set(parameters) - _PARAMETERS_READ - _PARAMETERS_DESCRIPTIVE)
         if unknown:
             raise ValueError(f"unknown parameters {unknown}; this service reads {sorted(_PARAMETERS_READ)}")
-        if "max_work_gflop" in parameters:
-            value = parameters["max_work_gflop"]
+        for key in sorted(_PARAMETERS_READ & set(parameters)):
+            value = parameters[key]
             value = value.get("string_value") if isinstance(value, dict) else value
-            gflop = _number(value, "parameters.max_work_gflop")
-            if gflop <= 0:
-                raise ValueError(f"parameters.max_work_gflop must be > 0, got {value!r}")
-            overrides["max_work_gflop"] = gflop
+            number = _number(value, f"parameters.{key}")
+            if number <= 0:
+                raise ValueError(f"parameters.{key} must be > 0, got {value!r}")
+            overrides[key] = number
         return cls(policy, overrides)
 
 

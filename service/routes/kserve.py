@@ -193,6 +193,8 @@ def _config(repository: ModelRepository, runtime: Runtime) -> dict[str, Any]:
         "parameters": {
             "max_batch_rows": {"string_value": str(settings.max_batch)},
             "max_work_gflop": {"string_value": f"{settings.max_work_gflop:g}"},
+            "max_work_s": {"string_value": f"{settings.max_work_s:g}"},
+            "max_queued_work_s": {"string_value": f"{settings.max_queued_work_s:g}"},
             "sampler_settings": {"string_value": ", ".join(SamplerSettings.model_fields)},
         },
     }

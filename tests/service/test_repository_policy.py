@@ -72,6 +72,7 @@ def test_model_config_reads_triton_fields():
                 },
                 "parameters": {
                     "max_work_gflop": {"string_value": "100"},
+                    "max_work_s": {"string_value": "2.5"},
                     "max_batch_rows": {"string_value": "64"},
                 },
             }
@@ -80,7 +81,12 @@ def test_model_config_reads_triton_fields():
         "kitchen/config.json",
     )
     assert config.version_policy == VersionPolicy("latest", 2)
-    assert config.overrides == {"max_delay_ms": 0.5, "queue_limit": 32, "max_work_gflop": 100.0}
+    assert config.overrides == {
+        "max_delay_ms": 0.5,
+        "queue_limit": 32,
+        "max_work_gflop": 100.0,
+        "max_work_s": 2.5,
+    }
     assert ModelConfig.from_json("{}", "kitchen", "x") == ModelConfig()
 
 
