@@ -21,7 +21,11 @@ def _session(endpoint: str) -> zenoh.Session:
 
 def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with live_server(tiny_models["irvs"], no_zenoh=False, zenoh_listen=[endpoint], name="m") as server:
+    # A 1 MB payload bound, so the oversized payload below is 1.2 MB: at the default 4 MiB bound its 5 MB payload
+    # stalled the Zenoh link itself on a loaded machine (nothing after it was delivered within 300 s).
+    with live_server(
+        tiny_models["irvs"], no_zenoh=False, zenoh_listen=[endpoint], name="m", max_body_bytes=1_000_000
+    ) as server:
         session = _session(endpoint)
         try:
             # Wait until the service is reachable: a get on irvs/<name>/model answers with the card.
@@ -68,7 +72,7 @@ def test_a_raw_peer_following_the_document_gets_actions_and_errors(tiny_models):
                 raise AssertionError("no answer to a probe on the subscribed keys")
             hostile = [
                 ("deep", b'{"observations":' + b"[" * 100_000 + b"]" * 100_000 + b"}"),
-                ("big", b'{"id": "big", "observations": [[' + b"0.0," * 1_200_000 + b"0.0]]}"),
+                ("big", b'{"id": "big", "observations": [[' + b"0.0," * 300_000 + b"0.0]]}"),
                 ("junk", b"\xff\xfe not json"),
                 ("e1", json.dumps({"id": "e1", "observations": [row], "steps": -1}).encode()),
                 ("a1", json.dumps({"id": "a1", "observations": [row, row], "seed": 7}).encode()),
