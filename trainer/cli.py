@@ -13,6 +13,7 @@ import traceback
 
 from clients.console import setup_output
 from trainer.commands.common import add_verbose
+from trainer.process_group import RanksLost
 
 # Subcommand modules, in the order `trainer --help` lists them.
 COMMANDS = ("datagen", "fit", "eval", "export", "reproduce")
@@ -75,6 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"trainer {name}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except (
+        RanksLost
+    ) as exc:  # a torchrun job's collective timed out: no traceback says more than the sentence
+        if verbose:
+            traceback.print_exc()
+        print(f"trainer {name}: error: {exc}", file=sys.stderr)
+        return EXIT_INTERNAL
     except USER_ERRORS as exc:
         if verbose:
             traceback.print_exc()

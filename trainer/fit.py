@@ -22,9 +22,12 @@ import dataclasses
 import json
 import logging
 import os
+import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +45,7 @@ from trainer.data.transitions import Transitions, build_transitions
 from trainer.device import Device, DeviceUnavailable, resolve_device
 from trainer.memory import keep_freed_memory
 from trainer.precision import TrainPrecision, autocast, resolve_precision
+from trainer.process_group import DIST_TIMEOUT_S, RanksLost
 from trainer.run import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
@@ -141,8 +145,17 @@ def _cpu_state(value: Any) -> Any:
 class Trainer:
     """Holds the state of one run: data, algorithm, optimiser, schedule, generator, step."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, precision: TrainPrecision = "fp32") -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: Path,
+        precision: TrainPrecision = "fp32",
+        dist_timeout_s: float = DIST_TIMEOUT_S,
+    ) -> None:
+        """`dist_timeout_s`: under torchrun, how long a rank waits for the others at a collective (a timed-out
+        collective raises torch's DistBackendError; `fit` turns it into RanksLost)."""
         self.config = config
+        self.dist_timeout_s = dist_timeout_s
         self.run_dir = Path(run_dir)
         # fp32, or bf16 autocast of the forward and loss (trainer.precision; not part of the config: the same
         # run at another precision is the same experiment).
@@ -215,7 +228,10 @@ class Trainer:
         self.batch_size = self.config.optim.batch_size // world
         if not dist.is_initialized():
             # NCCL for networks on GPUs, gloo on CPUs.
-            dist.init_process_group(backend="nccl" if self.device.type == "cuda" else "gloo")
+            dist.init_process_group(
+                backend="nccl" if self.device.type == "cuda" else "gloo",
+                timeout=timedelta(seconds=self.dist_timeout_s),
+            )
             self._owns_process_group = True
         on_gpu = [self.device.torch.index] if self.device.type == "cuda" else None
         self._loss = DistributedDataParallel(_LossModule(self.algorithm), device_ids=on_gpu)
@@ -353,6 +369,26 @@ class Trainer:
             yield self.step, metrics
 
 
+# What gloo says when a collective's peer does not answer in time or has gone.
+_GLOO_LOST = ("Timed out waiting", "Connection closed by peer", "Connection reset by peer", "gloo/transport")
+
+
+@contextmanager
+def _ranks_answer(context: DistributedContext, timeout_s: float, step: Callable[[], int]) -> Iterator[None]:
+    """A collective that timed out or lost its peer as RanksLost: torch's DistBackendError, or the RuntimeError
+    gloo's message reaches the caller in when the collective ran inside autograd (DDP's gradient average)."""
+    try:
+        yield
+    except RuntimeError as exc:
+        lost = isinstance(exc, dist.DistBackendError) or any(marker in str(exc) for marker in _GLOO_LOST)
+        if not context.enabled or not lost:
+            raise
+        # gloo's first line, without the source path it starts with.
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        reason = re.sub(r"^\[[^\]]*\]\s*", "", first)[:160]
+        raise RanksLost(context.rank, context.world_size, timeout_s, step(), reason) from exc
+
+
 def fit(
     config: TrainConfig,
     run_dir: Path,
@@ -360,17 +396,21 @@ def fit(
     resume: bool = False,
     progress: bool = True,
     precision: str = "fp32",
+    dist_timeout_s: float = DIST_TIMEOUT_S,
 ) -> Trainer:
     """Train `config` into `run_dir` (created), with a progress bar, metric lines, checkpoints and, at the end,
     the learning check's summary (RUN/summary.json, RUN/learning-curve.png; see trainer/summary.py).
-    `precision`: fp32, bf16 (refused on a CPU without bf16 instructions) or auto (`trainer.precision`)."""
+    `precision`: fp32, bf16 (refused on a CPU without bf16 instructions) or auto (`trainer.precision`).
+    `dist_timeout_s`: under torchrun, the most a rank waits for the others; past it RanksLost (one sentence)."""
     if run_device(config, DistributedContext.from_env()).type == "cpu":
         chosen, why = resolve_precision(precision)
     else:  # a CUDA device trains at its own precision (bf16 autocast where supported: trainer.device)
         chosen, why = "fp32", "the CPU precision does not apply: a CUDA device chooses its own"
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config, run_dir, chosen)
+    context = DistributedContext.from_env()
+    with _ranks_answer(context, dist_timeout_s, lambda: 0):
+        trainer = Trainer(config, run_dir, chosen, dist_timeout_s)
     main = trainer.dist.is_main
     if main:
         log.info("precision %s (%s)", chosen, why)
@@ -380,44 +420,46 @@ def fit(
         config,
         heldout=trainer.heldout is not None,
     )
-    try:
-        if resume:
-            trainer.resume()
-        elif main:
-            (run_dir / METRICS_FILE).unlink(missing_ok=True)
-        trainer.barrier()  # every rank has read config.json before rank 0 rewrites it
-        if main:
-            trainer.config.save(run_dir / CONFIG_FILE)  # with the device it resolved to
-            save_json(run_dir / DATASET_FILE, trainer.dataset_info.__dict__)
+    # A collective that times out, or loses a rank, ends the run with one sentence instead of a gloo traceback.
+    with _ranks_answer(context, dist_timeout_s, lambda: trainer.step):
+        try:
+            if resume:
+                trainer.resume()
+            elif main:
+                (run_dir / METRICS_FILE).unlink(missing_ok=True)
+            trainer.barrier()  # every rank has read config.json before rank 0 rewrites it
+            if main:
+                trainer.config.save(run_dir / CONFIG_FILE)  # with the device it resolved to
+                save_json(run_dir / DATASET_FILE, trainer.dataset_info.__dict__)
 
-        started = time.perf_counter()
-        first_step = trainer.step
-        bar = progress_bar(
-            total=config.optim.steps,
-            initial=trainer.step,
-            desc=f"fit {config.algo}",
-            disable=not (progress and main),
-            unit="step",
-        )
-        with open(run_dir / METRICS_FILE if main else os.devnull, "a") as metrics_file:
-            if trainer.step == 0:  # the untrained net, the first point of the learning curve
-                metrics_file.write(json.dumps({"step": 0, **check.measure(trainer.algorithm)}) + "\n")
-            for step, metrics in trainer.fitter():
-                bar.update(1)
-                if step % config.log_every == 0 or step == config.optim.steps:
-                    metrics.update(check.measure(trainer.algorithm))
-                    metrics = trainer.average_metrics(metrics)
-                    metrics_file.write(json.dumps({"step": step, **metrics}) + "\n")
-                    metrics_file.flush()
-                    bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-                if step % config.checkpoint_every == 0:
-                    trainer.save_checkpoint()
-        bar.close()
-        trainer.save_checkpoint()
-        trainer.barrier()  # the checkpoint is on disk before any rank returns
-        seconds = time.perf_counter() - started
-    finally:
-        trainer.close()
+            started = time.perf_counter()
+            first_step = trainer.step
+            bar = progress_bar(
+                total=config.optim.steps,
+                initial=trainer.step,
+                desc=f"fit {config.algo}",
+                disable=not (progress and main),
+                unit="step",
+            )
+            with open(run_dir / METRICS_FILE if main else os.devnull, "a") as metrics_file:
+                if trainer.step == 0:  # the untrained net, the first point of the learning curve
+                    metrics_file.write(json.dumps({"step": 0, **check.measure(trainer.algorithm)}) + "\n")
+                for step, metrics in trainer.fitter():
+                    bar.update(1)
+                    if step % config.log_every == 0 or step == config.optim.steps:
+                        metrics.update(check.measure(trainer.algorithm))
+                        metrics = trainer.average_metrics(metrics)
+                        metrics_file.write(json.dumps({"step": step, **metrics}) + "\n")
+                        metrics_file.flush()
+                        bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                    if step % config.checkpoint_every == 0:
+                        trainer.save_checkpoint()
+            bar.close()
+            trainer.save_checkpoint()
+            trainer.barrier()  # the checkpoint is on disk before any rank returns
+            seconds = time.perf_counter() - started
+        finally:
+            trainer.close()
     if main:
         summary = summarize(
             run_dir,

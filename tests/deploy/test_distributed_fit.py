@@ -133,3 +133,45 @@ def test_uneven_batch_split_is_refused(
     )
     with pytest.raises(ValueError, match="batch_size 33 does not split evenly over 2 processes"):
         Trainer(config, tmp_path / "run")
+
+
+# Rank 1 stops answering at its third step (as a rank stalled under load, stopped, or stuck in a native call
+# does); rank 0 then waits for it at the gradient average.
+HELD_BACK = """
+import os, sys, time
+import trainer.fit
+from trainer.cli import main
+
+plain_step = trainer.fit.Trainer.train_step
+
+def held_back(self, *args, **kwargs):
+    if os.environ["RANK"] == "1" and self.step == 2:
+        time.sleep(3600)
+    return plain_step(self, *args, **kwargs)
+
+trainer.fit.Trainer.train_step = held_back
+raise SystemExit(main(sys.argv[1:]))
+"""
+
+
+def test_a_rank_held_back_ends_the_run_with_one_sentence_within_the_timeout(
+    tmp_path: Path, dataset: Path
+) -> None:
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY))
+    driver = tmp_path / "held_back.py"
+    driver.write_text(HELD_BACK)
+    run = tmp_path / "run"
+    env = {**os.environ, "GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1"}
+    command = [
+        *(sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"),
+        *(str(driver), "fit", "--algo", "irvs", "--dataset", str(dataset), "--out", str(run)),
+        *("--config", str(config), "--quiet", "--steps", "6", "--dist-timeout-s", "10"),
+    ]
+    # The bound: 10 s of waiting plus start-up and teardown, far inside gloo's own 30 minutes; the limit here
+    # only turns a hang into a failure.
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0, done.stderr[-3000:]
+    lines = [line for line in done.stderr.splitlines() if line.startswith("trainer fit: error: rank 0 of 2")]
+    assert lines, done.stderr[-3000:]
+    assert "at step 2" in lines[0] and "within 10 s" in lines[0] and "--resume" in lines[0], lines[0]

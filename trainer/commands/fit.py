@@ -18,6 +18,7 @@ from trainer.config import (
     preset,
     read_config_file,
 )
+from trainer.process_group import DIST_TIMEOUT_S
 from trainer.run_folder import check_run_folder
 from trainer.threads import THREADS_RULE
 
@@ -109,8 +110,26 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="fp32 (default), bf16 (torch.autocast on a CPU with amx_bf16 or avx512_bf16; refused elsewhere) or "
         "auto (bf16 where the CPU has it, else fp32); the log records the precision and steps/s",
     )
+    parser.add_argument(
+        "--dist-timeout-s",
+        type=_positive_seconds,
+        default=DIST_TIMEOUT_S,
+        metavar="S",
+        help="under torchrun: how long a process waits for the others at a collective before the run stops with "
+        f"one sentence (default {DIST_TIMEOUT_S:g}; gloo's own is 30 minutes)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
+
+
+def _positive_seconds(value: str) -> float:
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0:
+        raise argparse.ArgumentTypeError(f"give a number of seconds above 0, got {value!r}")
+    return seconds
 
 
 def _device(value: str) -> str:
@@ -152,7 +171,14 @@ def run(args: argparse.Namespace) -> int:
         resolve_precision(args.precision)  # bf16 on a CPU without it: one sentence, no run folder
     created = not args.out.exists()
     try:
-        trainer = fit(config, args.out, resume=args.resume, progress=not args.quiet, precision=args.precision)
+        trainer = fit(
+            config,
+            args.out,
+            resume=args.resume,
+            progress=not args.quiet,
+            precision=args.precision,
+            dist_timeout_s=args.dist_timeout_s,
+        )
     except BaseException:
         # A run that failed before writing anything (an unreadable dataset, Ctrl-C at once) leaves no empty
         # folder behind: the next try would find --out as it was.
