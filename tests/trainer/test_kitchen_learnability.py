@@ -40,9 +40,10 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert phases["all"]["steps"] == sum(row["steps"] for name, row in phases.items() if name != "all")
     assert any(name.startswith("microwave:") for name in phases)
     assert "| BC 32x2, 40 steps |" in table(result)
-    # A second run finds the data and the fit in the work folder.
+    # A second run finds the controller check, the data and the fit in the work folder.
     fit_file = next((tmp_path / "runs").glob("bc-*/fit.json"))
-    stamp = fit_file.stat().st_mtime_ns
+    check_file = next((tmp_path / "controller").glob("check-*.json"))
+    stamp, check_stamp = fit_file.stat().st_mtime_ns, check_file.stat().st_mtime_ns
     out = tmp_path / "result.json"
     args = ["--work", str(tmp_path), "--out", str(out), "--data-episodes", "2", "--eval-episodes", "2"]
     args += [
@@ -58,6 +59,6 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
         "64",
     ]
     assert main(args) == 0
-    assert fit_file.stat().st_mtime_ns == stamp
+    assert fit_file.stat().st_mtime_ns == stamp and check_file.stat().st_mtime_ns == check_stamp
     again = json.loads(out.read_text())
     assert again["bc"]["tasks"] == result["bc"]["tasks"] and again["phases"] == {}

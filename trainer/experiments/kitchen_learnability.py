@@ -35,6 +35,7 @@ from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS
 from clients.console import progress as progress_bar
 from service.protocol.observations import flatten_observations
 from trainer.config import merge, preset
+from trainer.datagen import kitchen, kitchen_controller, kitchen_ik
 from trainer.datagen.kitchen import (
     COMPLETE_ORDER,
     default_id,
@@ -67,7 +68,7 @@ class LearnabilityConfig:
     heldout_seed: int = HELDOUT_SEED
     # Std of the controller's action noise, in the data and in the controller check.
     noise: float = 0.05
-    # BC's budget: an MLP width x depth, Adam at a constant learning rate (no decay: the budget is the steps).
+    # BC's budget: an MLP width x depth, Adam from `lr` down to 0 over the steps (half a cosine).
     width: int = 256
     depth: int = 4
     steps: int = 30_000
@@ -89,7 +90,7 @@ class LearnabilityConfig:
             "network": {"width": self.width, "depth": self.depth},
             "optim": {
                 "lr": self.lr,
-                "lr_decay": 1.0,
+                "lr_schedule": "cosine",
                 "batch_size": self.batch_size,
                 "steps": self.steps,
             },
@@ -151,19 +152,43 @@ def _key(payload: Any) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def cached_data(cfg: LearnabilityConfig, work: Path) -> tuple[Path, float]:
+def controller_version() -> str:
+    """A hash of the controller's, the IK's and the episode runner's source: cached data and controller checks
+    are made again when any of them changes."""
+    return _key([Path(module.__file__).read_text() for module in (kitchen, kitchen_controller, kitchen_ik)])
+
+
+def cached_controller_check(cfg: LearnabilityConfig, work: Path) -> dict[str, Any]:
+    """`controller_check` on the evaluation seeds, cached under WORK per config and controller version."""
+    spec = {
+        "episodes": cfg.eval_episodes,
+        "seed": cfg.eval_seed,
+        "noise": cfg.noise,
+        "code": controller_version(),
+    }
+    file = work / "controller" / f"check-{_key(spec)}.json"
+    if file.is_file():
+        return json.loads(file.read_text())
+    report = controller_check(cfg.eval_episodes, seed=cfg.eval_seed, noise=cfg.noise)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    file.write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def cached_data(cfg: LearnabilityConfig, work: Path) -> tuple[Path, float | None]:
     """The `complete` dataset under WORK (made once per episodes/seed/noise and data version); (path, CPU s)."""
     spec = {
         "episodes": cfg.data_episodes,
         "seed": cfg.data_seed,
         "noise": cfg.noise,
         "id": default_id("complete"),
+        "code": controller_version(),
     }
     folder = work / "data" / f"complete-{_key(spec)}"
     stamp = folder / "made.json"
     if stamp.is_file():
         made = json.loads(stamp.read_text())
-        return Path(made["path"]), float(made["cpu_seconds"])
+        return Path(made["path"]), made["cpu_seconds"]
     started = time.process_time()
     path = generate_kitchen(
         str(folder / "dataset"),
@@ -273,7 +298,7 @@ class LearnabilityResult:
 def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
     """Both checks, with the data and the fit cached under `work`."""
     work.mkdir(parents=True, exist_ok=True)
-    controller = controller_check(cfg.eval_episodes, seed=cfg.eval_seed, noise=cfg.noise)
+    controller = cached_controller_check(cfg, work)
     log.info(
         "controller: %.2f tasks per episode, all four in %.0f%%",
         controller["mean_tasks"],
