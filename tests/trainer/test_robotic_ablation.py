@@ -10,11 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from trainer.experiments.robotic.ablation import ablation_section, plot_set_paths, run_ablation
+from trainer.experiments.robotic.ablation import ablation_section, episode_maze, plot_set_paths, run_ablation
 from trainer.experiments.robotic.ablation_rows import AblationRow, AblationSet
 from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
 from trainer.experiments.robotic.data import generate
-from trainer.experiments.robotic.maze_paths import OUTCOMES
+from trainer.experiments.robotic.maze_actions import episode_actions, replay
+from trainer.experiments.robotic.maze_paths import OUTCOMES, episode_outcomes
 from trainer.experiments.robotic.protocol import fit_cached
 from trainer.experiments.robotic.report import write_doc
 
@@ -170,6 +171,14 @@ def test_a_set_on_several_seeds_with_a_budget_row_paths_and_plots(tmp_path, data
         assert sum(row["outcomes"]["3"].values()) == 2 and set(row["outcomes"]["3"]) == set(OUTCOMES)
     evals = [json.loads(f.read_text()) for f in (work / "evals").iterdir()]
     assert all(len(e["paths"]) == 2 and len(e["paths"][0][0]) == 2 for e in evals)
+    # Replayed with its actions kept, an evaluation gives the same episodes.
+    run = work / protocol[0]["run_dir"] / "at-1"
+    record = replay(run, eta=3.0, sampler={"num_samples": 4}, episodes=2, seed=SELECTION_SEED_BASE)
+    assert record["returns"] == protocol[0]["episode_returns"]["3"] and record["actions"].shape[1:] == (2, 2)
+    maze = episode_maze(spec, config)
+    lines = episode_actions(record, maze)
+    assert [line["outcome"] for line in lines] == [o["outcome"] for o in episode_outcomes(record, maze)]
+    assert all(line["action_size"] >= 0 and -1 <= line["g_hat"] <= 1 for line in lines)
     (png,) = plot_set_paths(config, [(spec, path)], work, chosen, tmp_path / "docs")
     assert png.name == "pm-tiny-protocol-paths.png" and png.stat().st_size > 0
     text = "\n".join(ablation_section(json.loads(json.dumps(out))))

@@ -27,6 +27,8 @@ from trainer.experiments.core import Task, markdown_table, mean_and_se, relative
 from trainer.experiments.robotic.ablation_rows import ABLATION_SETS, AblationRow, AblationSet
 from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
 from trainer.experiments.robotic.maze_paths import (
+    PINNED_RADIUS,
+    PINNED_STEPS,
     Maze,
     episode_outcomes,
     load_maze,
@@ -289,7 +291,9 @@ def row_summary(cells: list[dict[str, Any]]) -> dict[str, Any]:
 def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: float | None = None) -> list[str]:
     """The robotic page's ablation section (markdown lines); a pointer to the command when not run yet.
     `protocol_cpu_seconds`: the budget of the page's comparison, which the ablation's is said against."""
-    lines = ["## Ablation of the IRvS settings (selection seed, selection episodes)", ""]
+    seeds = (ablation or {}).get("seeds") or [(ablation or {}).get("selection_seed")]
+    kind = "selection seed" if len(seeds) == 1 else "selection-only seeds"
+    lines = [f"## Ablation of the IRvS settings ({kind}, selection episodes)", ""]
     if ablation is None or not ablation["rows"]:
         return [*lines, "Not run yet (`trainer reproduce robotic --ablation`).", ""]
     budget = ablation["budget_cpu_seconds"]
@@ -300,7 +304,6 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
             f"{budget / protocol_cpu_seconds:.2g}x the budget of this page's comparison, {protocol_cpu_seconds:g} "
             "CPU seconds; a costlier setting gets fewer steps"
         )
-    seeds = ablation.get("seeds") or [ablation["selection_seed"]]
     which = (
         f"the selection seed ({seeds[0]})"
         if len(seeds) == 1
@@ -329,6 +332,7 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
         "",
     ]
     lines += budget_table(ablation)
+    lines += outcomes_table(ablation)
     if missing:
         lines += [
             f"Rows not run yet (the same command runs them, reusing the rows above): {', '.join(missing)}.",
@@ -390,6 +394,26 @@ def budget_table(ablation: dict[str, Any]) -> list[str]:
     header = ["dataset", "row", "seed", "CPU s", "steps", "selection return (± SE over episodes)"]
     return [
         "Rows scored along their budget (the models saved on the way):",
+        "",
+        *markdown_table(header, table),
+        "",
+    ]
+
+
+def outcomes_table(ablation: dict[str, Any]) -> list[str]:
+    """What each cell's selection episodes did (a set that keeps paths): one line per (row, seed, eta_inv)."""
+    table = []
+    for (dataset, name), cells in grouped(ablation).items():
+        for cell in cells:
+            for eta, counts in cell.get("outcomes", {}).items():
+                table.append([dataset, name, cell["seed"], eta, *counts.values()])
+    if not table:
+        return []
+    names = list(next(c["outcomes"] for c in ablation["rows"] if c.get("outcomes")).values())[0]
+    header = ["dataset", "row", "seed", "eta_inv", *names]
+    return [
+        "What the selection episodes did (`maze_paths.episode_outcomes`: pinned = the last "
+        f"{PINNED_STEPS} steps within {PINNED_RADIUS:g} of one point, short of the goal):",
         "",
         *markdown_table(header, table),
         "",

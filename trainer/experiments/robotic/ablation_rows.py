@@ -133,12 +133,20 @@ ABLATION_ROWS: tuple[AblationRow, ...] = (
 
 
 # The rows for pointmaze-medium-mixed, where IRvS's test seeds spread (docs/results/pointmaze-medium.md): the
-# protocol's IRvS settings on six selection-only seeds, where its curve flattens on one, then the candidates,
-# cheapest first. Scored at eta_inv 10, the protocol's pick there (selection seed 100 in the committed run).
+# protocol's IRvS settings on six selection-only seeds, the same fits at less tilt, where the curve flattens on one
+# seed, then the candidates, cheapest first, on four of the seeds. Scored at eta_inv 10, the protocol's pick there
+# (selection seed 100 in the committed run).
 MEDIUM_SEEDS = (100, 101, 102, 103, 104, 105)
+MEDIUM_CANDIDATE_SEEDS = MEDIUM_SEEDS[:4]
 MEDIUM_ETAS = (10.0,)
 MEDIUM_ROWS: tuple[AblationRow, ...] = (
     AblationRow("protocol", "the protocol's IRvS settings", etas=MEDIUM_ETAS),
+    AblationRow(
+        "protocol, less tilt",
+        "the protocol row's fits scored at eta_inv 1 and 3",
+        etas=(1.0, 3.0),
+        seeds=MEDIUM_SEEDS[:2],
+    ),
     AblationRow(
         "4x budget",
         "the protocol's settings for 4x the CPU seconds, scored at 1x, 2x and 4x (the step schedule depends on "
@@ -146,7 +154,14 @@ MEDIUM_ROWS: tuple[AblationRow, ...] = (
         etas=MEDIUM_ETAS,
         budget=4.0,
         fractions=(0.25, 0.5),
-        seeds=(100,),
+        seeds=MEDIUM_SEEDS[:1],
+    ),
+    AblationRow(
+        "3-step counter-example chains",
+        "counter-examples from 3-step Langevin chains (the protocol's: 10): cheaper steps, about twice as many",
+        train={"ebm": {"train_sampler": {"steps": 3}}},
+        etas=MEDIUM_ETAS,
+        seeds=MEDIUM_CANDIDATE_SEEDS,
     ),
     AblationRow(
         "cosine schedule",
@@ -154,18 +169,14 @@ MEDIUM_ROWS: tuple[AblationRow, ...] = (
         "x0.99 every 100 steps, 0.8x by the end of a run)",
         train={"optim": {"lr_schedule": "cosine"}},
         etas=MEDIUM_ETAS,
+        seeds=MEDIUM_CANDIDATE_SEEDS,
     ),
     AblationRow(
         "inference 50 steps",
         "inference chains of 50 Langevin steps (the protocol's: 20); the protocol row's fits",
         sampler={"steps": 50},
         etas=MEDIUM_ETAS,
-    ),
-    AblationRow(
-        "3-step counter-example chains",
-        "counter-examples from 3-step Langevin chains (the protocol's: 10): cheaper steps, about twice as many",
-        train={"ebm": {"train_sampler": {"steps": 3}}},
-        etas=MEDIUM_ETAS,
+        seeds=MEDIUM_CANDIDATE_SEEDS,
     ),
 )
 
