@@ -43,6 +43,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--width", type=int, help="energy net width (default: the robotic protocol's IRvS setting)"
     )
     parser.add_argument("--depth", type=int, help="energy net depth (default: the protocol's)")
+    parser.add_argument(
+        "--lr-schedule",
+        choices=("cosine", "step", "constant"),
+        default="cosine",
+        help="learning rate over the budget (default cosine: half a cosine to 0 over the CPU hours)",
+    )
+    parser.add_argument(
+        "--obs-std-floor",
+        type=float,
+        default=0.01,
+        help="least std used to standardise an observation feature (default 0.01: a near-constant feature "
+        "would otherwise blow up off the data)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -51,13 +64,18 @@ def run(args: argparse.Namespace) -> int:
     from trainer.experiments.kitchen_model import KitchenModelConfig, run_kitchen_model
 
     network = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
+    overrides: dict = {
+        "optim": {"lr_schedule": args.lr_schedule},
+        "data": {"obs_std_floor": args.obs_std_floor},
+        **({"network": network} if network else {}),
+    }
     cfg = KitchenModelConfig(
         dataset=DatasetSpec(f"kitchen-{args.variant}", "kitchen", args.variant, args.episodes),
         cpu_hours=args.cpu_hours,
         seed=args.seed,
         selection_episodes=args.selection_episodes,
         test_episodes=args.test_episodes,
-        train_overrides={"network": network} if network else {},
+        train_overrides=overrides,
         **({"snapshots": tuple(args.snapshots)} if args.snapshots else {}),
     )
     results = run_kitchen_model(cfg, args.work, args.docs, args.out, _command(args))
@@ -82,6 +100,7 @@ def _command(args: argparse.Namespace) -> str:
     for flag in ("width", "depth"):
         if getattr(args, flag) is not None:
             parts.append(f"--{flag} {getattr(args, flag)}")
+    parts.append(f"--lr-schedule {args.lr_schedule} --obs-std-floor {args.obs_std_floor:g}")
     if args.out is not None:
         parts.append(f"--out {args.out}")
     return " ".join(parts)
