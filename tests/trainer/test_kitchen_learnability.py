@@ -13,6 +13,7 @@ from trainer.experiments.kitchen_learnability import (
     run,
     table,
 )
+from trainer.experiments.kitchen_learnability_report import learnability_line, result_name
 
 
 def test_noisy_controller_does_all_four_tasks() -> None:
@@ -45,7 +46,9 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     check_file = next((tmp_path / "controller").glob("check-*.json"))
     stamp, check_stamp = fit_file.stat().st_mtime_ns, check_file.stat().st_mtime_ns
     out = tmp_path / "result.json"
-    args = ["--work", str(tmp_path), "--out", str(out), "--data-episodes", "2", "--eval-episodes", "2"]
+    docs = tmp_path / "docs"
+    args = ["--work", str(tmp_path), "--out", str(out), "--docs", str(docs)]
+    args += ["--data-episodes", "2", "--eval-episodes", "2"]
     args += [
         "--heldout-episodes",
         "0",
@@ -62,3 +65,10 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert fit_file.stat().st_mtime_ns == stamp and check_file.stat().st_mtime_ns == check_stamp
     again = json.loads(out.read_text())
     assert again["bc"]["tasks"] == result["bc"]["tasks"] and again["phases"] == {}
+    # The page: the saved result, its row and the verdict; the robotic page's sentence reads the same result.
+    saved = docs / "kitchen-data" / result_name(again)
+    assert json.loads(saved.read_text())["bc"]["tasks"] == again["bc"]["tasks"]
+    page = (docs / "kitchen-data.md").read_text()
+    assert "| BC 32x2 on 2 `complete` episodes | 40 steps × 64" in page
+    assert ("**Bar met**" in page) == again["passes"] and "--docs" in page
+    assert f"{again['bc']['mean_tasks']:.2f} tasks per episode" in learnability_line(docs)

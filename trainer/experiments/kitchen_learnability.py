@@ -44,6 +44,8 @@ from trainer.datagen.kitchen import (
     run_episode,
 )
 from trainer.evaluate import act_raw, evaluate, policy_spec
+from trainer.experiments.core import machine
+from trainer.experiments.kitchen_learnability_report import write_page
 from trainer.fit import fit
 from trainer.run import load_policy
 
@@ -349,6 +351,13 @@ def main(argv: list[str] | None = None) -> int:
     defaults = LearnabilityConfig()
     parser.add_argument("--work", required=True, help="folder for the cached data and fit")
     parser.add_argument("--out", default=None, help="write the JSON result here")
+    parser.add_argument(
+        "--docs",
+        type=Path,
+        default=None,
+        help="save the result under DOCS/kitchen-data/ and rewrite DOCS/kitchen-data.md from every saved one "
+        "(e.g. docs/results)",
+    )
     for name in (
         "data_episodes",
         "eval_episodes",
@@ -363,16 +372,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise", type=float, default=defaults.noise)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    cfg = LearnabilityConfig(**{k: v for k, v in vars(args).items() if k not in ("work", "out")})
+    cfg = LearnabilityConfig(**{k: v for k, v in vars(args).items() if k not in ("work", "out", "docs")})
     started = time.time()
     result = run(cfg, Path(args.work)).to_dict()
     result["wall_seconds"] = time.time() - started
+    result["machine"] = machine()
     given = sys.argv[1:] if argv is None else argv
     result["command"] = " ".join(["python -m trainer.experiments.kitchen_learnability", *given])
     print(table(result))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    if args.docs:
+        print(f"wrote {write_page(result, args.docs)}")
     return 0
 
 

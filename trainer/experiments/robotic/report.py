@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from trainer.experiments.core import mean_and_se, render
+from trainer.experiments.kitchen_learnability_report import learnability_line
 from trainer.experiments.report import claims_table
 from trainer.experiments.robotic.ablation import ablation_section
 from trainer.experiments.robotic.configuration import LABELS, SELECTION_SEED_BASE, TEST_SEED_BASE
@@ -198,7 +199,7 @@ def write_doc(
         curves=_block(line for file in curves for line in (f"![{file.stem}](robotic/{file.name})", "")),
         selection=_block(_selection_section(results)),
         kitchen_model=_block(_kitchen_model_section(results)),
-        controller=_block(_controller_section(results)),
+        controller=_block(_controller_section(results, path.parent)),
         ablation=_block(ablation_section(ablation, cfg["cpu_seconds"])),
         timings=_block(timings_section(results.get("timings") or [])),
         datasets=_block(_dataset_rows(results)),
@@ -297,11 +298,12 @@ def _kitchen_model_section(results: dict[str, Any]) -> list[str]:
     ]
 
 
-def _controller_section(results: dict[str, Any]) -> list[str]:
+def _controller_section(results: dict[str, Any], docs: Path) -> list[str]:
     c = results.get("controller")
     if not c:
         return []
     per_task = ", ".join(f"{k} {v:.0%}" for k, v in c["per_task_rate"].items())
+    learnability = learnability_line(docs)
     return [
         "## Scripted kitchen controller",
         "",
@@ -310,6 +312,7 @@ def _controller_section(results: dict[str, Any]) -> list[str]:
         f"tasks in **{c['all_four_rate']:.0%}**; per task: {per_task}; mean length {c['mean_steps']:.0f} steps "
         f"(longest {c['max_steps']}).",
         "",
+        *([learnability, ""] if learnability else []),
     ]
 
 
