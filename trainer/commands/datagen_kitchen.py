@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from trainer.datagen.kitchen import DEFAULT_NOISE, VARIANTS, generate_kitchen
+from trainer.datagen.variants import KITCHEN_NOISE as DEFAULT_NOISE
+from trainer.datagen.variants import KITCHEN_VARIANTS as VARIANTS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -35,6 +36,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # MuJoCo only once the command runs: `trainer --help` builds every parser.
+    from trainer.datagen.kitchen import generate_kitchen
+
     path = generate_kitchen(
         args.out, variant=args.variant, episodes=args.episodes, noise=args.noise, seed=args.seed
     )

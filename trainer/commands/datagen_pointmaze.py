@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from trainer.datagen.pointmaze import MAZES, VARIANTS, generate_pointmaze
+from trainer.datagen.variants import MAZES
+from trainer.datagen.variants import POINTMAZE_VARIANTS as VARIANTS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -28,6 +29,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # MuJoCo only once the command runs: `trainer --help` builds every parser.
+    from trainer.datagen.pointmaze import generate_pointmaze
+
     path = generate_pointmaze(
         args.out,
         maze=args.maze,

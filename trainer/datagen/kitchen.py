@@ -39,6 +39,7 @@ from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.datagen.kitchen_controller import COMPLETE_ORDER, OTHER_TASKS, KitchenController
 from trainer.datagen.kitchen_ik import FrankaIK
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
+from trainer.datagen.variants import KITCHEN_NOISE, KITCHEN_VARIANTS
 
 log = logging.getLogger(__name__)
 
@@ -49,10 +50,8 @@ ENV_KWARGS: dict[str, Any] = {
     "tasks_to_complete": list(COMPLETE_ORDER),
     "reset_noise": dict(DEFAULT_RESET_NOISE),
 }
-VARIANTS = ("complete", "partial", "mixed")
-# Std of the Gaussian action noise (action units). At 0.05 the controller still finishes all four tasks within the
-# 280-step limit (trainer.experiments.kitchen_learnability's controller check measures how often).
-DEFAULT_NOISE = 0.05
+VARIANTS = KITCHEN_VARIANTS
+DEFAULT_NOISE = KITCHEN_NOISE
 
 
 def default_id(variant: str) -> str:

@@ -25,11 +25,11 @@ from clients.console import progress as progress_bar
 from clients.envs import make_env
 from trainer.datagen.maze_planner import MazeGeometry, WaypointController, free_cells
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
+from trainer.datagen.variants import MAZES, POINTMAZE_VARIANTS
 
 log = logging.getLogger(__name__)
 
-MAZES = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3"}
-VARIANTS = ("expert", "noisy", "mixed")
+VARIANTS = POINTMAZE_VARIANTS
 Behaviour = Literal["expert", "noisy", "wander", "random"]
 
 # Action-noise std of each behaviour (the sigma = 0.5 for the noisy one).
