@@ -93,7 +93,8 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
         f"{top['config']['bar']:.0%}), all four tasks in {top['bc']['all_four_rate']:.0%} of the episodes."
     )
     machine = top.get("machine") or {}
-    flags = ", ".join(machine.get("cpu_flags") or []) or "none of amx/avx512/avx_vnni"
+    present = [flag for flag, has in (machine.get("cpu_flags") or {}).items() if has]
+    flags = ", ".join(present) or f"none of {'/'.join(machine.get('cpu_flags') or {}) or 'amx/avx512_bf16'}"
     page = render(
         PAGE,
         noise=f"{cfg['noise']:g}",
