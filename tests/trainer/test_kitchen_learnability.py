@@ -41,6 +41,11 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert phases["all"]["steps"] == sum(row["steps"] for name, row in phases.items() if name != "all")
     assert any(name.startswith("microwave:") for name in phases)
     assert "| BC 32x2, 40 steps |" in table(result)
+    # Every episode short of four tasks is rolled out again with the controller's phase where it ends.
+    short = [t for t in result["bc"]["tasks"] if t < 4]
+    assert len(result["failures"].get("episodes", [])) == len(short)
+    for row in result["failures"].get("episodes", []):
+        assert row["phase"].split(":")[0] in COMPLETE_ORDER and row["tail_error"] >= 0
     # A second run finds the controller check, the data and the fit in the work folder.
     fit_file = next((tmp_path / "runs").glob("bc-*/fit.json"))
     check_file = next((tmp_path / "controller").glob("check-*.json"))

@@ -33,7 +33,7 @@ import torch
 from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS_ELEMENT_GOALS
 
 from clients.console import progress as progress_bar
-from service.protocol.observations import flatten_observations
+from service.protocol.observations import flatten_observation, flatten_observations
 from trainer.config import merge, preset
 from trainer.datagen import kitchen, kitchen_controller, kitchen_ik
 from trainer.datagen.kitchen import (
@@ -276,6 +276,42 @@ def phase_errors(run_dir: Path, episodes: int, seed: int, noise: float) -> dict[
     return out
 
 
+def failures(run_dir: Path, seeds: list[int], tail: int = 40) -> dict[str, Any]:
+    """Where BC's failed episodes end: each one rolled out again alone (env seed as in the evaluation) with the
+    controller reading every state BC reaches, so that the controller's phase names what BC should be doing
+    there. Per episode: the tasks of the re-roll, the controller's most common phase over its last `tail` steps
+    and BC's mean absolute action error against the controller's action over them."""
+    policy = load_policy(run_dir)
+    spec = policy_spec(policy)
+    keys = policy.dataset.obs_keys
+    env = make_kitchen_env()
+    rows = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        controller = kitchen_controller.KitchenController(kitchen_ik.FrankaIK(env), list(COMPLETE_ORDER))
+        phases, errors, tasks = [], [], 0.0
+        while True:
+            clean = np.clip(controller.act(), -1.0, 1.0)
+            phases.append(controller.command().phase)
+            with torch.no_grad():
+                action, _ = act_raw(policy, flatten_observation(obs, keys)[None], spec, None)
+            errors.append(float(np.abs(action[0] - clean).mean()))
+            obs, reward, terminated, truncated, _ = env.step(action[0])
+            tasks += float(reward)
+            if terminated or truncated:
+                break
+        last = phases[-tail:]
+        stuck = max(set(last), key=last.count)
+        rows.append(
+            {"seed": seed, "tasks": tasks, "phase": stuck, "tail_error": float(np.mean(errors[-tail:]))}
+        )
+    env.close()
+    by_phase: dict[str, int] = {}
+    for row in rows:
+        by_phase[row["phase"]] = by_phase.get(row["phase"], 0) + 1
+    return {"tail_steps": tail, "episodes": rows, "by_phase": by_phase}
+
+
 # --------------------------------------------------------------------------------------------------- the run
 @dataclass
 class LearnabilityResult:
@@ -285,6 +321,7 @@ class LearnabilityResult:
     fit: dict[str, Any]
     data: dict[str, Any]
     phases: dict[str, dict[str, float]] = field(default_factory=dict)
+    failures: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ratio(self) -> float:
@@ -315,9 +352,12 @@ def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
         if cfg.heldout_episodes
         else {}
     )
+    failed = [cfg.eval_seed + i for i, tasks in enumerate(bc["tasks"]) if tasks < 4]
     data = {"path": str(dataset), "episodes": cfg.data_episodes, "cpu_seconds": data_cpu}
     fit_summary = {k: v for k, v in fit_info.items() if k != "config"}
-    return LearnabilityResult(asdict(cfg), controller, bc, fit_summary, data, phases)
+    return LearnabilityResult(
+        asdict(cfg), controller, bc, fit_summary, data, phases, failures(run_dir, failed) if failed else {}
+    )
 
 
 def table(result: dict[str, Any]) -> str:

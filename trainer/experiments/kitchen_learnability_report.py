@@ -80,6 +80,30 @@ def _phase_lines(results: list[dict[str, Any]]) -> list[str]:
     return lines + markdown_table(["controller phase", "held-out steps", "mean abs action error"], rows)
 
 
+def _failure_lines(results: list[dict[str, Any]]) -> list[str]:
+    r = best(results)
+    fails = r.get("failures") or {}
+    if not fails:
+        return ["BC's best row completed all four tasks in every episode."]
+    cfg = r["config"]
+    lines = [
+        f"BC {cfg['width']}x{cfg['depth']} at {r['fit']['steps']:,} steps on {cfg['data_episodes']} episodes (the "
+        f"verdict's row): its {len(fails['episodes'])} episodes short of four tasks, each rolled out again alone "
+        "with the controller reading every state BC reaches. The controller's phase over the last "
+        f"{fails['tail_steps']} steps names what BC should be doing where it ends, and BC's action error there "
+        "says whether it still follows the controller:",
+        "",
+    ]
+    rows = [
+        [row["seed"], f"{row['tasks']:.0f}", row["phase"], f"{row['tail_error']:.3f}"]
+        for row in fails["episodes"]
+    ]
+    lines += markdown_table(
+        ["env seed", "tasks (re-roll)", "controller's phase at the end", "BC's error there"], rows
+    )
+    return lines
+
+
 def write_page(result: dict[str, Any], docs: Path) -> Path:
     """Save `result` beside the others and rewrite the page from all of them."""
     docs = Path(docs)
@@ -118,6 +142,7 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
         ),
         verdict=verdict,
         phases="\n".join(_phase_lines(results)),
+        failures="\n".join(_failure_lines(results)),
         machine=f"{machine.get('cpu_count', '?')} cores, CPU flags: {flags}; one torch thread per fit",
     )
     path = docs / PAGE
