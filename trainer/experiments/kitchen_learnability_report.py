@@ -82,7 +82,9 @@ def _phase_lines(results: list[dict[str, Any]]) -> list[str]:
 
 def _failure_lines(results: list[dict[str, Any]]) -> list[str]:
     r = best(results)
-    fails = r.get("failures") or {}
+    if "failures" not in r:
+        return ["(not measured for the verdict's row: its run predates this diagnostic)"]
+    fails = r["failures"]
     if not fails:
         return ["BC's best row completed all four tasks in every episode."]
     cfg = r["config"]
@@ -112,7 +114,8 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
     top, cfg = best(results), results[0]["config"]
     c = top["controller"]
     verdict = (
-        f"**Bar {'met' if top['passes'] else 'not met'}**: BC's best row completes {top['bc']['mean_tasks']:.2f} "
+        f"**Bar {'met' if top['passes'] else 'not met'}**: BC's best row (of {len(results)}, all on these same "
+        f"starts) completes {top['bc']['mean_tasks']:.2f} "
         f"tasks per episode against the controller's {c['mean_tasks']:.2f} ({top['ratio']:.0%}; the bar is "
         f"{top['config']['bar']:.0%}), all four tasks in {top['bc']['all_four_rate']:.0%} of the episodes."
     )
