@@ -277,7 +277,8 @@ def row_summary(cells: list[dict[str, Any]]) -> dict[str, Any]:
             errors[eta] = next(c["selection_se"][eta] for c in cells if eta in c["selection_se"])
     best = max(etas, key=lambda k: means[k])  # ties: the first listed
     return {
-        "seeds": [c["seed"] for c in cells],
+        # An ablation JSON from before rows had several seeds has none per cell (its one seed is the set's).
+        "seeds": [c.get("seed") for c in cells],
         "selection_returns": means,
         "selection_se": errors,
         "best_eta_inv": float(best),
@@ -378,7 +379,7 @@ def budget_table(ablation: dict[str, Any]) -> list[str]:
     table = []
     for (dataset, name), cells in grouped(ablation).items():
         for cell in cells:
-            if not cell["points"]:
+            if not cell.get("points"):  # an ablation JSON from before budget points has none
                 continue
             end = {key: cell[key] for key in ("steps", "selection_returns", "selection_se")}
             for point in [*cell["points"], {**end, "cpu_seconds": cell["budget_cpu_seconds"]}]:

@@ -18,6 +18,11 @@ from trainer.config import (
     merge,
 )
 
+# Per kind of dataset: bump when a generator changes what it writes, so cached datasets of that kind are made
+# again (kitchen 4: the Markov controller, other objects worked; 3: partial and mixed replace target tasks by
+# other objects).
+DATA_VERSION = {"pointmaze": 2, "kitchen": 4}
+
 PROJECT_ALGOS = ("irvs", "ibc", "bc", "rvs")
 D3RLPY_ALGOS = ("iql", "td3bc", "cql")
 LABELS = {

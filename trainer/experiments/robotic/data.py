@@ -15,7 +15,7 @@ from trainer.data.loaders import load_offline_dataset, summarize
 from trainer.datagen.kitchen import DEFAULT_NOISE, generate_kitchen
 from trainer.datagen.pointmaze import generate_pointmaze
 from trainer.experiments.kitchen_learnability import controller_check
-from trainer.experiments.robotic.configuration import DatasetSpec, NotCached
+from trainer.experiments.robotic.configuration import DATA_VERSION, DatasetSpec, NotCached
 
 
 def check_kitchen_controller(episodes: int = 50, *, progress: bool = True) -> dict[str, Any]:
@@ -26,10 +26,6 @@ def check_kitchen_controller(episodes: int = 50, *, progress: bool = True) -> di
 
 
 # ---------------------------------------------------------------------------------------------- datasets
-# Per kind of dataset: bump when a generator changes what it writes, so cached datasets of that kind are made
-# again (kitchen 4: the Markov controller, other objects worked; 3: partial and mixed replace target tasks by
-# other objects).
-DATA_VERSION = {"pointmaze": 2, "kitchen": 4}
 # Bump when the scripted kitchen controller or its check changes, so the check runs again (3: the Markov
 # controller, checked with the data's action noise).
 CONTROLLER_VERSION = 3

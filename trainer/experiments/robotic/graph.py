@@ -16,7 +16,7 @@ from typing import Any
 
 from clients.console import progress as progress_bar
 from trainer.experiments.core import Task, cpu_with_children, run_graph
-from trainer.experiments.robotic.configuration import DatasetSpec, NotCached, RoboticConfig
+from trainer.experiments.robotic.configuration import DATA_VERSION, DatasetSpec, NotCached, RoboticConfig
 from trainer.experiments.robotic.data import (
     CONTROLLER_VERSION,
     check_kitchen_controller,
@@ -136,7 +136,12 @@ class _DatasetRun:
             self.on_task(self.tasks - 1)
             return []
         self.path, cpu = got
-        self.info = {**asdict(self.spec), "cpu_seconds": cpu, **dataset_stats(self.path)}
+        self.info = {
+            **asdict(self.spec),
+            "data_version": DATA_VERSION[self.spec.kind],
+            "cpu_seconds": cpu,
+            **dataset_stats(self.path),
+        }
         name, cfg = self.spec.name, self.cfg
         selections = [
             self._task(

@@ -13,7 +13,12 @@ from trainer.experiments.core import mean_and_se, render
 from trainer.experiments.kitchen_learnability_report import learnability_line
 from trainer.experiments.report import claims_table
 from trainer.experiments.robotic.ablation import ablation_section
-from trainer.experiments.robotic.configuration import LABELS, SELECTION_SEED_BASE, TEST_SEED_BASE
+from trainer.experiments.robotic.configuration import (
+    DATA_VERSION,
+    LABELS,
+    SELECTION_SEED_BASE,
+    TEST_SEED_BASE,
+)
 from trainer.experiments.robotic.protocol import best_kitchen_irvs
 from trainer.figures import pyplot
 
@@ -237,6 +242,20 @@ def _status(results: dict[str, Any]) -> list[str]:
     lines = []
     if results["config"].get("reduced"):
         lines += [f"**Reduced run.** {results['config']['reduced']}", ""]
+    stale = [
+        f"{name} (data version {d['data_version']})"
+        for name, d in results.get("datasets", {}).items()
+        if d.get("data_version", DATA_VERSION[d["kind"]]) != DATA_VERSION[d["kind"]]
+    ]
+    if stale:
+        versions = ", ".join(f"{kind} {v}" for kind, v in DATA_VERSION.items())
+        lines += [
+            f"**Older data.** These numbers come from data the generators no longer make: {'; '.join(stale)}; "
+            f"today's generators write {versions} (kitchen 4: the Markov controller; its checks are in "
+            "`docs/results/kitchen-data.md`). The dataset notes below describe today's data; rerun the command "
+            "above to measure on it.",
+            "",
+        ]
     if results.get("missing"):
         lines += [
             "**Not run yet** (the command above trains and scores them, reusing everything cached): "
