@@ -306,13 +306,15 @@ def _kitchen_model_section(results: dict[str, Any]) -> list[str]:
     if best is None:
         return []
     return [
-        "## kitchen.onnx",
+        "## The protocol's kitchen model",
         "",
-        f"`models/kitchen.onnx` is the IRvS run with the best return on the selection episodes among the "
+        f"`--export-kitchen ONNX` writes the IRvS run with the best return on the selection episodes among the "
         f"kitchen IRvS runs: {best['dataset']}, training seed {best['seed']}, {best['budget_cpu_seconds']:.0f} "
         f"CPU s ({best['steps']} steps), eta_inv {best['eta_inv']:g}; selection return "
         f"{best['selection_return']:.2f} tasks, **test score {best['normalized_score']:.1f}** "
-        f"({best['mean_return']:.2f} tasks over {len(best['returns'])} test episodes). Its card says the same.",
+        f"({best['mean_return']:.2f} tasks over {len(best['returns'])} test episodes); its card says the same. "
+        "The served `models/kitchen.onnx` is instead one long run at the budget it needs "
+        "(`trainer reproduce kitchen-model`, `docs/results/kitchen-model.md`).",
         "",
     ]
 
