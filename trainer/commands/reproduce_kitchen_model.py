@@ -50,6 +50,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="learning rate over the budget (default cosine: half a cosine to 0 over the CPU hours)",
     )
     parser.add_argument(
+        "--chain-steps",
+        type=int,
+        default=10,
+        help="Langevin steps of the counter-example chains in training (default 10, the committed model's; the "
+        "robotic protocol's IRvS uses 3)",
+    )
+    parser.add_argument(
         "--obs-std-floor",
         type=float,
         default=0.01,
@@ -67,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     overrides: dict = {
         "optim": {"lr_schedule": args.lr_schedule},
         "data": {"obs_std_floor": args.obs_std_floor},
+        "ebm": {"train_sampler": {"steps": args.chain_steps}},
         **({"network": network} if network else {}),
     }
     cfg = KitchenModelConfig(
@@ -101,6 +109,8 @@ def _command(args: argparse.Namespace) -> str:
         if getattr(args, flag) is not None:
             parts.append(f"--{flag} {getattr(args, flag)}")
     parts.append(f"--lr-schedule {args.lr_schedule} --obs-std-floor {args.obs_std_floor:g}")
+    if args.chain_steps != 10:
+        parts.append(f"--chain-steps {args.chain_steps}")
     if args.out is not None:
         parts.append(f"--out {args.out}")
     return " ".join(parts)

@@ -143,8 +143,17 @@ class RoboticConfig:
             # average return-to-go peaks where a task completes near an episode's end (up to 1.0 against a typical
             # 0.004-0.014), so min-max scaling put 99.8% of G within 0.1 of -1 and every counter-example with
             # another G was told apart by G alone. On PointMaze both scalings give the same G.
-            algo: {"data": {"return_scaling": "percentile"}}
-            for algo in ("irvs", "rvs")
+            **{algo: {"data": {"return_scaling": "percentile"}} for algo in ("irvs", "rvs")},
+            # IRvS draws its counter-examples from 3-step Langevin chains (the shared: 10): at the CPU budget
+            # its steps are the limit. On pointmaze-medium-mixed's selection-only seeds 100-103 the protocol's
+            # settings scored 138.8 / 280.3 / 48.6 / 151.4 and 3-step chains 377.8 / 250.7 / 278.7 / 323.2 at
+            # about 2.2x the steps (seed 100 at 4x the budget: 462.8; the failing seeds' episodes end pinned
+            # short of the goal); on pointmaze-umaze-mixed 241.8 against 244.2 (docs/results/robotic/
+            # ablation-pointmaze-medium.json, ablation.json). IBC keeps the shared chains until it is measured.
+            "irvs": {
+                "data": {"return_scaling": "percentile"},
+                "ebm": {"train_sampler": {"steps": 3}},
+            },
         }
     )
 
