@@ -26,6 +26,7 @@ from pydantic.fields import FieldInfo
 from service.app import create_app
 from service.backends import DeviceUnavailable
 from service.inspect import main_inspect
+from service.listen import listen_tcp
 from service.model import ModelContractError, load_model
 from service.probes import ProbeListener, bind_probe_port
 from service.protocol.repository import scan_repository
@@ -142,21 +143,13 @@ def _error(message: str, code: int) -> int:
 
 def _bind(host: str, port: int) -> socket.socket:
     """The HTTP listening socket, bound before anything else starts, so a busy port is one line."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    # The protocol named: asyncio turns Nagle off (TCP_NODELAY) only on connections whose socket says IPPROTO_TCP,
-    # and without it a keep-alive answer's body (a second write after the head) waits ~40 ms for the client's
-    # delayed ACK.
-    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise OSError(
-            f"cannot listen for HTTP on {host}:{port} ({exc.strerror}); is another irvs-service running there? "
-            "Pass --port or stop it"
-        ) from None
-    sock.listen(2048)
+    sock = listen_tcp(
+        host,
+        port,
+        backlog=2048,
+        busy="cannot listen for HTTP on {host}:{port} ({reason}); is another irvs-service running there? "
+        "Pass --port or stop it",
+    )
     sock.set_inheritable(True)
     return sock
 

@@ -19,6 +19,7 @@ import time
 import uvicorn
 from fastapi import FastAPI
 
+from service.listen import listen_tcp
 from service.routes import health
 from service.server import guarded_protocol
 from service.settings import ServiceSettings
@@ -81,15 +82,9 @@ class ProbeListener:
 
 def bind_probe_port(host: str, port: int) -> socket.socket:
     """The probe port's listening socket; OSError in one sentence when it is taken."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise OSError(
-            f"cannot listen for the health probes on {host}:{port} ({exc.strerror}); pass another --health-port"
-        ) from None
-    sock.listen(128)
-    return sock
+    return listen_tcp(
+        host,
+        port,
+        backlog=128,
+        busy="cannot listen for the health probes on {host}:{port} ({reason}); pass another --health-port",
+    )

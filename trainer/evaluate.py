@@ -37,6 +37,16 @@ def act_raw(
     return action, ret
 
 
+def reported_sampler(spec: SamplerSpec) -> dict[str, Any]:
+    """The sampler settings a rollout report records: those a user chooses at inference."""
+    return {
+        "eta_inv": spec.eta_inv,
+        "num_samples": spec.num_samples,
+        "steps": spec.steps,
+        "select": spec.select,
+    }
+
+
 class TorchPolicy:
     """A trained run in-process (torch), behind the `Policy` interface. Settings are `SamplerSpec` fields; a
     seed seeds the call's own generator."""
@@ -98,11 +108,6 @@ def evaluate(
         reset_options=reset_options,
         record_paths=record_paths,
         progress=progress,
-        sampler={
-            "eta_inv": spec.eta_inv,
-            "num_samples": spec.num_samples,
-            "steps": spec.steps,
-            "select": spec.select,
-        },
+        sampler=reported_sampler(spec),
     )
     return run_episodes(local, env_id, local.card(), settings)

@@ -24,7 +24,7 @@ import torch
 
 from clients.policy import ActResult
 from clients.rollout import RolloutSettings, run_episodes
-from trainer.evaluate import TorchPolicy
+from trainer.evaluate import TorchPolicy, reported_sampler
 from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE
 from trainer.experiments.robotic.maze_paths import PINNED_STEPS, Maze, episode_outcomes, load_maze
 from trainer.run import load_policy
@@ -69,12 +69,7 @@ def replay(run: Path, *, eta: float, sampler: dict[str, Any], episodes: int, see
         transport="trainer",
         record_paths=True,
         progress=False,
-        sampler={
-            "eta_inv": spec.eta_inv,
-            "num_samples": spec.num_samples,
-            "steps": spec.steps,
-            "select": spec.select,
-        },
+        sampler=reported_sampler(spec),
     )
     report = run_episodes(recorder, policy.dataset.env_id, local.card(), settings)
     if any(len(obs) != episodes for obs, _, _ in recorder.calls):
