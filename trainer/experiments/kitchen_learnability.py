@@ -77,6 +77,10 @@ class LearnabilityConfig:
     batch_size: int = 256
     lr: float = 1e-3
     train_seed: int = 0
+    # Observations standardised by max(std, floor) (raw units; 0: the data's std). Several kitchen coordinates
+    # (object velocities at rest) have a std near 1e-5 in the data, so a knock in a rollout would otherwise reach
+    # thousands of standard deviations at the net's input.
+    obs_std_floor: float = 0.0
     # Torch threads of the fit (1: the CPU seconds on the page are one core's).
     threads: int = 1
     # BC's tasks per episode over the controller's, at least.
@@ -96,6 +100,7 @@ class LearnabilityConfig:
                 "batch_size": self.batch_size,
                 "steps": self.steps,
             },
+            "data": {"obs_std_floor": self.obs_std_floor},
             # No checkpoints on the way: the fit is cached whole.
             "checkpoint_every": self.steps,
             "log_every": max(self.steps // 20, 1),
@@ -406,10 +411,17 @@ def main(argv: list[str] | None = None) -> int:
         "width",
         "depth",
         "batch_size",
+        "train_seed",
     ):
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
     parser.add_argument("--lr", type=float, default=defaults.lr)
     parser.add_argument("--noise", type=float, default=defaults.noise)
+    parser.add_argument(
+        "--obs-std-floor",
+        type=float,
+        default=defaults.obs_std_floor,
+        help="standardise observations by max(std, this) (raw units; 0: the data's std)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = LearnabilityConfig(**{k: v for k, v in vars(args).items() if k not in ("work", "out", "docs")})
