@@ -13,7 +13,14 @@ from trainer.experiments.kitchen_learnability import (
     run,
     table,
 )
-from trainer.experiments.kitchen_learnability_report import learnability_line, result_name
+from trainer.experiments.kitchen_learnability_report import (
+    best,
+    data_id,
+    learnability_line,
+    passes,
+    result_name,
+    rows_of,
+)
 
 
 def test_noisy_controller_does_all_four_tasks() -> None:
@@ -74,6 +81,34 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     saved = docs / "kitchen-data" / result_name(again)
     assert json.loads(saved.read_text())["bc"]["tasks"] == again["bc"]["tasks"]
     page = (docs / "kitchen-data.md").read_text()
-    assert "| BC 32x2 on 2 `complete` episodes | 40 steps × 64" in page
-    assert ("**Bar met**" in page) == again["passes"] and "--docs" in page
+    assert f"| BC 32x2 on 2 `complete` episodes | {data_id(again)} | 40 steps × 64" in page
+    # One training seed: the verdict waits for three.
+    assert "**Bar not met**" in page and "--docs" in page
     assert f"{again['bc']['mean_tasks']:.2f} tasks per episode" in learnability_line(docs)
+
+
+def _fake(seed: int, tasks: float, floor: float = 0.0) -> dict:
+    config = {**LearnabilityConfig(train_seed=seed, obs_std_floor=floor).__dict__}
+    return {
+        "config": config,
+        "controller": {"mean_tasks": 4.0, "noise": 0.05, "episodes": 50, "all_four_rate": 1.0, "mean_steps": 240},
+        "bc": {"mean_tasks": tasks, "episodes": 50, "all_four_rate": tasks / 4, "mean_steps": 240},
+        "fit": {"steps": config["steps"], "cpu_seconds": 200.0},
+        "data": {"path": "/x/irvs/kitchen/complete-v9", "episodes": config["data_episodes"]},
+        "ratio": tasks / 4.0,
+    }
+
+
+def test_page_rows_are_recipes_and_the_verdict_needs_three_seeds() -> None:
+    results = [_fake(0, 3.2), _fake(1, 3.8), _fake(0, 4.0, floor=0.01)]
+    rows = rows_of(results)
+    assert [len(row["runs"]) for row in rows] == [2, 1]
+    assert abs(rows[0]["mean_tasks"] - 3.5) < 1e-9 and rows[0]["se"] > 0
+    # The single 4.0 run is the best ratio, but no row has three seeds yet: nothing passes.
+    assert not any(passes(row) for row in rows)
+    assert best(results)["mean_tasks"] == 4.0
+    results += [_fake(2, 3.9)]
+    top = best(results)
+    assert len(top["runs"]) == 3 and abs(top["mean_tasks"] - 3.6333333) < 1e-6 and passes(top)
+    # A different floor or seed is a different saved file.
+    assert len({result_name(r) for r in results}) == 4

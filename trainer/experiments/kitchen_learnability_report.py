@@ -11,55 +11,143 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from trainer.experiments.core import markdown_table, render, save_results
 
 PAGE = "kitchen-data.md"
 FOLDER = "kitchen-data"
+# Training seeds a row needs before the page's verdict reads it: one run's rollout score moves far more than its
+# standard error says (batch-of-50 and batch-of-1 rollouts of one model part ways), so the bar is on the mean of
+# three fits.
+MIN_SEEDS = 3
 
 
 def result_name(result: dict[str, Any]) -> str:
     cfg = result["config"]
-    return f"bc-{cfg['width']}x{cfg['depth']}-{cfg['data_episodes']}ep-{cfg['steps']}.json"
+    name = f"bc-{cfg['width']}x{cfg['depth']}-{cfg['data_episodes']}ep-{cfg['steps']}"
+    if cfg.get("obs_std_floor"):
+        name += f"-floor{cfg['obs_std_floor']:g}"
+    if cfg.get("train_seed"):
+        name += f"-seed{cfg['train_seed']}"
+    return name + ".json"
 
 
 def load_all(docs: Path) -> list[dict[str, Any]]:
     """Every saved result, the smallest budget first."""
     paths = sorted((Path(docs) / FOLDER).glob("bc-*.json"))
     results = [json.loads(p.read_text()) for p in paths]
-    return sorted(results, key=lambda r: (r["config"]["data_episodes"], r["config"]["steps"]))
+    return sorted(
+        results,
+        key=lambda r: (
+            r["config"]["data_episodes"],
+            r["config"]["steps"],
+            r["config"].get("obs_std_floor", 0.0),
+            r["config"].get("train_seed", 0),
+        ),
+    )
+
+
+def data_id(result: dict[str, Any]) -> str:
+    """The dataset's id without its namespace, e.g. "complete-v2" (its data version: each version has its own
+    controller)."""
+    return Path(result["data"]["path"]).name
+
+
+def recipe(result: dict[str, Any]) -> tuple:
+    """What a row of the page is: the data version and the config but BC's training seed (runs differing only in
+    it are one row)."""
+    cfg = {"obs_std_floor": 0.0, **result["config"]}
+    kept = sorted((k, v) for k, v in cfg.items() if k not in ("train_seed", "heldout_episodes"))
+    return (data_id(result), *kept)
+
+
+def rows_of(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The results grouped into rows (one per recipe, in load order): each row's runs, its mean tasks per episode
+    over the training seeds, the standard error of that mean across seeds (0 with one seed) and its ratio to
+    the controller's."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault(recipe(r), []).append(r)
+    rows = []
+    for runs in groups.values():
+        means = np.array([r["bc"]["mean_tasks"] for r in runs])
+        se = float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else 0.0
+        controller = runs[0]["controller"]["mean_tasks"]
+        rows.append(
+            {
+                "runs": runs,
+                "seeds": [r["config"].get("train_seed", 0) for r in runs],
+                "mean_tasks": float(means.mean()),
+                "se": se,
+                "ratio": float(means.mean()) / max(controller, 1e-9),
+                "all_four_rate": float(np.mean([r["bc"]["all_four_rate"] for r in runs])),
+                "mean_steps": float(np.mean([r["bc"]["mean_steps"] for r in runs])),
+            }
+        )
+    return rows
 
 
 def best(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """The run the page's verdict reads: the one with the highest ratio (ties: the smaller budget)."""
-    return max(results, key=lambda r: (round(r["ratio"], 6), -r["config"]["steps"]))
+    """The row the page's verdict reads: of the rows with at least MIN_SEEDS training seeds (all rows when none
+    has), the one with the highest mean ratio (ties: the smaller budget)."""
+    rows = rows_of(results)
+    seeded = [row for row in rows if len(row["runs"]) >= MIN_SEEDS] or rows
+    return max(seeded, key=lambda row: (round(row["ratio"], 6), -row["runs"][0]["config"]["steps"]))
+
+
+def passes(row: dict[str, Any]) -> bool:
+    return len(row["runs"]) >= MIN_SEEDS and row["ratio"] >= row["runs"][0]["config"]["bar"]
+
+
+def _recipe_name(cfg: dict[str, Any]) -> str:
+    floor = cfg.get("obs_std_floor", 0.0)
+    return (
+        f"BC {cfg['width']}x{cfg['depth']} on {cfg['data_episodes']} `complete` episodes"
+        + (f", obs std floor {floor:g}" if floor else "")
+    )
+
+
+def _controller_row(result: dict[str, Any]) -> list[Any]:
+    c = result["controller"]
+    return [
+        f"scripted controller (noise {c['noise']:g})",
+        data_id(result),
+        "-",
+        "-",
+        c["episodes"],
+        f"{c['mean_tasks']:.2f}",
+        "-",
+        f"{c['all_four_rate']:.0%}",
+        f"{c['mean_steps']:.0f}",
+    ]
 
 
 def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
-    c = results[0]["controller"]
-    rows = [
-        [
-            f"scripted controller (noise {c['noise']:g})",
-            "-",
-            c["episodes"],
-            f"{c['mean_tasks']:.2f}",
-            "-",
-            f"{c['all_four_rate']:.0%}",
-            f"{c['mean_steps']:.0f}",
-        ]
-    ]
-    for r in results:
-        cfg, bc = r["config"], r["bc"]
-        rows.append(
-            [
-                f"BC {cfg['width']}x{cfg['depth']} on {cfg['data_episodes']} `complete` episodes",
-                f"{r['fit']['steps']:,} steps × {cfg['batch_size']} ({r['fit']['cpu_seconds']:.0f} CPU s)",
-                bc["episodes"],
-                f"{bc['mean_tasks']:.2f}",
-                f"{r['ratio']:.0%}",
-                f"{bc['all_four_rate']:.0%}",
-                f"{bc['mean_steps']:.0f}",
-            ]
-        )
+    """Per data version (oldest first): its controller's row, then BC's rows on it."""
+    rows: list[list[Any]] = []
+    versions = sorted({data_id(r) for r in results})
+    for version in versions:
+        mine = [r for r in results if data_id(r) == version]
+        rows.append(_controller_row(mine[0]))
+        for row in rows_of(mine):
+            cfg, first = row["runs"][0]["config"], row["runs"][0]
+            each = ", ".join(f"{r['bc']['mean_tasks']:.2f}" for r in row["runs"])
+            tasks = f"{row['mean_tasks']:.2f}" + (f" ± {row['se']:.2f} ({each})" if len(row["runs"]) > 1 else "")
+            cpu = np.mean([r["fit"]["cpu_seconds"] for r in row["runs"]])
+            rows.append(
+                [
+                    _recipe_name(cfg),
+                    version,
+                    f"{first['fit']['steps']:,} steps × {cfg['batch_size']} ({cpu:.0f} CPU s each)",
+                    ", ".join(str(s) for s in row["seeds"]),
+                    first["bc"]["episodes"],
+                    tasks,
+                    f"{row['ratio']:.0%}",
+                    f"{row['all_four_rate']:.0%}",
+                    f"{row['mean_steps']:.0f}",
+                ]
+            )
     return rows
 
 
@@ -81,7 +169,8 @@ def _phase_lines(results: list[dict[str, Any]]) -> list[str]:
 
 
 def _failure_lines(results: list[dict[str, Any]]) -> list[str]:
-    r = best(results)
+    # The verdict row's first seed (the one every row has).
+    r = best(results)["runs"][0]
     if "failures" not in r:
         return ["(not measured for the verdict's row: its run predates this diagnostic)"]
     fails = r["failures"]
@@ -89,7 +178,7 @@ def _failure_lines(results: list[dict[str, Any]]) -> list[str]:
         return ["BC's best row completed all four tasks in every episode."]
     cfg = r["config"]
     lines = [
-        f"BC {cfg['width']}x{cfg['depth']} at {r['fit']['steps']:,} steps on {cfg['data_episodes']} episodes (the "
+        f"{_recipe_name(cfg)} at {r['fit']['steps']:,} steps, training seed {cfg.get('train_seed', 0)} (the "
         f"verdict's row): its {len(fails['episodes'])} episodes short of four tasks, each rolled out again alone "
         "with the controller reading every state BC reaches. The controller's phase over the last "
         f"{fails['tail_steps']} steps names what BC should be doing where it ends, and BC's action error there "
@@ -112,14 +201,18 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
     save_results(docs / FOLDER / result_name(result), result)
     results = load_all(docs)
     top, cfg = best(results), results[0]["config"]
-    c = top["controller"]
+    first = top["runs"][0]
+    c = first["controller"]
+    seeds = len(top["runs"])
     verdict = (
-        f"**Bar {'met' if top['passes'] else 'not met'}**: BC's best row (of {len(results)}, all on these same "
-        f"starts) completes {top['bc']['mean_tasks']:.2f} "
-        f"tasks per episode against the controller's {c['mean_tasks']:.2f} ({top['ratio']:.0%}; the bar is "
-        f"{top['config']['bar']:.0%}), all four tasks in {top['bc']['all_four_rate']:.0%} of the episodes."
+        f"**Bar {'met' if passes(top) else 'not met'}**: BC's best row (of {len(rows_of(results))}, all on these "
+        f"same starts; the verdict reads rows fitted with at least {MIN_SEEDS} training seeds) completes "
+        f"{top['mean_tasks']:.2f} tasks per episode"
+        + (f" (± {top['se']:.2f} over {seeds} training seeds)" if seeds > 1 else " (one training seed)")
+        + f" against the controller's {c['mean_tasks']:.2f} ({top['ratio']:.0%}; the bar is "
+        f"{first['config']['bar']:.0%}), all four tasks in {top['all_four_rate']:.0%} of the episodes."
     )
-    machine = top.get("machine") or {}
+    machine = first.get("machine") or {}
     present = [flag for flag, has in (machine.get("cpu_flags") or {}).items() if has]
     flags = ", ".join(present) or f"none of {'/'.join(machine.get('cpu_flags') or {}) or 'amx/avx512_bf16'}"
     page = render(
@@ -133,7 +226,9 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
             markdown_table(
                 [
                     "policy",
+                    "data",
                     "budget",
+                    "training seeds",
                     "episodes",
                     "tasks per episode",
                     "of the controller's",
@@ -159,10 +254,13 @@ def learnability_line(docs: Path) -> str | None:
     if not results:
         return None
     top = best(results)
-    cfg = top["config"]
+    cfg = top["runs"][0]["config"]
+    seeds = len(top["runs"])
     return (
-        f"BC's learnability check on {cfg['data_episodes']} `complete` episodes ({cfg['width']}x{cfg['depth']}, "
-        f"{top['fit']['steps']:,} steps): {top['bc']['mean_tasks']:.2f} tasks per episode on the same "
-        f"{top['bc']['episodes']} starts, {top['ratio']:.0%} of the controller's (bar {cfg['bar']:.0%}: "
-        f"{'met' if top['passes'] else 'not met'}; `docs/results/kitchen-data.md`)."
+        f"BC's learnability check on {cfg['data_episodes']} `{data_id(top['runs'][0])}` episodes "
+        f"({cfg['width']}x{cfg['depth']}, "
+        f"{top['runs'][0]['fit']['steps']:,} steps, {seeds} training seed{'s' if seeds > 1 else ''}): "
+        f"{top['mean_tasks']:.2f} tasks per episode on the same {top['runs'][0]['bc']['episodes']} starts, "
+        f"{top['ratio']:.0%} of the controller's (bar {cfg['bar']:.0%}: {'met' if passes(top) else 'not met'}; "
+        "`docs/results/kitchen-data.md`)."
     )
