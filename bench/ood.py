@@ -75,11 +75,14 @@ class _Recording:
         self.policy = policy
         self.obs: list[np.ndarray] = []
         self.ood: list[np.ndarray] = []
+        self.energies: list[np.ndarray] = []
 
     def infer(self, observations: Any, **settings: Any):
         result = self.policy.infer(observations, **settings)
         self.obs.append(np.asarray(observations, dtype=np.float64))
         self.ood.append(np.asarray(result.ood, dtype=bool))
+        if result.energies is not None:
+            self.energies.append(np.asarray(result.energies, dtype=np.float64))
         return result
 
     def reset(self) -> None:
@@ -88,9 +91,10 @@ class _Recording:
 
 def rollout_states(
     model: Path, card: ModelCard, episodes: int, parallel: int, seed: int, level: float, sigma: float
-) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """The states the policy visits in `episodes` of its own episodes at the card's sampler defaults, and the
-    flag the service's rule gave each; plus the episodes' report (success, return)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, Any]]:
+    """The states the policy visits in `episodes` of its own episodes at the card's sampler defaults, the flag
+    the service's rule gave each and the chosen action's energy there (None for explicit models); plus the
+    episodes' report (success, return)."""
     policy = _Recording(LocalPolicy(model, threads=1, ood_quantile=level, ood_sigma=sigma))
     if not card.env_id:
         raise SystemExit(f"{model} records no environment: pass --rollouts 0")
@@ -105,7 +109,8 @@ def rollout_states(
         "success_rate": report.success_rate,
         "mean_return": report.mean_return,
     }
-    return np.concatenate(policy.obs), np.concatenate(policy.ood), summary
+    energies = np.concatenate(policy.energies) if policy.energies else None
+    return np.concatenate(policy.obs), np.concatenate(policy.ood), energies, summary
 
 
 def _rates(rule: OodRule, obs: np.ndarray, energies: np.ndarray | None) -> dict[str, Any]:
@@ -130,6 +135,7 @@ def _energy_levels(card: Any, quantiles: Any, measured: dict, others: dict) -> l
     """The energy check alone at each of OOD_LEVELS: its thresholds and rates (printed and returned)."""
     held_e = measured["held-out"][1]
     assert held_e is not None
+    rollout_e = measured["rollouts"][1] if "rollouts" in measured else None
     levels: list[dict[str, Any]] = []
     rows = []
     for level in OOD_LEVELS:
@@ -138,18 +144,19 @@ def _energy_levels(card: Any, quantiles: Any, measured: dict, others: dict) -> l
             "upper": quantiles.threshold(level),
             "lower": quantiles.threshold(round(1 - level, 6)) if card.schema_version > 1 else None,
             "false_positive_rate": float(quantiles.flags(held_e, level).mean()),
+            "rollouts_flagged": None if rollout_e is None else float(quantiles.flags(rollout_e, level).mean()),
             "true_positive_rate": {
                 path: float(quantiles.flags(measured[path][1], level).mean()) for path in others
             },
         }
         levels.append(entry)
         rows.append(
-            [level, entry["lower"], entry["upper"], entry["false_positive_rate"]]
+            [level, entry["lower"], entry["upper"], entry["false_positive_rate"], entry["rollouts_flagged"]]
             + list(entry["true_positive_rate"].values())
         )
     print("the energy check alone (both tails, at the card's defaults):")
     print_table(
-        ["level", "lower", "upper", "held-out flagged", *(f"{Path(p).name} flagged" for p in others)], rows
+        ["level", "lower", "upper", "held-out flagged", "rollouts flagged", *(f"{Path(p).name} flagged" for p in others)], rows
     )
     for path in others:
         print(f"AUROC of the energy, held-out vs {path}: {auroc(held_e, measured[path][1]):.3f}")
@@ -212,9 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     served = {name: _rates(rule, obs, e) for name, (obs, e) in measured.items()}
     report: dict[str, Any] | None = None
     if args.rollouts:
-        obs, flags, report = rollout_states(
+        obs, flags, rollout_e, report = rollout_states(
             args.model, card, args.rollouts, args.parallel, args.seed, args.level, args.sigma
         )
+        measured["rollouts"] = (obs, rollout_e)
         served["rollouts"] = {**_rates(rule, obs, None), "flagged": float(flags.mean())}
         served["rollouts"]["by_energy_check"] = (
             float(flags.mean()) - served["rollouts"]["by_observation_check"]
