@@ -169,14 +169,14 @@ def test_datasets_load_back_with_spaces_scores_and_returns(tmp_path) -> None:
     assert 0.0 < mixed.episodes[0].total_reward < 4.0
     # A mixed episode runs to the env's own 280-step limit (a time-limit truncation), as evaluation does.
     assert len(mixed.episodes[0]) == 280 and not mixed.episodes[0].terminated
-    assert complete.dataset_id == default_id("complete") == "irvs/kitchen/complete-v2"
+    assert complete.dataset_id == default_id("complete") == "irvs/kitchen/complete-v3"
 
 
 def test_partial_dataset_loads_back(tmp_path) -> None:
     data = load_offline_dataset(
         str(generate_kitchen(str(tmp_path / "p"), variant="partial", episodes=1, seed=2, progress=False))
     )
-    assert data.dataset_id == "irvs/kitchen/partial-v2"
+    assert data.dataset_id == "irvs/kitchen/partial-v3"
     assert (data.obs_dim, data.act_dim) == (81, 9)
     plan = task_plan("partial", np.random.default_rng(2))
     # Every episode runs until the env ends it: all four target tasks, or the 280-step limit.

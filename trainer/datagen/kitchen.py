@@ -39,7 +39,7 @@ from clients.envs.reset_noise import DEFAULT_RESET_NOISE
 from trainer.datagen.kitchen_controller import COMPLETE_ORDER, OTHER_TASKS, KitchenController
 from trainer.datagen.kitchen_ik import FrankaIK
 from trainer.datagen.minari_writer import EpisodeRecord, write_minari_dataset
-from trainer.datagen.variants import KITCHEN_NOISE, KITCHEN_VARIANTS
+from trainer.datagen.variants import KITCHEN_ID_VERSION, KITCHEN_NOISE, KITCHEN_VARIANTS
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +55,7 @@ DEFAULT_NOISE = KITCHEN_NOISE
 
 
 def default_id(variant: str) -> str:
-    # v2: the Markov controller, other objects worked (v1: step-timed phases, other objects touched; v0: random
-    # subsets of the target tasks in random orders).
-    return f"irvs/kitchen/{variant}-v2"
+    return f"irvs/kitchen/{variant}-v{KITCHEN_ID_VERSION}"
 
 
 def make_kitchen_env() -> Any:

@@ -16,11 +16,14 @@ Working a task is a blend of reach, grip and drive that follows the state contin
     drive  once the finger opening shows the fingers closed round the handle, the target runs ahead of the object
            along its own joint (an arc about a hinge, a line along a slide; the kettle: lift, carry, set down).
 The grip point, the approach line and the hand orientation are fixed in the object's frame and computed from its
-joint each step; the hand's base orientation is the nominal reset pose's (a constant, not the noisy reset's).
+joint each step (on a bar handle along a hinge's axis the grip point is the bar's point at the hand's height, so
+only an offset across the bar counts as off the line); the hand's base orientation is the nominal reset pose's
+(a constant, not the noisy reset's).
 The arm is driven by damped-least-squares IK (trainer.datagen.kitchen_ik) in the env's joint-velocity actions.
 
 Tasks (D4RL's "complete" order is microwave, kettle, light switch, slide cabinet):
-    microwave      fingers round the vertical handle; the hand follows (and turns with) the door's arc
+    microwave      fingers round the vertical handle bar, at the hand's height within 6 cm of its middle; the
+                   hand follows the door's arc
     kettle         fingers round the handle bar (wrist turned 90 degrees); lift, carry to the back burner, set down
     light switch   closed fingers push the lever about its hinge
     slide cabinet  fingers straddle the vertical handle and slide it along the rail
@@ -197,6 +200,10 @@ class HingeDoor(Task):
     release_give: float = 0.05
     standoff: float = 0.12
     clearance: float = 0.1
+    # The handle bar runs along the hinge's axis: the grip point is the point of the bar at the hand's height,
+    # within this far (m) of the handle site, so a hand above or below the site is on the approach line already
+    # (0: the site itself).
+    bar_reach: float = 0.0
 
     def opened(self, ik: FrankaIK) -> float:
         return backing_off(ik, self.held_opening)
@@ -204,7 +211,9 @@ class HingeDoor(Task):
     def _frame(self, ik: FrankaIK) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
         anchor, axis, q = ik.joint_anchor(self.joint)
         turn = rot_axis(axis, q)
-        return anchor, axis, q, turn, ik.site_pos(self.site) - turn @ INTO * self.depth
+        grip = ik.site_pos(self.site) - turn @ INTO * self.depth
+        along = float(np.clip((ik.ee_pos - grip) @ axis, -self.bar_reach, self.bar_reach))
+        return anchor, axis, q, turn, grip + axis * along
 
     def progress(self, ik: FrankaIK) -> float:
         return ik.joint_anchor(self.joint)[2] * float(np.sign(self.goal))
@@ -453,7 +462,17 @@ def make_task(task: str, rot0: np.ndarray) -> Task:
     if task == "microwave":
         # The hand keeps its orientation: turning with the door runs the arm out of reach past -0.5 rad.
         return HingeDoor(
-            "microwave", "microwave", "microhandle_site", -0.85, 0.5, 0.6, rot0, step=0.15, turn_hand=False
+            "microwave",
+            "microwave",
+            "microhandle_site",
+            -0.85,
+            0.5,
+            0.6,
+            rot0,
+            step=0.15,
+            turn_hand=False,
+            # The bar is 26 cm long between its two posts: 6 cm either side of the site leaves the fingers clear.
+            bar_reach=0.06,
         )
     if task == "kettle":
         return Kettle(rot0)

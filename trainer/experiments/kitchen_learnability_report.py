@@ -1,7 +1,7 @@
 """The kitchen data's page, docs/results/kitchen-data.md: the controller check and BC's learnability check.
 
 Every run of `python -m trainer.experiments.kitchen_learnability --docs DIR` saves its result as
-DIR/kitchen-data/bc-<width>x<depth>-<episodes>ep-<steps>.json and rewrites the page from all of them, so runs at
+DIR/kitchen-data/bc-<data id>-<width>x<depth>-<episodes>ep-<steps>[-floor<f>][-seed<s>].json and rewrites the page from all of them, so runs at
 several budgets stand side by side.
 """
 
@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.datagen.variants import KITCHEN_ID_VERSION
 from trainer.experiments.core import markdown_table, render, save_results
 
 PAGE = "kitchen-data.md"
@@ -25,7 +26,7 @@ MIN_SEEDS = 3
 
 def result_name(result: dict[str, Any]) -> str:
     cfg = result["config"]
-    name = f"bc-{cfg['width']}x{cfg['depth']}-{cfg['data_episodes']}ep-{cfg['steps']}"
+    name = f"bc-{data_id(result)}-{cfg['width']}x{cfg['depth']}-{cfg['data_episodes']}ep-{cfg['steps']}"
     if cfg.get("obs_std_floor"):
         name += f"-floor{cfg['obs_std_floor']:g}"
     if cfg.get("train_seed"):
@@ -155,10 +156,12 @@ def _phase_lines(results: list[dict[str, Any]]) -> list[str]:
     with_phases = [r for r in results if r.get("phases")]
     if not with_phases:
         return ["(no run measured the per-phase error: `--heldout-episodes 0` everywhere)"]
-    r = max(with_phases, key=lambda r: r["config"]["steps"])
+    # The verdict's row where one of its runs measured it, else the longest fit that did.
+    verdict = [r for r in best(results)["runs"] if r.get("phases")]
+    r = verdict[0] if verdict else max(with_phases, key=lambda r: r["config"]["steps"])
     cfg = r["config"]
     lines = [
-        f"BC {cfg['width']}x{cfg['depth']} at {r['fit']['steps']:,} steps: its mean absolute action error against the "
+        f"{_recipe_name(cfg)} ({data_id(r)}) at {r['fit']['steps']:,} steps: its mean absolute action error against the "
         f"controller's noise-free action, by the controller's phase, on {cfg['heldout_episodes']} held-out noisy "
         f"controller episodes (env seeds from {cfg['heldout_seed']:,}; the noise itself is σ {cfg['noise']:g} per "
         "coordinate):",
@@ -195,6 +198,20 @@ def _failure_lines(results: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _commands(results: list[dict[str, Any]]) -> str:
+    """Each data version's commands (once each), today's first: an older version's rows were made by the
+    generator of their day (the controller's git history), with the same command."""
+    today = f"complete-v{KITCHEN_ID_VERSION}"
+    versions = sorted({data_id(r) for r in results}, key=lambda v: (v != today, v))
+    lines = []
+    for version in versions:
+        note = "today's generator" if version == today else "an earlier generator, same commands"
+        lines.append(f"    # {version} ({note})")
+        seen = dict.fromkeys(r["command"] for r in results if data_id(r) == version)
+        lines += [f"    {command}" for command in seen]
+    return "\n".join(lines)
+
+
 def write_page(result: dict[str, Any], docs: Path) -> Path:
     """Save `result` beside the others and rewrite the page from all of them."""
     docs = Path(docs)
@@ -221,7 +238,7 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
         eval_episodes=cfg["eval_episodes"],
         eval_seeds=f"{cfg['eval_seed']:,} .. {cfg['eval_seed'] + cfg['eval_episodes'] - 1:,}",
         bar=f"{cfg['bar']:.0%}",
-        commands="\n".join(f"    {r['command']}" for r in results),
+        commands=_commands(results),
         table="\n".join(
             markdown_table(
                 [

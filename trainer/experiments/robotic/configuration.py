@@ -19,9 +19,9 @@ from trainer.config import (
 )
 
 # Per kind of dataset: bump when a generator changes what it writes, so cached datasets of that kind are made
-# again (kitchen 4: the Markov controller, other objects worked; 3: partial and mixed replace target tasks by
-# other objects).
-DATA_VERSION = {"pointmaze": 2, "kitchen": 4}
+# again (kitchen 5, ids -v3: the microwave's grip point slides along its handle bar to the hand's height; 4: the
+# Markov controller, other objects worked; 3: partial and mixed replace target tasks by other objects).
+DATA_VERSION = {"pointmaze": 2, "kitchen": 5}
 
 PROJECT_ALGOS = ("irvs", "ibc", "bc", "rvs")
 D3RLPY_ALGOS = ("iql", "td3bc", "cql")
