@@ -271,16 +271,20 @@ class ServiceSettings(BaseSettings):
         json_schema_extra={"metavar": "FRACTION"},
     )
     ood_quantile: float = Field(
-        # Both tails: 0.995 flags about 1% of the training distribution's states by energy (bench.ood: 1.5% of
-        # held-out didactic states; 0.99 flagged 2.8%).
-        default=0.995,
+        # Off unless asked: the energy net is trained by InfoNCE over actions at each state, which leaves each
+        # state's energy level free (E(s, .) + c(s) has the same loss), so a chosen energy compared across states
+        # says little about the state. bench.ood on kitchen.onnx: 1.0% of held-out states flagged at 0.995, but
+        # 22% of the policy's own rollout states, 19% even at 0.999.
+        default=0.0,
         ge=0,
         lt=1,
         description="flag an answer's row out of distribution (`ood`) when, at the card's sampler defaults, its "
         "chosen action's energy lies above this quantile of the training energies the model card records or "
         "below the one at 1 - this ("
         + ", ".join(f"{level:g}" for level in OOD_LEVELS)
-        + "); 0: no energy check",
+        + "); 0 (the default): no energy check. The level of an energy net's energies at a state is not trained "
+        "(only their differences over actions are), so this check also flags states that are merely new "
+        "combinations: `bench.ood` measures both rates",
         json_schema_extra={"metavar": "LEVEL"},
     )
     ood_sigma: float = Field(

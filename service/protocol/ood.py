@@ -7,14 +7,17 @@ A row is out of distribution when either check says so:
   from the mean). The standard deviation is the card's `obs_std`, the one the graph standardises with (floored
   where the run set `data.obs_std_floor`). Cheap, and true for far states whatever the energy does there: a ReLU
   energy net can fall without bound away from its data, so a far state may look better than any seen.
-* energy (energy models): the chosen action's energy lies in either tail of the training energies the card
-  records (above the quantile at `level`, below the one at 1 - level). Those quantiles were measured at the card's
-  sampler defaults from cold chains, so this check applies only to a call that ran exactly those settings, all
-  its steps and no warm-started chains: a tilt (eta_inv), fewer chains or steps, or a session's kept chains move
-  the chosen energy for reasons of their own.
+* energy (energy models; off unless `--ood-quantile` names a level): the chosen action's energy lies in either
+  tail of the training energies the card records (above the quantile at `level`, below the one at 1 - level).
+  Those quantiles were measured at the card's sampler defaults from cold chains, so this check applies only to a
+  call that ran exactly those settings, all its steps and no warm-started chains: a tilt (eta_inv), fewer chains
+  or steps, or a session's kept chains move the chosen energy for reasons of their own. It is off by default
+  because InfoNCE trains only the differences of a state's energies over actions, not their level from state to
+  state: it flags new combinations of known coordinates, and with them much of what a policy's own episodes visit.
 
-What it does not catch: a state inside the training range in every coordinate but in a combination the data never
-held, unless the energy check sees it (at the defaults, and then only as often as `bench.ood` measures).
+What it does not catch: a state inside the training range in every coordinate (or less than `sigma` beyond it) but
+in a combination the data never held, unless the energy check is on and sees it (at the sampler defaults, and
+then as often as `bench.ood` measures).
 """
 
 from __future__ import annotations
@@ -25,8 +28,10 @@ import numpy as np
 
 from service.protocol.card import EnergyQuantiles, ModelCard
 
-# The observation check's default: a coordinate this many standard deviations beyond the training range.
-OOD_SIGMA = 10.0
+# The observation check's default: a coordinate this many standard deviations beyond the training range. At 15 a
+# state 20 or more out is always flagged, and bench.ood on kitchen.onnx flags no held-out state and 1.2% of the
+# policy's own rollout states (10: 3.3%, the arm knocking objects a little past where the data ever put them).
+OOD_SIGMA = 15.0
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from clients.controller import ControllerConfig, FixedRateController
 from clients.local import LocalPolicy
 from service.model import load_model
 from service.protocol.card import ENERGY_QUANTILE_LEVELS, EnergyQuantiles
-from service.protocol.ood import OodRule
+from service.protocol.ood import OOD_SIGMA, OodRule
 from service.settings import ServiceSettings
 from tests.service.conftest import live_server
 
@@ -96,7 +96,18 @@ def test_the_energy_check_counts_at_the_card_defaults_only(tiny_models):
         assert client.post("/act", json={"observations": obs.tolist()}).json()["ood"] is None
     with live_server(tiny_models["bc"], ood_quantile=0.99) as server, server.client() as client:
         flags = client.post("/act", json={"observations": obs.tolist()}).json()["ood"]
-        assert flags == (OodRule.from_card(server.runtime.model.card, 0.99).distance(obs) > 10.0).tolist()
+        assert flags == (OodRule.from_card(server.runtime.model.card, 0.99).distance(obs) > OOD_SIGMA).tolist()
+
+
+def test_by_default_the_observation_check_alone_and_it_flags_20_sigma(tiny_models):
+    # The energy check is opt-in (its level across states is untrained); far states are the observation check's.
+    settings = ServiceSettings(model=tiny_models["irvs"])
+    assert settings.ood_quantile == 0 and 0 < settings.ood_sigma < 20
+    card = load_model(tiny_models["irvs"], threads=1).card
+    rule = OodRule.from_card(card, settings.ood_quantile, settings.ood_sigma)
+    assert rule is not None and rule.quantiles is None
+    assert rule.flags(_far(card, 16, 20.0), energies=np.zeros(16), at_defaults=True).all()
+    assert not rule.flags(_far(card, 16, 0.0), energies=np.full(16, 1e9), at_defaults=True).any()
 
 
 def test_the_level_must_be_one_the_card_records_both_tails_of(tiny_models):
