@@ -45,7 +45,8 @@ class ActResult:
     latency_ms: float = 0.0
     # The request id the service echoed (Zenoh stream mode sets one).
     id: str | None = None
-    # [B] out-of-distribution flags (the chosen energy past the service's --ood-quantile); None without the flag.
+    # [B] out-of-distribution flags (service.protocol.ood: the service's --ood-sigma and --ood-quantile); None
+    # without the flag.
     ood: np.ndarray | None = None
     # The model version that served the request (None from a service without a model repository).
     version: int | None = None

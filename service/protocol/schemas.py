@@ -70,8 +70,8 @@ class ActResponse(BaseModel):
     # [B] energies of the selected chains (energy models), else None.
     energies: list[float] | None = None
     # [B] out of distribution (service.protocol.ood): an observation coordinate more than --ood-sigma standard
-    # deviations outside the training range, or, at the card's sampler defaults, the energy in either tail of the
-    # training energies (--ood-quantile); None when the flag is off.
+    # deviations outside the training range, or, where --ood-quantile turns it on and at the card's sampler
+    # defaults, the energy in either tail of the training energies; None when the flag is off.
     ood: list[bool] | None = None
     model: str
     # The version that served the request (None only from services older than the model repository).
