@@ -58,6 +58,27 @@ def test_ik_moves_the_hand_to_a_target() -> None:
     env.close()
 
 
+@pytest.mark.parametrize("height", [0.03, 0.12])
+def test_the_microwave_grip_point_is_the_bar_at_the_hand_height(height: float) -> None:
+    # A hand above the handle's middle is on the approach line already (the bar is vertical, 26 cm between its
+    # posts): the grip point follows its height, up to 6 cm from the middle.
+    env = make_kitchen_env()
+    env.reset(seed=0)
+    ik = FrankaIK(env)
+    microwave = KitchenController(ik, ["microwave"]).plan[0]
+    site = ik.site_pos(microwave.site)
+    target = site + np.array([0.0, -0.15, height])
+    for _ in range(30):
+        ik.observe()
+        env.step(ik.action(target, ik.nominal_ee_rot, 0.04))
+    ik.observe()
+    grip = microwave._frame(ik)[4]
+    env.close()
+    assert np.linalg.norm(ik.ee_pos - target) < 0.01
+    assert np.allclose(grip[:2], ik.site_pos(microwave.site)[:2], atol=1e-9)
+    assert grip[2] - site[2] == pytest.approx(min(ik.ee_pos[2] - site[2], 0.06), abs=1e-6)
+
+
 def test_controller_opens_the_microwave_from_reset() -> None:
     env = make_kitchen_env()
     record = run_episode(env, ["microwave"], seed=0, rng=np.random.default_rng(0))
