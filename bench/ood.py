@@ -144,7 +144,9 @@ def _energy_levels(card: Any, quantiles: Any, measured: dict, others: dict) -> l
             "upper": quantiles.threshold(level),
             "lower": quantiles.threshold(round(1 - level, 6)) if card.schema_version > 1 else None,
             "false_positive_rate": float(quantiles.flags(held_e, level).mean()),
-            "rollouts_flagged": None if rollout_e is None else float(quantiles.flags(rollout_e, level).mean()),
+            "rollouts_flagged": None
+            if rollout_e is None
+            else float(quantiles.flags(rollout_e, level).mean()),
             "true_positive_rate": {
                 path: float(quantiles.flags(measured[path][1], level).mean()) for path in others
             },
@@ -156,7 +158,15 @@ def _energy_levels(card: Any, quantiles: Any, measured: dict, others: dict) -> l
         )
     print("the energy check alone (both tails, at the card's defaults):")
     print_table(
-        ["level", "lower", "upper", "held-out flagged", "rollouts flagged", *(f"{Path(p).name} flagged" for p in others)], rows
+        [
+            "level",
+            "lower",
+            "upper",
+            "held-out flagged",
+            "rollouts flagged",
+            *(f"{Path(p).name} flagged" for p in others),
+        ],
+        rows,
     )
     for path in others:
         print(f"AUROC of the energy, held-out vs {path}: {auroc(held_e, measured[path][1]):.3f}")

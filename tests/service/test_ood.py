@@ -96,7 +96,9 @@ def test_the_energy_check_counts_at_the_card_defaults_only(tiny_models):
         assert client.post("/act", json={"observations": obs.tolist()}).json()["ood"] is None
     with live_server(tiny_models["bc"], ood_quantile=0.99) as server, server.client() as client:
         flags = client.post("/act", json={"observations": obs.tolist()}).json()["ood"]
-        assert flags == (OodRule.from_card(server.runtime.model.card, 0.99).distance(obs) > OOD_SIGMA).tolist()
+        assert (
+            flags == (OodRule.from_card(server.runtime.model.card, 0.99).distance(obs) > OOD_SIGMA).tolist()
+        )
 
 
 def test_by_default_the_observation_check_alone_and_it_flags_20_sigma(tiny_models):

@@ -91,7 +91,13 @@ def _fake(seed: int, tasks: float, floor: float = 0.0) -> dict:
     config = {**LearnabilityConfig(train_seed=seed, obs_std_floor=floor).__dict__}
     return {
         "config": config,
-        "controller": {"mean_tasks": 4.0, "noise": 0.05, "episodes": 50, "all_four_rate": 1.0, "mean_steps": 240},
+        "controller": {
+            "mean_tasks": 4.0,
+            "noise": 0.05,
+            "episodes": 50,
+            "all_four_rate": 1.0,
+            "mean_steps": 240,
+        },
         "bc": {"mean_tasks": tasks, "episodes": 50, "all_four_rate": tasks / 4, "mean_steps": 240},
         "fit": {"steps": config["steps"], "cpu_seconds": 200.0},
         "data": {"path": "/x/irvs/kitchen/complete-v9", "episodes": config["data_episodes"]},

@@ -103,9 +103,8 @@ def passes(row: dict[str, Any]) -> bool:
 
 def _recipe_name(cfg: dict[str, Any]) -> str:
     floor = cfg.get("obs_std_floor", 0.0)
-    return (
-        f"BC {cfg['width']}x{cfg['depth']} on {cfg['data_episodes']} `complete` episodes"
-        + (f", obs std floor {floor:g}" if floor else "")
+    return f"BC {cfg['width']}x{cfg['depth']} on {cfg['data_episodes']} `complete` episodes" + (
+        f", obs std floor {floor:g}" if floor else ""
     )
 
 
@@ -134,7 +133,9 @@ def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
         for row in rows_of(mine):
             cfg, first = row["runs"][0]["config"], row["runs"][0]
             each = ", ".join(f"{r['bc']['mean_tasks']:.2f}" for r in row["runs"])
-            tasks = f"{row['mean_tasks']:.2f}" + (f" ± {row['se']:.2f} ({each})" if len(row["runs"]) > 1 else "")
+            tasks = f"{row['mean_tasks']:.2f}" + (
+                f" ± {row['se']:.2f} ({each})" if len(row["runs"]) > 1 else ""
+            )
             cpu = np.mean([r["fit"]["cpu_seconds"] for r in row["runs"]])
             rows.append(
                 [
