@@ -33,9 +33,10 @@ def test_every_row_for_every_method_on_selection_seeds(tiny, tmp_path):
         tmp_path,
         seeds=(100,),
         algos=("bc", "rvs"),
-        on_cell=lambda r: seen.append(len(r["cells"])),
+        on_cell=lambda r: seen.append((len(r["cells"]), r["complete"])),
     )
-    assert seen == list(range(1, 7))
+    # Each write says how far the run got.
+    assert seen == [(n, n == 6) for n in range(1, 7)] and results["planned_cells"] == 6
     assert {(c["algo"], c["row"]) for c in results["cells"]} == {
         (algo, row.name) for algo in ("bc", "rvs") for row in SETTINGS_ROWS
     }

@@ -105,6 +105,9 @@ def run_settings(
         "selection_episodes": cfg.selection_episodes,
         "selection_env_seeds": [SELECTION_SEED_BASE, SELECTION_SEED_BASE + cfg.selection_episodes - 1],
         "seeds": list(seeds),
+        # Written after every cell: a stopped run's file says how far it got.
+        "planned_cells": len(seeds) * len(datasets) * len(algos) * len(SETTINGS_ROWS),
+        "complete": False,
         "cells": [],
     }
     for seed in seeds:  # a stopped run has every row of the first seed
@@ -112,6 +115,7 @@ def run_settings(
             for algo in algos:
                 for row in SETTINGS_ROWS:
                     out["cells"].append(run_cell(cfg, spec, path, row, algo, seed, work))
+                    out["complete"] = len(out["cells"]) == out["planned_cells"]
                     done = out["cells"][-1]
                     log.info(
                         "settings %s %s %s seed %d: %.3f",
