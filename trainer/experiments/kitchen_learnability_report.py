@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from trainer.datagen.variants import KITCHEN_ID_VERSION
-from trainer.experiments.core import markdown_table, render, save_results
+from trainer.experiments.core import markdown_table, mean_and_se, render, save_results
 
 PAGE = "kitchen-data.md"
 FOLDER = "kitchen-data"
@@ -72,16 +72,15 @@ def rows_of(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
         groups.setdefault(recipe(r), []).append(r)
     rows = []
     for runs in groups.values():
-        means = np.array([r["bc"]["mean_tasks"] for r in runs])
-        se = float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else 0.0
+        mean, se = mean_and_se([r["bc"]["mean_tasks"] for r in runs])
         controller = runs[0]["controller"]["mean_tasks"]
         rows.append(
             {
                 "runs": runs,
                 "seeds": [r["config"].get("train_seed", 0) for r in runs],
-                "mean_tasks": float(means.mean()),
+                "mean_tasks": mean,
                 "se": se,
-                "ratio": float(means.mean()) / max(controller, 1e-9),
+                "ratio": mean / max(controller, 1e-9),
                 "all_four_rate": float(np.mean([r["bc"]["all_four_rate"] for r in runs])),
                 "mean_steps": float(np.mean([r["bc"]["mean_steps"] for r in runs])),
             }
