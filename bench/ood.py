@@ -113,12 +113,24 @@ def rollout_states(
     return np.concatenate(policy.obs), np.concatenate(policy.ood), energies, summary
 
 
+# Distances (sigmas past the training range) whose exceedance the bench reports: what an --ood-sigma would flag.
+BEYOND_SIGMAS = (0.5, 5.0, 10.0, 15.0, 20.0)
+
+
 def _rates(rule: OodRule, obs: np.ndarray, energies: np.ndarray | None) -> dict[str, Any]:
-    """How often the rule flags `obs` at the card's defaults, and by which check."""
+    """How often the rule flags `obs` at the card's defaults, and by which check; the share of states past each
+    of BEYOND_SIGMAS, and the chosen energies' quartiles and 0.9 quantile where given."""
     distance = rule.distance(obs)
     by_obs = distance > rule.sigma if rule.sigma else np.zeros(len(obs), dtype=bool)
     flagged = rule.flags(obs, energies, at_defaults=True)
+    extra: dict[str, Any] = {"beyond_sigmas": {f"{s:g}": float((distance > s).mean()) for s in BEYOND_SIGMAS}}
+    if energies is not None:
+        levels = (0.1, 0.5, 0.9)
+        extra["energy_quantiles"] = {
+            f"{q:g}": float(v) for q, v in zip(levels, np.quantile(energies, levels), strict=True)
+        }
     return {
+        **extra,
         "states": len(obs),
         "flagged": float(flagged.mean()),
         "by_observation_check": float(by_obs.mean()),
@@ -233,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
             args.model, card, args.rollouts, args.parallel, args.seed, args.level, args.sigma
         )
         measured["rollouts"] = (obs, rollout_e)
-        served["rollouts"] = {**_rates(rule, obs, None), "flagged": float(flags.mean())}
+        # Flagged as the live answers were (a recomputation could not tell warm or tilted calls apart).
+        served["rollouts"] = {**_rates(rule, obs, rollout_e), "flagged": float(flags.mean())}
         served["rollouts"]["by_energy_check"] = (
             float(flags.mean()) - served["rollouts"]["by_observation_check"]
         )

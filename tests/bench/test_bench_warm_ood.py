@@ -45,6 +45,13 @@ def test_ood_benchmark_rates_the_served_flag_and_every_level(
         and served["held-out"]["distance_sigmas"]["max"] == 0
     )
     assert served["rollouts"]["states"] > 0 and 0.0 <= served["rollouts"]["flagged"] <= 1.0
+    # How far past the range the states lie, at each distance an --ood-sigma could name; the energies' spread.
+    assert (
+        served["far (20 sigma)"]["beyond_sigmas"]["15"] == 1.0
+        and served["held-out"]["beyond_sigmas"]["0.5"] == 0
+    )
+    q = served["rollouts"]["energy_quantiles"]
+    assert q["0.1"] <= q["0.5"] <= q["0.9"]
     assert report["rollouts"]["episodes"] == 2
     assert [row["level"] for row in report["energy_levels"]] == list(OOD_LEVELS)
     for row in report["energy_levels"]:

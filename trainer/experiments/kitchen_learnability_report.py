@@ -1,8 +1,8 @@
 """The kitchen data's page, docs/results/kitchen-data.md: the controller check and BC's learnability check.
 
 Every run of `python -m trainer.experiments.kitchen_learnability --docs DIR` saves its result as
-DIR/kitchen-data/bc-<data id>-<width>x<depth>-<episodes>ep-<steps>[-floor<f>][-seed<s>].json and rewrites the page from all of them, so runs at
-several budgets stand side by side.
+DIR/kitchen-data/bc-<data id>-<width>x<depth>-<episodes>ep-<steps>[-floor<f>][-seed<s>].json and rewrites the
+page from all of them, so runs at several budgets, data versions and training seeds stand side by side.
 """
 
 from __future__ import annotations

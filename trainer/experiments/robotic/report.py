@@ -251,8 +251,8 @@ def _status(results: dict[str, Any]) -> list[str]:
         versions = ", ".join(f"{kind} {v}" for kind, v in DATA_VERSION.items())
         lines += [
             f"**Older data.** These numbers come from data the generators no longer make: {'; '.join(stale)}; "
-            f"today's generators write {versions} (kitchen 5: the Markov controller, its microwave grip point on the "
-            "handle bar at the hand's height; its checks are in "
+            f"today's generators write {versions} (what changed: `DATA_VERSION` in "
+            "`trainer/experiments/robotic/configuration.py`; the kitchen data's checks: "
             "`docs/results/kitchen-data.md`). The dataset notes below describe today's data; rerun the command "
             "above to measure on it.",
             "",
