@@ -57,6 +57,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "robotic protocol's IRvS uses 3)",
     )
     parser.add_argument(
+        "--conditional-counter-examples",
+        type=int,
+        default=0,
+        metavar="N",
+        help="of the 8 counter-examples, how many keep the positive's G and move only the action (default 0: all "
+        "move a and G; on kitchen, 3-step chains over both leave the net telling them apart by G alone)",
+    )
+    parser.add_argument(
         "--obs-std-floor",
         type=float,
         default=0.01,
@@ -74,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
     overrides: dict = {
         "optim": {"lr_schedule": args.lr_schedule},
         "data": {"obs_std_floor": args.obs_std_floor},
-        "ebm": {"train_sampler": {"steps": args.chain_steps}},
+        "ebm": {
+            "train_sampler": {"steps": args.chain_steps},
+            "conditional_counter_examples": args.conditional_counter_examples,
+        },
         **({"network": network} if network else {}),
     }
     cfg = KitchenModelConfig(
@@ -111,6 +122,8 @@ def _command(args: argparse.Namespace) -> str:
     parts.append(f"--lr-schedule {args.lr_schedule} --obs-std-floor {args.obs_std_floor:g}")
     if args.chain_steps != 10:
         parts.append(f"--chain-steps {args.chain_steps}")
+    if args.conditional_counter_examples:
+        parts.append(f"--conditional-counter-examples {args.conditional_counter_examples}")
     if args.out is not None:
         parts.append(f"--out {args.out}")
     return " ".join(parts)
