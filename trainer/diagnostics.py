@@ -7,6 +7,12 @@ at the same states, and how does E change over G at the data's action?
   every state the same way.
 * `energy_over_return`: E(s, a_data, G) over a grid of G in [-1, 1] for a few dataset states; `plot_energy_over_return`
   draws it. A flat curve is a landscape the tilt cannot use.
+* `action_error`: at dataset states, the mean squared error of the model's action (eta_inv = 0) against the data's,
+  in normalised action units, overall and per coordinate: how closely the model clones the demonstrator where the
+  data is, whatever the rollouts then do off it.
+
+`python -m trainer.diagnostics --runs RUN ...` prints the last two for saved runs (e.g. an energy model beside BC on
+the same data).
 """
 
 from __future__ import annotations
@@ -108,12 +114,34 @@ def plot_energy_over_return(curves: dict[str, dict[str, Any]], path: Path, title
     return Path(path)
 
 
-def diagnose(policy: TrainedPolicy, states: int = 1000, seed: int = 0) -> dict[str, Any]:
-    """Both diagnostics on `states` dataset states (the energy curves on the first 4)."""
+@torch.no_grad()
+def action_error(
+    policy: TrainedPolicy, sample: Transitions, seed: int = 0, **settings: Any
+) -> dict[str, Any]:
+    """Mean squared error of the model's actions at `sample`'s states against the data's (normalised units), at
+    eta_inv = 0 (an energy model's argmin over its chains: the mode of p(a, G | s)). `settings`: SamplerSpec
+    fields over the run's inference ones (e.g. num_samples, steps)."""
+    spec = policy.config.inference.replace(**{**settings, "eta_inv": 0.0})
+    out = policy.algorithm.act(sample.obs, spec, torch.Generator().manual_seed(seed))
+    error = (out.action - sample.actions).pow(2)
+    return {
+        "mse": float(error.mean()),
+        "per_coordinate": [float(v) for v in error.mean(dim=0)],
+        "states": len(error),
+        "sampler": {"num_samples": spec.num_samples, "steps": spec.steps},
+    }
+
+
+def diagnose(
+    policy: TrainedPolicy, states: int = 1000, seed: int = 0, sampler: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The diagnostics on `states` dataset states (the energy curves on the first 4); `sampler`: the action
+    error's SamplerSpec overrides."""
     sample = dataset_sample(policy, states, seed)
     return {
         "return_agreement": return_agreement(policy, sample, seed),
         "energy_over_return": energy_over_return(policy, sample),
+        "action_error": action_error(policy, sample, seed, **(sampler or {})),
     }
 
 
@@ -135,24 +163,66 @@ def return_scaling_summary(source: str, **data: Any) -> dict[str, Any]:
     return out
 
 
+def runs_table(runs: list[Path], states: int, seed: int, sampler: dict[str, Any]) -> tuple[list[str], dict]:
+    """Action error and return agreement of saved runs, each on `states` states of its own dataset."""
+    from trainer.run import load_policy
+
+    rows = ["| run | algo | steps | action MSE | G correlation |", "| --- | --- | --- | --- | --- |"]
+    payload: dict[str, Any] = {}
+    for run in runs:
+        policy = load_policy(run)
+        sample = dataset_sample(policy, states, seed)
+        error = action_error(policy, sample, seed, **sampler)
+        corr = return_agreement(policy, sample, seed)["correlation"]
+        payload[str(run)] = {
+            "algo": policy.config.algo,
+            "step": policy.step,
+            "action_error": error,
+            "correlation": corr,
+        }
+        shown = "-" if corr is None else f"{corr:+.2f}"
+        rows.append(f"| `{run}` | {policy.config.algo} | {policy.step:,} | {error['mse']:.4f} | {shown} |")
+    return rows, payload
+
+
 def main(argv: list[str] | None = None) -> int:
-    """`python -m trainer.diagnostics DATASET ...`: the return-scaling table of each dataset (markdown)."""
+    """`python -m trainer.diagnostics DATASET ...`: the return-scaling table of each dataset (markdown);
+    `--runs RUN ...`: the action error and return agreement of saved runs."""
     parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("datasets", nargs="+", help="Minari ids or folders, or D4RL-style HDF5 files")
+    parser.add_argument("datasets", nargs="*", help="Minari ids or folders, or D4RL-style HDF5 files")
+    parser.add_argument(
+        "--runs", nargs="+", type=Path, default=[], help="saved run folders (trainer fit --out)"
+    )
+    parser.add_argument("--states", type=int, default=500, help="dataset states per run (default 500)")
+    parser.add_argument(
+        "--num-samples", type=int, help="inference chains for the action error (default: the run's)"
+    )
+    parser.add_argument("--steps", type=int, help="Langevin steps for the action error (default: the run's)")
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="also write the numbers here")
     args = parser.parse_args(argv)
-    rows, payload = [], {}
-    for source in args.datasets:
-        payload[source] = summary = return_scaling_summary(source)
-        for scaling in ("minmax", "percentile"):
-            s = summary[scaling]
-            rows.append(
-                f"| `{summary['dataset_id']}` | {scaling} | {s['mean']:+.2f} | {s['q25']:+.2f} / {s['median']:+.2f} / "
-                f"{s['q75']:+.2f} | {s['near_ends']:.0%} |"
-            )
-    print("| dataset | return_scaling | mean G | quartiles | within 0.1 of -1 or 1 |")
-    print("| --- | --- | --- | --- | --- |")
-    print("\n".join(rows))
+    if not args.datasets and not args.runs:
+        parser.error("give datasets, --runs, or both")
+    payload: dict[str, Any] = {}
+    if args.datasets:
+        rows = []
+        for source in args.datasets:
+            payload[source] = summary = return_scaling_summary(source)
+            for scaling in ("minmax", "percentile"):
+                s = summary[scaling]
+                rows.append(
+                    f"| `{summary['dataset_id']}` | {scaling} | {s['mean']:+.2f} | {s['q25']:+.2f} / "
+                    f"{s['median']:+.2f} / {s['q75']:+.2f} | {s['near_ends']:.0%} |"
+                )
+        print("| dataset | return_scaling | mean G | quartiles | within 0.1 of -1 or 1 |")
+        print("| --- | --- | --- | --- | --- |")
+        print("\n".join(rows))
+    if args.runs:
+        sampler = {
+            k: v for k, v in (("num_samples", args.num_samples), ("steps", args.steps)) if v is not None
+        }
+        table, payload["runs"] = runs_table(args.runs, args.states, args.seed, sampler)
+        print("\n".join(table))
     if args.json:
         args.json.write_text(json.dumps(payload, indent=2) + "\n")
     return 0

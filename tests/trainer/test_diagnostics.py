@@ -8,7 +8,8 @@ import numpy as np
 import torch
 
 from trainer.cli import main
-from trainer.diagnostics import dataset_sample, energy_over_return, return_agreement
+from trainer.diagnostics import action_error, dataset_sample, energy_over_return, return_agreement
+from trainer.diagnostics import main as diagnostics_main
 from trainer.run import load_policy
 
 
@@ -47,3 +48,29 @@ def test_eval_reports_the_diagnostics(tiny_runs, tmp_path):
     assert (tmp_path / "eval_energy_over_G.png").stat().st_size > 5_000
     assert main(["eval", str(tiny_runs["bc"]), "--episodes", "2", "--quiet", "--out", str(out)]) == 0
     assert "diagnostics" not in json.loads(out.read_text())
+
+
+def test_action_error_is_the_squared_error_of_the_chosen_actions(tiny_runs):
+    policy = load_policy(tiny_runs["irvs"])
+    sample = dataset_sample(policy, 40, seed=2)
+    out = action_error(policy, sample, seed=3, num_samples=8, steps=4)
+    spec = policy.config.inference.replace(num_samples=8, steps=4, eta_inv=0.0)
+    with torch.no_grad():
+        chosen = policy.algorithm.act(sample.obs, spec, torch.Generator().manual_seed(3)).action
+    per = ((chosen - sample.actions) ** 2).mean(dim=0).numpy()
+    np.testing.assert_allclose(out["per_coordinate"], per, rtol=1e-5)
+    assert abs(out["mse"] - float(per.mean())) < 1e-6
+    assert out["states"] == 40 and out["sampler"] == {"num_samples": 8, "steps": 4}
+    # A model that predicts its action (BC) is scored the same way.
+    assert action_error(load_policy(tiny_runs["bc"]), sample)["mse"] > 0
+
+
+def test_runs_table_prints_every_run(tiny_runs, tmp_path, capsys):
+    out = tmp_path / "runs.json"
+    runs = [str(tiny_runs["irvs"]), str(tiny_runs["bc"])]
+    assert diagnostics_main(["--runs", *runs, "--states", "30", "--steps", "3", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| irvs |" in printed and "| bc |" in printed
+    payload = json.loads(out.read_text())["runs"]
+    assert payload[runs[1]]["correlation"] is None
+    assert payload[runs[0]]["action_error"]["sampler"]["steps"] == 3

@@ -56,7 +56,11 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or args.run / "eval.json"
     payload, summary = json.loads(report.to_json()), report.summary()
     if not args.no_diagnostics and policy.algorithm.uses_return and policy.config.algo != "rvs-target":
-        diagnostics = diagnose(policy)
+        # The action error at the evaluation's chains and steps (its tilt is always 0).
+        chosen = {
+            k: v for k, v in sampler_arguments(args).to_payload().items() if k in ("num_samples", "steps")
+        }
+        diagnostics = diagnose(policy, sampler=chosen)
         payload["diagnostics"] = summary["diagnostics"] = diagnostics
         curves = diagnostics["energy_over_return"]
         if curves:
@@ -64,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
             plot_energy_over_return({policy.config.algo: curves}, figure, title=f"{args.run}")
             summary["diagnostics"] = {
                 "return_agreement": diagnostics["return_agreement"],
+                "action_mse": diagnostics["action_error"]["mse"],
                 "energy_range_over_G": curves["range"],
                 "figure": str(figure),
             }
