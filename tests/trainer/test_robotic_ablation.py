@@ -120,6 +120,10 @@ def test_a_dataset_kinds_own_settings_reach_only_its_datasets_and_the_page(data,
     assert config.train_config("irvs", path, 0, "pointmaze").data.return_scaling == "percentile"
     assert config.train_config("irvs", path, 0, "kitchen").data.return_definition == "average"
     assert config.train_config("rvs", path, 0, "pointmaze").data.return_definition == "average"
+    # The protocol's own: IRvS's counter-example chains are 3 steps on PointMaze and 10 on the kitchen.
+    protocol = RoboticConfig()
+    assert protocol.train_config("irvs", path, 0, "pointmaze").ebm.train_sampler.steps == 3
+    assert protocol.train_config("irvs", path, 0, "kitchen").ebm.train_sampler.steps == 10
     # The protocol's fit of the dataset is trained with them.
     fit = fit_cached(config, spec.name, path, "irvs", config.selection_seed, tmp_path)
     saved = json.loads((Path(fit["run_dir"]) / "at-1" / "config.json").read_text())

@@ -167,8 +167,18 @@ class RoboticConfig:
 
     # Per-dataset-kind overrides ("kitchen", "pointmaze") of a method's settings, over `method_train`: a setting
     # one method was measured to need on one kind of task, e.g. how G is defined where the reward is a count of
-    # tasks done. Empty: every dataset trains a method the same way.
-    kind_train: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    # tasks done.
+    kind_train: dict[str, dict[str, dict[str, Any]]] = field(
+        default_factory=lambda: {
+            # On the kitchen (9-D actions and G) 3-step chains barely leave their uniform starts: on kitchen-partial
+            # v3 (selection seed 100, 120 CPU s) the positive had the lowest energy of the 9 in 99% of the batch
+            # (InfoNCE 0.03-0.04, every schedule row), and two long 256x4 runs with them completed 0 tasks on
+            # 20 selection episodes at 27k-32k steps, with or without 4 counter-examples at the positive's G;
+            # 10-step chains: InfoNCE 0.8-1.2, 0.75 tasks at 12.6k steps, and the committed v2 model's 1.85
+            # (docs/results/kitchen-model.md). At 120 CPU s the two are within a standard error (0.20 and 0.35).
+            "kitchen": {"irvs": {"ebm": {"train_sampler": {"steps": 10}}}},
+        }
+    )
 
     def __post_init__(self) -> None:
         check_selection_rule(self.selection_rule)
