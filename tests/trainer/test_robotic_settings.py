@@ -43,9 +43,9 @@ def test_every_row_for_every_method_on_selection_seeds(tiny, tmp_path):
     rvs = [c for c in results["cells"] if c["algo"] == "rvs"]
     assert all(c["eta_inv"] in (1.0, 10.0) and set(c["selection_returns"]) == {"1.0", "10.0"} for c in rvs)
     assert all(c["eta_inv"] is None for c in results["cells"] if c["algo"] == "bc")
-    # The first row is today's settings: the protocol's own selection fit, found in the cache.
+    # The cosine row is today's settings: the protocol's own selection fit, found in the cache.
     protocol = fit_cached(cfg, spec.name, path, "bc", cfg.selection_seed, tmp_path)
-    today = next(c for c in results["cells"] if c["algo"] == "bc" and c["row"] == SETTINGS_ROWS[0].name)
+    today = next(c for c in results["cells"] if c["algo"] == "bc" and c["row"] == SETTINGS_ROWS[1].name)
     assert today["steps"] == protocol["steps"]
     table = "\n".join(settings_table(results))
     assert "| pm-tiny | bc |" in table and "(n=1)" in table

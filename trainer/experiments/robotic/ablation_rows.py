@@ -165,8 +165,8 @@ MEDIUM_ROWS: tuple[AblationRow, ...] = (
     ),
     AblationRow(
         "cosine schedule",
-        "the learning rate falls as half a cosine over the CPU-second budget, to 0 at its end (the protocol's: "
-        "x0.99 every 100 steps, 0.8x by the end of a run)",
+        "the learning rate falls as half a cosine over the CPU-second budget, to 0 at its end (the protocol's "
+        "since the settings measurement; these fits had x0.99 every 100 steps, 0.8x by the end of a run)",
         train={"optim": {"lr_schedule": "cosine"}},
         etas=MEDIUM_ETAS,
         seeds=MEDIUM_CANDIDATE_SEEDS,

@@ -123,7 +123,13 @@ class RoboticConfig:
         default_factory=lambda: TrainConfig(
             data=DataConfig(return_definition="average"),
             network=NetworkConfig(width=128, depth=2),
-            optim=OptimConfig(batch_size=128, steps=10_000_000),
+            # The learning rate falls as half a cosine over each run's CPU-second budget (not x0.99 every 100
+            # steps, which anneals a fast method to nothing early). Measured on the selection seeds 100 and 101
+            # for every project method (docs/results/robotic/settings.json): the same or better for IRvS, IBC
+            # and RvS on both datasets; BC 2.45 against 1.48 tasks on kitchen-partial, 153.8 against 192.3 on
+            # pointmaze-umaze-mixed. The observation std floor (0.01) changed nothing on PointMaze and cost BC
+            # on the kitchen (1.85 against 2.45), so the protocol keeps the data's std.
+            optim=OptimConfig(batch_size=128, steps=10_000_000, lr_schedule="cosine"),
             ebm=EBMConfig(num_counter_examples=8, train_sampler=SamplerSpec(steps=10)),
             rvs=RvSConfig(width=256, depth=2),
             inference=SamplerSpec(steps=20, num_samples=32),
