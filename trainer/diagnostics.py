@@ -30,7 +30,7 @@ from trainer.config import DataConfig
 from trainer.data.loaders import load_offline_dataset
 from trainer.data.transitions import Transitions, build_transitions
 from trainer.figures import pyplot
-from trainer.run import TrainedPolicy
+from trainer.run import TrainedPolicy, load_policy
 
 
 def dataset_sample(policy: TrainedPolicy, states: int, seed: int = 0) -> Transitions:
@@ -165,8 +165,6 @@ def return_scaling_summary(source: str, **data: Any) -> dict[str, Any]:
 
 def runs_table(runs: list[Path], states: int, seed: int, sampler: dict[str, Any]) -> tuple[list[str], dict]:
     """Action error and return agreement of saved runs, each on `states` states of its own dataset."""
-    from trainer.run import load_policy
-
     rows = ["| run | algo | steps | action MSE | G correlation |", "| --- | --- | --- | --- | --- |"]
     payload: dict[str, Any] = {}
     for run in runs:

@@ -61,7 +61,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=0,
         metavar="N",
-        help="of the 8 counter-examples, how many keep the positive's G and move only the action (default 0: all "
+        help="of the counter-examples (the protocol's 8), how many keep the positive's G and move only the action (default 0: all "
         "move a and G; on kitchen, 3-step chains over both leave the net telling them apart by G alone)",
     )
     parser.add_argument(

@@ -125,8 +125,8 @@ class RoboticConfig:
             network=NetworkConfig(width=128, depth=2),
             # The learning rate falls as half a cosine over each run's CPU-second budget (not x0.99 every 100
             # steps, which anneals a fast method to nothing early). Measured on the selection seeds 100 and 101
-            # for every project method (docs/results/robotic/settings.json): the same or better for IRvS, IBC
-            # and RvS on both datasets; BC 2.45 against 1.48 tasks on kitchen-partial, 153.8 against 192.3 on
+            # for every project method (docs/results/robotic/settings.json): within a standard error for IRvS,
+            # IBC and RvS on both datasets; BC 2.45 against 1.48 tasks on kitchen-partial, 153.8 against 192.3 on
             # pointmaze-umaze-mixed. The observation std floor (0.01) changed nothing on PointMaze and cost BC
             # on the kitchen (1.85 against 2.45), so the protocol keeps the data's std.
             optim=OptimConfig(batch_size=128, steps=10_000_000, lr_schedule="cosine"),
@@ -180,7 +180,7 @@ class RoboticConfig:
             # v3 (selection seed 100, 120 CPU s) the positive had the lowest energy of the 9 in 99% of the batch
             # (InfoNCE 0.03-0.04, every schedule row), and two long 256x4 runs with them completed 0 tasks on
             # 20 selection episodes at 27k-32k steps, with or without 4 counter-examples at the positive's G;
-            # 10-step chains: InfoNCE 0.8-1.2, 0.75 tasks at 12.6k steps, and the committed v2 model's 1.85
+            # 10-step chains: InfoNCE 0.75-1.1, 0.75 tasks at 12.6k steps, and the committed v2 model's 1.85
             # (docs/results/kitchen-model.md). At 120 CPU s the two are within a standard error (0.20 and 0.35).
             "kitchen": {"irvs": {"ebm": {"train_sampler": {"steps": 10}}}},
         }
