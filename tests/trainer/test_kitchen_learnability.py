@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from trainer.datagen.kitchen import COMPLETE_ORDER
 from trainer.experiments.kitchen_learnability import (
     LearnabilityConfig,
@@ -20,6 +22,7 @@ from trainer.experiments.kitchen_learnability_report import (
     passes,
     result_name,
     rows_of,
+    write_page,
 )
 
 
@@ -39,9 +42,9 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
         data_episodes=2, eval_episodes=2, heldout_episodes=1, steps=40, width=32, depth=2, batch_size=64
     )
     result = run(cfg, tmp_path).to_dict()
-    assert result["controller"]["episodes"] == result["bc"]["episodes"] == 2
+    assert result["controller"]["episodes"] == result["policy"]["episodes"] == 2
     assert result["fit"]["steps"] == 40 and result["data"]["episodes"] == 2
-    assert result["ratio"] == result["bc"]["mean_tasks"] / result["controller"]["mean_tasks"]
+    assert result["ratio"] == result["policy"]["mean_tasks"] / result["controller"]["mean_tasks"]
     assert result["passes"] == (result["ratio"] >= 0.9)
     # Every held-out step falls in some controller phase; the phases of the first task are among them.
     phases = result["phases"]
@@ -49,7 +52,7 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert any(name.startswith("microwave:") for name in phases)
     assert "| BC 32x2, 40 steps |" in table(result)
     # Every episode short of four tasks is rolled out again with the controller's phase where it ends.
-    short = [t for t in result["bc"]["tasks"] if t < 4]
+    short = [t for t in result["policy"]["tasks"] if t < 4]
     assert len(result["failures"].get("episodes", [])) == len(short)
     for row in result["failures"].get("episodes", []):
         assert row["phase"].split(":")[0] in COMPLETE_ORDER and row["tail_error"] >= 0
@@ -76,19 +79,19 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert main(args) == 0
     assert fit_file.stat().st_mtime_ns == stamp and check_file.stat().st_mtime_ns == check_stamp
     again = json.loads(out.read_text())
-    assert again["bc"]["tasks"] == result["bc"]["tasks"] and again["phases"] == {}
+    assert again["policy"]["tasks"] == result["policy"]["tasks"] and again["phases"] == {}
     # The page: the saved result, its row and the verdict; the robotic page's sentence reads the same result.
     saved = docs / "kitchen-data" / result_name(again)
-    assert json.loads(saved.read_text())["bc"]["tasks"] == again["bc"]["tasks"]
+    assert json.loads(saved.read_text())["policy"]["tasks"] == again["policy"]["tasks"]
     page = (docs / "kitchen-data.md").read_text()
     assert f"| BC 32x2 on 2 `complete` episodes | {data_id(again)} | 40 steps × 64" in page
     # One training seed: the verdict waits for three.
     assert "**Bar not met**" in page and "--docs" in page
-    assert f"{again['bc']['mean_tasks']:.2f} tasks per episode" in learnability_line(docs)
+    assert f"{again['policy']['mean_tasks']:.2f} tasks per episode" in learnability_line(docs)
 
 
-def _fake(seed: int, tasks: float, floor: float = 0.0) -> dict:
-    config = {**LearnabilityConfig(train_seed=seed, obs_std_floor=floor).__dict__}
+def _fake(seed: int, tasks: float, floor: float = 0.0, algo: str = "bc") -> dict:
+    config = {**LearnabilityConfig(algo=algo, train_seed=seed, obs_std_floor=floor).__dict__}
     return {
         "config": config,
         "controller": {
@@ -98,7 +101,7 @@ def _fake(seed: int, tasks: float, floor: float = 0.0) -> dict:
             "all_four_rate": 1.0,
             "mean_steps": 240,
         },
-        "bc": {"mean_tasks": tasks, "episodes": 50, "all_four_rate": tasks / 4, "mean_steps": 240},
+        "policy": {"mean_tasks": tasks, "episodes": 50, "all_four_rate": tasks / 4, "mean_steps": 240},
         "fit": {"steps": config["steps"], "cpu_seconds": 200.0},
         "data": {"path": "/x/irvs/kitchen/complete-v9", "episodes": config["data_episodes"]},
         "ratio": tasks / 4.0,
@@ -118,3 +121,41 @@ def test_page_rows_are_recipes_and_the_verdict_needs_three_seeds() -> None:
     assert len(top["runs"]) == 3 and abs(top["mean_tasks"] - 3.6333333) < 1e-6 and passes(top)
     # A different floor or seed is a different saved file.
     assert len({result_name(r) for r in results}) == 4
+    # Energy-model rows stand beside BC's but never carry the bar, however well they score.
+    energy = [_fake(seed, 4.0, algo="irvs") for seed in range(3)]
+    assert best(results + energy)["mean_tasks"] == top["mean_tasks"]
+    assert best(results + energy, "irvs")["mean_tasks"] == 4.0
+    assert len({result_name(r) for r in results + energy}) == 7
+    assert all(result_name(r).startswith("irvs-") and "-c10" in result_name(r) for r in energy)
+
+
+def test_energy_model_learnability_check_runs_and_stands_beside_bc(tmp_path) -> None:
+    cfg = LearnabilityConfig(
+        algo="irvs",
+        data_episodes=2,
+        eval_episodes=2,
+        heldout_episodes=1,
+        steps=20,
+        width=32,
+        depth=2,
+        batch_size=32,
+        chain_steps=2,
+        counter_examples=4,
+    )
+    result = run(cfg, tmp_path).to_dict()
+    saved = json.loads(next((tmp_path / "runs").glob("irvs-*/fit.json")).read_text())["config"]
+    assert saved["algo"] == "irvs" and saved["ebm"]["train_sampler"]["steps"] == 2
+    assert saved["ebm"]["num_counter_examples"] == 4 and saved["inference"]["eta_inv"] == 0.0
+    assert result["policy"]["episodes"] == 2 and result["phases"]["all"]["steps"] > 0
+    assert "| IRvS 32x2, 2-step chains x 4, 20 steps |" in table(result)
+    # Its page before any BC row says the bar waits for BC; the robotic page's sentence has nothing to say.
+    docs = tmp_path / "docs"
+    result["command"] = "python -m trainer.experiments.kitchen_learnability --algo irvs"
+    page = write_page(result, docs).read_text()
+    assert "IRvS 32x2, 2-step chains x 4 on 2 `complete` episodes" in page
+    assert "**Bar not measured**" in page and learnability_line(docs) is None
+
+
+def test_unknown_algo_is_refused() -> None:
+    with pytest.raises(ValueError, match="bc, irvs, ibc"):
+        LearnabilityConfig(algo="cql")

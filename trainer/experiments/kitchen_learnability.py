@@ -10,7 +10,11 @@ sees only the observation learn it from the data?
    controller's. Beside it, where BC goes wrong: its action error against the controller's noise-free action on
    held-out episodes (seeds disjoint from both), by controller phase.
 
-    python -m trainer.experiments.kitchen_learnability --work WORK [--out docs/results/kitchen-data.json]
+   `--algo irvs` (or `ibc`) runs the same check for the energy model: the same data, starts and diagnostics,
+   its counter-example chains set by `--chain-steps`, rolled out with the kitchen model's inference chains at
+   eta_inv 0 (the likeliest action, no tilt: the clone of the controller). The page's bar reads BC's rows only.
+
+    python -m trainer.experiments.kitchen_learnability --work WORK [--algo bc|irvs|ibc] [--docs docs/results]
 
 writes the JSON result and prints the tables of docs/results/kitchen-data.md. The data and the fit are cached under
 WORK, keyed by what they depend on.
@@ -45,7 +49,8 @@ from trainer.datagen.kitchen import (
 )
 from trainer.evaluate import act_raw, evaluate, policy_spec
 from trainer.experiments.core import machine
-from trainer.experiments.kitchen_learnability_report import write_page
+from trainer.experiments.kitchen_learnability_report import ALGOS, ENERGY_ALGOS, policy_name, write_page
+from trainer.experiments.robotic.configuration import RoboticConfig
 from trainer.fit import fit
 from trainer.run import load_policy
 
@@ -59,10 +64,12 @@ HELDOUT_SEED = 60_000
 
 @dataclass
 class LearnabilityConfig:
-    # `complete` episodes BC trains on, and the seed of their plans, noise and resets.
+    # The policy trained and rolled out: "bc" (the bar's), or an energy model ("irvs", "ibc").
+    algo: str = "bc"
+    # `complete` episodes the policy trains on, and the seed of their plans, noise and resets.
     data_episodes: int = 300
     data_seed: int = 0
-    # Evaluation episodes (env seeds eval_seed ..), shared by the controller and BC.
+    # Evaluation episodes (env seeds eval_seed ..), shared by the controller and the policy.
     eval_episodes: int = 50
     eval_seed: int = EVAL_SEED
     # Held-out controller episodes for the per-phase action error (env seeds heldout_seed ..).
@@ -70,7 +77,7 @@ class LearnabilityConfig:
     heldout_seed: int = HELDOUT_SEED
     # Std of the controller's action noise, in the data and in the controller check.
     noise: float = 0.05
-    # BC's budget: an MLP width x depth, Adam from `lr` down to 0 over the steps (half a cosine).
+    # The budget: an MLP width x depth, Adam from `lr` down to 0 over the steps (half a cosine).
     width: int = 256
     depth: int = 4
     steps: int = 30_000
@@ -83,13 +90,21 @@ class LearnabilityConfig:
     obs_std_floor: float = 0.0
     # Torch threads of the fit (1: the CPU seconds on the page are one core's).
     threads: int = 1
+    # Energy models only: Langevin steps of the training counter-example chains, and counter-examples per
+    # positive.
+    chain_steps: int = 10
+    counter_examples: int = 8
     # BC's tasks per episode over the controller's, at least.
     bar: float = 0.9
 
-    def bc_overrides(self, dataset: str) -> dict[str, Any]:
-        """The trainer config keys BC trains with (over the cpu preset)."""
-        return {
-            "algo": "bc",
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+
+    def overrides(self, dataset: str) -> dict[str, Any]:
+        """The trainer config keys the fit trains with (over the cpu preset)."""
+        out = {
+            "algo": self.algo,
             "dataset": dataset,
             "seed": self.train_seed,
             "threads": self.threads,
@@ -105,6 +120,14 @@ class LearnabilityConfig:
             "checkpoint_every": self.steps,
             "log_every": max(self.steps // 20, 1),
         }
+        if self.algo in ENERGY_ALGOS:
+            out["ebm"] = {
+                "num_counter_examples": self.counter_examples,
+                "train_sampler": {"steps": self.chain_steps},
+            }
+            # Rolled out as the kitchen model is (its chains and steps), at eta_inv 0: the clone, no tilt.
+            out["inference"] = {**(RoboticConfig().inference_for("irvs") or {}), "eta_inv": 0.0}
+        return out
 
 
 # ------------------------------------------------------------------------------------------ controller check
@@ -211,9 +234,9 @@ def cached_data(cfg: LearnabilityConfig, work: Path) -> tuple[Path, float | None
 
 
 def cached_fit(cfg: LearnabilityConfig, dataset: Path, work: Path) -> dict[str, Any]:
-    """BC on `dataset` (trained once per config); its run folder, steps and CPU seconds."""
-    config = merge(preset("cpu"), cfg.bc_overrides(str(dataset)))
-    run_dir = work / "runs" / f"bc-{_key(config.to_dict())}"
+    """The policy on `dataset` (trained once per config); its run folder, steps and CPU seconds."""
+    config = merge(preset("cpu"), cfg.overrides(str(dataset)))
+    run_dir = work / "runs" / f"{cfg.algo}-{_key(config.to_dict())}"
     done = run_dir / "fit.json"
     if done.is_file():
         return json.loads(done.read_text())
@@ -231,8 +254,9 @@ def cached_fit(cfg: LearnabilityConfig, dataset: Path, work: Path) -> dict[str, 
 
 
 # ---------------------------------------------------------------------------------------------- evaluations
-def evaluate_bc(run_dir: Path, episodes: int, seed: int) -> dict[str, Any]:
-    """Roll BC out on env seeds seed .. seed + episodes - 1 (the clients' runner, all episodes in lockstep)."""
+def evaluate_policy(run_dir: Path, episodes: int, seed: int) -> dict[str, Any]:
+    """Roll the run out (its own inference settings) on env seeds seed .. seed + episodes - 1 (the clients'
+    runner, all episodes in lockstep)."""
     started = time.process_time()
     report = evaluate(load_policy(run_dir), episodes=episodes, seed=seed, parallel=episodes, progress=False)
     tasks = np.array([r.total_return for r in report.results])
@@ -248,8 +272,9 @@ def evaluate_bc(run_dir: Path, episodes: int, seed: int) -> dict[str, Any]:
 
 
 def phase_errors(run_dir: Path, episodes: int, seed: int, noise: float) -> dict[str, dict[str, float]]:
-    """BC's mean absolute action error against the controller's noise-free action, by controller phase, on
-    `episodes` held-out noisy controller episodes (env seeds seed ..): where BC and the demonstrator part ways."""
+    """The policy's mean absolute action error against the controller's noise-free action, by controller phase,
+    on `episodes` held-out noisy controller episodes (env seeds seed ..): where the policy and the demonstrator
+    part ways."""
     policy = load_policy(run_dir)
     spec = policy_spec(policy)
     keys = policy.dataset.obs_keys
@@ -282,10 +307,10 @@ def phase_errors(run_dir: Path, episodes: int, seed: int, noise: float) -> dict[
 
 
 def failures(run_dir: Path, seeds: list[int], tail: int = 40) -> dict[str, Any]:
-    """Where BC's failed episodes end: each one rolled out again alone (env seed as in the evaluation) with the
-    controller reading every state BC reaches, so that the controller's phase names what BC should be doing
-    there. Per episode: the tasks of the re-roll, the controller's most common phase over its last `tail` steps
-    and BC's mean absolute action error against the controller's action over them."""
+    """Where the policy's failed episodes end: each one rolled out again alone (env seed as in the evaluation)
+    with the controller reading every state the policy reaches, so that the controller's phase names what the
+    policy should be doing there. Per episode: the tasks of the re-roll, the controller's most common phase over
+    its last `tail` steps and the policy's mean absolute action error against the controller's action there."""
     policy = load_policy(run_dir)
     spec = policy_spec(policy)
     keys = policy.dataset.obs_keys
@@ -322,7 +347,7 @@ def failures(run_dir: Path, seeds: list[int], tail: int = 40) -> dict[str, Any]:
 class LearnabilityResult:
     config: dict[str, Any]
     controller: dict[str, Any]
-    bc: dict[str, Any]
+    policy: dict[str, Any]
     fit: dict[str, Any]
     data: dict[str, Any]
     phases: dict[str, dict[str, float]] = field(default_factory=dict)
@@ -330,7 +355,7 @@ class LearnabilityResult:
 
     @property
     def ratio(self) -> float:
-        return self.bc["mean_tasks"] / max(self.controller["mean_tasks"], 1e-9)
+        return self.policy["mean_tasks"] / max(self.controller["mean_tasks"], 1e-9)
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -351,36 +376,43 @@ def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
     dataset, data_cpu = cached_data(cfg, work)
     fit_info = cached_fit(cfg, dataset, work)
     run_dir = Path(fit_info["run_dir"])
-    bc = evaluate_bc(run_dir, cfg.eval_episodes, cfg.eval_seed)
+    rolled = evaluate_policy(run_dir, cfg.eval_episodes, cfg.eval_seed)
     phases = (
         phase_errors(run_dir, cfg.heldout_episodes, cfg.heldout_seed, cfg.noise)
         if cfg.heldout_episodes
         else {}
     )
-    failed = [cfg.eval_seed + i for i, tasks in enumerate(bc["tasks"]) if tasks < 4]
+    failed = [cfg.eval_seed + i for i, tasks in enumerate(rolled["tasks"]) if tasks < 4]
     data = {"path": str(dataset), "episodes": cfg.data_episodes, "cpu_seconds": data_cpu}
     fit_summary = {k: v for k, v in fit_info.items() if k != "config"}
     return LearnabilityResult(
-        asdict(cfg), controller, bc, fit_summary, data, phases, failures(run_dir, failed) if failed else {}
+        asdict(cfg),
+        controller,
+        rolled,
+        fit_summary,
+        data,
+        phases,
+        failures(run_dir, failed) if failed else {},
     )
 
 
 def table(result: dict[str, Any]) -> str:
-    """The checks as a markdown table (one row each for the controller and BC) and the per-phase errors."""
-    cfg, c, bc = result["config"], result["controller"], result["bc"]
+    """The checks as a markdown table (one row each for the controller and the policy) and the per-phase
+    errors."""
+    cfg, c, rolled = result["config"], result["controller"], result["policy"]
     lines = [
         "| policy | episodes | tasks per episode | all four | mean steps |",
         "| --- | --- | --- | --- | --- |",
         f"| scripted controller (noise {cfg['noise']:g}) | {c['episodes']} | {c['mean_tasks']:.2f} | "
         f"{c['all_four_rate']:.0%} | {c['mean_steps']:.0f} |",
-        f"| BC {cfg['width']}x{cfg['depth']}, {result['fit']['steps']} steps | {bc['episodes']} | "
-        f"{bc['mean_tasks']:.2f} ({result['ratio']:.0%} of the controller's) | {bc['all_four_rate']:.0%} | "
-        f"{bc['mean_steps']:.0f} |",
+        f"| {policy_name(cfg)}, {result['fit']['steps']} steps | {rolled['episodes']} | "
+        f"{rolled['mean_tasks']:.2f} ({result['ratio']:.0%} of the controller's) | "
+        f"{rolled['all_four_rate']:.0%} | {rolled['mean_steps']:.0f} |",
     ]
     if result.get("phases"):
         lines += [
             "",
-            "| controller phase | held-out steps | BC's mean abs action error |",
+            "| controller phase | held-out steps | the policy's mean abs action error |",
             "| --- | --- | --- |",
         ]
         for name, row in result["phases"].items():
@@ -391,10 +423,17 @@ def table(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m trainer.experiments.kitchen_learnability",
-        description="The kitchen controller check and BC's learnability check on complete data (issue 31).",
+        description="The kitchen controller check and the learnability check on complete data: BC (the bar's) "
+        "or an energy model trained on the controller's episodes and rolled out on the controller's starts.",
     )
     defaults = LearnabilityConfig()
     parser.add_argument("--work", required=True, help="folder for the cached data and fit")
+    parser.add_argument(
+        "--algo",
+        choices=ALGOS,
+        default=defaults.algo,
+        help="the policy to train: bc (the bar's) or an energy model (irvs, ibc; rolled out at eta_inv 0)",
+    )
     parser.add_argument("--out", default=None, help="write the JSON result here")
     parser.add_argument(
         "--docs",
@@ -412,6 +451,8 @@ def main(argv: list[str] | None = None) -> int:
         "depth",
         "batch_size",
         "train_seed",
+        "chain_steps",
+        "counter_examples",
     ):
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
     parser.add_argument("--lr", type=float, default=defaults.lr)

@@ -1,8 +1,10 @@
-"""The kitchen data's page, docs/results/kitchen-data.md: the controller check and BC's learnability check.
+"""The kitchen data's page, docs/results/kitchen-data.md: the controller check and the learnability check.
 
 Every run of `python -m trainer.experiments.kitchen_learnability --docs DIR` saves its result as
-DIR/kitchen-data/bc-<data id>-<width>x<depth>-<episodes>ep-<steps>[-floor<f>][-seed<s>].json and rewrites the
-page from all of them, so runs at several budgets, data versions and training seeds stand side by side.
+DIR/kitchen-data/<algo>-<data id>-<width>x<depth>-<episodes>ep-<steps>[-c<chain steps>][-n<counter-examples>]
+[-floor<f>][-seed<s>].json and rewrites the page from all of them, so runs at several budgets, data versions,
+policies and training seeds stand side by side. The bar is BC's: the verdict reads BC's rows only, and the energy
+models' rows say how far their cloning is from it on the same data and starts.
 """
 
 from __future__ import annotations
@@ -15,6 +17,11 @@ import numpy as np
 
 from trainer.datagen.variants import KITCHEN_ID_VERSION
 from trainer.experiments.core import markdown_table, mean_and_se, render, save_results
+from trainer.experiments.robotic.configuration import LABELS
+
+# The policies the check trains: explicit BC (the bar's) and the two energy models.
+ALGOS = ("bc", "irvs", "ibc")
+ENERGY_ALGOS = ("irvs", "ibc")
 
 PAGE = "kitchen-data.md"
 FOLDER = "kitchen-data"
@@ -26,7 +33,12 @@ MIN_SEEDS = 3
 
 def result_name(result: dict[str, Any]) -> str:
     cfg = result["config"]
-    name = f"bc-{data_id(result)}-{cfg['width']}x{cfg['depth']}-{cfg['data_episodes']}ep-{cfg['steps']}"
+    algo = cfg["algo"]
+    name = f"{algo}-{data_id(result)}-{cfg['width']}x{cfg['depth']}-{cfg['data_episodes']}ep-{cfg['steps']}"
+    if algo in ENERGY_ALGOS:
+        name += f"-c{cfg['chain_steps']}"
+        if cfg["counter_examples"] != 8:
+            name += f"-n{cfg['counter_examples']}"
     if cfg.get("obs_std_floor"):
         name += f"-floor{cfg['obs_std_floor']:g}"
     if cfg.get("train_seed"):
@@ -35,14 +47,16 @@ def result_name(result: dict[str, Any]) -> str:
 
 
 def load_all(docs: Path) -> list[dict[str, Any]]:
-    """Every saved result, the smallest budget first."""
-    paths = sorted((Path(docs) / FOLDER).glob("bc-*.json"))
+    """Every saved result, BC's first, then the smallest budget first."""
+    paths = sorted((Path(docs) / FOLDER).glob("*.json"))
     results = [json.loads(p.read_text()) for p in paths]
     return sorted(
         results,
         key=lambda r: (
+            ALGOS.index(r["config"]["algo"]),
             r["config"]["data_episodes"],
             r["config"]["steps"],
+            r["config"].get("chain_steps", 0),
             r["config"].get("obs_std_floor", 0.0),
             r["config"].get("train_seed", 0),
         ),
@@ -56,7 +70,7 @@ def data_id(result: dict[str, Any]) -> str:
 
 
 def recipe(result: dict[str, Any]) -> tuple:
-    """What a row of the page is: the data version and the config but BC's training seed (runs differing only in
+    """What a row of the page is: the data version and the config but the training seed (runs differing only in
     it are one row)."""
     cfg = {"obs_std_floor": 0.0, **result["config"]}
     kept = sorted((k, v) for k, v in cfg.items() if k not in ("train_seed", "heldout_episodes"))
@@ -72,7 +86,7 @@ def rows_of(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
         groups.setdefault(recipe(r), []).append(r)
     rows = []
     for runs in groups.values():
-        mean, se = mean_and_se([r["bc"]["mean_tasks"] for r in runs])
+        mean, se = mean_and_se([r["policy"]["mean_tasks"] for r in runs])
         controller = runs[0]["controller"]["mean_tasks"]
         rows.append(
             {
@@ -81,17 +95,18 @@ def rows_of(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "mean_tasks": mean,
                 "se": se,
                 "ratio": mean / max(controller, 1e-9),
-                "all_four_rate": float(np.mean([r["bc"]["all_four_rate"] for r in runs])),
-                "mean_steps": float(np.mean([r["bc"]["mean_steps"] for r in runs])),
+                "all_four_rate": float(np.mean([r["policy"]["all_four_rate"] for r in runs])),
+                "mean_steps": float(np.mean([r["policy"]["mean_steps"] for r in runs])),
             }
         )
     return rows
 
 
-def best(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """The row the page's verdict reads: of the rows with at least MIN_SEEDS training seeds (all rows when none
-    has), the one with the highest mean ratio (ties: the smaller budget)."""
-    rows = rows_of(results)
+def best(results: list[dict[str, Any]], algo: str = "bc") -> dict[str, Any]:
+    """The row the page's verdict reads (for `algo`; BC's for the bar): of its rows with at least MIN_SEEDS
+    training seeds (all its rows when none has), the one with the highest mean ratio (ties: the smaller
+    budget)."""
+    rows = rows_of([r for r in results if r["config"]["algo"] == algo])
     seeded = [row for row in rows if len(row["runs"]) >= MIN_SEEDS] or rows
     return max(seeded, key=lambda row: (round(row["ratio"], 6), -row["runs"][0]["config"]["steps"]))
 
@@ -100,9 +115,18 @@ def passes(row: dict[str, Any]) -> bool:
     return len(row["runs"]) >= MIN_SEEDS and row["ratio"] >= row["runs"][0]["config"]["bar"]
 
 
+def policy_name(cfg: dict[str, Any]) -> str:
+    """E.g. "BC 256x4" or "IRvS 128x2, 10-step chains x 8"."""
+    algo = cfg["algo"]
+    name = f"{LABELS[algo]} {cfg['width']}x{cfg['depth']}"
+    if algo in ENERGY_ALGOS:
+        name += f", {cfg['chain_steps']}-step chains x {cfg['counter_examples']}"
+    return name
+
+
 def _recipe_name(cfg: dict[str, Any]) -> str:
     floor = cfg.get("obs_std_floor", 0.0)
-    return f"BC {cfg['width']}x{cfg['depth']} on {cfg['data_episodes']} `complete` episodes" + (
+    return f"{policy_name(cfg)} on {cfg['data_episodes']} `complete` episodes" + (
         f", obs std floor {floor:g}" if floor else ""
     )
 
@@ -123,7 +147,7 @@ def _controller_row(result: dict[str, Any]) -> list[Any]:
 
 
 def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
-    """Per data version (oldest first): its controller's row, then BC's rows on it."""
+    """Per data version (oldest first): its controller's row, then the policies' rows on it (BC's first)."""
     rows: list[list[Any]] = []
     versions = sorted({data_id(r) for r in results})
     for version in versions:
@@ -131,7 +155,7 @@ def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
         rows.append(_controller_row(mine[0]))
         for row in rows_of(mine):
             cfg, first = row["runs"][0]["config"], row["runs"][0]
-            each = ", ".join(f"{r['bc']['mean_tasks']:.2f}" for r in row["runs"])
+            each = ", ".join(f"{r['policy']['mean_tasks']:.2f}" for r in row["runs"])
             tasks = f"{row['mean_tasks']:.2f}" + (
                 f" ± {row['se']:.2f} ({each})" if len(row["runs"]) > 1 else ""
             )
@@ -142,7 +166,7 @@ def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
                     version,
                     f"{first['fit']['steps']:,} steps × {cfg['batch_size']} ({cpu:.0f} CPU s each)",
                     ", ".join(str(s) for s in row["seeds"]),
-                    first["bc"]["episodes"],
+                    first["policy"]["episodes"],
                     tasks,
                     f"{row['ratio']:.0%}",
                     f"{row['all_four_rate']:.0%}",
@@ -217,18 +241,26 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
     docs = Path(docs)
     save_results(docs / FOLDER / result_name(result), result)
     results = load_all(docs)
-    top, cfg = best(results), results[0]["config"]
-    first = top["runs"][0]
-    c = first["controller"]
-    seeds = len(top["runs"])
-    verdict = (
-        f"**Bar {'met' if passes(top) else 'not met'}**: BC's best row (of {len(rows_of(results))}, all on these "
-        f"same starts; the verdict reads rows fitted with at least {MIN_SEEDS} training seeds) completes "
-        f"{top['mean_tasks']:.2f} tasks per episode"
-        + (f" (± {top['se']:.2f} over {seeds} training seeds)" if seeds > 1 else " (one training seed)")
-        + f" against the controller's {c['mean_tasks']:.2f} ({top['ratio']:.0%}; the bar is "
-        f"{first['config']['bar']:.0%}), all four tasks in {top['all_four_rate']:.0%} of the episodes."
-    )
+    bc_results = [r for r in results if r["config"]["algo"] == "bc"]
+    cfg = results[0]["config"]
+    first = results[0]
+    if bc_results:
+        top = best(results)
+        first = top["runs"][0]
+        c = first["controller"]
+        seeds = len(top["runs"])
+        verdict = (
+            f"**Bar {'met' if passes(top) else 'not met'}**: BC's best row (of {len(rows_of(bc_results))}, all on "
+            f"these same starts; the verdict reads rows fitted with at least {MIN_SEEDS} training seeds) completes "
+            f"{top['mean_tasks']:.2f} tasks per episode"
+            + (f" (± {top['se']:.2f} over {seeds} training seeds)" if seeds > 1 else " (one training seed)")
+            + f" against the controller's {c['mean_tasks']:.2f} ({top['ratio']:.0%}; the bar is "
+            f"{first['config']['bar']:.0%}), all four tasks in {top['all_four_rate']:.0%} of the episodes."
+        )
+        phases, fails = _phase_lines(bc_results), _failure_lines(bc_results)
+    else:
+        verdict = "**Bar not measured**: no BC row yet (`--algo bc`, three training seeds)."
+        phases = fails = ["(no BC row yet)"]
     machine = first.get("machine") or {}
     present = [flag for flag, has in (machine.get("cpu_flags") or {}).items() if has]
     flags = ", ".join(present) or f"none of {'/'.join(machine.get('cpu_flags') or {}) or 'amx/avx512_bf16'}"
@@ -256,8 +288,8 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
             )
         ),
         verdict=verdict,
-        phases="\n".join(_phase_lines(results)),
-        failures="\n".join(_failure_lines(results)),
+        phases="\n".join(phases),
+        failures="\n".join(fails),
         machine=f"{machine.get('cpu_count', '?')} cores, CPU flags: {flags}; one torch thread per fit",
     )
     path = docs / PAGE
@@ -268,7 +300,7 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
 def learnability_line(docs: Path) -> str | None:
     """One sentence for the robotic page's controller section (None: no saved result)."""
     results = load_all(docs) if (Path(docs) / FOLDER).is_dir() else []
-    if not results:
+    if not any(r["config"]["algo"] == "bc" for r in results):
         return None
     top = best(results)
     cfg = top["runs"][0]["config"]
@@ -277,7 +309,7 @@ def learnability_line(docs: Path) -> str | None:
         f"BC's learnability check on {cfg['data_episodes']} `{data_id(top['runs'][0])}` episodes "
         f"({cfg['width']}x{cfg['depth']}, "
         f"{top['runs'][0]['fit']['steps']:,} steps, {seeds} training seed{'s' if seeds > 1 else ''}): "
-        f"{top['mean_tasks']:.2f} tasks per episode on the same {top['runs'][0]['bc']['episodes']} starts, "
+        f"{top['mean_tasks']:.2f} tasks per episode on the same {top['runs'][0]['policy']['episodes']} starts, "
         f"{top['ratio']:.0%} of the controller's (bar {cfg['bar']:.0%}: {'met' if passes(top) else 'not met'}; "
         "`docs/results/kitchen-data.md`)."
     )
