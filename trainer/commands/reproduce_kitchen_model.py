@@ -53,8 +53,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--chain-steps",
         type=int,
         default=10,
-        help="Langevin steps of the counter-example chains in training (default 10, the committed model's; the "
-        "robotic protocol's IRvS uses 3)",
+        help="Langevin steps of the counter-example chains in training (default 10, the committed model's and "
+        "the robotic protocol's on the kitchen; with 3 the kitchen's counter-examples stay easy and the net "
+        "learns nothing usable)",
     )
     parser.add_argument(
         "--conditional-counter-examples",
