@@ -11,8 +11,9 @@ sees only the observation learn it from the data?
    held-out episodes (seeds disjoint from both), by controller phase.
 
    `--algo irvs` (or `ibc`) runs the same check for the energy model: the same data, starts and diagnostics,
-   its counter-example chains set by `--chain-steps`, rolled out with the kitchen model's inference chains at
-   eta_inv 0 (the likeliest action, no tilt: the clone of the controller). The page's bar reads BC's rows only.
+   its counter-example chains set by `--chain-steps`, rolled out with the kitchen model's 64 chains (x the cpu
+   preset's 50 steps) at eta_inv 0 (the likeliest action, no tilt: the clone of the controller). The page's bar
+   reads BC's rows only.
 
     python -m trainer.experiments.kitchen_learnability --work WORK [--algo bc|irvs|ibc] [--docs docs/results]
 
@@ -125,7 +126,8 @@ class LearnabilityConfig:
                 "num_counter_examples": self.counter_examples,
                 "train_sampler": {"steps": self.chain_steps},
             }
-            # Rolled out as the kitchen model is (its chains and steps), at eta_inv 0: the clone, no tilt.
+            # The kitchen model's chains (64) over the preset's steps (50; 20 and 50 give the same action error
+            # on the kitchen, `python -m trainer.diagnostics`), at eta_inv 0: the clone, no tilt.
             out["inference"] = {**(RoboticConfig().inference_for("irvs") or {}), "eta_inv": 0.0}
         return out
 
