@@ -484,7 +484,10 @@ def test_the_health_port_answers_the_probes_alone_and_follows_readiness(tiny_mod
     probe_port = free_port()
     with live_server(tiny_models["irvs"], health_port=probe_port) as server:
         url = f"http://127.0.0.1:{probe_port}"
-        with httpx.Client(base_url=url, timeout=30) as probes:
+        # A connection per probe, as the kubelet's: a kept-alive one idle past the port's 2 s keep-alive (the
+        # slow head below takes that long) races the server closing it and reads a reset.
+        no_keep_alive = httpx.Limits(max_keepalive_connections=0)
+        with httpx.Client(base_url=url, timeout=30, limits=no_keep_alive) as probes:
             assert probes.get("/healthz").json() == {"status": "alive"}
             assert (
                 probes.get("/readyz").status_code == 200 and probes.get("/v2/health/ready").status_code == 200
