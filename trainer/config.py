@@ -173,6 +173,16 @@ class EBMConfig:
     grad_penalty_coords: PenaltyCoords = "action"
     # Where the penalty is taken: "all" (the positive and the counter-examples, as IBC) or "negatives" only.
     grad_penalty_samples: PenaltySamples = "all"
+    # 0: the counter-examples are the Langevin chains' ends (the paper's). Above 0: the chains' ends only centre a
+    # proposal q(y | s) = u * uniform(box) + (1 - u) * mean_m N(y; end_m, scale^2 I), the counter-examples are
+    # `proposal_samples` draws from q, and every logit gets -log q(y) (ranking NCE): the loss's optimum is then
+    # E = -log p(y | s) + c(s) whatever q is. Chains that end at the modes (the schedule's step size falls to 1e-5, so
+    # its noise does too) make plain InfoNCE push E up at the mode and down at the noisy positive beside it, and the
+    # learned minimum drifts off the data (measured on the kitchen: the sampler's pick has lower energy than the
+    # data's action in every state, 0.10 away from it against BC's 0.06).
+    proposal_scale: float = 0.0
+    proposal_samples: int = 32
+    proposal_uniform: float = 0.2
 
     def __post_init__(self) -> None:
         if isinstance(self.train_sampler, dict):
@@ -196,6 +206,13 @@ class EBMConfig:
             raise ValueError(
                 f"grad_penalty_weight and grad_margin must be >= 0, got {self.grad_penalty_weight}, {self.grad_margin}"
             )
+        if self.proposal_scale < 0 or self.proposal_samples < 1 or not 0 < self.proposal_uniform <= 1:
+            raise ValueError(
+                "proposal_scale must be >= 0, proposal_samples >= 1 and proposal_uniform in (0, 1], got "
+                f"{self.proposal_scale}, {self.proposal_samples}, {self.proposal_uniform}"
+            )
+        if self.proposal_scale and self.conditional_counter_examples:
+            raise ValueError("conditional_counter_examples and proposal_scale > 0 do not combine: choose one")
 
 
 @dataclass

@@ -22,7 +22,8 @@ from torch.nn.utils import parametrize
 from service.protocol.sampler import SamplerSpec
 from trainer.algos.base import Algorithm, PolicyOutput
 from trainer.config import TrainConfig
-from trainer.langevin import langevin, select_chains, uniform_init
+from trainer.algos.proposal import proposal_draws, proposal_log_density
+from trainer.langevin import box_bounds, langevin, select_chains, uniform_init
 from trainer.models.energy import EnergyNet
 from trainer.models.layers import ObsStandardizer
 
@@ -84,10 +85,19 @@ class EnergyPolicy(Algorithm):
                         [y_neg, self._conditional_counter_examples(feat_const, ret, conditional, generator)],
                         dim=1,
                     )
+                log_q = None
+                if cfg.proposal_scale:
+                    # The chains' ends centre the proposal; the counter-examples are its draws (module docstring).
+                    low, high = (b.to(obs.device) for b in box_bounds(self.y_dim, cfg.train_sampler, self.uses_return))
+                    centres = y_neg
+                    args = (cfg.proposal_scale, cfg.proposal_uniform, low, high)
+                    y_neg = proposal_draws(centres, cfg.proposal_samples, *args, generator)
+                    log_q = proposal_log_density(torch.cat([y_pos.unsqueeze(1), y_neg], dim=1), centres, *args)
             y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
             energy, grad = self.net.energy_and_grad(feat, y_all)
         labels = torch.zeros(len(obs), dtype=torch.long, device=obs.device)
-        infonce = F.cross_entropy(-energy, labels)
+        logits = -energy if log_q is None else -energy - log_q
+        infonce = F.cross_entropy(logits, labels)
         loss = infonce
         penalised = grad if cfg.grad_penalty_samples == "all" else grad[:, 1:]
         if cfg.grad_penalty_coords == "action":

@@ -95,6 +95,10 @@ class LearnabilityConfig:
     # positive.
     chain_steps: int = 10
     counter_examples: int = 8
+    # Energy models only: above 0, the chains' ends centre a proposal with this std (normalised units) and the
+    # loss is ranking NCE over `proposal_samples` of its draws (trainer.algos.proposal); 0: plain InfoNCE.
+    proposal_scale: float = 0.0
+    proposal_samples: int = 32
     # BC's tasks per episode over the controller's, at least.
     bar: float = 0.9
 
@@ -126,6 +130,8 @@ class LearnabilityConfig:
                 "num_counter_examples": self.counter_examples,
                 "train_sampler": {"steps": self.chain_steps},
             }
+            if self.proposal_scale:
+                out["ebm"] |= {"proposal_scale": self.proposal_scale, "proposal_samples": self.proposal_samples}
             # The kitchen model's chains (64) over the preset's steps (50; 20 and 50 give the same action error
             # on the kitchen, `python -m trainer.diagnostics`), at eta_inv 0: the clone, no tilt.
             out["inference"] = {**(RoboticConfig().inference_for("irvs") or {}), "eta_inv": 0.0}
@@ -455,8 +461,16 @@ def main(argv: list[str] | None = None) -> int:
         "train_seed",
         "chain_steps",
         "counter_examples",
+        "proposal_samples",
     ):
         parser.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
+    parser.add_argument(
+        "--proposal-scale",
+        type=float,
+        default=defaults.proposal_scale,
+        help="energy models: counter-examples from a proposal of this std around the chains' ends, with the "
+        "ranking-NCE correction (normalised units; 0: the chains' ends, plain InfoNCE)",
+    )
     parser.add_argument("--lr", type=float, default=defaults.lr)
     parser.add_argument("--noise", type=float, default=defaults.noise)
     parser.add_argument(

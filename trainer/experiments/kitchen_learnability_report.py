@@ -39,6 +39,8 @@ def result_name(result: dict[str, Any]) -> str:
         name += f"-c{cfg['chain_steps']}"
         if cfg["counter_examples"] != 8:
             name += f"-n{cfg['counter_examples']}"
+        if cfg.get("proposal_scale"):
+            name += f"-q{cfg['proposal_scale']:g}x{cfg['proposal_samples']}"
     if cfg.get("obs_std_floor"):
         name += f"-floor{cfg['obs_std_floor']:g}"
     if cfg.get("train_seed"):
@@ -121,6 +123,8 @@ def policy_name(cfg: dict[str, Any]) -> str:
     name = f"{LABELS[algo]} {cfg['width']}x{cfg['depth']}"
     if algo in ENERGY_ALGOS:
         name += f", {cfg['chain_steps']}-step chains x {cfg['counter_examples']}"
+        if cfg.get("proposal_scale"):
+            name += f", ranking NCE over {cfg['proposal_samples']} draws at std {cfg['proposal_scale']:g}"
     return name
 
 
