@@ -66,6 +66,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "move a and G; on kitchen, 3-step chains over both leave the net telling them apart by G alone)",
     )
     parser.add_argument(
+        "--proposal-scale",
+        type=float,
+        default=0.0,
+        metavar="STD",
+        help="above 0: counter-examples drawn from a Gaussian mixture of this std (normalised units) around the "
+        "chains' ends, with ranking NCE's -log q correction, so the learned minimum is the data's mode and not "
+        "pushed off it by counter-examples that sit at the mode (default 0: the chains' ends, plain InfoNCE)",
+    )
+    parser.add_argument(
+        "--proposal-samples",
+        type=int,
+        default=32,
+        metavar="N",
+        help="draws from the proposal per positive, with --proposal-scale (default 32)",
+    )
+    parser.add_argument(
         "--obs-std-floor",
         type=float,
         default=0.01,
@@ -86,6 +102,11 @@ def run(args: argparse.Namespace) -> int:
         "ebm": {
             "train_sampler": {"steps": args.chain_steps},
             "conditional_counter_examples": args.conditional_counter_examples,
+            **(
+                {"proposal_scale": args.proposal_scale, "proposal_samples": args.proposal_samples}
+                if args.proposal_scale
+                else {}
+            ),
         },
         **({"network": network} if network else {}),
     }
@@ -125,6 +146,8 @@ def _command(args: argparse.Namespace) -> str:
         parts.append(f"--chain-steps {args.chain_steps}")
     if args.conditional_counter_examples:
         parts.append(f"--conditional-counter-examples {args.conditional_counter_examples}")
+    if args.proposal_scale:
+        parts.append(f"--proposal-scale {args.proposal_scale:g} --proposal-samples {args.proposal_samples}")
     if args.out is not None:
         parts.append(f"--out {args.out}")
     return " ".join(parts)
