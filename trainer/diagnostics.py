@@ -11,7 +11,11 @@ at the same states, and how does E change over G at the data's action?
   in normalised action units, overall and per coordinate: how closely the model clones the demonstrator where the
   data is, whatever the rollouts then do off it.
 
-`python -m trainer.diagnostics --runs RUN ...` prints the last two for saved runs (e.g. an energy model beside BC on
+* `minimum_check` (energy models): at dataset states, is the sampler's pick lower in energy than the data's action
+  (at its best G on a grid, IRvS)? Lower in nearly every state while the pick sits off the data's action means the
+  model's minimum is off the data: more chains or steps cannot help, the training objective must.
+
+`python -m trainer.diagnostics --runs RUN ...` prints the last three for saved runs (e.g. an energy model beside BC on
 the same data).
 """
 
@@ -132,6 +136,27 @@ def action_error(
     }
 
 
+@torch.no_grad()
+def minimum_check(policy: TrainedPolicy, sample: Transitions, seed: int = 0, grid: int = 81) -> dict[str, Any]:
+    """Energy of the sampler's pick (eta_inv = 0) against the data's action's at the same states: the share of
+    states where the pick is lower, and the mean energy gap; None for models without an energy."""
+    algorithm = policy.algorithm
+    if not isinstance(algorithm, EnergyPolicy):
+        return {"pick_below_data": None}
+    spec = policy.config.inference.replace(eta_inv=0.0, select="argmin")
+    out = algorithm.act(sample.obs, spec, torch.Generator().manual_seed(seed))
+    feat = algorithm.net.encode_obs(sample.obs)
+    actions = sample.actions.unsqueeze(1)
+    if algorithm.uses_return:
+        g = torch.linspace(-1.0, 1.0, grid).view(1, grid, 1).expand(len(actions), grid, 1)
+        data_y = torch.cat([actions.expand(-1, grid, -1), g], dim=-1)
+    else:
+        data_y = actions
+    data_energy = algorithm.net.energy(feat, data_y).amin(dim=1)
+    gap = out.energy - data_energy
+    return {"pick_below_data": float((gap < 0).float().mean()), "mean_gap": float(gap.mean())}
+
+
 def diagnose(
     policy: TrainedPolicy, states: int = 1000, seed: int = 0, sampler: dict[str, Any] | None = None
 ) -> dict[str, Any]:
@@ -165,21 +190,30 @@ def return_scaling_summary(source: str, **data: Any) -> dict[str, Any]:
 
 def runs_table(runs: list[Path], states: int, seed: int, sampler: dict[str, Any]) -> tuple[list[str], dict]:
     """Action error and return agreement of saved runs, each on `states` states of its own dataset."""
-    rows = ["| run | algo | steps | action MSE | G correlation |", "| --- | --- | --- | --- | --- |"]
+    rows = [
+        "| run | algo | steps | action MSE | G correlation | pick below the data's action in energy |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     payload: dict[str, Any] = {}
     for run in runs:
         policy = load_policy(run)
         sample = dataset_sample(policy, states, seed)
         error = action_error(policy, sample, seed, **sampler)
         corr = return_agreement(policy, sample, seed)["correlation"]
+        minimum = minimum_check(policy, sample, seed)
         payload[str(run)] = {
             "algo": policy.config.algo,
             "step": policy.step,
             "action_error": error,
             "correlation": corr,
+            "minimum": minimum,
         }
         shown = "-" if corr is None else f"{corr:+.2f}"
-        rows.append(f"| `{run}` | {policy.config.algo} | {policy.step:,} | {error['mse']:.4f} | {shown} |")
+        below = minimum["pick_below_data"]
+        below_shown = "-" if below is None else f"{below:.0%} (gap {minimum['mean_gap']:+.2f})"
+        rows.append(
+            f"| `{run}` | {policy.config.algo} | {policy.step:,} | {error['mse']:.4f} | {shown} | {below_shown} |"
+        )
     return rows, payload
 
 

@@ -74,3 +74,22 @@ def test_runs_table_prints_every_run(tiny_runs, tmp_path, capsys):
     payload = json.loads(out.read_text())["runs"]
     assert payload[runs[1]]["correlation"] is None
     assert payload[runs[0]]["action_error"]["sampler"]["steps"] == 3
+
+
+def test_minimum_check_compares_the_pick_with_the_data_action_at_its_best_return(tiny_runs):
+    from trainer.diagnostics import minimum_check
+
+    policy = load_policy(tiny_runs["irvs"])
+    sample = dataset_sample(policy, 30, seed=4)
+    out = minimum_check(policy, sample, seed=5, grid=21)
+    net = policy.algorithm.net
+    g = torch.linspace(-1.0, 1.0, 21)
+    with torch.no_grad():
+        feat = net.encode_obs(sample.obs)
+        y = torch.cat([sample.actions.unsqueeze(1).expand(-1, 21, -1), g.view(1, 21, 1).expand(30, 21, 1)], -1)
+        data_energy = net.energy(feat, y).amin(dim=1)
+        spec = policy.config.inference.replace(eta_inv=0.0, select="argmin")
+        pick = policy.algorithm.act(sample.obs, spec, torch.Generator().manual_seed(5)).energy
+    assert out["pick_below_data"] == float((pick < data_energy).float().mean())
+    assert abs(out["mean_gap"] - float((pick - data_energy).mean())) < 1e-5
+    assert minimum_check(load_policy(tiny_runs["bc"]), sample) == {"pick_below_data": None}
