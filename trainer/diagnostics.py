@@ -137,7 +137,9 @@ def action_error(
 
 
 @torch.no_grad()
-def minimum_check(policy: TrainedPolicy, sample: Transitions, seed: int = 0, grid: int = 81) -> dict[str, Any]:
+def minimum_check(
+    policy: TrainedPolicy, sample: Transitions, seed: int = 0, grid: int = 81
+) -> dict[str, Any]:
     """Energy of the sampler's pick (eta_inv = 0) against the data's action's at the same states: the share of
     states where the pick is lower, and the mean energy gap; None for models without an energy."""
     algorithm = policy.algorithm

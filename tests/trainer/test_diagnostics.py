@@ -86,7 +86,9 @@ def test_minimum_check_compares_the_pick_with_the_data_action_at_its_best_return
     g = torch.linspace(-1.0, 1.0, 21)
     with torch.no_grad():
         feat = net.encode_obs(sample.obs)
-        y = torch.cat([sample.actions.unsqueeze(1).expand(-1, 21, -1), g.view(1, 21, 1).expand(30, 21, 1)], -1)
+        y = torch.cat(
+            [sample.actions.unsqueeze(1).expand(-1, 21, -1), g.view(1, 21, 1).expand(30, 21, 1)], -1
+        )
         data_energy = net.energy(feat, y).amin(dim=1)
         spec = policy.config.inference.replace(eta_inv=0.0, select="argmin")
         pick = policy.algorithm.act(sample.obs, spec, torch.Generator().manual_seed(5)).energy

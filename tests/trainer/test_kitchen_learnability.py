@@ -51,6 +51,8 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert phases["all"]["steps"] == sum(row["steps"] for name, row in phases.items() if name != "all")
     assert any(name.startswith("microwave:") for name in phases)
     assert "| BC 32x2, 40 steps |" in table(result)
+    # The clone check: BC's action error at its data's states; no energy, so no minimum check.
+    assert result["clone"]["action_mse"] > 0 and result["clone"]["pick_below_data"] is None
     # Every episode short of four tasks is rolled out again with the controller's phase where it ends.
     short = [t for t in result["policy"]["tasks"] if t < 4]
     assert len(result["failures"].get("episodes", [])) == len(short)
@@ -141,18 +143,25 @@ def test_energy_model_learnability_check_runs_and_stands_beside_bc(tmp_path) -> 
         batch_size=32,
         chain_steps=2,
         counter_examples=4,
+        proposal_scale=0.1,
+        proposal_samples=6,
     )
     result = run(cfg, tmp_path).to_dict()
     saved = json.loads(next((tmp_path / "runs").glob("irvs-*/fit.json")).read_text())["config"]
     assert saved["algo"] == "irvs" and saved["ebm"]["train_sampler"]["steps"] == 2
     assert saved["ebm"]["num_counter_examples"] == 4 and saved["inference"]["eta_inv"] == 0.0
+    assert saved["ebm"]["proposal_scale"] == 0.1 and saved["ebm"]["proposal_samples"] == 6
     assert result["policy"]["episodes"] == 2 and result["phases"]["all"]["steps"] > 0
-    assert "| IRvS 32x2, 2-step chains x 4, 20 steps |" in table(result)
+    name = "IRvS 32x2, 2-step chains x 4, ranking NCE over 6 draws at std 0.1"
+    assert f"| {name}, 20 steps |" in table(result)
+    assert 0.0 <= result["clone"]["pick_below_data"] <= 1.0 and 0 < result["clone"]["states"] <= 500
+    assert "-q0.1x6" in result_name(result)
     # Its page before any BC row says the bar waits for BC; the robotic page's sentence has nothing to say.
     docs = tmp_path / "docs"
     result["command"] = "python -m trainer.experiments.kitchen_learnability --algo irvs"
     page = write_page(result, docs).read_text()
-    assert "IRvS 32x2, 2-step chains x 4 on 2 `complete` episodes" in page
+    assert f"{name} on 2 `complete` episodes" in page
+    assert "## The actions at the data's states" in page and "pick below the data's action" in page
     assert "**Bar not measured**" in page and learnability_line(docs) is None
 
 

@@ -21,8 +21,8 @@ from torch.nn.utils import parametrize
 
 from service.protocol.sampler import SamplerSpec
 from trainer.algos.base import Algorithm, PolicyOutput
-from trainer.config import TrainConfig
 from trainer.algos.proposal import proposal_draws, proposal_log_density
+from trainer.config import TrainConfig
 from trainer.langevin import box_bounds, langevin, select_chains, uniform_init
 from trainer.models.energy import EnergyNet
 from trainer.models.layers import ObsStandardizer
@@ -88,11 +88,15 @@ class EnergyPolicy(Algorithm):
                 log_q = None
                 if cfg.proposal_scale:
                     # The chains' ends centre the proposal; the counter-examples are its draws (module docstring).
-                    low, high = (b.to(obs.device) for b in box_bounds(self.y_dim, cfg.train_sampler, self.uses_return))
+                    low, high = (
+                        b.to(obs.device) for b in box_bounds(self.y_dim, cfg.train_sampler, self.uses_return)
+                    )
                     centres = y_neg
                     args = (cfg.proposal_scale, cfg.proposal_uniform, low, high)
                     y_neg = proposal_draws(centres, cfg.proposal_samples, *args, generator)
-                    log_q = proposal_log_density(torch.cat([y_pos.unsqueeze(1), y_neg], dim=1), centres, *args)
+                    log_q = proposal_log_density(
+                        torch.cat([y_pos.unsqueeze(1), y_neg], dim=1), centres, *args
+                    )
             y_all = torch.cat([y_pos.unsqueeze(1), y_neg], dim=1)
             energy, grad = self.net.energy_and_grad(feat, y_all)
         labels = torch.zeros(len(obs), dtype=torch.long, device=obs.device)

@@ -48,6 +48,7 @@ from trainer.datagen.kitchen import (
     make_kitchen_env,
     run_episode,
 )
+from trainer.diagnostics import action_error, dataset_sample, minimum_check
 from trainer.evaluate import act_raw, evaluate, policy_spec
 from trainer.experiments.core import machine
 from trainer.experiments.kitchen_learnability_report import ALGOS, ENERGY_ALGOS, policy_name, write_page
@@ -61,6 +62,8 @@ log = logging.getLogger(__name__)
 # so with data seed 0 and fewer than this many episodes the evaluation and held-out seeds are never the data's.
 EVAL_SEED = 50_000
 HELDOUT_SEED = 60_000
+# Data states of the clone check (the action error and the energy minimum's place).
+CLONE_STATES = 500
 
 
 @dataclass
@@ -131,7 +134,10 @@ class LearnabilityConfig:
                 "train_sampler": {"steps": self.chain_steps},
             }
             if self.proposal_scale:
-                out["ebm"] |= {"proposal_scale": self.proposal_scale, "proposal_samples": self.proposal_samples}
+                out["ebm"] |= {
+                    "proposal_scale": self.proposal_scale,
+                    "proposal_samples": self.proposal_samples,
+                }
             # The kitchen model's chains (64) over the preset's steps (50; 20 and 50 give the same action error
             # on the kitchen, `python -m trainer.diagnostics`), at eta_inv 0: the clone, no tilt.
             out["inference"] = {**(RoboticConfig().inference_for("irvs") or {}), "eta_inv": 0.0}
@@ -360,6 +366,9 @@ class LearnabilityResult:
     data: dict[str, Any]
     phases: dict[str, dict[str, float]] = field(default_factory=dict)
     failures: dict[str, Any] = field(default_factory=dict)
+    # At the data's states: the action error, and (energy models) whether the sampler's pick is below the data's
+    # action in energy (trainer.diagnostics).
+    clone: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ratio(self) -> float:
@@ -390,6 +399,7 @@ def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
         if cfg.heldout_episodes
         else {}
     )
+    clone = clone_check(run_dir)
     failed = [cfg.eval_seed + i for i, tasks in enumerate(rolled["tasks"]) if tasks < 4]
     data = {"path": str(dataset), "episodes": cfg.data_episodes, "cpu_seconds": data_cpu}
     fit_summary = {k: v for k, v in fit_info.items() if k != "config"}
@@ -401,7 +411,21 @@ def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
         data,
         phases,
         failures(run_dir, failed) if failed else {},
+        clone,
     )
+
+
+def clone_check(run_dir: Path, states: int = CLONE_STATES) -> dict[str, Any]:
+    """The policy at `states` of its training data's states (seeded): action MSE (normalised units; its own
+    inference settings at eta_inv 0) and, for energy models, the share of states whose pick is below the data's
+    action in energy."""
+    policy = load_policy(run_dir)
+    sample = dataset_sample(policy, states)
+    return {
+        "states": len(sample.obs),
+        "action_mse": action_error(policy, sample)["mse"],
+        **minimum_check(policy, sample),
+    }
 
 
 def table(result: dict[str, Any]) -> str:
@@ -417,6 +441,18 @@ def table(result: dict[str, Any]) -> str:
         f"{rolled['mean_tasks']:.2f} ({result['ratio']:.0%} of the controller's) | "
         f"{rolled['all_four_rate']:.0%} | {rolled['mean_steps']:.0f} |",
     ]
+    clone = result.get("clone") or {}
+    if clone:
+        below = clone.get("pick_below_data")
+        lines += [
+            "",
+            f"At {clone['states']} of its data's states: action MSE {clone['action_mse']:.4f} (normalised units)"
+            + (
+                ""
+                if below is None
+                else f"; its pick is below the data's action in energy in {below:.0%} of them"
+            ),
+        ]
     if result.get("phases"):
         lines += [
             "",

@@ -226,6 +226,36 @@ def _failure_lines(results: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _clone_lines(results: list[dict[str, Any]]) -> list[str]:
+    measured = [r for r in results if r.get("clone")]
+    if not measured:
+        return ["(no saved run has the clone check yet: it came after them; rerun a row's command)"]
+    lines = [
+        "Each run at up to 500 of its training data's states (seeded): the action's squared error against the data's "
+        "(normalised units, eta_inv 0), and for the energy models the share of states where the sampler's pick is "
+        "lower in energy than the data's action (at its best G). A pick below the data in nearly every state while "
+        "its error stays above BC's means the learned minimum is off the data: more chains or steps cannot move "
+        "it, the training objective has to.",
+        "",
+    ]
+    rows = []
+    for r in measured:
+        clone, cfg = r["clone"], r["config"]
+        below = clone.get("pick_below_data")
+        rows.append(
+            [
+                _recipe_name(cfg) + f", seed {cfg.get('train_seed', 0)}",
+                f"{r['fit']['steps']:,}",
+                f"{clone['action_mse']:.4f}",
+                "-" if below is None else f"{below:.0%} (mean gap {clone['mean_gap']:+.2f})",
+                f"{r['policy']['mean_tasks']:.2f}",
+            ]
+        )
+    return lines + markdown_table(
+        ["policy", "steps", "action MSE", "pick below the data's action", "tasks per episode"], rows
+    )
+
+
 def _commands(results: list[dict[str, Any]]) -> str:
     """Each data version's commands (once each), today's first: an older version's rows were made by the
     generator of their day (the controller's git history), with the same command."""
@@ -294,6 +324,7 @@ def write_page(result: dict[str, Any], docs: Path) -> Path:
         verdict=verdict,
         phases="\n".join(phases),
         failures="\n".join(fails),
+        clone="\n".join(_clone_lines(results)),
         machine=f"{machine.get('cpu_count', '?')} cores, CPU flags: {flags}; one torch thread per fit",
     )
     path = docs / PAGE
