@@ -177,9 +177,10 @@ class EBMConfig:
     # proposal q(y | s) = u * uniform(box) + (1 - u) * mean_m N(y; end_m, scale^2 I), the counter-examples are
     # `proposal_samples` draws from q, and every logit gets -log q(y) (ranking NCE): the loss's optimum is then
     # E = -log p(y | s) + c(s) whatever q is. Chains that end at the modes (the schedule's step size falls to 1e-5, so
-    # its noise does too) make plain InfoNCE push E up at the mode and down at the noisy positive beside it, and the
-    # learned minimum drifts off the data (measured on the kitchen: the sampler's pick has lower energy than the
-    # data's action in every state, 0.10 away from it against BC's 0.06).
+    # its noise does too) make plain InfoNCE push E up at the mode and down at the noisy positive beside it, which
+    # flattens E around the data (measured on kitchen complete, 128x2: the data's action sits 1.1 nats above the
+    # sampler's pick with plain InfoNCE at 120k steps, where the data's noise in 10 coordinates puts it about 5
+    # above; 6.9 with this at 40k steps, and the action MSE falls from 0.026 to 0.019).
     proposal_scale: float = 0.0
     proposal_samples: int = 32
     proposal_uniform: float = 0.2

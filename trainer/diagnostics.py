@@ -11,9 +11,11 @@ at the same states, and how does E change over G at the data's action?
   in normalised action units, overall and per coordinate: how closely the model clones the demonstrator where the
   data is, whatever the rollouts then do off it.
 
-* `minimum_check` (energy models): at dataset states, is the sampler's pick lower in energy than the data's action
-  (at its best G on a grid, IRvS)? Lower in nearly every state while the pick sits off the data's action means the
-  model's minimum is off the data: more chains or steps cannot help, the training objective must.
+* `minimum_check` (energy models): at dataset states, the energy of the data's action (at its best G on a grid,
+  IRvS) above the sampler's pick. InfoNCE's E is -log p(y | s) up to a constant per state, so the gap is in nats:
+  a model that has the data's noise right (Gaussian, D coordinates) puts the noisy data action about D/2 nats above
+  its mode, and its pick below the data's action in nearly every state; a gap near 0 is a landscape flatter than
+  the data's noise, whose argmin wanders.
 
 `python -m trainer.diagnostics --runs RUN ...` prints the last three for saved runs (e.g. an energy model beside BC on
 the same data).
@@ -141,7 +143,8 @@ def minimum_check(
     policy: TrainedPolicy, sample: Transitions, seed: int = 0, grid: int = 81
 ) -> dict[str, Any]:
     """Energy of the sampler's pick (eta_inv = 0) against the data's action's at the same states: the share of
-    states where the pick is lower, and the mean energy gap; None for models without an energy."""
+    states where the pick is lower, and the mean gap E(pick) - E(data) (nats; about -D/2 for a model of the
+    data's Gaussian noise in D coordinates); None for models without an energy."""
     algorithm = policy.algorithm
     if not isinstance(algorithm, EnergyPolicy):
         return {"pick_below_data": None}

@@ -71,8 +71,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=0.0,
         metavar="STD",
         help="above 0: counter-examples drawn from a Gaussian mixture of this std (normalised units) around the "
-        "chains' ends, with ranking NCE's -log q correction, so the learned minimum is the data's mode and not "
-        "pushed off it by counter-examples that sit at the mode (default 0: the chains' ends, plain InfoNCE)",
+        "chains' ends, with ranking NCE's -log q correction, so E learns -log p and not a landscape flattened by "
+        "counter-examples that sit at the mode (default 0: the chains' ends, plain InfoNCE)",
     )
     parser.add_argument(
         "--proposal-samples",

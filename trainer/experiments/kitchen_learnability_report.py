@@ -233,9 +233,10 @@ def _clone_lines(results: list[dict[str, Any]]) -> list[str]:
     lines = [
         "Each run at up to 500 of its training data's states (seeded): the action's squared error against the data's "
         "(normalised units, eta_inv 0), and for the energy models the share of states where the sampler's pick is "
-        "lower in energy than the data's action (at its best G). A pick below the data in nearly every state while "
-        "its error stays above BC's means the learned minimum is off the data: more chains or steps cannot move "
-        "it, the training objective has to.",
+        "lower in energy than the data's action (at its best G) and the mean gap E(pick) - E(data). E is "
+        "-log p up to a constant per state, so the gap is in nats: the data's noise in the 10 sampled coordinates "
+        "(9 actions and G) puts a noisy action about 5 nats above the mode of a model that has that noise right; a "
+        "gap near 0 is a landscape flatter than the data, whose argmin wanders.",
         "",
     ]
     rows = []
