@@ -60,6 +60,7 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
         assert row["phase"].split(":")[0] in COMPLETE_ORDER and row["tail_error"] >= 0
     # A second run finds the controller check, the data and the fit in the work folder.
     fit_file = next((tmp_path / "runs").glob("bc-*/fit.json"))
+    checks_file = next((tmp_path / "runs").glob("bc-*/checks-*.json"))
     check_file = next((tmp_path / "controller").glob("check-*.json"))
     stamp, check_stamp = fit_file.stat().st_mtime_ns, check_file.stat().st_mtime_ns
     out = tmp_path / "result.json"
@@ -82,6 +83,11 @@ def test_learnability_check_runs_end_to_end_and_caches(tmp_path) -> None:
     assert fit_file.stat().st_mtime_ns == stamp and check_file.stat().st_mtime_ns == check_stamp
     again = json.loads(out.read_text())
     assert again["policy"]["tasks"] == result["policy"]["tasks"] and again["phases"] == {}
+    # Other held-out settings are other checks; the first run's are still there to be found again.
+    assert checks_file.is_file() and len(list(checks_file.parent.glob("checks-*.json"))) == 2
+    stamp = checks_file.stat().st_mtime_ns
+    assert run(cfg, tmp_path).to_dict()["policy"] == result["policy"]
+    assert checks_file.stat().st_mtime_ns == stamp
     # The page: the saved result, its row and the verdict; the robotic page's sentence reads the same result.
     saved = docs / "kitchen-data" / result_name(again)
     assert json.loads(saved.read_text())["policy"]["tasks"] == again["policy"]["tasks"]

@@ -393,26 +393,48 @@ def run(cfg: LearnabilityConfig, work: Path) -> LearnabilityResult:
     dataset, data_cpu = cached_data(cfg, work)
     fit_info = cached_fit(cfg, dataset, work)
     run_dir = Path(fit_info["run_dir"])
+    checks = cached_checks(cfg, run_dir)
+    data = {"path": str(dataset), "episodes": cfg.data_episodes, "cpu_seconds": data_cpu}
+    fit_summary = {k: v for k, v in fit_info.items() if k != "config"}
+    return LearnabilityResult(
+        asdict(cfg),
+        controller,
+        checks["policy"],
+        fit_summary,
+        data,
+        checks["phases"],
+        checks["failures"],
+        checks["clone"],
+    )
+
+
+def cached_checks(cfg: LearnabilityConfig, run_dir: Path) -> dict[str, Any]:
+    """The policy's rollouts, per-phase errors, failed episodes' re-rolls and clone check, saved in its run folder
+    (keyed by the episodes and seeds they use and the controller's code), so a page is rebuilt in minutes."""
+    spec = {
+        "eval": [cfg.eval_episodes, cfg.eval_seed],
+        "heldout": [cfg.heldout_episodes, cfg.heldout_seed, cfg.noise],
+        "clone_states": CLONE_STATES,
+        "code": controller_version(),
+    }
+    file = run_dir / f"checks-{_key(spec)}.json"
+    if file.is_file():
+        return json.loads(file.read_text())
     rolled = evaluate_policy(run_dir, cfg.eval_episodes, cfg.eval_seed)
     phases = (
         phase_errors(run_dir, cfg.heldout_episodes, cfg.heldout_seed, cfg.noise)
         if cfg.heldout_episodes
         else {}
     )
-    clone = clone_check(run_dir)
     failed = [cfg.eval_seed + i for i, tasks in enumerate(rolled["tasks"]) if tasks < 4]
-    data = {"path": str(dataset), "episodes": cfg.data_episodes, "cpu_seconds": data_cpu}
-    fit_summary = {k: v for k, v in fit_info.items() if k != "config"}
-    return LearnabilityResult(
-        asdict(cfg),
-        controller,
-        rolled,
-        fit_summary,
-        data,
-        phases,
-        failures(run_dir, failed) if failed else {},
-        clone,
-    )
+    checks = {
+        "policy": rolled,
+        "phases": phases,
+        "failures": failures(run_dir, failed) if failed else {},
+        "clone": clone_check(run_dir),
+    }
+    file.write_text(json.dumps(checks, indent=2) + "\n")
+    return checks
 
 
 def clone_check(run_dir: Path, states: int = CLONE_STATES) -> dict[str, Any]:
