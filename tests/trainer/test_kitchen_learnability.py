@@ -4,6 +4,11 @@ learnability check runs end to end (data, BC fit, roll-outs, per-phase errors), 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -174,3 +179,39 @@ def test_energy_model_learnability_check_runs_and_stands_beside_bc(tmp_path) -> 
 def test_unknown_algo_is_refused() -> None:
     with pytest.raises(ValueError, match="bc, irvs, ibc"):
         LearnabilityConfig(algo="cql")
+
+
+def test_a_stopped_fit_resumes_from_its_last_checkpoint(tmp_path) -> None:
+    args = [
+        "--work",
+        str(tmp_path),
+        "--data-episodes",
+        "2",
+        "--eval-episodes",
+        "1",
+        "--heldout-episodes",
+        "0",
+    ]
+    args += ["--steps", "6000", "--width", "32", "--depth", "2", "--batch-size", "32"]
+    command = [sys.executable, "-m", "trainer.experiments.kitchen_learnability", *args]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    child = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        end = time.monotonic() + 600
+        while not list(tmp_path.glob("runs/bc-*/checkpoint.pt")):
+            assert child.poll() is None and time.monotonic() < end, (
+                "the fit ended before its first checkpoint"
+            )
+            time.sleep(0.05)
+    finally:
+        child.kill()
+        child.wait()
+    run_dir = next(tmp_path.glob("runs/bc-*"))
+    assert not (run_dir / "fit.json").exists(), "the fit finished before it was stopped"
+    assert main(args) == 0
+    info = json.loads((run_dir / "fit.json").read_text())
+    assert 0 < info["resumed_at_step"] < 6000 and info["steps"] == 6000 and info["cpu_seconds"] > 0
+    steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert steps[-1] == 6000
+    # The folder's key is the config without the checkpoints: the saved fit's config has the steps' value.
+    assert info["config"]["checkpoint_every"] == 6000

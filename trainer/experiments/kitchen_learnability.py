@@ -55,6 +55,7 @@ from trainer.experiments.kitchen_learnability_report import ALGOS, ENERGY_ALGOS,
 from trainer.experiments.robotic.configuration import RoboticConfig
 from trainer.fit import fit
 from trainer.run import load_policy
+from trainer.run_folder import CHECKPOINT_FILE
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +65,8 @@ EVAL_SEED = 50_000
 HELDOUT_SEED = 60_000
 # Data states of the clone check (the action error and the energy minimum's place).
 CLONE_STATES = 500
+# Checkpoints over a fit (a stopped fit resumes from the last).
+CHECKPOINTS_PER_FIT = 20
 
 
 @dataclass
@@ -124,7 +127,7 @@ class LearnabilityConfig:
                 "steps": self.steps,
             },
             "data": {"obs_std_floor": self.obs_std_floor},
-            # No checkpoints on the way: the fit is cached whole.
+            # The key's value (cached_fit checkpoints every 1/CHECKPOINTS_PER_FIT of the steps, outside the key).
             "checkpoint_every": self.steps,
             "log_every": max(self.steps // 20, 1),
         }
@@ -254,15 +257,28 @@ def cached_fit(cfg: LearnabilityConfig, dataset: Path, work: Path) -> dict[str, 
     done = run_dir / "fit.json"
     if done.is_file():
         return json.loads(done.read_text())
+    key_config = config.to_dict()
+    # Checkpoints on the way, so a stopped fit goes on where it was. The folder's key keeps the config without
+    # them (they do not change the fit), so fits made before this find their cache.
+    config.checkpoint_every = max(config.optim.steps // CHECKPOINTS_PER_FIT, 1)
+    checkpoint = run_dir / CHECKPOINT_FILE
+    done_before = int(torch.load(checkpoint, weights_only=False)["step"]) if checkpoint.is_file() else 0
+    if done_before:
+        log.info("%s: resuming at step %d of %d", run_dir.name, done_before, config.optim.steps)
     torch.set_num_threads(cfg.threads)
     started = time.process_time()
-    fit(config, run_dir, progress=False)
-    info = {
+    fit(config, run_dir, progress=False, resume=bool(done_before))
+    piece = time.process_time() - started
+    remaining = config.optim.steps - done_before
+    info: dict[str, Any] = {
         "run_dir": str(run_dir),
         "steps": config.optim.steps,
-        "cpu_seconds": time.process_time() - started,
-        "config": config.to_dict(),
+        # A resumed fit's earlier pieces were not timed: its last piece's CPU per step over all the steps.
+        "cpu_seconds": piece * config.optim.steps / remaining if remaining > 0 else None,
+        "config": key_config,
     }
+    if done_before:
+        info["resumed_at_step"] = done_before
     done.write_text(json.dumps(info, indent=2) + "\n")
     return info
 

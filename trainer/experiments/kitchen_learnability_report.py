@@ -163,12 +163,13 @@ def _rows(results: list[dict[str, Any]]) -> list[list[Any]]:
             tasks = f"{row['mean_tasks']:.2f}" + (
                 f" ± {row['se']:.2f} ({each})" if len(row["runs"]) > 1 else ""
             )
-            cpu = np.mean([r["fit"]["cpu_seconds"] for r in row["runs"]])
+            timed = [r["fit"]["cpu_seconds"] for r in row["runs"] if r["fit"]["cpu_seconds"] is not None]
+            cpu = f"{np.mean(timed):.0f}" if timed else "?"
             rows.append(
                 [
                     _recipe_name(cfg),
                     version,
-                    f"{first['fit']['steps']:,} steps × {cfg['batch_size']} ({cpu:.0f} CPU s each)",
+                    f"{first['fit']['steps']:,} steps × {cfg['batch_size']} ({cpu} CPU s each)",
                     ", ".join(str(s) for s in row["seeds"]),
                     first["policy"]["episodes"],
                     tasks,
