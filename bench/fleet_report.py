@@ -17,8 +17,9 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
 
     A miss is a tick whose controller applied the fallback: its answer came later than the period (the action
     deadline), failed, found every request slot busy, or ran fewer Langevin steps than the fleet asks (fewer
-    than one: an answer that ran none is a miss too). The trial passes when no tick missed."""
+    than one: an answer that ran none is a miss too). The trial passes when no tick missed and no robot died."""
     robots = [robot for group in groups for robot in group["robots"]]
+    crashed = [crash for group in groups for crash in group.get("crashed", [])]
     stats = [robot["stats"] for robot in robots]
     ticks = sum(s["ticks"] for s in stats)
     misses = sum(s["misses"] for s in stats)
@@ -58,7 +59,10 @@ def trial_row(groups: list[dict[str, Any]], period_s: float) -> dict[str, Any]:
         "window_s": max((g["window_s"] for g in groups), default=0.0),
         "stopped_early": any(g.get("stopped_early") for g in groups),
         "period_ms": 1000 * period_s,
-        "passed": ticks > 0 and misses == 0,
+        # Robots whose thread died (their rows are missing above), with the first errors.
+        "crashed": len(crashed),
+        "crash_errors": sorted({crash["error"] for crash in crashed})[:3],
+        "passed": ticks > 0 and misses == 0 and not crashed,
     }
 
 

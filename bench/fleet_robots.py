@@ -20,6 +20,7 @@ import os
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -305,9 +306,14 @@ def run_group(
     stop = threading.Event()
     controllers: list[FixedRateController] = []
     results: list[RobotResult | None] = [None] * count
+    crashed: list[dict[str, Any]] = []
 
     def one(j: int) -> None:
-        results[j] = target(j, start, stop, controllers)
+        try:
+            results[j] = target(j, start, stop, controllers)
+        except Exception as exc:  # a robot that dies fails the trial with its error, not as a missing row
+            crashed.append({"robot": j, "error": f"{type(exc).__name__}: {exc}"})
+            traceback.print_exc()
 
     threads = [threading.Thread(target=one, args=(j,), name=f"robot-{j}", daemon=True) for j in range(count)]
     for thread in threads:
@@ -334,6 +340,7 @@ def run_group(
         "service_cpu_s": None if service is None or end_service is None else end_service - service,
         "service_switches": None if switches is None or end_switches is None else end_switches - switches,
         "stopped_early": stopped_early,
+        "crashed": crashed,
     }
     return [r for r in results if r is not None], window
 

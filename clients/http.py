@@ -1,10 +1,10 @@
 """HTTP policy clients for irvs-service's POST /act: `HttpPolicy` (sync) and `AsyncHttpPolicy` (asyncio).
 
 Both keep one connection pool alive (keep-alive), bound every request by a timeout, and retry a 503 (queue full)
-after the server's Retry-After, and a refused connection (a replica restarting) with backoff, until one overall
-deadline per call. Other errors raise at once with the server's message. Each call is written once, as a
-generator of the requests and pauses it needs (`_act_call`, `_card_call`); the two clients differ only in how
-they run one (`_run`: blocking, or awaiting).
+after the server's Retry-After, a refused connection (a replica restarting) with backoff, and a connection that
+dropped with no answer once on a new one, until one overall deadline per call. Other errors raise at once with
+the server's message. Each call is written once, as a generator of the requests and pauses it needs (`_act_call`,
+`_card_call`); the two clients differ only in how they run one (`_run`: blocking, or awaiting).
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from clients.policy import ActResult, SamplerSettings, build_request, error_mess
 # Wait before retrying a 503 that carries no Retry-After, and before retrying a refused connection.
 DEFAULT_RETRY_S = 0.05
 MAX_BACKOFF_S = 1.0
+# Times an action request is sent again after its connection dropped with no answer.
+DROPPED_RETRIES = 1
 
 
 @dataclass(frozen=True)
@@ -177,6 +179,7 @@ def _act_call(config: HttpConfig, payload: dict[str, Any]) -> Call:
     """POST /act under the call's deadline: a 503 retried after its Retry-After, a refused connection with
     backoff, a slow exchange raised at its timeout, anything else answered at once."""
     attempts = _Attempts(config)
+    dropped = 0
     while True:
         try:
             response = yield _Request("POST", "/act", attempts.request_timeout(), payload)
@@ -187,6 +190,17 @@ def _act_call(config: HttpConfig, payload: dict[str, Any]) -> Call:
             raise PolicyTimeoutError(
                 f"{config.url}/act did not answer within {config.timeout:g} s ({exc})"
             ) from None
+        except httpx.TransportError as exc:
+            # The connection dropped with no answer: most often a kept-alive one the server closed (its keep-alive
+            # timeout) as this request went out. An action request changes nothing on the server but a session's
+            # kept chains, so it is sent once more, on a new connection.
+            dropped += 1
+            if dropped > DROPPED_RETRIES:
+                raise PolicyConnectionError(
+                    f"{config.url}/act: the connection dropped with no answer, {dropped} times "
+                    f"({type(exc).__name__}: {exc}); is the service restarting or a proxy cutting connections?"
+                ) from None
+            continue
         if response.status_code == 503:
             yield _Pause(attempts.wait_busy(response))
             continue

@@ -66,6 +66,12 @@ def test_trial_row_counts_misses_and_cpu_per_action() -> None:
     refused = {**clean, "robots": [{**_robot(10, 2, [10.0] * 8, [20] * 8), "errors": {"429": 2}}] * 2}
     row = trial_row([refused], 0.08)
     assert row["misses"] == 4 and row["errors_by_kind"] == {"429": 4} and not row["passed"]
+    # A robot whose thread died fails the trial with its error, though every row that came back is clean.
+    died = {**clean, "crashed": [{"robot": 1, "error": "RuntimeError: gone"}]}
+    row = trial_row([died], 0.08)
+    assert row["misses"] == 0 and row["crashed"] == 1 and not row["passed"]
+    assert row["crash_errors"] == ["RuntimeError: gone"]
+    assert trial_row([clean], 0.08)["crashed"] == 0
 
 
 def test_success_comparison_pairs_seeds() -> None:

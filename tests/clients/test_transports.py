@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
+import socket
+import threading
 import time
 from pathlib import Path
 
@@ -117,3 +120,66 @@ def test_the_async_client_retries_a_refused_connection_under_the_same_deadline()
                 await policy.card()
 
     asyncio.run(calls())
+
+
+class _DroppingProxy:
+    """A loopback TCP proxy to the service that closes its first `drops` connections as soon as a request arrives
+    on them (a kept-alive connection the server closed as the request went out), and forwards the rest."""
+
+    def __init__(self, target_port: int, drops: int) -> None:
+        self.drops = drops
+        self.target_port = target_port
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:
+                return
+            if self.drops > 0:
+                self.drops -= 1
+                conn.recv(65536)
+                conn.close()
+                continue
+            upstream = socket.create_connection(("127.0.0.1", self.target_port))
+            for a, b in ((conn, upstream), (upstream, conn)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(source, sink) -> None:
+        try:
+            while data := source.recv(65536):
+                sink.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for sock in (source, sink):
+                with contextlib.suppress(OSError):
+                    sock.close()
+
+    def close(self) -> None:
+        self.listener.close()
+
+
+def test_a_connection_dropped_with_no_answer_is_retried_once_then_a_typed_error(
+    service: RunningService,
+) -> None:
+    port = int(service.url.rsplit(":", 1)[1])
+    once = _DroppingProxy(port, drops=1)
+    try:
+        with HttpPolicy(service.url) as direct:
+            want = direct.infer(OBS, seed=SEED).actions
+        with HttpPolicy(f"http://127.0.0.1:{once.port}") as policy:
+            np.testing.assert_array_equal(policy.infer(OBS, seed=SEED).actions, want)
+    finally:
+        once.close()
+    always = _DroppingProxy(port, drops=10)
+    try:
+        policy = HttpPolicy(f"http://127.0.0.1:{always.port}")
+        with policy, pytest.raises(PolicyConnectionError, match="dropped with no answer, 2 times"):
+            policy.infer(OBS)
+    finally:
+        always.close()
