@@ -180,7 +180,8 @@ class EBMConfig:
     # its noise does too) make plain InfoNCE push E up at the mode and down at the noisy positive beside it, which
     # flattens E around the data (measured on kitchen complete, 128x2: the data's action sits 1.1 nats above the
     # sampler's pick with plain InfoNCE at 120k steps, where the data's noise in 10 coordinates puts it about 5
-    # above; 6.9 with this at 40k steps, and the action MSE falls from 0.026 to 0.019).
+    # above; 6.9 with this at 40k steps, and the action MSE falls from 0.026 to 0.019, yet its rollouts complete
+    # 0.90 tasks per episode against plain InfoNCE's 1.38: off by default).
     proposal_scale: float = 0.0
     proposal_samples: int = 32
     proposal_uniform: float = 0.2

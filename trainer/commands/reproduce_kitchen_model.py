@@ -72,7 +72,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="STD",
         help="above 0: counter-examples drawn from a Gaussian mixture of this std (normalised units) around the "
         "chains' ends, with ranking NCE's -log q correction, so E learns -log p and not a landscape flattened by "
-        "counter-examples that sit at the mode (default 0: the chains' ends, plain InfoNCE)",
+        "counter-examples that sit at the mode (default 0: the chains' ends, plain InfoNCE; on the kitchen's "
+        "learnability check it sharpened E but its rollouts scored 0.90 tasks against plain InfoNCE's 1.38)",
     )
     parser.add_argument(
         "--proposal-samples",

@@ -382,8 +382,8 @@ class LearnabilityResult:
     data: dict[str, Any]
     phases: dict[str, dict[str, float]] = field(default_factory=dict)
     failures: dict[str, Any] = field(default_factory=dict)
-    # At the data's states: the action error, and (energy models) whether the sampler's pick is below the data's
-    # action in energy (trainer.diagnostics).
+    # At the data's states: the action error, and (energy models) the energy gap between the sampler's pick and
+    # the data's action (trainer.diagnostics.minimum_check).
     clone: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -456,7 +456,7 @@ def cached_checks(cfg: LearnabilityConfig, run_dir: Path) -> dict[str, Any]:
 def clone_check(run_dir: Path, states: int = CLONE_STATES) -> dict[str, Any]:
     """The policy at `states` of its training data's states (seeded): action MSE (normalised units; its own
     inference settings at eta_inv 0) and, for energy models, the share of states whose pick is below the data's
-    action in energy."""
+    action in energy and the mean gap E(pick) - E(data)."""
     policy = load_policy(run_dir)
     sample = dataset_sample(policy, states)
     return {
@@ -488,7 +488,8 @@ def table(result: dict[str, Any]) -> str:
             + (
                 ""
                 if below is None
-                else f"; its pick is below the data's action in energy in {below:.0%} of them"
+                else f"; its pick is below the data's action in energy in {below:.0%} of them, by "
+                f"{-clone['mean_gap']:.2f} on average"
             ),
         ]
     if result.get("phases"):

@@ -235,9 +235,9 @@ def _clone_lines(results: list[dict[str, Any]]) -> list[str]:
         "Each run at up to 500 of its training data's states (seeded): the action's squared error against the data's "
         "(normalised units, eta_inv 0), and for the energy models the share of states where the sampler's pick is "
         "lower in energy than the data's action (at its best G) and the mean gap E(pick) - E(data). E is "
-        "-log p up to a constant per state, so the gap is in nats: the data's noise in the 10 sampled coordinates "
-        "(9 actions and G) puts a noisy action about 5 nats above the mode of a model that has that noise right; a "
-        "gap near 0 is a landscape flatter than the data, whose argmin wanders.",
+        "-log p up to a constant per state, so the gap is in nats: the data's noise in the D sampled coordinates "
+        "(IRvS: 9 actions and G; IBC: the 9 actions) puts a noisy action about D/2 nats above the mode of a model "
+        "that has that noise right; a gap near 0 is a landscape flatter than the data, whose argmin wanders.",
         "",
     ]
     rows = []
