@@ -12,7 +12,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from service.protocol.sampler import SamplerSpec
 from trainer.schedule import check_schedule
@@ -24,6 +24,8 @@ ReturnDefinition = Literal["average", "cumulative"]
 ReturnScaling = Literal["minmax", "percentile"]
 PenaltyCoords = Literal["action", "all"]
 PenaltySamples = Literal["negatives", "all"]
+Activation = Literal["relu", "silu"]
+ACTIVATIONS: tuple[str, ...] = get_args(Activation)
 
 # The exponential tilt each algorithm samples with unless a config says otherwise. RvS's tilt sits on a 101-atom
 # categorical log p(G | s), whose log-probabilities span tens of nats, so it needs the paper's eta_inv = 10 to move
@@ -40,9 +42,24 @@ DEVICE_PATTERN = re.compile(r"auto|cpu|cuda(:\d+)?")
 PLACEMENT_KEYS = ("device", "device_name")
 
 
+# Fields added after cached runs were keyed by their whole config, with the value every run before them had: at
+# that value they drop out of keys and comparisons, so those runs' caches are still found.
+LATER_FIELDS: dict[tuple[str, str], Any] = {("network", "activation"): "relu"}
+
+
+def without_later_defaults(raw: dict[str, Any]) -> dict[str, Any]:
+    """A config dict without the `LATER_FIELDS` that hold their old value, for keying runs."""
+    out = dict(raw)
+    for (section, name), old in LATER_FIELDS.items():
+        if isinstance(out.get(section), dict) and out[section].get(name, old) == old:
+            out[section] = {k: v for k, v in out[section].items() if k != name}
+    return out
+
+
 def without_placement(raw: dict[str, Any]) -> dict[str, Any]:
-    """A config dict without `PLACEMENT_KEYS`, for comparing and keying runs."""
-    return {k: v for k, v in raw.items() if k not in PLACEMENT_KEYS}
+    """A config dict without `PLACEMENT_KEYS` (and `LATER_FIELDS` at their old value), for comparing and keying
+    runs."""
+    return {k: v for k, v in without_later_defaults(raw).items() if k not in PLACEMENT_KEYS}
 
 
 def default_eta_inv(algo: str) -> float:
@@ -104,8 +121,13 @@ class NetworkConfig:
     # Spectral normalisation on every dense layer (the paper's layer type, for its 512x8 net). Off by default: on a
     # shallow net it caps ||dE/dy|| near 1 and flattens E over G (docs/results/navigation.md, ablation).
     spectral_norm: bool = False
+    # The energy net's nonlinearity: "relu", the paper's (E piecewise linear
+    # in (a, G)), or "silu" (E smooth, curved minima). The explicit models' MLPs are ReLU either way.
+    activation: Activation = "relu"
 
     def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if self.width < 1:
             raise ValueError(f"width must be >= 1, got {self.width}")
         if self.depth < 0 or self.depth % 2:

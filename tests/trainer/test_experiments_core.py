@@ -9,7 +9,7 @@ import operator
 
 import pytest
 
-from trainer.config import merge, preset
+from trainer.config import PLACEMENT_KEYS, merge, preset
 from trainer.experiments.core import (
     Sweep,
     Task,
@@ -17,6 +17,7 @@ from trainer.experiments.core import (
     config_key,
     is_finished,
     load_results,
+    payload_key,
     results_dir,
     run_dir_for,
     run_graph,
@@ -91,6 +92,16 @@ def test_the_same_dataset_by_another_path_is_the_same_run(tiny_dataset, tmp_path
     cached_fit(_config(link, optim={"batch_size": 16, "steps": 9}), run_dir)
     steps = [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert steps.count(5) == 1 and steps[-2:] == [6, 9]
+
+
+def test_a_field_added_later_keeps_old_keys_at_its_old_value(tmp_path):
+    # Runs keyed before `network.activation` existed had ReLU nets: at "relu" the key is the old one.
+    config = _config(tmp_path / "data")
+    old = {k: v for k, v in config.to_dict().items() if k not in PLACEMENT_KEYS}
+    del old["network"]["activation"]
+    assert config_key(config, tmp_path) == payload_key({**old, "dataset": "data"})
+    silu = _config(tmp_path / "data", network={"width": 8, "depth": 2, "activation": "silu"})
+    assert config_key(silu, tmp_path) != config_key(config, tmp_path)
 
 
 def _graph(log: list) -> list[Task]:

@@ -85,6 +85,13 @@ def test_energy_and_gradients_equal_torch_autograd(energy_exports, algo, size):
     )
 
 
+def test_a_silu_energy_net_exports_equal_to_torch_autograd(tmp_path):
+    policy = _untrained_policy("irvs", NetworkConfig(width=32, depth=2, activation="silu"), tmp_path)
+    path = export_policy(policy, tmp_path / "silu.onnx")
+    assert parity_error(policy, path) < 1e-4
+    assert load_model(path).card.training.config["network"]["activation"] == "silu"
+
+
 def test_the_parity_check_catches_a_graph_that_differs(tmp_path):
     policy = _untrained_policy("irvs", NetworkConfig(width=16, depth=2), tmp_path)
     path = export_policy(policy, tmp_path / "m.onnx")

@@ -40,7 +40,12 @@ class EnergyPolicy(Algorithm):
         self.ebm_config = config.ebm
         self.spectral_norm = config.network.spectral_norm
         self.net = EnergyNet(
-            obs_dim, self.y_dim, config.network.width, config.network.depth, config.network.spectral_norm
+            obs_dim,
+            self.y_dim,
+            config.network.width,
+            config.network.depth,
+            config.network.spectral_norm,
+            config.network.activation,
         )
 
     def standardizer(self) -> ObsStandardizer:

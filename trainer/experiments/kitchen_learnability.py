@@ -39,7 +39,7 @@ from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS
 
 from clients.console import progress as progress_bar
 from service.protocol.observations import flatten_observation, flatten_observations
-from trainer.config import merge, preset
+from trainer.config import ACTIVATIONS, merge, preset, without_later_defaults
 from trainer.datagen import kitchen, kitchen_controller, kitchen_ik
 from trainer.datagen.kitchen import (
     COMPLETE_ORDER,
@@ -105,12 +105,16 @@ class LearnabilityConfig:
     # loss is ranking NCE over `proposal_samples` of its draws (trainer.algos.proposal); 0: plain InfoNCE.
     proposal_scale: float = 0.0
     proposal_samples: int = 32
+    # Energy models only: the energy net's nonlinearity (trainer.config.ACTIVATIONS).
+    activation: str = "relu"
     # BC's tasks per episode over the controller's, at least.
     bar: float = 0.9
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
 
     def overrides(self, dataset: str) -> dict[str, Any]:
         """The trainer config keys the fit trains with (over the cpu preset)."""
@@ -136,6 +140,7 @@ class LearnabilityConfig:
                 "num_counter_examples": self.counter_examples,
                 "train_sampler": {"steps": self.chain_steps},
             }
+            out["network"]["activation"] = self.activation
             if self.proposal_scale:
                 out["ebm"] |= {
                     "proposal_scale": self.proposal_scale,
@@ -253,11 +258,11 @@ def cached_data(cfg: LearnabilityConfig, work: Path) -> tuple[Path, float | None
 def cached_fit(cfg: LearnabilityConfig, dataset: Path, work: Path) -> dict[str, Any]:
     """The policy on `dataset` (trained once per config); its run folder, steps and CPU seconds."""
     config = merge(preset("cpu"), cfg.overrides(str(dataset)))
-    run_dir = work / "runs" / f"{cfg.algo}-{_key(config.to_dict())}"
+    run_dir = work / "runs" / f"{cfg.algo}-{_key(without_later_defaults(config.to_dict()))}"
     done = run_dir / "fit.json"
     if done.is_file():
         return json.loads(done.read_text())
-    key_config = config.to_dict()
+    key_config = without_later_defaults(config.to_dict())
     # Checkpoints on the way, so a stopped fit goes on where it was. The folder's key keeps the config without
     # them (they do not change the fit), so fits made before this find their cache.
     config.checkpoint_every = max(config.optim.steps // CHECKPOINTS_PER_FIT, 1)
@@ -545,6 +550,13 @@ def main(argv: list[str] | None = None) -> int:
         default=defaults.proposal_scale,
         help="energy models: counter-examples from a proposal of this std around the chains' ends, with the "
         "ranking-NCE correction (normalised units; 0: the chains' ends, plain InfoNCE)",
+    )
+    parser.add_argument(
+        "--activation",
+        choices=ACTIVATIONS,
+        default=defaults.activation,
+        help="energy models: the energy net's nonlinearity (relu: the paper's, E piecewise linear in (a, G); "
+        "silu: E smooth, with curved minima)",
     )
     parser.add_argument("--lr", type=float, default=defaults.lr)
     parser.add_argument("--noise", type=float, default=defaults.noise)

@@ -31,6 +31,9 @@ FOLDER = "kitchen-data"
 MIN_SEEDS = 3
 
 
+ACTIVATION_LABELS = {"relu": "ReLU", "silu": "SiLU"}
+
+
 def result_name(result: dict[str, Any]) -> str:
     cfg = result["config"]
     algo = cfg["algo"]
@@ -41,6 +44,8 @@ def result_name(result: dict[str, Any]) -> str:
             name += f"-n{cfg['counter_examples']}"
         if cfg.get("proposal_scale"):
             name += f"-q{cfg['proposal_scale']:g}x{cfg['proposal_samples']}"
+        if cfg.get("activation", "relu") != "relu":
+            name += f"-{cfg['activation']}"
     if cfg.get("obs_std_floor"):
         name += f"-floor{cfg['obs_std_floor']:g}"
     if cfg.get("train_seed"):
@@ -74,7 +79,7 @@ def data_id(result: dict[str, Any]) -> str:
 def recipe(result: dict[str, Any]) -> tuple:
     """What a row of the page is: the data version and the config but the training seed (runs differing only in
     it are one row)."""
-    cfg = {"obs_std_floor": 0.0, **result["config"]}
+    cfg = {"obs_std_floor": 0.0, "activation": "relu", **result["config"]}
     kept = sorted((k, v) for k, v in cfg.items() if k not in ("train_seed", "heldout_episodes"))
     return (data_id(result), *kept)
 
@@ -125,6 +130,8 @@ def policy_name(cfg: dict[str, Any]) -> str:
         name += f", {cfg['chain_steps']}-step chains x {cfg['counter_examples']}"
         if cfg.get("proposal_scale"):
             name += f", ranking NCE over {cfg['proposal_samples']} draws at std {cfg['proposal_scale']:g}"
+        if cfg.get("activation", "relu") != "relu":
+            name += f", {ACTIVATION_LABELS[cfg['activation']]} energy net"
     return name
 
 
