@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from trainer.commands.common import add_list
+from trainer.config import ACTIVATIONS
 from trainer.experiments.robotic.configuration import DatasetSpec
 
 
@@ -43,6 +44,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--width", type=int, help="energy net width (default: the robotic protocol's IRvS setting)"
     )
     parser.add_argument("--depth", type=int, help="energy net depth (default: the protocol's)")
+    parser.add_argument(
+        "--activation",
+        choices=ACTIVATIONS,
+        default="relu",
+        help="the energy net's nonlinearity (default relu, the paper's: E piecewise linear in (a, G); silu: "
+        "a smooth E with curved minima)",
+    )
     parser.add_argument(
         "--lr-schedule",
         choices=("cosine", "step", "constant"),
@@ -97,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
     from trainer.experiments.kitchen_model import KitchenModelConfig, run_kitchen_model
 
     network = {k: v for k, v in (("width", args.width), ("depth", args.depth)) if v is not None}
+    if args.activation != "relu":
+        network["activation"] = args.activation
     overrides: dict = {
         "optim": {"lr_schedule": args.lr_schedule},
         "data": {"obs_std_floor": args.obs_std_floor},
@@ -142,6 +152,8 @@ def _command(args: argparse.Namespace) -> str:
     for flag in ("width", "depth"):
         if getattr(args, flag) is not None:
             parts.append(f"--{flag} {getattr(args, flag)}")
+    if args.activation != "relu":
+        parts.append(f"--activation {args.activation}")
     parts.append(f"--lr-schedule {args.lr_schedule} --obs-std-floor {args.obs_std_floor:g}")
     if args.chain_steps != 10:
         parts.append(f"--chain-steps {args.chain_steps}")
