@@ -106,9 +106,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default="shared",
         choices=tuple(ABLATION_SETS),
         help="with --ablation: which set of rows (trainer/experiments/robotic/ablation_rows.py): "
-        "'shared' (default: one change to the settings every method shares, on the selection seed) or "
+        "'shared' (default: one change to the settings every method shares, on the selection seed), "
         "'pointmaze-medium' (IRvS's protocol settings on pointmaze-medium-mixed, six selection-only seeds, with "
-        "path plots; writes docs/results/robotic/ablation-pointmaze-medium.json and its PNGs)",
+        "path plots; writes docs/results/robotic/ablation-pointmaze-medium.json and its PNGs) or 'activation' "
+        "(the protocol's IRvS with a ReLU and a SiLU energy net on every dataset; writes "
+        "docs/results/robotic/ablation-activation.json)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=run)

@@ -181,6 +181,22 @@ MEDIUM_ROWS: tuple[AblationRow, ...] = (
 )
 
 
+# ReLU (the paper's) against SiLU in IRvS's energy net, on every dataset at the protocol's settings: on the
+# kitchen's learnability check a 128x2 SiLU net cloned the controller at 3.10 tasks per episode after 40k steps,
+# the ReLU one at 1.38 after 120k (docs/results/kitchen-data.md). Scored at each tilt the protocol picks from.
+ACTIVATION_ETAS = (0.0, 1.0, 3.0, 10.0)
+ACTIVATION_ROWS: tuple[AblationRow, ...] = (
+    AblationRow(
+        "protocol", "the protocol's IRvS settings (a ReLU energy net, the paper's)", etas=ACTIVATION_ETAS
+    ),
+    AblationRow(
+        "SiLU energy net",
+        "the protocol's settings with SiLU x * sigmoid(x) in the energy net (E smooth in (a, G), its minima curved)",
+        train={"network": {"activation": "silu"}},
+        etas=ACTIVATION_ETAS,
+    ),
+)
+
 ABLATION_SETS: dict[str, AblationSet] = {
     "shared": AblationSet(
         "one change per row to the settings every project method shares, on the protocol's selection seed",
@@ -197,5 +213,13 @@ ABLATION_SETS: dict[str, AblationSet] = {
         file="ablation-pointmaze-medium.json",
         paths=True,
         plots=("protocol",),
+    ),
+    "activation": AblationSet(
+        "the energy net's nonlinearity: IRvS's protocol settings with ReLU and with SiLU, on every dataset, on "
+        "the selection seed",
+        ACTIVATION_ROWS,
+        ("pointmaze-umaze-mixed", "pointmaze-medium-mixed", "kitchen-partial", "kitchen-mixed"),
+        base="protocol",
+        file="ablation-activation.json",
     ),
 }
