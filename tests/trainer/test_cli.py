@@ -185,4 +185,7 @@ def test_an_unknown_ablation_set_is_a_usage_error(capsys):
     with pytest.raises(SystemExit) as exc:
         build_parser().parse_args(["reproduce", "robotic", "--ablation", "--ablation-set", "nope"])
     assert exc.value.code == EXIT_USAGE
-    assert "invalid choice: 'nope' (choose from 'shared', 'pointmaze-medium', 'activation')" in capsys.readouterr().err
+    assert (
+        "invalid choice: 'nope' (choose from 'shared', 'pointmaze-medium', 'activation')"
+        in capsys.readouterr().err
+    )
