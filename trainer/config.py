@@ -26,6 +26,8 @@ PenaltyCoords = Literal["action", "all"]
 PenaltySamples = Literal["negatives", "all"]
 Activation = Literal["relu", "silu"]
 ACTIVATIONS: tuple[str, ...] = get_args(Activation)
+# How pages name them.
+ACTIVATION_LABELS = {"relu": "ReLU", "silu": "SiLU"}
 
 # The exponential tilt each algorithm samples with unless a config says otherwise. RvS's tilt sits on a 101-atom
 # categorical log p(G | s), whose log-probabilities span tens of nats, so it needs the paper's eta_inv = 10 to move

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.config import ACTIVATION_LABELS
 from trainer.datagen.variants import KITCHEN_ID_VERSION
 from trainer.experiments.core import markdown_table, mean_and_se, render, save_results
 from trainer.experiments.robotic.configuration import LABELS
@@ -29,9 +30,6 @@ FOLDER = "kitchen-data"
 # standard error says (batch-of-50 and batch-of-1 rollouts of one model part ways), so the bar is on the mean of
 # three fits.
 MIN_SEEDS = 3
-
-
-ACTIVATION_LABELS = {"relu": "ReLU", "silu": "SiLU"}
 
 
 def result_name(result: dict[str, Any]) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from trainer.config import ACTIVATION_LABELS
 from trainer.experiments.core import markdown_table, render, save_results
 from trainer.figures import pyplot
 
@@ -71,7 +72,8 @@ def write_page(results: dict[str, Any], docs: Path) -> Path:
         selection_table="\n".join(markdown_table(header, rows)),
         data_line=f"`trainer datagen kitchen --variant {cfg['dataset']['variant']} --episodes "
         f"{cfg['dataset']['episodes']}`, made in {results['data_cpu_seconds']:.0f} CPU s",
-        train_line=f"IRvS, {net['width']}x{net['depth']} energy net, batch {train['optim']['batch_size']}, Adam lr "
+        train_line=f"IRvS, {net['width']}x{net['depth']} {ACTIVATION_LABELS[net.get('activation', 'relu')]} energy net, "
+        f"batch {train['optim']['batch_size']}, Adam lr "
         f"{train['optim']['lr']} ({train['optim']['lr_schedule']} schedule over the budget), training seed "
         f"{cfg['seed']}, {results['fit']['steps']:,} steps in all",
         inference_line=", ".join(f"{k} {v}" for k, v in sorted(results["inference"].items()))
