@@ -29,6 +29,13 @@ ACTIVATIONS: tuple[str, ...] = get_args(Activation)
 # How pages name them.
 ACTIVATION_LABELS = {"relu": "ReLU", "silu": "SiLU"}
 
+
+def check_activation(name: str) -> None:
+    """Refuse an energy-net nonlinearity that is not one of `ACTIVATIONS`."""
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {name!r}")
+
+
 # The exponential tilt each algorithm samples with unless a config says otherwise. RvS's tilt sits on a 101-atom
 # categorical log p(G | s), whose log-probabilities span tens of nats, so it needs the paper's eta_inv = 10 to move
 # G^ at all; the energy models' tilt is added to an energy of order 1 and is chosen per dataset (experiments select
@@ -123,13 +130,12 @@ class NetworkConfig:
     # Spectral normalisation on every dense layer (the paper's layer type, for its 512x8 net). Off by default: on a
     # shallow net it caps ||dE/dy|| near 1 and flattens E over G (docs/results/navigation.md, ablation).
     spectral_norm: bool = False
-    # The energy net's nonlinearity: "relu", the paper's (E piecewise linear
-    # in (a, G)), or "silu" (E smooth, curved minima). The explicit models' MLPs are ReLU either way.
+    # The energy net's nonlinearity: "relu", the paper's (E piecewise linear in (a, G)), or "silu" (E smooth,
+    # curved minima). The explicit models' MLPs are ReLU either way.
     activation: Activation = "relu"
 
     def __post_init__(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        check_activation(self.activation)
         if self.width < 1:
             raise ValueError(f"width must be >= 1, got {self.width}")
         if self.depth < 0 or self.depth % 2:

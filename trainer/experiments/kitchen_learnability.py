@@ -39,7 +39,7 @@ from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS
 
 from clients.console import progress as progress_bar
 from service.protocol.observations import flatten_observation, flatten_observations
-from trainer.config import ACTIVATIONS, merge, preset, without_later_defaults
+from trainer.config import ACTIVATIONS, check_activation, merge, preset, without_later_defaults
 from trainer.datagen import kitchen, kitchen_controller, kitchen_ik
 from trainer.datagen.kitchen import (
     COMPLETE_ORDER,
@@ -113,8 +113,7 @@ class LearnabilityConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        check_activation(self.activation)
 
     def overrides(self, dataset: str) -> dict[str, Any]:
         """The trainer config keys the fit trains with (over the cpu preset)."""

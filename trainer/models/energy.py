@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from trainer.config import ACTIVATIONS
+from trainer.config import check_activation
 from trainer.models.layers import ObsStandardizer, dense
 
 # One layer's pre-activation x and its output f(x): the backward's slope f'(x) is read from them.
@@ -39,8 +39,7 @@ class EnergyNet(nn.Module):
         super().__init__()
         if depth % 2:
             raise ValueError(f"depth must be even (residual blocks of two layers), got {depth}")
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
+        check_activation(activation)
         self.obs_dim, self.y_dim, self.width, self.depth = obs_dim, y_dim, width, depth
         self.activation = activation
         self.standardize = ObsStandardizer(obs_dim)
