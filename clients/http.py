@@ -4,20 +4,27 @@ Both keep one connection pool alive (keep-alive), bound every request by a timeo
 after the server's Retry-After, a refused connection (a replica restarting) with backoff, and a connection that
 dropped with no answer once on a new one, until one overall deadline per call. Other errors raise at once with
 the server's message. Each call is written once, as a generator of the requests and pauses it needs (`_act_call`,
-`_card_call`); the two clients differ only in how they run one (`_run`: blocking, or awaiting).
+`_card_call`); the two clients differ only in how they run one (`_run`: blocking, or awaiting) and in the library
+that moves the bytes: urllib3 for the blocking client (a fixed-rate robot asks 12.5 times a second or more, and
+urllib3 spends under half of httpx's CPU on a request: `docs/benchmarks.md`), httpx for asyncio.
 """
 
 from __future__ import annotations
 
 import asyncio
 import email.utils
+import json
 import time
-from collections.abc import Generator
+from collections.abc import Generator, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 import httpx
+import urllib3
+from urllib3.exceptions import HTTPError as Urllib3Error
+from urllib3.exceptions import NewConnectionError
+from urllib3.exceptions import TimeoutError as Urllib3Timeout
 
 from clients.errors import (
     NotAServiceError,
@@ -74,11 +81,55 @@ def parse_retry_after(value: str | None) -> float | None:
     return max(0.0, (when - datetime.now(UTC)).total_seconds())
 
 
-def _decode(response: httpx.Response) -> Any:
+@dataclass(frozen=True)
+class _Response:
+    """One HTTP answer, whichever library fetched it."""
+
+    status_code: int
+    # Case-insensitive (both libraries' header maps are).
+    headers: Mapping[str, str]
+    content: bytes
+
+
+class _TransportError(Exception):
+    """No HTTP answer: the library's own error, sorted into what a call does about it (below)."""
+
+
+class _Refused(_TransportError):
+    """The connection could not be made (nothing listens there, yet)."""
+
+
+class _TimedOut(_TransportError):
+    """An exchange passed its timeout."""
+
+
+class _Dropped(_TransportError):
+    """The connection closed before the answer came."""
+
+
+def _from_httpx(exc: httpx.TransportError) -> _TransportError:
+    if isinstance(exc, httpx.ConnectError):
+        return _Refused(str(exc) or type(exc).__name__)
+    if isinstance(exc, httpx.TimeoutException):
+        return _TimedOut(str(exc) or type(exc).__name__)
+    return _Dropped(f"{type(exc).__name__}: {exc}")
+
+
+def _from_urllib3(exc: Urllib3Error) -> _TransportError:
+    # NewConnectionError subclasses urllib3's connect timeout: a refusal is told apart first.
+    if isinstance(exc, NewConnectionError):
+        return _Refused(str(exc))
+    if isinstance(exc, Urllib3Timeout):
+        return _TimedOut(str(exc))
+    # ProtocolError (the peer closed or reset the connection) and the rest: no answer came.
+    return _Dropped(f"{type(exc).__name__}: {exc}")
+
+
+def _decode(response: _Response) -> Any:
     try:
-        return response.json()
+        return json.loads(response.content)
     except ValueError:
-        return response.text
+        return response.content.decode("utf-8", errors="replace")
 
 
 class _Attempts:
@@ -107,7 +158,7 @@ class _Attempts:
     def backoff(self) -> float:
         return min(MAX_BACKOFF_S, DEFAULT_RETRY_S * 2 ** (self.tries - 1))
 
-    def wait_busy(self, response: httpx.Response) -> float:
+    def wait_busy(self, response: _Response) -> float:
         """Seconds to wait before retrying a 503, or raise ServiceBusyError if that passes the deadline."""
         self.refused = None
         retry_after = parse_retry_after(response.headers.get("retry-after"))
@@ -131,7 +182,7 @@ class _Attempts:
         return (time.monotonic() - self.start) * 1e3
 
 
-def _result_or_raise(response: httpx.Response, attempts: _Attempts) -> ActResult:
+def _result_or_raise(response: _Response, attempts: _Attempts) -> ActResult:
     body = _decode(response)
     if response.status_code != 200:
         raise ServiceError(response.status_code, error_message(body))
@@ -145,7 +196,7 @@ def _unreachable(config: HttpConfig, exc: Exception) -> PolicyConnectionError:
     return PolicyConnectionError(f"cannot reach {config.url} ({exc}); is irvs-service running there?")
 
 
-def _get_json(response: httpx.Response) -> Any:
+def _get_json(response: _Response) -> Any:
     body = _decode(response)
     if response.status_code != 200:
         raise ServiceError(response.status_code, error_message(body))
@@ -183,14 +234,14 @@ def _act_call(config: HttpConfig, payload: dict[str, Any]) -> Call:
     while True:
         try:
             response = yield _Request("POST", "/act", attempts.request_timeout(), payload)
-        except httpx.ConnectError as exc:
+        except _Refused as exc:
             yield _Pause(attempts.wait_refused(exc))
             continue
-        except httpx.TimeoutException as exc:
+        except _TimedOut as exc:
             raise PolicyTimeoutError(
                 f"{config.url}/act did not answer within {config.timeout:g} s ({exc})"
             ) from None
-        except httpx.TransportError as exc:
+        except _Dropped as exc:
             # The connection dropped with no answer: most often a kept-alive one the server closed (its keep-alive
             # timeout) as this request went out. An action request changes nothing on the server but a session's
             # kept chains, so it is sent once more, on a new connection.
@@ -198,7 +249,7 @@ def _act_call(config: HttpConfig, payload: dict[str, Any]) -> Call:
             if dropped > DROPPED_RETRIES:
                 raise PolicyConnectionError(
                     f"{config.url}/act: the connection dropped with no answer, {dropped} times "
-                    f"({type(exc).__name__}: {exc}); is the service restarting or a proxy cutting connections?"
+                    f"({exc}); is the service restarting or a proxy cutting connections?"
                 ) from None
             continue
         if response.status_code == 503:
@@ -213,16 +264,14 @@ def _card_call(config: HttpConfig) -> Call:
     query = "&".join(f"{key}={value}" for key, value in target.items() if value is not None)
     try:
         response = yield _Request("GET", "/v1/model" + (f"?{query}" if query else ""), config.timeout)
-    except httpx.TransportError as exc:
+    except _TransportError as exc:
         raise _unreachable(config, exc) from None
     return _get_json(response)
 
 
 class _HttpClient:
-    """What both clients hold: the config, the default sampler settings and one keep-alive pool."""
-
-    # httpx.Client or httpx.AsyncClient.
-    _pool_type: Any
+    """What both clients hold: the config, the default sampler settings and one keep-alive pool, opened by
+    the subclass's `_open_pool(max_connections)`."""
 
     def __init__(
         self,
@@ -242,11 +291,7 @@ class _HttpClient:
         self.settings = settings or SamplerSettings()
         # Every connection kept alive: with httpx's default (20 kept) a rollout's 100 threads closed and reopened
         # connections on every step, and such runs failed reading a closed socket ("Bad file descriptor").
-        self._client = self._pool_type(
-            base_url=self.config.url,
-            headers=self.config.headers(),
-            limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
-        )
+        self._open_pool(max_connections)
 
     def _act(self, observations: Any, settings: dict[str, Any]) -> Call:
         payload = build_request(
@@ -270,10 +315,26 @@ class _HttpClient:
 
 
 class HttpPolicy(_HttpClient):
-    """Blocking client. Thread-safe: one client may serve several threads (httpx pools connections)."""
+    """Blocking client. Thread-safe: one client may serve several threads (urllib3 pools connections)."""
 
-    _pool_type = httpx.Client
-    _client: httpx.Client
+    def _open_pool(self, max_connections: int) -> None:
+        # Retries are the call's own (_act_call), under its one deadline, so urllib3 makes none.
+        self._pool = urllib3.connection_from_url(
+            self.config.url, maxsize=max_connections, retries=False, headers=self.config.headers()
+        )
+        # A base URL with a path (behind a proxy's prefix) keeps it before every route.
+        self._prefix = (urllib3.util.parse_url(self.config.url).path or "").rstrip("/")
+
+    def _send(self, method: str, path: str, timeout: float, payload: Any = None) -> _Response:
+        body = None if payload is None else json.dumps(payload, separators=(",", ":")).encode()
+        headers = None if body is None else {**self.config.headers(), "Content-Type": "application/json"}
+        try:
+            answer = self._pool.request(
+                method, self._prefix + path, body=body, headers=headers, timeout=urllib3.Timeout(timeout)
+            )
+        except Urllib3Error as exc:
+            raise _from_urllib3(exc) from None
+        return _Response(answer.status, answer.headers, answer.data)
 
     def _run(self, call: Call) -> Any:
         try:
@@ -284,10 +345,8 @@ class HttpPolicy(_HttpClient):
                     step = call.send(None)
                     continue
                 try:
-                    response = self._client.request(
-                        step.method, step.path, json=step.json, timeout=step.timeout
-                    )
-                except httpx.TransportError as exc:
+                    response = self._send(step.method, step.path, step.timeout, step.json)
+                except _TransportError as exc:
                     step = call.throw(exc)
                     continue
                 step = call.send(response)
@@ -303,8 +362,8 @@ class HttpPolicy(_HttpClient):
 
     def ready(self) -> bool:
         try:
-            return self._client.get(self._ready_path, timeout=self.config.timeout).status_code == 200
-        except httpx.TransportError:
+            return self._send("GET", self._ready_path, self.config.timeout).status_code == 200
+        except _TransportError:
             return False
 
     def wait_ready(self, timeout: float = 30.0) -> None:
@@ -317,16 +376,16 @@ class HttpPolicy(_HttpClient):
             remaining = end - time.monotonic()
             limit = max(0.1, min(self.config.timeout, remaining))
             try:
-                status = self._client.get(path, timeout=limit)
-                if status.status_code == 200:
+                status = self._send("GET", path, limit).status_code
+                if status == 200:
                     return
                 # A model not (yet) in the repository is a 404 too: only a server without /readyz is no service.
-                if status.status_code in (404, 405) and (
-                    path == "/readyz" or self._client.get("/readyz", timeout=limit).status_code in (404, 405)
+                if status in (404, 405) and (
+                    path == "/readyz" or self._send("GET", "/readyz", limit).status_code in (404, 405)
                 ):
-                    raise NotAServiceError(_not_a_service(self.config.url, status.status_code))
-                seen = f"{path} answered {status.status_code}"
-            except httpx.TransportError as exc:
+                    raise NotAServiceError(_not_a_service(self.config.url, status))
+                seen = f"{path} answered {status}"
+            except _TransportError as exc:
                 seen = str(exc) or type(exc).__name__
             if time.monotonic() + 0.1 >= end:
                 raise PolicyConnectionError(
@@ -335,7 +394,7 @@ class HttpPolicy(_HttpClient):
             time.sleep(0.1)
 
     def close(self) -> None:
-        self._client.close()
+        self._pool.close()
 
     def __enter__(self) -> HttpPolicy:
         return self
@@ -358,8 +417,12 @@ def _not_a_service(url: str, status: int) -> str:
 class AsyncHttpPolicy(_HttpClient):
     """asyncio client: `await policy.infer(obs)`; many calls may be in flight on one client."""
 
-    _pool_type = httpx.AsyncClient
-    _client: httpx.AsyncClient
+    def _open_pool(self, max_connections: int) -> None:
+        self._client = httpx.AsyncClient(
+            base_url=self.config.url,
+            headers=self.config.headers(),
+            limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
+        )
 
     async def _run(self, call: Call) -> Any:
         try:
@@ -370,13 +433,13 @@ class AsyncHttpPolicy(_HttpClient):
                     step = call.send(None)
                     continue
                 try:
-                    response = await self._client.request(
+                    answer = await self._client.request(
                         step.method, step.path, json=step.json, timeout=step.timeout
                     )
                 except httpx.TransportError as exc:
-                    step = call.throw(exc)
+                    step = call.throw(_from_httpx(exc))
                     continue
-                step = call.send(response)
+                step = call.send(_Response(answer.status_code, answer.headers, answer.content))
         except StopIteration as done:
             return done.value
 
