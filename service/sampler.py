@@ -342,20 +342,26 @@ class Sampler:
         return buf
 
     def _step_guess(self, batch: int, chains: int) -> float:
-        """A new shape's step time before it is measured, from the typical step of a cached shape with as many
-        chains: the nearest with more states (an upper bound), else the largest with fewer, scaled by the
-        states. Merged batches take every row count up to --max-batch, so a deadline call often meets a shape it
-        has not timed, and without a guess it would run its first step blind. (Too high a guess costs only calls
-        that stop before their first step, and each of those halves it.)"""
+        """A new shape's step time before it is measured, from the typical steps of cached shapes with as many
+        chains: between the nearest timed shapes with fewer and with more states, the line through the two (a
+        step's time is a per-call part plus a per-state part); with only larger ones, the nearest of them (an
+        upper bound); with only smaller ones, the largest scaled by the states. Merged batches take every row
+        count up to --max-batch, so a deadline call often meets a shape it has not timed, and without a guess
+        it would run its first step blind. The cost model times one state and --max-batch states at start-up,
+        so the nearest larger shape is often --max-batch's: taking its step time for a 5-state call stopped such
+        calls before their first step (a miss for every robot in the call) with most of their time left."""
         timed = [
             (b, buf.typical_step_seconds)
             for (b, n), buf in self._buffers.items()
             if n == chains and buf.typical_step_seconds
         ]
         above = [(b, t) for b, t in timed if b >= batch]
+        below = [(b, t) for b, t in timed if b < batch]
+        if above and below:
+            (b0, t0), (b1, t1) = max(below), min(above)
+            return t0 + (t1 - t0) * (batch - b0) / (b1 - b0)
         if above:
             return min(above)[1]
-        below = [(b, t) for b, t in timed if b < batch]
         if below:
             b, t = max(below)
             return t * batch / b

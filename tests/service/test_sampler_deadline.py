@@ -117,6 +117,23 @@ def test_one_stalled_step_does_not_stop_every_later_call_before_its_first_step(s
     assert all(steps <= 19 for steps in runs)  # never more steps than fit (one unit each, one left to select)
 
 
+def test_a_new_shape_between_two_timed_ones_gets_a_step_guess_between_them(sampler):
+    """A merged batch of a row count not seen yet is guessed from the timed shapes on either side (a line
+    through them), not from the largest: with one row (1 unit a step) and 64 rows (64 units) timed, a 5-row
+    call with 20 units left runs its steps, where the 64-row guess stopped it before its first one."""
+    spec = SamplerSpec(steps=STEPS, num_samples=8)
+    for rows, unit in ((1, 1.0), (64, 64.0)):
+        buf = sampler._buffers_for(rows, 8)
+        buf.typical_step_seconds = buf.step_seconds = unit
+    assert sampler._step_guess(5, 8) == pytest.approx(5.0)
+    # Above every timed shape: the largest one's step, scaled by the states.
+    assert sampler._step_guess(70, 8) == pytest.approx(70.0)
+    sampler.clock = CountingClock()
+    # Each step reads the clock once (one unit): a guess of 5 units leaves room for steps within 20.
+    result = sampler.sample(_obs(sampler, rows=5), spec, seed=0, deadline=20.0)
+    assert 1 <= result.steps <= 19
+
+
 def test_a_deadline_brought_forward_while_the_chains_run_stops_them_there(sampler):
     spec = SamplerSpec(steps=STEPS, num_samples=8)
     obs = _obs(sampler)
