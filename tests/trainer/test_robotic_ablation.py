@@ -100,6 +100,26 @@ def test_method_overrides_move_the_protocol_row_and_leave_other_methods(tmp_path
     assert "**2-step chains** (the protocol's IRvS settings)" in page and "IRvS's own settings" in page
 
 
+def test_a_row_may_train_another_method_at_that_methods_protocol_settings(tmp_path, data) -> None:
+    work = tmp_path / "work"
+    config = _config(method_train={})
+    spec, path = data
+    rows = (
+        AblationRow("IBC", "IBC as the protocol has it", etas=(0.0,), algo="ibc"),
+        AblationRow("IBC, 2 steps", "IBC with 2-step chains", train=ROWS[1].train, etas=(0.0,), algo="ibc"),
+    )
+    out = run_ablation(config, [(spec, path)], work, rows=rows, command="c")
+    ibc, changed = out["rows"]
+    assert [r["algo"] for r in out["rows"]] == ["ibc", "ibc"]
+    assert [r["is_protocol"] for r in out["rows"]] == [True, False]
+    # The row's fit is IBC's own protocol fit, not an IRvS one.
+    protocol = fit_cached(config, spec.name, path, "ibc", config.selection_seed, work)
+    assert (work / ibc["run_dir"]).resolve() == type(work)(protocol["run_dir"]).resolve()
+    assert changed["run_dir"] != ibc["run_dir"]
+    text = "\n".join(ablation_section(json.loads(json.dumps(out))))
+    assert "**IBC** (the protocol's IBC settings)" in text
+
+
 def test_return_conditioned_methods_scale_g_by_percentiles(data) -> None:
     _, path = data
     config = _config()

@@ -1,7 +1,7 @@
 """The ablation of IRvS's settings in the robotic protocol: which setting holds IRvS back at the protocol's CPU
 budget.
 
-Every row is IRvS with one change, trained on selection-only training seeds for the protocol's CPU seconds (so a
+Every row is IRvS (or the method it names) with one change, trained on selection-only training seeds for the protocol's CPU seconds (so a
 costlier setting gets fewer steps; a row may ask for a multiple of the budget, to see where the curve flattens)
 and scored by mean return on the protocol's selection episodes (never the test ones) at each eta_inv of the row.
 Rows with only inference changes score the fit of the row with the same training settings. A set of rows
@@ -25,7 +25,7 @@ from trainer.config import TrainConfig, merge
 from trainer.datagen.pointmaze import MAZES
 from trainer.experiments.core import Task, markdown_table, mean_and_se, relative_path, run_graph
 from trainer.experiments.robotic.ablation_rows import ABLATION_SETS, AblationRow, AblationSet
-from trainer.experiments.robotic.configuration import SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
+from trainer.experiments.robotic.configuration import LABELS, SELECTION_SEED_BASE, DatasetSpec, RoboticConfig
 from trainer.experiments.robotic.maze_paths import (
     PINNED_RADIUS,
     PINNED_STEPS,
@@ -48,16 +48,17 @@ def row_config(
     base: str = "shared",
     kind: str | None = None,
 ) -> TrainConfig:
-    """IRvS on a selection seed (default: the protocol's): the base settings with the row's change."""
+    """The row's method (IRvS unless it names another) on a selection seed (default: the protocol's): the base
+    settings with the row's change."""
     seed = cfg.selection_seed if seed is None else seed
     if base == "protocol":
-        return merge(cfg.train_config("irvs", dataset, seed, kind), row.train)
-    return merge(cfg.shared_config("irvs", dataset, seed), row.train)
+        return merge(cfg.train_config(row.algo, dataset, seed, kind), row.train)
+    return merge(cfg.shared_config(row.algo, dataset, seed), row.train)
 
 
 def row_sampler(cfg: RoboticConfig, row: AblationRow, base: str = "shared") -> dict[str, Any]:
     """The inference settings a row is scored with: the base's with the row's over them."""
-    own = (cfg.inference_for("irvs") or {}) if base == "protocol" else {}
+    own = (cfg.inference_for(row.algo) or {}) if base == "protocol" else {}
     return {**own, **row.sampler}
 
 
@@ -73,7 +74,7 @@ def row_fit(
         )
     train = row_config(cfg, row, dataset, seed, base, spec.kind)
     budget = replace(cfg, cpu_seconds=cfg.cpu_seconds * row.budget)
-    return fit_cached(budget, spec.name, dataset, "irvs", seed, work, train=train)
+    return fit_cached(budget, spec.name, dataset, row.algo, seed, work, train=train)
 
 
 def run_row(
@@ -121,15 +122,16 @@ def run_row(
     return {
         "dataset": spec.name,
         "name": row.name,
+        "algo": row.algo,
         "what": row.what,
         "train": row.train,
         "sampler": row.sampler,
         "seed": seed,
         "budget": row.budget,
-        # The row whose training and inference settings are the protocol's IRvS settings
+        # The row whose training and inference settings are the protocol's settings of its method
         # (RoboticConfig.method_train and method_inference) at the protocol's budget.
-        "is_protocol": train.to_dict() == cfg.train_config("irvs", dataset, seed, spec.kind).to_dict()
-        and sampler == (cfg.inference_for("irvs") or {})
+        "is_protocol": train.to_dict() == cfg.train_config(row.algo, dataset, seed, spec.kind).to_dict()
+        and sampler == (cfg.inference_for(row.algo) or {})
         and row.budget == 1.0,
         "steps": fit["steps"],
         "samples": fit["samples"],
@@ -321,7 +323,7 @@ def ablation_section(ablation: dict[str, Any] | None, protocol_cpu_seconds: floa
     loads = ablation["load_average"]
     lines += [
         f"Produced by `{ablation['command']}` (machine: {ablation['machine']}; 1-minute load average "
-        f"{min(x[0] for x in loads):.1f} to {max(x[0] for x in loads):.1f} while it ran). Each row is IRvS on "
+        f"{min(x[0] for x in loads):.1f} to {max(x[0] for x in loads):.1f} while it ran). Each row is IRvS (or the method it names) on "
         f"{which} with one change to the "
         f"{'protocol' if ablation.get('base') == 'protocol' else 'shared'} settings, trained for {budget:g} CPU "
         f"seconds ({against}) and scored by mean return over the {ablation['selection_episodes']} selection "
@@ -356,7 +358,10 @@ def ablation_table(ablation: dict[str, Any]) -> list[str]:
         summary = row_summary(cells)
         metrics = [c["final_metrics"] for c in cells if "infonce" in c["final_metrics"]]
         values = [summary["selection_returns"].get(f"{e:g}") for e in etas]
-        label = f"**{name}** (the protocol's IRvS settings)" if all(c["is_protocol"] for c in cells) else name
+        method = LABELS.get(cells[0].get("algo", "irvs"), cells[0].get("algo", "irvs"))
+        label = (
+            f"**{name}** (the protocol's {method} settings)" if all(c["is_protocol"] for c in cells) else name
+        )
         table.append(
             [dataset, label, cells[0]["what"], f"{summary['steps']:.0f}"]
             + ["-" if v is None else f"{v:.1f}" for v in values]

@@ -37,6 +37,8 @@ class AblationRow:
     fractions: tuple[float, ...] = ()
     # The row's training seeds (None: the set's).
     seeds: tuple[int, ...] | None = None
+    # The method the row trains (its base settings are that method's); IRvS unless a row names another.
+    algo: str = "irvs"
 
     def __post_init__(self) -> None:
         if self.budget <= 0:
@@ -195,6 +197,16 @@ ACTIVATION_ROWS: tuple[AblationRow, ...] = (
         train={"network": {"activation": "silu"}},
         etas=ACTIVATION_ETAS,
     ),
+    # IBC's energy net is the same module: the choice is measured for it alike (one rule for every method). It
+    # has no return to tilt toward, so one eta_inv.
+    AblationRow("IBC", "IBC at the protocol's settings (a ReLU energy net)", etas=(0.0,), algo="ibc"),
+    AblationRow(
+        "IBC, SiLU energy net",
+        "IBC at the protocol's settings with SiLU in its energy net",
+        train={"network": {"activation": "silu"}},
+        etas=(0.0,),
+        algo="ibc",
+    ),
 )
 
 ABLATION_SETS: dict[str, AblationSet] = {
@@ -215,8 +227,8 @@ ABLATION_SETS: dict[str, AblationSet] = {
         plots=("protocol",),
     ),
     "activation": AblationSet(
-        "the energy net's nonlinearity: IRvS's protocol settings with ReLU and with SiLU, on every dataset, on "
-        "the selection seed",
+        "the energy net's nonlinearity: IRvS's and IBC's protocol settings with ReLU and with SiLU, on every "
+        "dataset, on the selection seed",
         ACTIVATION_ROWS,
         ("pointmaze-umaze-mixed", "pointmaze-medium-mixed", "kitchen-partial", "kitchen-mixed"),
         base="protocol",
