@@ -39,17 +39,22 @@ def _own_cpu() -> float:
     return times.user + times.system
 
 
+def per_request(cpu: float, wall: float, requests: int) -> dict[str, float]:
+    """Per request since (`cpu`, `wall`): this process's CPU and the wall time, ms."""
+    return {
+        "cpu_ms": 1e3 * (_own_cpu() - cpu) / requests,
+        "wall_ms": 1e3 * (time.perf_counter() - wall) / requests,
+    }
+
+
 def measure(call: Callable[[], Any], requests: int) -> dict[str, float]:
-    """Per request: this process's CPU and the wall time, ms, over `requests` calls after 20 warm-up calls."""
+    """`per_request` over `requests` calls after 20 warm-up calls."""
     for _ in range(20):
         call()
     cpu, wall = _own_cpu(), time.perf_counter()
     for _ in range(requests):
         call()
-    return {
-        "cpu_ms": 1e3 * (_own_cpu() - cpu) / requests,
-        "wall_ms": 1e3 * (time.perf_counter() - wall) / requests,
-    }
+    return per_request(cpu, wall, requests)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -71,10 +76,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 cpu, wall = _own_cpu(), time.perf_counter()
                 for _ in range(args.requests):
                     await client.infer(obs, **settings)
-                return {
-                    "cpu_ms": 1e3 * (_own_cpu() - cpu) / args.requests,
-                    "wall_ms": 1e3 * (time.perf_counter() - wall) / args.requests,
-                }
+                return per_request(cpu, wall, args.requests)
 
         rows["AsyncHttpPolicy (httpx, asyncio)"] = asyncio.run(async_rows())
 

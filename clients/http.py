@@ -324,10 +324,12 @@ class HttpPolicy(_HttpClient):
         )
         # A base URL with a path (behind a proxy's prefix) keeps it before every route.
         self._prefix = (urllib3.util.parse_url(self.config.url).path or "").rstrip("/")
+        # Headers given to a request replace the pool's, so a body's carry the pool's too.
+        self._json_headers = {**self.config.headers(), "Content-Type": "application/json"}
 
     def _send(self, method: str, path: str, timeout: float, payload: Any = None) -> _Response:
         body = None if payload is None else json.dumps(payload, separators=(",", ":")).encode()
-        headers = None if body is None else {**self.config.headers(), "Content-Type": "application/json"}
+        headers = None if body is None else self._json_headers
         try:
             answer = self._pool.request(
                 method, self._prefix + path, body=body, headers=headers, timeout=urllib3.Timeout(timeout)

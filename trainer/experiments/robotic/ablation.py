@@ -1,9 +1,10 @@
 """The ablation of IRvS's settings in the robotic protocol: which setting holds IRvS back at the protocol's CPU
 budget.
 
-Every row is IRvS (or the method it names) with one change, trained on selection-only training seeds for the protocol's CPU seconds (so a
-costlier setting gets fewer steps; a row may ask for a multiple of the budget, to see where the curve flattens)
-and scored by mean return on the protocol's selection episodes (never the test ones) at each eta_inv of the row.
+Every row is IRvS (or the method it names) with one change, trained on selection-only training seeds for the
+protocol's CPU seconds (so a costlier setting gets fewer steps; a row may ask for a multiple of the budget, to
+see where the curve flattens) and scored by mean return on the protocol's selection episodes (never the test
+ones) at each eta_inv of the row.
 Rows with only inference changes score the fit of the row with the same training settings. A set of rows
 (`ABLATION_SETS`) says what its rows change (the settings every project method shares, or IRvS's own protocol
 settings), on which datasets and seeds; `trainer reproduce robotic --ablation [--ablation-set NAME]` writes its
@@ -358,7 +359,8 @@ def ablation_table(ablation: dict[str, Any]) -> list[str]:
         summary = row_summary(cells)
         metrics = [c["final_metrics"] for c in cells if "infonce" in c["final_metrics"]]
         values = [summary["selection_returns"].get(f"{e:g}") for e in etas]
-        method = LABELS.get(cells[0].get("algo", "irvs"), cells[0].get("algo", "irvs"))
+        algo = cells[0].get("algo", "irvs")
+        method = LABELS.get(algo, algo)
         label = (
             f"**{name}** (the protocol's {method} settings)" if all(c["is_protocol"] for c in cells) else name
         )
